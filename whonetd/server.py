@@ -1,0 +1,586 @@
+"""The gpsd-protocol fix server: a Unix stream socket and optionally a loopback TCP port.
+
+A subset of gpsd's JSON protocol (gpsd_json(5)), enough for ``gpspipe -w``, ``cgps``
+and python ``gps`` to read whonetd unchanged: VERSION on connect, ``?WATCH``,
+``?POLL``, ``?VERSION``, ``?DEVICES`` and our ``?STATUS``. Replies are compact JSON,
+one object a line ending in CR-LF; attributes without a value are omitted, never null.
+
+Nothing a client does can delay the pipeline or another client: :meth:`FixServer.publish`
+encodes each fix once and appends the bytes to every watcher's bounded queue (no
+system call, no await); a per-client writer task drains it. A client whose queue
+overflows is dropped, and a request line over 4 KiB closes that client only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import json
+import logging
+import math
+import os
+import re
+import socket
+import stat
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from datetime import UTC, datetime
+from typing import Any, Final
+
+from whonetd.errors import ConfigError
+from whonetd.ratelimit import RateLimitedLogger
+
+LOG = logging.getLogger(__name__)
+
+PROTO_MAJOR: Final = 3
+PROTO_MINOR: Final = 14
+MAX_REQUEST_BYTES: Final = 4096  # a longer request line closes the client
+SOCKET_MODE: Final = 0o660
+DEVICE: Final = "whonetd"
+READ_CHUNK_BYTES: Final = 4096
+LOG_INTERVAL_S: Final = 10.0
+CLOSE_TIMEOUT_S: Final = 5.0  # a departing client that will not read its last replies
+_NAME = re.compile(r"[A-Za-z]*")
+_JSON_DECODER = json.JSONDecoder()
+
+
+def _clean(value: Any) -> Any:
+    """``value`` with None and non-finite floats removed from dicts (gpsd: absent, never null)."""
+    if isinstance(value, dict):
+        return {
+            key: _clean(item)
+            for key, item in value.items()
+            if item is not None and not (isinstance(item, float) and not math.isfinite(item))
+        }
+    if isinstance(value, list | tuple):
+        return [_clean(item) for item in value]
+    return value
+
+
+def encode(obj: Mapping[str, Any]) -> bytes:
+    """One protocol line: compact JSON without None/NaN attributes, terminated by CR-LF."""
+    return json.dumps(_clean(dict(obj)), separators=(",", ":")).encode() + b"\r\n"
+
+
+def iso_utc(unix_s: float) -> str:
+    """ISO 8601 UTC with milliseconds and a trailing Z, gpsd's ``time`` format."""
+    stamp = datetime.fromtimestamp(unix_s, UTC)
+    return stamp.strftime("%Y-%m-%dT%H:%M:%S.") + f"{stamp.microsecond // 1000:03d}Z"
+
+
+def parse_tcp_address(text: str) -> tuple[str, int]:
+    """``"127.0.0.1:2948"`` or ``"[::1]:2948"`` -> (host, port); loopback only (no auth).
+
+    :raises ConfigError: for a malformed, non-numeric-port or non-loopback address.
+    """
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"output.tcp {text!r}: expected HOST:PORT, e.g. 127.0.0.1:2948")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConfigError(f"output.tcp {text!r}: port {port_text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"output.tcp {text!r}: port {port} out of range 0..65535")
+    if host == "localhost":
+        host = "127.0.0.1"
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        raise ConfigError(f"output.tcp {text!r}: {host!r} is not an IP address") from None
+    if not address.is_loopback:
+        raise ConfigError(
+            f"output.tcp {text!r}: only loopback addresses are allowed (the protocol has no "
+            "authentication)"
+        )
+    return str(address), port
+
+
+class _Client:
+    """One connection: its bounded queue of encoded lines and whether it watches TPVs."""
+
+    __slots__ = (
+        "dropped",
+        "event",
+        "name",
+        "queue",
+        "queue_limit",
+        "watch_json",
+        "watching",
+        "writer",
+    )
+
+    def __init__(self, writer: asyncio.StreamWriter, name: str, queue_limit: int) -> None:
+        """Wrap ``writer``; at most ``queue_limit`` lines wait to be written."""
+        self.writer = writer
+        self.name = name
+        self.queue: deque[bytes] = deque()
+        self.queue_limit = queue_limit
+        self.event = asyncio.Event()
+        self.watching = False
+        self.watch_json = False
+        self.dropped = False
+
+    def push(self, line: bytes) -> bool:
+        """Queue ``line``; False (and nothing queued) when the queue is full."""
+        if len(self.queue) >= self.queue_limit:
+            return False
+        self.queue.append(line)
+        self.event.set()
+        return True
+
+    async def drain_forever(self) -> None:
+        """Write queued lines as the peer reads them; transport backpressure bounds the rest."""
+        writer = self.writer
+        while True:
+            await self.event.wait()
+            self.event.clear()
+            if not self.queue:
+                continue
+            data = b"".join(self.queue)
+            self.queue.clear()
+            writer.write(data)
+            await writer.drain()
+
+
+class FixServer:
+    """Serves published fixes over gpsd's JSON protocol to any number of clients.
+
+    :param unix_path: Unix socket path (its directory must exist), or None.
+    :param tcp: loopback ``HOST:PORT`` (port 0 = any free port, see :attr:`tcp_address`), or None.
+    :param status: returns the daemon's status dict for ``?STATUS;`` (None values omitted).
+    :param release: version string for the VERSION object (``rev`` defaults to it).
+    :param queue_limit: lines a client may have waiting before it is dropped.
+    :param wall_clock: UNIX seconds for POLL ``time`` (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        *,
+        unix_path: str | os.PathLike[str] | None,
+        tcp: str | None,
+        status: Callable[[], Mapping[str, Any]],
+        release: str,
+        rev: str | None = None,
+        queue_limit: int = 512,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        """Validate the addresses; nothing is bound until :meth:`start`."""
+        if unix_path is None and tcp is None:
+            raise ConfigError("output: neither a socket path nor a tcp address to serve on")
+        if queue_limit < 1:
+            raise ConfigError(f"output: queue_limit must be >= 1, got {queue_limit}")
+        self.unix_path = None if unix_path is None else os.fspath(unix_path)
+        self._tcp_text = tcp
+        self._tcp = None if tcp is None else parse_tcp_address(tcp)
+        self._status = status
+        self.release = release
+        self.queue_limit = queue_limit
+        self._wall_clock = wall_clock
+        self._version = encode(
+            {
+                "class": "VERSION",
+                "release": release,
+                "rev": release if rev is None else rev,
+                "proto_major": PROTO_MAJOR,
+                "proto_minor": PROTO_MINOR,
+            }
+        )
+        self._clients: set[_Client] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._servers: list[asyncio.AbstractServer] = []
+        self._unix_inode: tuple[int, int] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._latest: dict[str, Any] | None = None
+        self._rlog = RateLimitedLogger(LOG, LOG_INTERVAL_S)
+        self.tcp_address: tuple[str, int] | None = None
+        self.published = 0
+        self.bad_requests = 0
+        self.oversized_requests = 0
+        self.dropped_clients = 0
+        self.connections = 0
+
+    # ---- lifecycle -------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Bind and listen on every configured address.
+
+        :raises ConfigError: naming the path or address when it cannot be served.
+        """
+        self._loop = asyncio.get_running_loop()
+        try:
+            if self.unix_path is not None:
+                sock = self._bind_unix(self.unix_path)
+                self._servers.append(
+                    await asyncio.start_unix_server(
+                        self._serve, sock=sock, limit=READ_CHUNK_BYTES * 2
+                    )
+                )
+            if self._tcp is not None:
+                await self._start_tcp(*self._tcp)
+        except BaseException:
+            await self.close()
+            raise
+
+    def _bind_unix(self, path: str) -> socket.socket:
+        """Bind ``path`` with mode 0660 before listening, replacing a stale socket file."""
+        directory = os.path.dirname(path) or "."
+        if not os.path.isdir(directory):
+            raise ConfigError(f"socket {path}: directory {directory} does not exist")
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            st = None
+        if st is not None:
+            if not stat.S_ISSOCK(st.st_mode):
+                raise ConfigError(f"socket {path}: exists and is not a socket; not replacing it")
+            if _socket_alive(path):
+                raise ConfigError(f"socket {path}: another process is serving it")
+            try:
+                os.unlink(path)
+            except OSError as err:
+                raise ConfigError(
+                    f"socket {path}: cannot remove stale socket: {err.strerror}"
+                ) from err
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.bind(path)
+            # Before listen(): nobody can connect while the mode is still the umask's.
+            os.chmod(path, SOCKET_MODE)
+            sock.listen(64)
+            st = os.stat(path)
+        except OSError as err:
+            sock.close()
+            raise ConfigError(f"socket {path}: cannot listen: {err.strerror or err}") from err
+        sock.setblocking(False)
+        self._unix_inode = (st.st_dev, st.st_ino)
+        return sock
+
+    async def _start_tcp(self, host: str, port: int) -> None:
+        """Listen on the loopback TCP address and record the bound port."""
+        try:
+            server = await asyncio.start_server(
+                self._serve, host, port, limit=READ_CHUNK_BYTES * 2, reuse_address=True
+            )
+        except OSError as err:
+            raise ConfigError(
+                f"output.tcp {self._tcp_text}: cannot listen: {err.strerror or err}"
+            ) from err
+        self._servers.append(server)
+        bound = server.sockets[0].getsockname()
+        self.tcp_address = (bound[0], bound[1])
+
+    async def close(self) -> None:
+        """Stop listening, disconnect every client and remove our socket file."""
+        for server in self._servers:
+            server.close()
+        for client in list(self._clients):
+            client.writer.transport.abort()
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        for server in self._servers:
+            with contextlib.suppress(Exception):
+                await server.wait_closed()
+        self._servers.clear()
+        if self.unix_path is not None and self._unix_inode is not None:
+            with contextlib.suppress(OSError):
+                st = os.lstat(self.unix_path)
+                if (st.st_dev, st.st_ino) == self._unix_inode:
+                    os.unlink(self.unix_path)
+            self._unix_inode = None
+
+    # ---- publishing ------------------------------------------------------------------
+
+    @property
+    def clients(self) -> int:
+        """Connected clients (watching or not)."""
+        return len(self._clients)
+
+    @property
+    def latest(self) -> dict[str, Any] | None:
+        """The last published TPV (None values removed), or None before the first."""
+        return self._latest
+
+    def stats(self) -> dict[str, int]:
+        """Counters for ?STATUS or logs: clients, published, bad/oversized requests, drops."""
+        return {
+            "clients": self.clients,
+            "published": self.published,
+            "bad_requests": self.bad_requests,
+            "oversized_requests": self.oversized_requests,
+            "dropped_clients": self.dropped_clients,
+            "connections": self.connections,
+        }
+
+    def publish(self, tpv: Mapping[str, Any]) -> None:
+        """Send one TPV to every watcher and keep it for ?POLL; never blocks. Event-loop thread."""
+        clean = _clean(dict(tpv))
+        clean.setdefault("class", "TPV")
+        self._latest = clean
+        self.published += 1
+        if not self._clients:
+            return
+        line = json.dumps(clean, separators=(",", ":")).encode() + b"\r\n"
+        for client in tuple(self._clients):
+            if client.watching and client.watch_json and not client.push(line):
+                self._drop(client, "its queue overflowed (not reading?)")
+
+    def publish_threadsafe(self, tpv: Mapping[str, Any]) -> None:
+        """:meth:`publish` from another thread (a pipeline thread): scheduled on the loop."""
+        if self._loop is None:
+            raise RuntimeError("FixServer.publish_threadsafe before start()")
+        self._loop.call_soon_threadsafe(self.publish, dict(tpv))
+
+    def _drop(self, client: _Client, why: str) -> None:
+        """Disconnect a client now, without flushing what it did not read."""
+        if client.dropped:
+            return
+        client.dropped = True
+        client.watching = False
+        self.dropped_clients += 1
+        self._rlog.warning("drop", "dropped client %s: %s", client.name, why)
+        client.queue.clear()
+        client.writer.transport.abort()
+
+    # ---- one connection --------------------------------------------------------------
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """Connection handler: greet, then read requests until EOF, error or drop."""
+        task = asyncio.current_task()
+        assert task is not None
+        self._tasks.add(task)
+        peer = writer.get_extra_info("peername")
+        self.connections += 1
+        client = _Client(
+            writer, f"#{self.connections}" + (f" {peer}" if peer else ""), self.queue_limit
+        )
+        self._clients.add(client)
+        drain = asyncio.create_task(client.drain_forever())
+        try:
+            client.push(self._version)
+            await self._read_requests(client, reader)
+        except (ConnectionError, OSError, asyncio.IncompleteReadError):
+            pass
+        except asyncio.CancelledError:
+            pass
+        finally:
+            self._clients.discard(client)
+            drain.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await drain
+            await self._finish(client)
+            self._tasks.discard(task)
+
+    async def _finish(self, client: _Client) -> None:
+        """Flush what a departing client is owed (replies before its EOF), then close it."""
+        writer = client.writer
+        if not client.dropped and client.queue and not writer.transport.is_closing():
+            writer.write(b"".join(client.queue))
+        client.queue.clear()
+        writer.close()
+        try:
+            await asyncio.wait_for(writer.wait_closed(), CLOSE_TIMEOUT_S)
+        except (asyncio.CancelledError, Exception):
+            writer.transport.abort()
+
+    async def _read_requests(self, client: _Client, reader: asyncio.StreamReader) -> None:
+        """Split the byte stream into request lines; a line over 4 KiB ends the client."""
+        pending = b""
+        while not client.dropped:
+            chunk = await reader.read(READ_CHUNK_BYTES)
+            if not chunk:
+                if pending.strip():
+                    self._handle_text(client, pending, final=True)
+                return
+            pending += chunk
+            while True:
+                newline = pending.find(b"\n")
+                if newline < 0:
+                    break
+                line, pending = pending[:newline], pending[newline + 1 :]
+                if len(line) > MAX_REQUEST_BYTES:
+                    self._oversized(client)
+                    return
+                self._handle_text(client, line, final=True)
+            if len(pending) > MAX_REQUEST_BYTES:
+                self._oversized(client)
+                return
+            # gpsd's C clients send "?WATCH={...};" without a newline: serve complete ones now.
+            pending = self._handle_text(client, pending, final=False)
+
+    def _oversized(self, client: _Client) -> None:
+        """Close a client that sent a request line over MAX_REQUEST_BYTES."""
+        self.oversized_requests += 1
+        self._rlog.warning(
+            "oversized",
+            "closed client %s: request line over %d bytes",
+            client.name,
+            MAX_REQUEST_BYTES,
+        )
+        client.dropped = True
+        client.watching = False
+        client.queue.clear()
+        client.writer.transport.abort()
+
+    # ---- request parsing -------------------------------------------------------------
+
+    def _handle_text(self, client: _Client, raw: bytes, *, final: bool) -> bytes:
+        """Serve every complete request in ``raw``; return the unconsumed tail (non-final)."""
+        text = raw.decode("utf-8", errors="replace")
+        pos, end = 0, len(text)
+        while pos < end and not client.dropped:
+            while pos < end and (text[pos].isspace() or text[pos] == ";"):
+                pos += 1
+            if pos >= end:
+                break
+            if text[pos] != "?":
+                stop = text.find(";", pos)
+                if stop < 0 and not final:
+                    break
+                stop = end if stop < 0 else stop
+                self._error(client, f"Unrecognized request '{_shorten(text[pos:stop])}'")
+                pos = stop + 1
+                continue
+            name_end = _NAME.match(text, pos + 1).end()  # type: ignore[union-attr]
+            name = text[pos + 1 : name_end]
+            if name_end >= end:
+                if not final:
+                    break
+                self._command(client, name, None, text[pos:end])
+                pos = end
+            elif text[name_end] == ";" or text[name_end].isspace():
+                self._command(client, name, None, text[pos:name_end])
+                pos = name_end + 1
+            elif text[name_end] == "=":
+                start = name_end + 1
+                try:
+                    arg, stop = _JSON_DECODER.raw_decode(text, start)
+                except ValueError:
+                    semi = text.find(";", start)
+                    if semi < 0 and not final:
+                        break
+                    stop = end if semi < 0 else semi
+                    self._error(
+                        client,
+                        f"Invalid {name}: '{_shorten(text[start:stop])}' is not a JSON object",
+                    )
+                    pos = stop + 1
+                    continue
+                self._command(client, name, arg, text[pos:name_end])
+                pos = stop
+            else:
+                stop = text.find(";", name_end)
+                if stop < 0 and not final:
+                    break
+                stop = end if stop < 0 else stop
+                self._error(client, f"Unrecognized request '{_shorten(text[pos:stop])}'")
+                pos = stop + 1
+        return b"" if pos >= end else text[pos:].encode()
+
+    def _error(self, client: _Client, message: str) -> None:
+        """Answer an ERROR object, count it; the connection stays open."""
+        self.bad_requests += 1
+        self._rlog.info("bad-request", "client %s: %s", client.name, message)
+        self._reply(client, {"class": "ERROR", "message": message})
+
+    def _reply(self, client: _Client, obj: Mapping[str, Any]) -> None:
+        """Queue one reply; a client whose queue is full is dropped."""
+        if not client.push(encode(obj)):
+            self._drop(client, "its queue overflowed (requests without reading replies)")
+
+    def _command(self, client: _Client, name: str, arg: Any, shown: str) -> None:
+        """Dispatch one parsed request ``?NAME`` with its JSON argument (or None)."""
+        if name == "WATCH":
+            self._watch(client, arg)
+        elif name == "POLL" and arg is None:
+            self._poll(client)
+        elif name == "VERSION" and arg is None:
+            if not client.push(self._version):
+                self._drop(client, "its queue overflowed")
+        elif name == "STATUS" and arg is None:
+            self._status_reply(client)
+        elif name == "DEVICES" and arg is None:
+            self._reply(
+                client,
+                {
+                    "class": "DEVICES",
+                    "devices": [
+                        {
+                            "class": "DEVICE",
+                            "path": DEVICE,
+                            "driver": "whonetd",
+                            "activated": iso_utc(self._wall_clock()),
+                        }
+                    ],
+                },
+            )
+        else:
+            self._error(client, f"Unrecognized request '{_shorten(shown)}'")
+
+    def _watch_object(self, client: _Client) -> dict[str, Any]:
+        """The WATCH reply: the client's current watch policy."""
+        return {"class": "WATCH", "enable": client.watching, "json": client.watch_json}
+
+    def _watch(self, client: _Client, arg: Any) -> None:
+        """?WATCH; reports the policy, ?WATCH={...}; changes it (enable defaults to true)."""
+        if arg is not None:
+            if not isinstance(arg, dict):
+                self._error(client, "Invalid WATCH: argument must be a JSON object")
+                return
+            enable = arg.get("enable", True)
+            json_flag = arg.get("json", True if enable else client.watch_json)
+            if not isinstance(enable, bool) or not isinstance(json_flag, bool):
+                self._error(client, "Invalid WATCH: enable and json must be true or false")
+                return
+            client.watching = enable
+            client.watch_json = json_flag
+        self._reply(client, self._watch_object(client))
+
+    def _poll(self, client: _Client) -> None:
+        """?POLL; -> the latest TPV (``active`` 0 and an empty list before the first fix)."""
+        latest = self._latest
+        self._reply(
+            client,
+            {
+                "class": "POLL",
+                "time": iso_utc(self._wall_clock()),
+                "active": 0 if latest is None else 1,
+                "tpv": [] if latest is None else [latest],
+            },
+        )
+
+    def _status_reply(self, client: _Client) -> None:
+        """?STATUS; -> the status callable's dict plus ``clients``."""
+        try:
+            body = dict(self._status())
+        except Exception as err:  # the status callable must never take the server down
+            self._rlog.error("status", "status callable failed: %r", err)
+            self._reply(client, {"class": "ERROR", "message": f"STATUS unavailable: {err}"})
+            return
+        body.pop("class", None)
+        self._reply(client, {"class": "STATUS", **body, "clients": self.clients})
+
+
+def _shorten(text: str, limit: int = 60) -> str:
+    """Printable ASCII excerpt of a request for an ERROR message."""
+    printable = "".join(ch if " " <= ch <= "~" and ch != "'" else "?" for ch in text)
+    return printable if len(printable) <= limit else printable[:limit] + "..."
+
+
+def _socket_alive(path: str) -> bool:
+    """True if something accepts connections on the Unix socket ``path``."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(0.5)
+    try:
+        probe.connect(path)
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True
