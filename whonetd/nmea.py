@@ -40,7 +40,7 @@ COUNTERS: Final = (
     "bad_field",  # a non-numeric or malformed field (time, coordinate, number)
     "out_of_range",  # latitude beyond 90 degrees or longitude beyond 180
     "unsupported",  # valid sentence of a type not used here (GSV, GLL, TXT, ...)
-    "no_fix",  # GGA quality 0, RMC status V, GSA mode 1, GNS mode N
+    "no_fix",  # GGA quality 0, RMC status V, GNS/RMC mode N
     "estimated",  # dead-reckoned by the receiver (GGA quality 6, mode E): not a GNSS fix
     "resync",  # garbage before a '$' on the same line, dropped and the sentence kept
 )
@@ -279,9 +279,6 @@ class NmeaParser:
             self.counters[epoch.reject_reason] += 1
             return None
         if epoch.lat is None or epoch.lon is None:
-            return None
-        if self._gsa_mode == 1:
-            self.counters["no_fix"] += 1
             return None
         self.counters["fixes"] += 1
         return GnssFix(

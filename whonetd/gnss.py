@@ -1,0 +1,489 @@
+"""GNSS sources outside CAN for the live daemon: a gpsd client and an NMEA 0183 serial reader.
+
+Both are thin asyncio shells: ``await source.run(on_fix, stop)`` connects (or opens), turns what
+arrives into :class:`~whonetd.samples.GnssFix` records stamped with the receive time from an
+injectable clock (default :func:`time.time`, the host realtime clock that also stamps live CAN
+frames), calls ``on_fix`` for each one in the event loop's thread, and returns once ``stop``
+is set. A source that is absent or goes away is retried with capped exponential backoff; its
+``state`` ("up"/"down") and ``counters`` can be read at any time. Bad input is counted, never
+raised. The parsing itself lives in pure code (:mod:`whonetd.nmea`, :func:`fix_from_tpv`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import stat
+import termios
+import time
+from collections.abc import Callable
+from typing import Any, Final
+
+from whonetd.errors import ConfigError
+from whonetd.nmea import NmeaParser
+from whonetd.samples import GnssFix
+
+LOG = logging.getLogger(__name__)
+
+GPSD_DEFAULT_ADDRESS: Final = "127.0.0.1:2947"
+GPSD_WATCH: Final = b'?WATCH={"enable":true,"json":true};\n'
+GPSD_MAX_LINE_BYTES: Final = 65536
+"""Longest gpsd report accepted, bytes (gpsd promises at most 10240 characters)."""
+
+NMEA_MAX_LINE_BYTES: Final = 256
+"""Longest serial line kept before it is dropped as runaway input, bytes."""
+
+BACKOFF_INITIAL_S: Final = 0.5
+BACKOFF_MAX_S: Final = 30.0
+CONNECT_TIMEOUT_S: Final = 5.0
+_READ_CHUNK_BYTES: Final = 4096
+
+OnFix = Callable[[GnssFix], None]
+Clock = Callable[[], float]
+
+_BAUD_RATES: Final = {
+    rate: getattr(termios, f"B{rate}")
+    for rate in (4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+    if hasattr(termios, f"B{rate}")
+}
+
+GPSD_COUNTERS: Final = (
+    "connects",  # TCP connections made to gpsd
+    "connect_failures",  # connection attempts refused or timed out
+    "disconnects",  # connections lost after being made
+    "lines",  # report lines received
+    "too_long",  # lines over GPSD_MAX_LINE_BYTES, dropped
+    "malformed",  # not a JSON object with a "class" (truncated, garbage)
+    "tpv",  # TPV reports
+    "sky",  # SKY reports (their hdop is kept for the next fixes)
+    "fixes",  # GnssFix records delivered
+    "no_fix",  # TPV with mode < 2 or without lat/lon
+    "bad_tpv",  # TPV with non-numeric or out-of-range lat/lon/speed/track
+    "gpsd_error",  # ERROR reports from gpsd
+    "ignored",  # other classes (VERSION, DEVICES, WATCH, DEVICE, PPS, ...)
+)
+"""Every counter name of :attr:`GpsdClient.counters`, with its meaning."""
+
+SERIAL_COUNTERS: Final = (
+    "opens",  # successful opens of the device
+    "open_failures",  # open or configuration attempts that failed (absent device, no access)
+    "disconnects",  # device lost (read error, hangup, end of a FIFO) after being opened
+    "bytes",  # bytes read
+    "line_overflow",  # runs of more than NMEA_MAX_LINE_BYTES without a newline, dropped
+)
+"""Counter names of :class:`NmeaSerialReader` itself; its ``counters`` adds the parser's."""
+
+
+class Backoff:
+    """Capped exponential delays between reconnection attempts, in seconds."""
+
+    def __init__(self, initial_s: float = BACKOFF_INITIAL_S, max_s: float = BACKOFF_MAX_S) -> None:
+        """Start at ``initial_s``, double on every failure, never exceed ``max_s``."""
+        self.initial_s = initial_s
+        self.max_s = max_s
+        self._next_s = initial_s
+
+    def next(self) -> float:
+        """Delay before the next attempt (s); the one after it is twice as long, capped."""
+        delay = self._next_s
+        self._next_s = min(self._next_s * 2.0, self.max_s)
+        return delay
+
+    def reset(self) -> None:
+        """Back to the initial delay after a success."""
+        self._next_s = self.initial_s
+
+
+def parse_address(text: str, default_port: int = 2947) -> tuple[str, int]:
+    """``host:port``, ``host`` or ``[v6]:port`` as (host, port); ConfigError when malformed."""
+    host, port_text = text, ""
+    if text.startswith("["):
+        end = text.find("]")
+        rest = text[end + 1 :] if end > 0 else "?"
+        if rest != "" and not rest.startswith(":"):
+            raise ConfigError(f"gpsd address {text!r}: expected HOST:PORT or [IPV6]:PORT")
+        host, port_text = text[1:end], rest[1:]
+    elif text.count(":") == 1:
+        host, port_text = text.split(":")
+    if host == "":
+        raise ConfigError(f"gpsd address {text!r}: no host")
+    if port_text == "":
+        return host, default_port
+    if not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise ConfigError(f"gpsd address {text!r}: port must be 1..65535, got {port_text!r}")
+    return host, int(port_text)
+
+
+def _finite(value: object) -> float | None:
+    """A JSON number as a finite float, else None (bools, strings and NaN are not numbers)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
+def fix_from_tpv(report: dict[str, Any], t: float, hdop: float | None) -> GnssFix | str:
+    """A gpsd TPV report as a GnssFix stamped ``t``, or the counter name saying why not.
+
+    ``fix_type`` is the TPV ``mode`` (2 or 3); ``speed`` (m/s) and ``track`` (degrees from
+    true north) become ``speed_mps`` and ``course_deg``; TPV has no HDOP, so ``hdop`` is the
+    latest SKY report's, passed in by the caller.
+    """
+    mode = report.get("mode")
+    if not isinstance(mode, int) or isinstance(mode, bool) or mode < 2:
+        return "no_fix"
+    if "lat" not in report or "lon" not in report:
+        return "no_fix"
+    lat, lon = _finite(report["lat"]), _finite(report["lon"])
+    if lat is None or lon is None or abs(lat) > 90.0 or abs(lon) > 180.0:
+        return "bad_tpv"
+    speed = _finite(report["speed"]) if "speed" in report else None
+    track = _finite(report["track"]) if "track" in report else None
+    if ("speed" in report and speed is None) or ("track" in report and track is None):
+        return "bad_tpv"
+    return GnssFix(
+        t=t,
+        lat=lat,
+        lon=lon,
+        fix_type=min(mode, 3),
+        hdop=hdop,
+        speed_mps=speed,
+        course_deg=None if track is None else track % 360.0,
+    )
+
+
+def _log_counted(counters: dict[str, int], name: str, message: str, *args: object) -> None:
+    """Bump ``counters[name]``; log a warning on its 1st, 2nd, 4th, 8th, ... occurrence."""
+    counters[name] += 1
+    count = counters[name]
+    if count & (count - 1) == 0:
+        LOG.warning(message + " (%d so far)", *args, count)
+
+
+async def _wait_stop(stop: asyncio.Event, delay_s: float) -> None:
+    """Sleep ``delay_s`` seconds or until ``stop`` is set, whichever comes first."""
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(stop.wait(), delay_s)
+
+
+class GpsdClient:
+    """Client side of gpsd's JSON protocol over TCP: TPV reports in, GnssFix records out.
+
+    Sends ``?WATCH={"enable":true,"json":true};`` on every connection, reads newline
+    JSON, ignores classes it does not use, and reconnects with capped exponential backoff
+    when gpsd is absent or goes away.
+    """
+
+    def __init__(
+        self,
+        address: str = GPSD_DEFAULT_ADDRESS,
+        *,
+        clock: Clock = time.time,
+        backoff_initial_s: float = BACKOFF_INITIAL_S,
+        backoff_max_s: float = BACKOFF_MAX_S,
+        connect_timeout_s: float = CONNECT_TIMEOUT_S,
+    ) -> None:
+        """``address`` is ``host:port``; ConfigError when malformed. ``clock`` stamps fixes (s)."""
+        self.address = address
+        self.host, self.port = parse_address(address)
+        self.clock = clock
+        self.backoff = Backoff(backoff_initial_s, backoff_max_s)
+        self.connect_timeout_s = connect_timeout_s
+        self.state = "down"
+        self.counters: dict[str, int] = dict.fromkeys(GPSD_COUNTERS, 0)
+        self.hdop: float | None = None
+        self.last_fix: GnssFix | None = None
+
+    async def run(self, on_fix: OnFix, stop: asyncio.Event) -> None:
+        """Deliver fixes to ``on_fix`` until ``stop`` is set; never raises on gpsd's faults."""
+        try:
+            while not stop.is_set():
+                try:
+                    reader, writer = await asyncio.wait_for(
+                        asyncio.open_connection(self.host, self.port, limit=GPSD_MAX_LINE_BYTES),
+                        self.connect_timeout_s,
+                    )
+                except (OSError, TimeoutError) as err:
+                    _log_counted(
+                        self.counters, "connect_failures", "gpsd %s: %s", self.address, err
+                    )
+                    await _wait_stop(stop, self.backoff.next())
+                    continue
+                self.counters["connects"] += 1
+                self.state = "up"
+                LOG.info("gpsd %s: connected", self.address)
+                try:
+                    await self._session(reader, writer, on_fix, stop)
+                finally:
+                    self.state = "down"
+                    writer.close()
+                    with contextlib.suppress(OSError):
+                        await writer.wait_closed()
+                if not stop.is_set():
+                    _log_counted(self.counters, "disconnects", "gpsd %s: lost", self.address)
+                    await _wait_stop(stop, self.backoff.next())
+        finally:
+            self.state = "down"
+
+    async def _session(
+        self,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        on_fix: OnFix,
+        stop: asyncio.Event,
+    ) -> None:
+        """One connection: watch, then read reports until EOF, an error or ``stop``."""
+        stopped = asyncio.ensure_future(stop.wait())
+        try:
+            writer.write(GPSD_WATCH)
+            await writer.drain()
+            while True:
+                line_task = asyncio.ensure_future(reader.readline())
+                done, _ = await asyncio.wait(
+                    {line_task, stopped}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if line_task not in done:
+                    line_task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, OSError, ValueError):
+                        await line_task
+                    return
+                try:
+                    line = line_task.result()
+                except ValueError:
+                    _log_counted(self.counters, "too_long", "gpsd %s: line too long", self.address)
+                    continue
+                if line == b"":
+                    return
+                self.backoff.reset()
+                fix = self.handle_line(line, self.clock())
+                if fix is not None:
+                    on_fix(fix)
+        except OSError as err:
+            LOG.info("gpsd %s: %s", self.address, err)
+        finally:
+            stopped.cancel()
+
+    def handle_line(self, line: bytes, t: float) -> GnssFix | None:
+        """One report line received at ``t`` (s): a fix from a usable TPV, else None (counted)."""
+        self.counters["lines"] += 1
+        try:
+            report = json.loads(line)
+        except (ValueError, UnicodeDecodeError):
+            report = None
+        if not isinstance(report, dict) or not isinstance(report.get("class"), str):
+            _log_counted(self.counters, "malformed", "gpsd %s: malformed report", self.address)
+            return None
+        kind = report["class"]
+        if kind == "SKY":
+            self.counters["sky"] += 1
+            hdop = _finite(report.get("hdop"))
+            if hdop is not None and hdop >= 0.0:
+                self.hdop = hdop
+            return None
+        if kind == "ERROR":
+            message = report.get("message")
+            _log_counted(self.counters, "gpsd_error", "gpsd %s: %r", self.address, message)
+            return None
+        if kind != "TPV":
+            self.counters["ignored"] += 1
+            return None
+        self.counters["tpv"] += 1
+        result = fix_from_tpv(report, t, self.hdop)
+        if isinstance(result, str):
+            self.counters[result] += 1
+            return None
+        self.counters["fixes"] += 1
+        self.last_fix = result
+        return result
+
+
+class NmeaSerialReader:
+    """NMEA 0183 from a serial device (or a pty, FIFO or plain file) into GnssFix records.
+
+    The device is opened non-blocking; a tty is put in raw 8N1 mode at ``baud``. Reading is
+    driven by the event loop (``loop.add_reader`` on the descriptor, no thread), so the parser
+    and ``on_fix`` run in the loop's thread. Bytes are split into lines (a runaway line
+    beyond ``max_line_bytes`` is dropped and counted), stamped with ``clock()`` when read and
+    fed to an :class:`~whonetd.nmea.NmeaParser`. A device that disappears (read error, hangup)
+    is reopened with capped exponential backoff. A plain file is read once to its end.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        baud: int = 9600,
+        *,
+        clock: Clock = time.time,
+        parser: NmeaParser | None = None,
+        max_line_bytes: int = NMEA_MAX_LINE_BYTES,
+        backoff_initial_s: float = BACKOFF_INITIAL_S,
+        backoff_max_s: float = BACKOFF_MAX_S,
+    ) -> None:
+        """``baud`` must be a standard rate (4800 ... 921600); ConfigError otherwise."""
+        if baud not in _BAUD_RATES:
+            rates = ", ".join(str(rate) for rate in _BAUD_RATES)
+            raise ConfigError(f"NMEA device {os.fspath(path)}: baud {baud} is not one of {rates}")
+        self.path = os.fspath(path)
+        self.baud = baud
+        self.clock = clock
+        self.parser = parser if parser is not None else NmeaParser()
+        self.max_line_bytes = max_line_bytes
+        self.backoff = Backoff(backoff_initial_s, backoff_max_s)
+        self.state = "down"
+        self.own_counters: dict[str, int] = dict.fromkeys(SERIAL_COUNTERS, 0)
+        self.last_fix: GnssFix | None = None
+        self._buffer = bytearray()
+        self._discarding = False
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """The reader's counters and the parser's (:data:`whonetd.nmea.COUNTERS`) in one dict."""
+        return {**self.own_counters, **self.parser.counters}
+
+    async def run(self, on_fix: OnFix, stop: asyncio.Event) -> None:
+        """Deliver fixes to ``on_fix`` until ``stop`` is set; never raises on device faults."""
+        try:
+            while not stop.is_set():
+                fd = self._open()
+                if fd is None:
+                    await _wait_stop(stop, self.backoff.next())
+                    continue
+                try:
+                    if stat.S_ISREG(os.fstat(fd).st_mode):
+                        await self._read_file(fd, on_fix, stop)
+                        await stop.wait()
+                        return
+                    await self._read_device(fd, on_fix, stop)
+                finally:
+                    self.state = "down"
+                    os.close(fd)
+                if not stop.is_set():
+                    _log_counted(self.own_counters, "disconnects", "NMEA %s: lost", self.path)
+                    await _wait_stop(stop, self.backoff.next())
+        finally:
+            self.state = "down"
+
+    def _open(self) -> int | None:
+        """Open and configure the device; None (counted) when absent or unusable."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as err:
+            _log_counted(self.own_counters, "open_failures", "NMEA %s: %s", self.path, err)
+            return None
+        try:
+            if os.isatty(fd):
+                self._configure_tty(fd)
+        except (OSError, termios.error) as err:
+            os.close(fd)
+            _log_counted(self.own_counters, "open_failures", "NMEA %s: %s", self.path, err)
+            return None
+        self.own_counters["opens"] += 1
+        self.state = "up"
+        self._buffer.clear()
+        self._discarding = False
+        LOG.info("NMEA %s: opened", self.path)
+        return fd
+
+    def _configure_tty(self, fd: int) -> None:
+        """Raw 8N1 input at the configured baud, no echo, no line editing, no flow control."""
+        iflag, oflag, cflag, lflag, _, _, cc = termios.tcgetattr(fd)
+        iflag &= ~(
+            termios.IGNBRK
+            | termios.BRKINT
+            | termios.PARMRK
+            | termios.ISTRIP
+            | termios.INLCR
+            | termios.IGNCR
+            | termios.ICRNL
+            | termios.IXON
+            | termios.IXOFF
+        )
+        oflag &= ~termios.OPOST
+        lflag &= ~(termios.ECHO | termios.ECHONL | termios.ICANON | termios.ISIG | termios.IEXTEN)
+        cflag &= ~(termios.CSIZE | termios.PARENB | termios.CSTOPB | termios.CRTSCTS)
+        cflag |= termios.CS8 | termios.CREAD | termios.CLOCAL
+        cc[termios.VMIN] = 1
+        cc[termios.VTIME] = 0
+        speed = _BAUD_RATES[self.baud]
+        termios.tcsetattr(fd, termios.TCSANOW, [iflag, oflag, cflag, lflag, speed, speed, cc])
+
+    async def _read_device(self, fd: int, on_fix: OnFix, stop: asyncio.Event) -> None:
+        """Read a tty or FIFO through the event loop until it is lost or ``stop`` is set."""
+        loop = asyncio.get_running_loop()
+        lost = asyncio.Event()
+
+        def readable() -> None:
+            """Drain what the descriptor has; flag the device lost on error or hangup."""
+            try:
+                data = os.read(fd, _READ_CHUNK_BYTES)
+            except BlockingIOError:
+                return
+            except OSError as err:
+                LOG.info("NMEA %s: %s", self.path, err)
+                lost.set()
+                return
+            if data == b"":
+                lost.set()
+                return
+            self.backoff.reset()
+            self._feed(data, on_fix)
+
+        loop.add_reader(fd, readable)
+        try:
+            stopped = asyncio.ensure_future(stop.wait())
+            gone = asyncio.ensure_future(lost.wait())
+            try:
+                await asyncio.wait({stopped, gone}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                stopped.cancel()
+                gone.cancel()
+        finally:
+            loop.remove_reader(fd)
+
+    async def _read_file(self, fd: int, on_fix: OnFix, stop: asyncio.Event) -> None:
+        """Read a plain file to its end (files cannot be polled), yielding between chunks."""
+        while not stop.is_set():
+            data = os.read(fd, _READ_CHUNK_BYTES)
+            if data == b"":
+                self._feed(b"\n", on_fix)
+                fix = self.parser.flush()
+                if fix is not None:
+                    self.last_fix = fix
+                    on_fix(fix)
+                return
+            self._feed(data, on_fix)
+            await asyncio.sleep(0)
+
+    def _feed(self, data: bytes, on_fix: OnFix) -> None:
+        """Split bytes into lines, stamp them with one clock reading and parse them."""
+        self.own_counters["bytes"] += len(data)
+        t = self.clock()
+        self._buffer += data
+        while True:
+            end = self._buffer.find(b"\n")
+            if end < 0:
+                break
+            line = bytes(self._buffer[:end])
+            del self._buffer[: end + 1]
+            if self._discarding:
+                self._discarding = False
+                continue
+            self._line(line, t, on_fix)
+        if len(self._buffer) > self.max_line_bytes:
+            _log_counted(self.own_counters, "line_overflow", "NMEA %s: runaway line", self.path)
+            self._buffer.clear()
+            self._discarding = True
+
+    def _line(self, line: bytes, t: float, on_fix: OnFix) -> None:
+        """Parse one line; hand a completed fix on."""
+        if len(line) > self.max_line_bytes:
+            _log_counted(self.own_counters, "line_overflow", "NMEA %s: runaway line", self.path)
+            return
+        fix = self.parser.feed(line.decode("ascii", "replace"), t)
+        if fix is not None:
+            self.last_fix = fix
+            on_fix(fix)
