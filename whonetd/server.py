@@ -23,6 +23,7 @@ import os
 import re
 import socket
 import stat
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -386,7 +387,7 @@ class FixServer:
         writer.close()
         try:
             await asyncio.wait_for(writer.wait_closed(), CLOSE_TIMEOUT_S)
-        except (asyncio.CancelledError, Exception):
+        except (asyncio.CancelledError, TimeoutError, OSError):
             writer.transport.abort()
 
     async def _read_requests(self, client: _Client, reader: asyncio.StreamReader) -> None:
@@ -559,7 +560,7 @@ class FixServer:
         """?STATUS; -> the status callable's dict plus ``clients``."""
         try:
             body = dict(self._status())
-        except Exception as err:  # the status callable must never take the server down
+        except Exception as err:  # noqa: BLE001 - a failing status callable must not kill the server
             self._rlog.error("status", "status callable failed: %r", err)
             self._reply(client, {"class": "ERROR", "message": f"STATUS unavailable: {err}"})
             return
@@ -584,3 +585,84 @@ def _socket_alive(path: str) -> bool:
     finally:
         probe.close()
     return True
+
+
+class ServerThread:
+    """A :class:`FixServer` on its own event loop in a daemon thread, for synchronous callers.
+
+    For a main loop that is not asyncio (a python-can Notifier, a replay loop): start()
+    returns once the sockets listen (or raises the server's ConfigError), publish() is
+    thread-safe and never blocks, stop() closes everything and joins the thread.
+    """
+
+    def __init__(self, server: FixServer) -> None:
+        """Serve ``server`` once :meth:`start` is called."""
+        self.server = server
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._started = threading.Event()
+        self._error: ConfigError | OSError | None = None
+        self._listening = False
+        self._stop: asyncio.Event | None = None
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Start the thread and wait until the server listens.
+
+        :raises ConfigError: when an address cannot be served (from :meth:`FixServer.start`).
+        """
+        self._thread = threading.Thread(target=self._run, name="whonetd-server", daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout_s):
+            raise RuntimeError("fix server thread did not start")
+        if self._error is not None:
+            self._thread.join()
+            raise self._error
+        if not self._listening:
+            raise RuntimeError("fix server thread failed to start (see the log)")
+
+    def _run(self) -> None:
+        """Thread body: run the loop until stop()."""
+        asyncio.run(self._main())
+
+    async def _main(self) -> None:
+        """Start the server, report, wait for stop, close."""
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        try:
+            await self.server.start()
+            self._listening = True
+        except (ConfigError, OSError) as err:
+            self._error = err  # raised again in the thread that called start()
+            return
+        finally:
+            self._started.set()
+        try:
+            await self._stop.wait()
+        finally:
+            await self.server.close()
+
+    def publish(self, tpv: Mapping[str, Any]) -> None:
+        """Hand one TPV to the server's loop; returns at once."""
+        if self._loop is None or self._loop.is_closed():
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is shutting down
+            self._loop.call_soon_threadsafe(self.server.publish, dict(tpv))
+
+    def call(self, func: Callable[[], Any], timeout_s: float = 10.0) -> Any:
+        """Run ``func`` on the server's loop and return its result (reading counters safely)."""
+        if self._loop is None:
+            raise RuntimeError("ServerThread.call before start()")
+
+        async def wrapper() -> Any:
+            return func()
+
+        return asyncio.run_coroutine_threadsafe(wrapper(), self._loop).result(timeout_s)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Close the server and join the thread (idempotent)."""
+        if self._loop is not None and self._stop is not None and not self._loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
