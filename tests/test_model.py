@@ -1,0 +1,292 @@
+"""The run-time model: onnxruntime vs numpy parity, sidecar refusals, radius warning."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from whonetd.errors import ModelError
+from whonetd.model import (
+    FEATURES,
+    NUMPY_NETS,
+    NumpyCorrector,
+    PhysicsOnly,
+    Sidecar,
+    load_model,
+    parameter_count,
+)
+
+onnx = pytest.importorskip("onnx")
+
+from whonetd.train import onnx_model_bytes  # noqa: E402  (needs the onnx package)
+
+ARCHS = ("rnn", "gru", "lstm", "idnn")
+HIDDEN = 8
+
+
+def random_weights(arch: str, hidden: int, seq_len: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Torch-named weights of a small random network (no torch needed)."""
+    rng = np.random.default_rng(seed)
+
+    def r(*shape: int) -> np.ndarray:
+        return (0.3 * rng.standard_normal(shape)).astype(np.float32)
+
+    if arch == "idnn":
+        w = {"hidden.weight": r(hidden, seq_len * FEATURES), "hidden.bias": r(hidden)}
+    else:
+        gates = {"rnn": 1, "gru": 3, "lstm": 4}[arch]
+        w = {
+            "rnn.weight_ih_l0": r(gates * hidden, FEATURES),
+            "rnn.weight_hh_l0": r(gates * hidden, hidden),
+            "rnn.bias_ih_l0": r(gates * hidden),
+            "rnn.bias_hh_l0": r(gates * hidden),
+        }
+    w["head.weight"] = r(1, hidden)
+    w["head.bias"] = r(1)
+    return w
+
+
+def sidecar_dict(seq_len: int = 2, arch: str = "rnn", radius_m: float = 0.30) -> dict:
+    """A valid sidecar: min 0 and max 40 rad/s on every feature."""
+    return {
+        "format": 1,
+        "architecture": arch,
+        "hidden_units": HIDDEN,
+        "seq_len": seq_len,
+        "sample_rate_hz": 10,
+        "window_s": 1,
+        "wheel_order": ["fl", "fr", "rl", "rr"],
+        "radius_m": radius_m,
+        "min": [0.0] * FEATURES,
+        "max": [40.0] * FEATURES,
+        "parameters": parameter_count(arch, HIDDEN, seq_len),
+        "trained_on": {"what": "test"},
+        "metrics": {},
+        "created": "2026-12-12T00:00:00Z",
+    }
+
+
+def write_pair(
+    tmp_path: Path,
+    arch: str = "rnn",
+    seq_len: int = 2,
+    side: dict | None = None,
+    name: str = "m",
+) -> tuple[Path, dict[str, np.ndarray]]:
+    """Write MODEL.onnx and MODEL.json; return the model path and its weights."""
+    weights = random_weights(arch, HIDDEN, seq_len)
+    path = tmp_path / f"{name}.onnx"
+    path.write_bytes(onnx_model_bytes(weights, arch, seq_len))
+    path.with_suffix(".json").write_text(json.dumps(side or sidecar_dict(seq_len, arch)))
+    return path, weights
+
+
+def raw_windows(n: int, seq_len: int, seed: int = 1) -> np.ndarray:
+    """Raw wheel speeds in rad/s, 0..40."""
+    return (40.0 * np.random.default_rng(seed).random((n, seq_len, FEATURES))).astype(np.float32)
+
+
+@pytest.mark.parametrize("seq_len", [1, 2, 3])
+@pytest.mark.parametrize("arch", ARCHS)
+def test_numpy_matches_onnxruntime(tmp_path, arch, seq_len):
+    path, weights = write_pair(tmp_path, arch, seq_len)
+    onnx_corr = load_model(path, wheel_radius_m=0.30)
+    side = Sidecar.from_dict(sidecar_dict(seq_len, arch), "test")
+    numpy_corr = NumpyCorrector(NUMPY_NETS[arch](weights), side)
+    x = raw_windows(64, seq_len)
+    np.testing.assert_allclose(onnx_corr.correct_batch(x), numpy_corr.correct_batch(x), atol=1e-5)
+    for row in x[:5]:
+        assert abs(onnx_corr.correct(row) - numpy_corr.correct(row)) <= 1e-5
+
+
+def test_correct_uses_the_bound_buffer_afresh_each_call(tmp_path):
+    path, _ = write_pair(tmp_path)
+    corr = load_model(path, wheel_radius_m=0.30)
+    x = raw_windows(4, 2)
+    singles = np.array([corr.correct(row) for row in x])
+    np.testing.assert_allclose(singles, corr.correct_batch(x), atol=1e-6)
+    assert len(set(singles.round(6))) == 4
+    assert corr.name == "whonet" and corr.seq_len == 2 and corr.radius_m == pytest.approx(0.30)
+
+
+def test_normalisation_is_min_max_not_clipped(tmp_path):
+    side = sidecar_dict()
+    side["min"] = [10.0] * FEATURES
+    side["max"] = [10.0] * 20 + [30.0] * 20  # half of the features constant: guarded span
+    path, weights = write_pair(tmp_path, side=side)
+    corr = load_model(path, wheel_radius_m=0.30)
+    x = raw_windows(3, 2) + 50.0  # beyond max: not clipped
+    span = np.array([1.0] * 20 + [20.0] * 20, dtype=np.float32)
+    expected = NUMPY_NETS["rnn"](weights).forward((x - 10.0) / span)
+    np.testing.assert_allclose(corr.correct_batch(x), expected, atol=1e-5)
+
+
+def test_physics_only_corrects_nothing():
+    corr = PhysicsOnly()
+    assert corr.name == "physics" and corr.radius_m is None
+    assert corr.correct(np.ones((1, FEATURES), np.float32)) == 0.0
+    assert corr.correct_batch(np.ones((3, 1, FEATURES), np.float32)).tolist() == [0.0] * 3
+
+
+def test_parameter_count_rule_vs_table2():
+    """Table 2 is Keras (one bias per gate); torch adds gates*hidden; IDNN is the same at T=1."""
+    table2 = {  # hidden: (RNN, GRU, LSTM, IDNN)
+        32: (2369, 7041, 9377, 1345),
+        48: (4321, 12865, 17137, 2017),
+        64: (6785, 20225, 26945, 2689),
+        72: (8209, 24481, 32617, 3025),
+        128: (21761, 65025, 86657, 5377),
+        256: (76289, 228353, 304385, 10753),
+        512: (283649, 849921, 1133057, 21505),
+    }
+    extra_bias_gates = {"rnn": 1, "gru": 3, "lstm": 4, "idnn": 0}
+    for hidden, counts in table2.items():
+        for arch, keras in zip(ARCHS, counts, strict=True):
+            torch_count = parameter_count(arch, hidden, seq_len=1)
+            assert torch_count == keras + extra_bias_gates[arch] * hidden, (arch, hidden)
+    assert parameter_count("rnn", 72) == 8281
+    assert parameter_count("idnn", 72, seq_len=2) == 80 * 72 + 72 + 73
+
+
+def refusal(tmp_path: Path, **changes: object) -> str:
+    """The ModelError message of a pair whose sidecar has ``changes``."""
+    side = sidecar_dict()
+    side.update(changes)
+    path, _ = write_pair(tmp_path, side=side)
+    with pytest.raises(ModelError) as info:
+        load_model(path, wheel_radius_m=0.30)
+    return str(info.value)
+
+
+def test_refuses_missing_model(tmp_path):
+    with pytest.raises(ModelError) as info:
+        load_model(tmp_path / "none.onnx", wheel_radius_m=0.30)
+    assert str(info.value) == f"{tmp_path / 'none.onnx'}: model file not found"
+
+
+def test_refuses_missing_sidecar(tmp_path):
+    path, _ = write_pair(tmp_path)
+    path.with_suffix(".json").unlink()
+    with pytest.raises(ModelError) as info:
+        load_model(path, wheel_radius_m=0.30)
+    assert str(info.value) == (
+        f"{tmp_path / 'm.json'}: model sidecar not found (every MODEL.onnx needs its MODEL.json)"
+    )
+
+
+def test_refuses_sidecar_that_is_not_json(tmp_path):
+    path, _ = write_pair(tmp_path)
+    path.with_suffix(".json").write_text("{not json")
+    with pytest.raises(ModelError, match=r"m\.json: not valid JSON: "):
+        load_model(path, wheel_radius_m=0.30)
+
+
+def test_refuses_seq_len_of_wrong_type(tmp_path):
+    side = tmp_path / "m.json"
+    assert refusal(tmp_path, seq_len="2") == f'{side}: seq_len must be an integer >= 1, got "2"'
+    assert refusal(tmp_path, seq_len=2.0) == f"{side}: seq_len must be an integer >= 1, got 2.0"
+    assert refusal(tmp_path, seq_len=0) == f"{side}: seq_len must be an integer >= 1, got 0"
+
+
+def test_refuses_wrong_sample_rate(tmp_path):
+    assert refusal(tmp_path, sample_rate_hz=50) == (
+        f"{tmp_path / 'm.json'}: sample_rate_hz must be 10, got 50"
+    )
+
+
+def test_refuses_wrong_window(tmp_path):
+    assert refusal(tmp_path, window_s=2) == f"{tmp_path / 'm.json'}: window_s must be 1, got 2"
+
+
+def test_refuses_wrong_wheel_order(tmp_path):
+    assert refusal(tmp_path, wheel_order=["rl", "rr", "fl", "fr"]) == (
+        f'{tmp_path / "m.json"}: wheel_order must be ["fl", "fr", "rl", "rr"], '
+        f'got ["rl", "rr", "fl", "fr"]'
+    )
+
+
+def test_refuses_min_of_wrong_length(tmp_path):
+    assert refusal(tmp_path, min=[0.0] * 39) == (
+        f"{tmp_path / 'm.json'}: min must be a list of 40 numbers, got a list of 39"
+    )
+
+
+def test_refuses_missing_key(tmp_path):
+    side = sidecar_dict()
+    del side["radius_m"]
+    path, _ = write_pair(tmp_path, side=side)
+    with pytest.raises(ModelError) as info:
+        load_model(path, wheel_radius_m=0.30)
+    assert str(info.value) == f"{tmp_path / 'm.json'}: missing key 'radius_m'"
+
+
+def test_refuses_graph_whose_seq_len_differs_from_the_sidecar(tmp_path):
+    path, _ = write_pair(tmp_path, seq_len=2, side=sidecar_dict(seq_len=3))
+    with pytest.raises(ModelError) as info:
+        load_model(path, wheel_radius_m=0.30)
+    assert str(info.value) == (
+        f"{path}: input 'wheels' must have shape [batch, 3, 40] (seq_len from the sidecar), "
+        "got ['batch', 2, 40]"
+    )
+
+
+def test_refuses_external_data(tmp_path):
+    path, _ = write_pair(tmp_path)
+    model = onnx.load(str(path))
+    onnx.save(model, str(path), save_as_external_data=True, location="m.data", size_threshold=0)
+    assert (tmp_path / "m.data").exists()
+    with pytest.raises(ModelError) as info:
+        load_model(path, wheel_radius_m=0.30)
+    assert str(info.value) == (
+        f"{path}: tensor 'W' is stored as external data; the model must be one self-contained file"
+    )
+
+
+def test_refuses_a_file_that_is_not_onnx(tmp_path):
+    path, _ = write_pair(tmp_path)
+    path.write_bytes(b"not an onnx model at all")
+    with pytest.raises(ModelError, match=r"m\.onnx: onnxruntime cannot load the model: "):
+        load_model(path, wheel_radius_m=0.30)
+
+
+def test_warns_when_trained_on_another_car(tmp_path, caplog):
+    path, _ = write_pair(tmp_path, side=sidecar_dict(radius_m=0.33))
+    with caplog.at_level(logging.WARNING, logger="whonetd.model"):
+        load_model(path, wheel_radius_m=0.30)
+    assert [r.getMessage() for r in caplog.records] == [
+        f"{path}: model was trained on another car: its radius_m 0.3300 m is 10.0 % from "
+        "wheel_radius_m 0.3000 m"
+    ]
+
+
+def test_no_warning_within_five_percent(tmp_path, caplog):
+    path, _ = write_pair(tmp_path, side=sidecar_dict(radius_m=0.31))
+    with caplog.at_level(logging.WARNING, logger="whonetd.model"):
+        load_model(path, wheel_radius_m=0.30)
+    assert caplog.records == []
+
+
+def test_sidecar_round_trips():
+    side = Sidecar.from_dict(sidecar_dict(), "test")
+    again = Sidecar.from_dict(json.loads(json.dumps(side.to_dict())), "test")
+    assert again.to_dict() == side.to_dict()
+    assert side.seq_len == 2 and side.feature_max.dtype == np.float32
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "whonetd" / "data" / "models" / "whonet.onnx"
+
+
+@pytest.mark.skipif(not SHIPPED.exists(), reason="shipped model not built yet")
+def test_shipped_model_loads_and_corrects():
+    corr = load_model(SHIPPED, wheel_radius_m=0.30)
+    side = json.loads(SHIPPED.with_suffix(".json").read_text())
+    assert side["parameters"] == parameter_count(
+        side["architecture"], side["hidden_units"], side["seq_len"]
+    )
+    assert SHIPPED.stat().st_size < 200_000
+    steps = np.full((corr.seq_len, FEATURES), 30.0, np.float32)
+    assert np.isfinite(corr.correct(steps))

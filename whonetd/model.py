@@ -1,0 +1,655 @@
+"""The WhONet step at run time: the sidecar checks, the onnxruntime corrector and a numpy twin.
+
+A corrector turns the last ``seq_len`` seconds of raw wheel speeds (rad/s, 4 wheels x 10
+bins, wheel-major: feature ``w*10 + k``, wheels fl, fr, rl, rr, ``k = 0`` the oldest 0.1 s
+bin; the last step is the second being corrected) into the metres to add to the physics
+displacement of that second (contract section 6). "No model" is :class:`PhysicsOnly`, whose
+correction is 0, so the pipeline has no branch for it.
+
+Only :func:`load_model` touches files (path -> bytes); everything below it parses bytes and
+computes. Run time needs numpy and onnxruntime only, never torch or the onnx package.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Protocol
+
+import numpy as np
+
+from whonetd.errors import ModelError
+
+LOG = logging.getLogger(__name__)
+
+FEATURES: Final = 40  # 4 wheels x 10 bins of 0.1 s
+SAMPLE_RATE_HZ: Final = 10
+WINDOW_S: Final = 1
+WHEEL_ORDER: Final = ("fl", "fr", "rl", "rr")
+ARCHITECTURES: Final = ("rnn", "gru", "lstm", "idnn")
+RADIUS_WARN_FRACTION: Final = 0.05  # sidecar radius this far from the config's: another car
+INPUT_NAME: Final = "wheels"
+OUTPUT_NAME: Final = "correction"
+_MIN_SPAN: Final = 1e-6  # rad/s; a feature whose max-min is below this is divided by 1 instead
+
+_REQUIRED_KEYS: Final = (
+    "format",
+    "seq_len",
+    "sample_rate_hz",
+    "window_s",
+    "wheel_order",
+    "radius_m",
+    "min",
+    "max",
+)
+
+
+def sidecar_path(model_path: Path) -> Path:
+    """The sidecar of ``MODEL.onnx``: ``MODEL.json`` beside it."""
+    return model_path.with_suffix(".json")
+
+
+def _is_int(value: Any) -> bool:
+    """True for a JSON integer (bool is not one)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    """True for a finite JSON number (bool is not one)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _describe(value: Any) -> str:
+    """A short rendering of a sidecar value for an error message."""
+    text = json.dumps(value) if not isinstance(value, float) or math.isfinite(value) else "NaN"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _feature_vector(source: str, key: str, value: Any) -> np.ndarray:
+    """Validate ``min`` or ``max``: a list of 40 finite numbers, as float32."""
+    if not isinstance(value, list):
+        raise ModelError(
+            f"{source}: {key} must be a list of {FEATURES} numbers, got {_describe(value)}"
+        )
+    if len(value) != FEATURES:
+        raise ModelError(
+            f"{source}: {key} must be a list of {FEATURES} numbers, got a list of {len(value)}"
+        )
+    bad = [i for i, v in enumerate(value) if not _is_number(v)]
+    if bad:
+        raise ModelError(
+            f"{source}: {key} must be a list of {FEATURES} numbers, "
+            f"got {_describe(value[bad[0]])} at index {bad[0]}"
+        )
+    return np.asarray(value, dtype=np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class Sidecar:
+    """The contents of ``MODEL.json`` (contract section 6), validated for what the pipeline serves.
+
+    ``feature_min`` and ``feature_max`` are the sidecar's ``min`` and ``max`` (rad/s, 40 each);
+    ``radius_m`` is the rolling radius the labels were computed with.
+    """
+
+    seq_len: int
+    radius_m: float
+    feature_min: np.ndarray
+    feature_max: np.ndarray
+    architecture: str = "rnn"
+    hidden_units: int | None = None
+    format: int = 1
+    sample_rate_hz: int = SAMPLE_RATE_HZ
+    window_s: int = WINDOW_S
+    wheel_order: tuple[str, ...] = WHEEL_ORDER
+    parameters: int | None = None
+    trained_on: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    created: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str) -> Sidecar:
+        """Validate a parsed sidecar; raise ModelError naming ``source`` and the fault."""
+        if not isinstance(data, dict):
+            raise ModelError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        for key in _REQUIRED_KEYS:
+            if key not in data:
+                raise ModelError(f"{source}: missing key {key!r}")
+        if not _is_int(data["format"]) or data["format"] != 1:
+            raise ModelError(f"{source}: format must be 1, got {_describe(data['format'])}")
+        seq_len = data["seq_len"]
+        if not _is_int(seq_len) or seq_len < 1:
+            raise ModelError(f"{source}: seq_len must be an integer >= 1, got {_describe(seq_len)}")
+        rate = data["sample_rate_hz"]
+        if not _is_number(rate) or rate != SAMPLE_RATE_HZ:
+            raise ModelError(
+                f"{source}: sample_rate_hz must be {SAMPLE_RATE_HZ}, got {_describe(rate)}"
+            )
+        window = data["window_s"]
+        if not _is_number(window) or window != WINDOW_S:
+            raise ModelError(f"{source}: window_s must be {WINDOW_S}, got {_describe(window)}")
+        order = data["wheel_order"]
+        if order != list(WHEEL_ORDER):
+            raise ModelError(
+                f"{source}: wheel_order must be {json.dumps(list(WHEEL_ORDER))}, "
+                f"got {_describe(order)}"
+            )
+        radius = data["radius_m"]
+        if not _is_number(radius) or radius <= 0:
+            raise ModelError(
+                f"{source}: radius_m must be a positive number, got {_describe(radius)}"
+            )
+        architecture = data.get("architecture", "rnn")
+        if architecture not in ARCHITECTURES:
+            raise ModelError(
+                f"{source}: architecture must be one of {', '.join(ARCHITECTURES)}, "
+                f"got {_describe(architecture)}"
+            )
+        hidden = data.get("hidden_units")
+        if hidden is not None and (not _is_int(hidden) or hidden < 1):
+            raise ModelError(
+                f"{source}: hidden_units must be an integer >= 1, got {_describe(hidden)}"
+            )
+        parameters = data.get("parameters")
+        if parameters is not None and not _is_int(parameters):
+            raise ModelError(
+                f"{source}: parameters must be an integer, got {_describe(parameters)}"
+            )
+        known = {
+            *_REQUIRED_KEYS,
+            "architecture",
+            "hidden_units",
+            "parameters",
+            "trained_on",
+            "metrics",
+            "created",
+        }
+        return cls(
+            seq_len=seq_len,
+            radius_m=float(radius),
+            feature_min=_feature_vector(source, "min", data["min"]),
+            feature_max=_feature_vector(source, "max", data["max"]),
+            architecture=architecture,
+            hidden_units=hidden,
+            parameters=parameters,
+            trained_on=dict(data.get("trained_on") or {}),
+            metrics=dict(data.get("metrics") or {}),
+            created=data.get("created"),
+            extra={k: v for k, v in data.items() if k not in known},
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The sidecar as JSON-ready data, keys in the contract's order."""
+        data: dict[str, Any] = {
+            "format": self.format,
+            "architecture": self.architecture,
+            "hidden_units": self.hidden_units,
+            "seq_len": self.seq_len,
+            "sample_rate_hz": self.sample_rate_hz,
+            "window_s": self.window_s,
+            "wheel_order": list(self.wheel_order),
+            "radius_m": self.radius_m,
+            "min": [float(v) for v in self.feature_min],
+            "max": [float(v) for v in self.feature_max],
+            "parameters": self.parameters,
+            "trained_on": self.trained_on,
+            "metrics": self.metrics,
+            "created": self.created,
+        }
+        data.update(self.extra)
+        return data
+
+
+class Normaliser:
+    """``(x - min) / (max - min)`` per feature, not clipped; a constant feature divides by 1."""
+
+    def __init__(self, feature_min: np.ndarray, feature_max: np.ndarray) -> None:
+        """Keep float32 offset and reciprocal span, broadcast over the last axis (40)."""
+        lo = np.asarray(feature_min, dtype=np.float32)
+        span = np.asarray(feature_max, dtype=np.float32) - lo
+        span = np.where(np.abs(span) < _MIN_SPAN, np.float32(1.0), span)
+        self.offset = lo
+        self.scale = (np.float32(1.0) / span).astype(np.float32)
+
+    def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Normalise raw rad/s ``x [..., 40]`` into ``out`` (allocated when None)."""
+        out = np.subtract(x, self.offset, out=out, dtype=np.float32)
+        np.multiply(out, self.scale, out=out)
+        return out
+
+
+class Corrector(Protocol):
+    """One WhONet step: the metres to add to the physics displacement of the last second."""
+
+    name: str  # "whonet" or "physics": the TPV's ``corrector`` field
+    seq_len: int  # seconds of history the step needs, the second being corrected included
+    radius_m: float | None  # rolling radius the model's labels used; None without a model
+
+    def correct(self, steps: np.ndarray) -> float:
+        """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (signed)."""
+        ...
+
+    def correct_batch(self, x: np.ndarray) -> np.ndarray:
+        """``x`` ``[B, seq_len, 40]`` raw rad/s -> ``[B]`` metres to add."""
+        ...
+
+
+class PhysicsOnly:
+    """No neural correction: the physics displacement stands (``--model none``)."""
+
+    name: str = "physics"
+    seq_len: int = 1
+    radius_m: float | None = None
+
+    def correct(self, steps: np.ndarray) -> float:
+        """Always 0 m."""
+        return 0.0
+
+    def correct_batch(self, x: np.ndarray) -> np.ndarray:
+        """Zeros, one per row."""
+        return np.zeros(len(x), dtype=np.float32)
+
+
+def _check_steps(steps: np.ndarray, seq_len: int) -> None:
+    """Guard the one-step input shape; a wrong shape is a programming error, not bad data."""
+    if steps.shape != (seq_len, FEATURES):
+        raise ValueError(f"expected steps of shape ({seq_len}, {FEATURES}), got {steps.shape}")
+
+
+class OnnxCorrector:
+    """WhONet through onnxruntime: CPU provider, one thread, input and output bound once."""
+
+    name: str = "whonet"
+
+    def __init__(self, onnx_bytes: bytes, sidecar: Sidecar, source: str) -> None:
+        """Open the session from bytes (so external data cannot resolve) and check its shape."""
+        import onnxruntime as ort
+
+        external = _external_tensor(onnx_bytes)
+        if external is not None:
+            raise ModelError(
+                f"{source}: tensor {external!r} is stored as external data; "
+                "the model must be one self-contained file"
+            )
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.log_severity_level = 3
+        try:
+            self._session = ort.InferenceSession(
+                onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"]
+            )
+        except Exception as err:  # onnxruntime raises its own untyped errors
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ModelError(f"{source}: onnxruntime cannot load the model: {first}") from err
+        _check_signature(self._session, sidecar.seq_len, source)
+        self.sidecar = sidecar
+        self.seq_len = sidecar.seq_len
+        self.radius_m: float | None = sidecar.radius_m
+        self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
+        self._input = np.zeros((1, self.seq_len, FEATURES), dtype=np.float32)
+        self._output = np.zeros((1, 1), dtype=np.float32)
+        self._binding = self._session.io_binding()
+        self._binding.bind_ortvalue_input(INPUT_NAME, ort.OrtValue.ortvalue_from_numpy(self._input))
+        self._binding.bind_ortvalue_output(
+            OUTPUT_NAME, ort.OrtValue.ortvalue_from_numpy(self._output)
+        )
+
+    def correct(self, steps: np.ndarray) -> float:
+        """Normalise into the bound input buffer, run once, return metres to add."""
+        _check_steps(steps, self.seq_len)
+        self._normalise(steps, out=self._input[0])
+        self._session.run_with_iobinding(self._binding)
+        return float(self._output[0, 0])
+
+    def correct_batch(self, x: np.ndarray) -> np.ndarray:
+        """Batch form for the evaluator and trainer: ``[B, seq_len, 40]`` -> ``[B]`` metres."""
+        if x.ndim != 3 or x.shape[1:] != (self.seq_len, FEATURES):
+            raise ValueError(f"expected [B, {self.seq_len}, {FEATURES}], got {x.shape}")
+        if len(x) == 0:
+            return np.zeros(0, dtype=np.float32)
+        y = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._normalise(x)})[0]
+        return np.asarray(y, dtype=np.float32).reshape(-1)
+
+
+def _check_signature(session: Any, seq_len: int, source: str) -> None:
+    """The graph must take float32 ``[batch, seq_len, 40]`` and give ``[batch, 1]``."""
+    inputs = session.get_inputs()
+    outputs = session.get_outputs()
+    if len(inputs) != 1:
+        raise ModelError(f"{source}: expected 1 input, got {len(inputs)}")
+    if len(outputs) != 1:
+        raise ModelError(f"{source}: expected 1 output, got {len(outputs)}")
+    inp, out = inputs[0], outputs[0]
+    if inp.type != "tensor(float)":
+        raise ModelError(f"{source}: input {inp.name!r} must be float32, got {inp.type}")
+    shape = list(inp.shape)
+    if len(shape) != 3 or shape[1] != seq_len or shape[2] != FEATURES or isinstance(shape[0], int):
+        raise ModelError(
+            f"{source}: input {inp.name!r} must have shape [batch, {seq_len}, {FEATURES}] "
+            f"(seq_len from the sidecar), got {shape}"
+        )
+    oshape = list(out.shape)
+    if out.type != "tensor(float)" or len(oshape) != 2 or oshape[1] != 1:
+        raise ModelError(
+            f"{source}: output {out.name!r} must be float32 [batch, 1], got {out.type} {oshape}"
+        )
+    if inp.name != INPUT_NAME or out.name != OUTPUT_NAME:
+        raise ModelError(
+            f"{source}: expected input {INPUT_NAME!r} and output {OUTPUT_NAME!r}, "
+            f"got {inp.name!r} and {out.name!r}"
+        )
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    """Decode a protobuf varint at ``pos``; return (value, next position)."""
+    value = shift = 0
+    while True:
+        if pos >= len(buf):
+            raise ValueError("truncated varint")
+        byte = buf[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return value, pos
+        shift += 7
+
+
+def _fields(buf: bytes) -> list[tuple[int, int, Any]]:
+    """Split one protobuf message into (field number, wire type, value) triples."""
+    out: list[tuple[int, int, Any]] = []
+    pos = 0
+    while pos < len(buf):
+        key, pos = _varint(buf, pos)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, pos = _varint(buf, pos)
+        elif wire == 1:
+            value, pos = buf[pos : pos + 8], pos + 8
+        elif wire == 2:
+            length, pos = _varint(buf, pos)
+            value, pos = buf[pos : pos + length], pos + length
+        elif wire == 5:
+            value, pos = buf[pos : pos + 4], pos + 4
+        else:
+            raise ValueError(f"unsupported wire type {wire}")
+        out.append((number, wire, value))
+    return out
+
+
+# ONNX protobuf field numbers (onnx.proto3): the few this scan needs.
+_MODEL_GRAPH: Final = 7
+_GRAPH_NODE, _GRAPH_INITIALIZER, _GRAPH_SPARSE_INITIALIZER = 1, 5, 15
+_NODE_ATTRIBUTE: Final = 5
+_ATTR_T, _ATTR_G, _ATTR_TENSORS, _ATTR_GRAPHS = 5, 6, 10, 11
+_TENSOR_NAME, _TENSOR_DATA_LOCATION, _DATA_LOCATION_EXTERNAL = 8, 14, 1
+_SPARSE_VALUES: Final = 1
+
+
+def _tensor_external(buf: bytes) -> str | None:
+    """The tensor's name when it is stored as external data, else None."""
+    name, external = "", False
+    for number, _wire, value in _fields(buf):
+        if number == _TENSOR_NAME:
+            name = bytes(value).decode("utf-8", "replace")
+        elif number == _TENSOR_DATA_LOCATION and value == _DATA_LOCATION_EXTERNAL:
+            external = True
+    return (name or "?") if external else None
+
+
+def _graph_external(buf: bytes) -> str | None:
+    """The first external tensor of a graph (initializers and node attributes, recursively)."""
+    for number, _wire, value in _fields(buf):
+        found: str | None = None
+        if number == _GRAPH_INITIALIZER:
+            found = _tensor_external(value)
+        elif number == _GRAPH_SPARSE_INITIALIZER:
+            found = next(
+                (
+                    _tensor_external(v)
+                    for n, _w, v in _fields(value)
+                    if n == _SPARSE_VALUES and _tensor_external(v)
+                ),
+                None,
+            )
+        elif number == _GRAPH_NODE:
+            for n, _w, attribute in _fields(value):
+                if n != _NODE_ATTRIBUTE:
+                    continue
+                for a, _aw, v in _fields(attribute):
+                    if a in (_ATTR_T, _ATTR_TENSORS):
+                        found = found or _tensor_external(v)
+                    elif a in (_ATTR_G, _ATTR_GRAPHS):
+                        found = found or _graph_external(v)
+        if found:
+            return found
+    return None
+
+
+def _external_tensor(onnx_bytes: bytes) -> str | None:
+    """Name of a tensor kept outside the file (ONNX external data), None if self-contained."""
+    try:
+        for number, _wire, value in _fields(onnx_bytes):
+            if number == _MODEL_GRAPH:
+                return _graph_external(value)
+    except (ValueError, IndexError):
+        return None  # not parseable here; onnxruntime will say what is wrong
+    return None
+
+
+def corrector_from_bytes(
+    onnx_bytes: bytes,
+    sidecar_text: str,
+    *,
+    source: str,
+    sidecar_source: str,
+    wheel_radius_m: float,
+) -> OnnxCorrector:
+    """Build the onnxruntime corrector from the model's bytes and its sidecar's text."""
+    try:
+        data = json.loads(sidecar_text)
+    except json.JSONDecodeError as err:
+        raise ModelError(f"{sidecar_source}: not valid JSON: {err}") from err
+    sidecar = Sidecar.from_dict(data, sidecar_source)
+    corrector = OnnxCorrector(onnx_bytes, sidecar, source)
+    if wheel_radius_m > 0:
+        off = abs(sidecar.radius_m - wheel_radius_m) / wheel_radius_m
+        if off > RADIUS_WARN_FRACTION:
+            LOG.warning(
+                "%s: model was trained on another car: its radius_m %.4f m is %.1f %% from "
+                "wheel_radius_m %.4f m",
+                source,
+                sidecar.radius_m,
+                100.0 * off,
+                wheel_radius_m,
+            )
+    return corrector
+
+
+def load_model(path: Path, *, wheel_radius_m: float) -> OnnxCorrector:
+    """Load ``MODEL.onnx`` and its ``MODEL.json``; ModelError naming the file and the fault.
+
+    Warns (logging) when the sidecar's ``radius_m`` is more than 5 % from ``wheel_radius_m``.
+    """
+    path = Path(path)
+    side = sidecar_path(path)
+    try:
+        onnx_bytes = path.read_bytes()
+    except FileNotFoundError as err:
+        raise ModelError(f"{path}: model file not found") from err
+    except OSError as err:
+        raise ModelError(f"{path}: cannot read model: {err.strerror or err}") from err
+    try:
+        sidecar_text = side.read_text(encoding="utf-8")
+    except FileNotFoundError as err:
+        raise ModelError(
+            f"{side}: model sidecar not found (every MODEL.onnx needs its MODEL.json)"
+        ) from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise ModelError(f"{side}: cannot read model sidecar: {err}") from err
+    return corrector_from_bytes(
+        onnx_bytes,
+        sidecar_text,
+        source=str(path),
+        sidecar_source=str(side),
+        wheel_radius_m=wheel_radius_m,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# numpy twins of the networks (torch's equations and parameter names), for parity tests
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    """Logistic function."""
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+class NumpyNet:
+    """A WhONet network in float64 numpy from torch-named weights; ``forward`` takes normalised x.
+
+    Weight names are those of :mod:`whonetd.nets` (``rnn.weight_ih_l0``, ..., ``head.weight``,
+    ``head.bias``); subclasses implement the hidden state of the last step.
+    """
+
+    architecture: str = ""
+
+    def __init__(self, weights: Mapping[str, np.ndarray]) -> None:
+        """Keep float64 copies of the weights."""
+        self.w = {k: np.asarray(v, dtype=np.float64) for k, v in weights.items()}
+
+    def hidden(self, x: np.ndarray) -> np.ndarray:
+        """``x [B, T, 40]`` -> last hidden state ``[B, H]``."""
+        raise NotImplementedError
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        """``x [B, T, 40]`` normalised -> ``[B]`` metres (the linear head on the last state)."""
+        h = self.hidden(np.asarray(x, dtype=np.float64))
+        return h @ self.w["head.weight"].T[:, 0] + self.w["head.bias"][0]
+
+
+class NumpyRnn(NumpyNet):
+    """Elman RNN, tanh: ``h = tanh(W_ih x + b_ih + W_hh h + b_hh)``."""
+
+    architecture = "rnn"
+
+    def hidden(self, x: np.ndarray) -> np.ndarray:
+        """Unroll over the steps, oldest first."""
+        w = self.w
+        h = np.zeros((x.shape[0], w["rnn.weight_hh_l0"].shape[0]))
+        for t in range(x.shape[1]):
+            h = np.tanh(
+                x[:, t] @ w["rnn.weight_ih_l0"].T
+                + w["rnn.bias_ih_l0"]
+                + h @ w["rnn.weight_hh_l0"].T
+                + w["rnn.bias_hh_l0"]
+            )
+        return h
+
+
+class NumpyGru(NumpyNet):
+    """GRU as torch defines it (gates r, z, n; reset applied after the recurrent product)."""
+
+    architecture = "gru"
+
+    def hidden(self, x: np.ndarray) -> np.ndarray:
+        """Unroll over the steps, oldest first."""
+        w = self.w
+        hidden = w["rnn.weight_hh_l0"].shape[1]
+        h = np.zeros((x.shape[0], hidden))
+        for t in range(x.shape[1]):
+            gi = x[:, t] @ w["rnn.weight_ih_l0"].T + w["rnn.bias_ih_l0"]
+            gh = h @ w["rnn.weight_hh_l0"].T + w["rnn.bias_hh_l0"]
+            i_r, i_z, i_n = np.split(gi, 3, axis=1)
+            h_r, h_z, h_n = np.split(gh, 3, axis=1)
+            r = _sigmoid(i_r + h_r)
+            z = _sigmoid(i_z + h_z)
+            n = np.tanh(i_n + r * h_n)
+            h = (1.0 - z) * n + z * h
+        return h
+
+
+class NumpyLstm(NumpyNet):
+    """LSTM as torch defines it (gates i, f, g, o)."""
+
+    architecture = "lstm"
+
+    def hidden(self, x: np.ndarray) -> np.ndarray:
+        """Unroll over the steps, oldest first."""
+        w = self.w
+        hidden = w["rnn.weight_hh_l0"].shape[1]
+        h = np.zeros((x.shape[0], hidden))
+        c = np.zeros_like(h)
+        for t in range(x.shape[1]):
+            gates = (
+                x[:, t] @ w["rnn.weight_ih_l0"].T
+                + w["rnn.bias_ih_l0"]
+                + h @ w["rnn.weight_hh_l0"].T
+                + w["rnn.bias_hh_l0"]
+            )
+            i, f, g, o = np.split(gates, 4, axis=1)
+            c = _sigmoid(f) * c + _sigmoid(i) * np.tanh(g)
+            h = _sigmoid(o) * np.tanh(c)
+        return h
+
+
+class NumpyIdnn(NumpyNet):
+    """Input delay network: one tanh layer on the flattened ``seq_len*40`` window."""
+
+    architecture = "idnn"
+
+    def hidden(self, x: np.ndarray) -> np.ndarray:
+        """Flatten oldest-first and apply the hidden layer."""
+        flat = x.reshape(x.shape[0], -1)
+        return np.tanh(flat @ self.w["hidden.weight"].T + self.w["hidden.bias"])
+
+
+NUMPY_NETS: Final[dict[str, type[NumpyNet]]] = {
+    net.architecture: net for net in (NumpyRnn, NumpyGru, NumpyLstm, NumpyIdnn)
+}
+
+
+class NumpyCorrector:
+    """The same corrector as :class:`OnnxCorrector` computed by a :class:`NumpyNet`."""
+
+    name: str = "whonet"
+
+    def __init__(self, net: NumpyNet, sidecar: Sidecar) -> None:
+        """Wrap ``net`` with the sidecar's normalisation."""
+        self.net = net
+        self.sidecar = sidecar
+        self.seq_len = sidecar.seq_len
+        self.radius_m: float | None = sidecar.radius_m
+        self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
+
+    def correct(self, steps: np.ndarray) -> float:
+        """Metres to add for one ``[seq_len, 40]`` raw window."""
+        _check_steps(steps, self.seq_len)
+        return float(self.net.forward(self._normalise(steps)[None])[0])
+
+    def correct_batch(self, x: np.ndarray) -> np.ndarray:
+        """``[B, seq_len, 40]`` raw -> ``[B]`` metres."""
+        return self.net.forward(self._normalise(x)).astype(np.float32)
+
+
+def parameter_count(architecture: str, hidden_units: int, seq_len: int = 1) -> int:
+    """Trainable parameters as torch counts them (two bias vectors per recurrent gate).
+
+    Keras' Table 2 counts one bias per gate (``reset_after=False`` GRU), so for the recurrent
+    nets torch has ``gates * hidden_units`` more: RNN 1 gate, GRU 3, LSTM 4; IDNN (a
+    ``seq_len*40``-input MLP) has none extra and matches Table 2 at ``seq_len = 1``.
+    """
+    h = hidden_units
+    head = h + 1
+    gates = {"rnn": 1, "gru": 3, "lstm": 4}
+    if architecture in gates:
+        return gates[architecture] * (FEATURES * h + h * h + 2 * h) + head
+    if architecture == "idnn":
+        return (seq_len * FEATURES + 1) * h + head
+    raise ValueError(f"unknown architecture {architecture!r}")

@@ -1,0 +1,68 @@
+"""The WhONet networks in torch (Table 3): only the trainer imports this module.
+
+One recurrent layer (``nn.RNN`` tanh, ``nn.GRU`` or ``nn.LSTM``) or, for the IDNN, one tanh
+layer on the flattened ``seq_len*40`` window; dropout 0.05 on the hidden output; a linear
+head to one output (metres, linear as in contract section 6, not the paper's sigmoid).
+Parameter names match :class:`whonetd.model.NumpyNet` (``rnn.*``, ``hidden.*``, ``head.*``).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+import torch
+from torch import nn
+
+from whonetd.model import ARCHITECTURES, FEATURES
+
+DEFAULT_HIDDEN: Final = 72
+DEFAULT_DROPOUT: Final = 0.05
+
+_RECURRENT: Final[dict[str, type[nn.RNNBase]]] = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}
+
+
+class WhoNet(nn.Module):
+    """``[B, seq_len, 40]`` normalised wheel speeds -> ``[B, 1]`` metres to add to physics."""
+
+    def __init__(
+        self,
+        architecture: str = "rnn",
+        hidden_units: int = DEFAULT_HIDDEN,
+        seq_len: int = 2,
+        dropout: float = DEFAULT_DROPOUT,
+    ) -> None:
+        """Build one hidden layer of ``hidden_units`` and the linear head."""
+        super().__init__()
+        if architecture not in ARCHITECTURES:
+            raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {architecture!r}")
+        self.architecture = architecture
+        self.hidden_units = hidden_units
+        self.seq_len = seq_len
+        if architecture == "idnn":
+            self.hidden = nn.Linear(seq_len * FEATURES, hidden_units)
+        elif architecture == "rnn":
+            self.rnn = nn.RNN(FEATURES, hidden_units, batch_first=True, nonlinearity="tanh")
+        else:
+            self.rnn = _RECURRENT[architecture](FEATURES, hidden_units, batch_first=True)
+        self.dropout = nn.Dropout(dropout)
+        self.head = nn.Linear(hidden_units, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The last step's hidden state through dropout and the head."""
+        if self.architecture == "idnn":
+            h = torch.tanh(self.hidden(x.reshape(x.shape[0], -1)))
+        else:
+            out, _ = self.rnn(x)
+            h = out[:, -1]
+        return self.head(self.dropout(h))
+
+    def parameter_count(self) -> int:
+        """Trainable parameters as torch counts them."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def numpy_weights(self) -> dict[str, np.ndarray]:
+        """The weights as float32 numpy arrays under their torch names."""
+        return {
+            k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.state_dict().items()
+        }
