@@ -1,0 +1,218 @@
+"""The trainer: labels from GNSS, the radius fit, windows, splits, torch nets, a tiny run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from whonetd.geodesy import WGS84
+from whonetd.model import FEATURES, NUMPY_NETS, load_model, parameter_count
+from whonetd.train import (
+    build_training_set,
+    drive_from_arrays,
+    feature_range,
+    fit_radius,
+    gnss_displacement,
+    normalise,
+    split_drives,
+)
+
+TRUE_RADIUS_M = 0.305
+
+
+@dataclass
+class Seconds:
+    """Stand-in for whonetd.dataset.LogSeconds."""
+
+    features: np.ndarray
+    rear_rad: np.ndarray
+    heading_deg: np.ndarray
+    gnss_lat: np.ndarray
+    gnss_lon: np.ndarray
+    t_end: np.ndarray
+    valid: np.ndarray
+
+
+def synthetic_drive(seconds: int, seed: int, reverse_from: int | None = None) -> Seconds:
+    """A drive whose true displacement is r(v) x wheel angle, r growing with speed (tyre growth).
+
+    The physics model with one fitted radius misses the speed-dependent part, which the
+    wheel speeds themselves reveal: a learnable label.
+    """
+    rng = np.random.default_rng(seed)
+    bins = seconds * 10
+    accel = np.convolve(rng.standard_normal(bins), np.ones(30) / 30, mode="same") * 3.0
+    v = np.clip(np.cumsum(accel) * 0.1 + 12.0, 0.0, 35.0)  # m/s per 0.1 s bin
+    if reverse_from is not None:
+        v[reverse_from * 10 :] = -2.0
+    radius = TRUE_RADIUS_M * (1.0 + 0.002 * np.abs(v))  # dynamic rolling radius, m
+    omega = v / radius  # rad/s, the same on every wheel (straight-ish drive)
+    wheels = omega[None, :] + 0.01 * rng.standard_normal((4, bins))
+    features = wheels.reshape(4, seconds, 10).transpose(1, 0, 2).reshape(seconds, FEATURES)
+    rear = wheels[2:].mean(axis=0).reshape(seconds, 10).sum(axis=1) * 0.1
+    true_disp = (v * 0.1).reshape(seconds, 10).sum(axis=1)
+    heading = np.cumsum(rng.standard_normal(seconds)) * 2.0 % 360.0
+    lat = np.empty(seconds + 1)
+    lon = np.empty(seconds + 1)
+    lat[0], lon[0] = 52.4, -1.5
+    for i in range(seconds):  # along the mid-second heading: the rear axle's chord
+        lon[i + 1], lat[i + 1], _ = WGS84.fwd(lon[i], lat[i], heading[i], true_disp[i])
+    lat[1:] += rng.standard_normal(seconds) * 1e-7  # ~1 cm GNSS noise
+    return Seconds(
+        features=features.astype(np.float32),
+        rear_rad=rear,
+        heading_deg=heading,
+        gnss_lat=lat,
+        gnss_lon=lon,
+        t_end=np.arange(1, seconds + 1, dtype=float),
+        valid=np.ones(seconds, dtype=bool),
+    )
+
+
+def test_gnss_displacement_is_signed_along_the_heading():
+    lon1, lat1, _ = WGS84.fwd(-1.5, 52.4, 90.0, 10.0)
+    lat = np.array([52.4, lat1, 52.4, np.nan])
+    lon = np.array([-1.5, lon1, -1.5, -1.5])
+    heading = np.array([90.0, 90.0, 90.0])
+    disp = gnss_displacement(lat, lon, heading)
+    assert disp[0] == pytest.approx(10.0, abs=1e-6)  # forwards
+    assert disp[1] == pytest.approx(-10.0, abs=1e-6)  # backwards: reversing is negative
+    assert np.isnan(disp[2])  # no fix at the end of the second
+    sideways = gnss_displacement(lat[:2], lon[:2], np.array([0.0]))
+    assert abs(sideways[0]) < 1e-6
+
+
+def test_fit_radius_least_squares_ignores_gnss_jumps():
+    theta = np.linspace(1.0, 100.0, 500)
+    gnss = 0.31 * theta
+    gnss[::50] += 25.0  # ten jumps
+    assert fit_radius(gnss, theta) == pytest.approx(0.31, rel=1e-9)
+
+
+def test_labels_are_gnss_minus_physics_and_windows_need_valid_history():
+    seconds = synthetic_drive(30, seed=1)
+    seconds.valid[10] = False
+    seconds.gnss_lat[20] = np.nan  # seconds 19 and 20 lose a fix at one end
+    drive = drive_from_arrays("d", seconds)
+    data = build_training_set([drive], seq_len=2, radius_m=0.3)
+    usable = np.flatnonzero(drive.usable)
+    assert 10 not in usable and 19 not in usable and 20 not in usable
+    # ends: usable, with the second before valid: not 0 (no history), 11 (10 invalid)
+    expected_ends = [i for i in usable if i >= 1 and i != 11]
+    assert len(data.y) == len(expected_ends)
+    np.testing.assert_allclose(data.y, data.gnss_m - data.physics_m, atol=1e-5)
+    np.testing.assert_allclose(data.physics_m, 0.3 * seconds.rear_rad[expected_ends], rtol=1e-6)
+    np.testing.assert_array_equal(data.x[:, -1], seconds.features[expected_ends])
+    np.testing.assert_array_equal(data.x[:, 0], seconds.features[np.array(expected_ends) - 1])
+
+
+def test_split_holds_out_whole_drives_or_blocks():
+    drives = [drive_from_arrays(f"d{i}", synthetic_drive(40, seed=i)) for i in range(5)]
+    train, val = split_drives(drives, 0.2, seed=3)
+    assert len(train) == 4 and len(val) == 1
+    assert {d.name for d in train} | {d.name for d in val} == {d.name for d in drives}
+    train, val = split_drives(drives[:1], 0.25, seed=3)  # one drive: 60 s blocks
+    assert all(len(d.features) <= 60 for d in train + val)
+    assert split_drives(drives, 0.0, seed=3) == (drives, [])
+
+
+def test_feature_range_covers_valid_seconds_only():
+    seconds = synthetic_drive(20, seed=2)
+    seconds.features[5] = 1000.0
+    seconds.valid[5] = False
+    lo, hi = feature_range([drive_from_arrays("d", seconds)])
+    assert lo.shape == hi.shape == (FEATURES,) and hi.max() < 1000.0
+
+
+# --- torch -------------------------------------------------------------------------------
+
+
+def test_torch_parameter_counts_match_table2_plus_torch_bias():
+    pytest.importorskip("torch")
+    from whonetd.nets import WhoNet
+
+    keras_table2 = {"rnn": 8209, "gru": 24481, "lstm": 32617, "idnn": 3025}  # 72 units
+    extra = {"rnn": 72, "gru": 3 * 72, "lstm": 4 * 72, "idnn": 0}  # torch's second bias
+    for arch, keras in keras_table2.items():
+        net = WhoNet(arch, 72, seq_len=1)
+        assert net.parameter_count() == keras + extra[arch] == parameter_count(arch, 72, 1)
+    assert WhoNet("rnn", 72, seq_len=2).parameter_count() == 8281
+
+
+@pytest.mark.parametrize("arch", ["rnn", "gru", "lstm", "idnn"])
+def test_torch_matches_numpy(arch):
+    torch = pytest.importorskip("torch")
+    from whonetd.nets import WhoNet
+
+    torch.manual_seed(0)
+    net = WhoNet(arch, 16, seq_len=3).eval()
+    x = np.random.default_rng(0).random((8, 3, FEATURES)).astype(np.float32)
+    with torch.no_grad():
+        expected = net(torch.from_numpy(x)).numpy()[:, 0]
+    got = NUMPY_NETS[arch](net.numpy_weights()).forward(x)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+def tiny_run(seed: int, epochs: int = 15) -> tuple:
+    """Train a small RNN on synthetic drives; return the result and the validation set."""
+    from whonetd.train import train_model
+
+    drives = [drive_from_arrays(f"d{i}", synthetic_drive(300, seed=i)) for i in range(4)]
+    train, val = split_drives(drives, 0.25, seed=seed)
+    radius = fit_radius(
+        np.concatenate([d.gnss_m[d.usable] for d in train]),
+        np.concatenate([d.rear_rad[d.usable] for d in train]),
+    )
+    tr, va = build_training_set(train, 2, radius), build_training_set(val, 2, radius)
+    lo, hi = feature_range(train)
+    result = train_model(
+        normalise(tr.x, lo, hi),
+        tr.y,
+        normalise(va.x, lo, hi),
+        va.y,
+        hidden_units=16,
+        epochs=epochs,
+        seed=seed,
+        progress=False,
+    )
+    return result, va, radius, lo, hi
+
+
+def test_training_is_deterministic():
+    pytest.importorskip("torch")
+    a, *_ = tiny_run(seed=7, epochs=3)
+    b, *_ = tiny_run(seed=7, epochs=3)
+    assert a.weights.keys() == b.weights.keys()
+    for key in a.weights:
+        np.testing.assert_array_equal(a.weights[key], b.weights[key])
+    c, *_ = tiny_run(seed=8, epochs=3)
+    assert not np.array_equal(a.weights["head.weight"], c.weights["head.weight"])
+
+
+def test_tiny_training_exports_a_model_the_pipeline_loads(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from whonetd.model import Sidecar
+    from whonetd.train import export_onnx, write_sidecar
+
+    result, va, radius, lo, hi = tiny_run(seed=0)
+    assert result.parameters == parameter_count("rnn", 16)
+    path = tmp_path / "tiny.onnx"
+    export_onnx(result.weights, path, architecture="rnn", seq_len=2)
+    side = Sidecar(
+        seq_len=2,
+        radius_m=radius,
+        feature_min=lo,
+        feature_max=hi,
+        hidden_units=16,
+        parameters=result.parameters,
+    )
+    write_sidecar(path, side)
+    corr = load_model(path, wheel_radius_m=0.30)
+    pred = corr.correct_batch(va.x)
+    assert np.abs(pred).max() > 1e-3  # a real, nonzero correction
+    assert corr.correct(va.x[0]) == pytest.approx(float(pred[0]), abs=1e-5)
+    mae = float(np.mean(np.abs(va.y - pred)))
+    assert mae == pytest.approx(result.val_mae_m, rel=1e-3, abs=1e-4)  # ONNX == torch
