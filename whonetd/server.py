@@ -304,6 +304,11 @@ class FixServer:
         return len(self._clients)
 
     @property
+    def watchers(self) -> int:
+        """Connected clients that have TPV streaming enabled."""
+        return sum(1 for client in self._clients if client.watching and client.watch_json)
+
+    @property
     def latest(self) -> dict[str, Any] | None:
         """The last published TPV (None values removed), or None before the first."""
         return self._latest

@@ -1,0 +1,138 @@
+"""whonetctl against a real server on a Unix socket (in-process main() and the console script)."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from whonetd.ctl import main
+from whonetd.server import FixServer, ServerThread
+
+TPV = {"class": "TPV", "device": "whonetd", "mode": 2, "status": 5, "lat": 52.4, "lon": -1.5}
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[ServerThread]:
+    """A FixServer on tmp_path/s.sock running in its own thread."""
+    status = {"uptime_s": 1.5, "frames": 10, "bus": "up", "model": None}
+    thread = ServerThread(
+        FixServer(
+            unix_path=str(tmp_path / "s.sock"), tcp=None, status=lambda: status, release="0.1.0"
+        )
+    )
+    thread.start()
+    yield thread
+    thread.stop()
+
+
+def ctl(*argv: str) -> tuple[int, str]:
+    """Run whonetctl's main() in-process; (exit status, stdout)."""
+    out = io.StringIO()
+    code = main(list(argv), out=out)
+    return code, out.getvalue()
+
+
+def test_poll_prints_the_latest_tpv(served: ServerThread) -> None:
+    path = served.server.unix_path
+    assert path is not None
+    code, _ = ctl("--socket", path, "poll")
+    assert code == 1  # no fix yet
+    served.publish(TPV)
+    served.publish({**TPV, "lat": 52.5})
+    served.call(lambda: None)  # the published fixes have been handled
+    code, out = ctl("--socket", path, "poll")
+    assert code == 0
+    assert json.loads(out) == {**TPV, "lat": 52.5}
+    assert out.count("\n") == 1
+
+
+def test_status_is_pretty_json_with_clients(served: ServerThread) -> None:
+    path = served.server.unix_path
+    assert path is not None
+    code, out = ctl("--socket", path, "status")
+    assert code == 0
+    assert json.loads(out) == {
+        "class": "STATUS",
+        "uptime_s": 1.5,
+        "frames": 10,
+        "bus": "up",
+        "clients": 1,
+    }
+    assert out.startswith("{\n  ")
+
+
+def test_watch_prints_count_tpvs_one_per_line(served: ServerThread) -> None:
+    if shutil.which("whonetctl") is None:
+        pytest.skip("whonetctl console script not installed (pip install -e .)")
+    path = served.server.unix_path
+    assert path is not None
+    watcher = subprocess.Popen(
+        ["whonetctl", "--socket", path, "watch", "--count", "3"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        while served.call(lambda: served.server.watchers) == 0:
+            assert watcher.poll() is None, watcher.stderr.read() if watcher.stderr else ""
+            time.sleep(0.01)
+        for i in range(3):
+            served.publish({**TPV, "t": i / 10})
+        out, err = watcher.communicate(timeout=30)
+    finally:
+        if watcher.poll() is None:
+            watcher.kill()
+            watcher.wait()
+    assert watcher.returncode == 0, err
+    lines = out.decode().splitlines()
+    assert [json.loads(line) for line in lines] == [{**TPV, "t": i / 10} for i in range(3)]
+
+
+def test_missing_socket_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "absent.sock"
+    code, out = ctl("--socket", str(path), "poll")
+    assert code == 2
+    assert out == ""
+    assert capsys.readouterr().err == (
+        f"whonetctl: cannot connect to {path}: no such socket (is whonetd running?)\n"
+    )
+
+
+def test_refused_socket_is_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "dead.sock"
+    dead = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    dead.bind(str(path))  # a socket file with no listener: connect is refused
+    dead.close()
+    code, _ = ctl("--socket", str(path), "status")
+    assert code == 2
+    assert capsys.readouterr().err == (
+        f"whonetctl: cannot connect to {path}: connection refused (whonetd not running?)\n"
+    )
+
+
+def test_console_script_status_exit_codes(served: ServerThread, tmp_path: Path) -> None:
+    if shutil.which("whonetctl") is None:
+        pytest.skip("whonetctl console script not installed (pip install -e .)")
+    path = served.server.unix_path
+    assert path is not None
+    done = subprocess.run(
+        ["whonetctl", "--socket", path, "status"], capture_output=True, timeout=30
+    )
+    assert done.returncode == 0
+    status: dict[str, Any] = json.loads(done.stdout)
+    assert status["class"] == "STATUS"
+    done = subprocess.run(
+        ["whonetctl", "--socket", str(tmp_path / "x.sock"), "poll"], capture_output=True, timeout=30
+    )
+    assert done.returncode == 2
+    assert done.stderr.decode().count("\n") == 1
