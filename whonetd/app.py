@@ -1,0 +1,228 @@
+"""The shell around the pipeline: builds it from the config, feeds it, publishes its fixes.
+
+Everything here moves data in and out; the estimation itself is in :mod:`whonetd.pipeline`.
+Setup problems raise :class:`~whonetd.errors.WhonetError` subclasses, which the command
+line turns into one line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from whonetd import __version__
+from whonetd.config import Config
+from whonetd.errors import ConfigError, LogError
+from whonetd.fix import Fix
+from whonetd.model import Corrector, PhysicsOnly, load_model
+from whonetd.pipeline import Outage, Pipeline
+from whonetd.replay import LogFrames, Pacer
+from whonetd.signals import Decoder
+
+LOG = logging.getLogger(__name__)
+
+#: In --fast replay, hand the event loop to socket clients this often (frames).
+YIELD_EVERY_FRAMES = 2000
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What the command line adds to the config for one run."""
+
+    outages: tuple[Outage, ...] = ()
+    output_jsonl: str | None = None
+    replay: Path | None = None
+    fast: bool = False
+    speed: float = 1.0
+    socket: Path | None = None
+    tcp: str | None = None
+
+
+def build_corrector(config: Config) -> Corrector:
+    """The configured model, or physics only when the model is ``none``."""
+    if config.model is None:
+        return PhysicsOnly()
+    if not config.model.is_file():
+        raise ConfigError(f"{config.label}: [model] path: no such file: {config.model}")
+    return load_model(config.model, wheel_radius_m=config.vehicle.wheel_radius_m)
+
+
+def build_pipeline(
+    config: Config,
+    *,
+    decoder: Decoder | None = None,
+    corrector: Corrector | None = None,
+    outages: tuple[Outage, ...] = (),
+    origin_unix: float | None = None,
+) -> Pipeline:
+    """Wire decoder, model and filter from the config (loading DBCs and model as needed)."""
+    return Pipeline(
+        decoder or Decoder.from_config(config),
+        corrector=corrector if corrector is not None else build_corrector(config),
+        wheel_radius_m=config.vehicle.wheel_radius_m,
+        track_width_m=config.vehicle.track_width_m,
+        antenna_forward_m=config.vehicle.antenna_forward_m,
+        calibrate=config.calibrate,
+        rate_hz=config.output.rate_hz,
+        outages=outages,
+        origin_unix=origin_unix,
+    )
+
+
+class JsonlSink:
+    """Every published fix as one JSON object a line, to a file or stdout (``-``)."""
+
+    def __init__(self, target: str) -> None:
+        self._own = target != "-"
+        try:
+            self._file: IO[str] = (
+                Path(target).open("w", encoding="utf-8")  # noqa: SIM115 - lives as long as the sink
+                if self._own
+                else sys.stdout
+            )
+        except OSError as err:
+            raise LogError(f"{target}: cannot write fixes: {err.strerror or err}") from None
+
+    def publish(self, tpv: dict[str, Any]) -> None:
+        """Write one TPV line."""
+        self._file.write(json.dumps(tpv, separators=(",", ":")) + "\n")
+
+    def close(self) -> None:
+        """Flush, and close the file if we opened it."""
+        self._file.flush()
+        if self._own:
+            self._file.close()
+
+
+@dataclass
+class Publisher:
+    """Fans each fix out to the sinks (JSONL, socket server) as a TPV dict."""
+
+    sinks: list[Any] = field(default_factory=list)
+
+    def publish(self, fixes: list[Fix]) -> None:
+        """Send fixes to every sink, oldest first."""
+        for fix in fixes:
+            tpv = fix.tpv()
+            for sink in self.sinks:
+                sink.publish(tpv)
+
+
+@dataclass(frozen=True)
+class ReplaySummary:
+    """What one replay did, for the closing line on stderr."""
+
+    path: Path
+    frames: int
+    damaged: int
+    undecodable: int
+    fixes: int
+    log_s: float
+    wall_s: float
+
+    def line(self) -> str:
+        """The contract's one summary line."""
+        return (
+            f"whonetd: replayed {self.path.name}: {self.frames} frames "
+            f"({self.damaged} damaged, {self.undecodable} undecodable), {self.fixes} fixes, "
+            f"{self.log_s:.1f} s of log in {self.wall_s:.2f} s"
+        )
+
+
+def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damaged: int) -> dict:
+    """The ``?STATUS;`` object's fields (the server adds ``clients``)."""
+    dec = pipeline.decoder.counters
+    flt = pipeline.filter
+    last = pipeline.last_frame_t
+
+    def age(t: float | None) -> float | None:
+        return None if t is None or last is None else round(max(0.0, last - t), 3)
+
+    model = getattr(getattr(pipeline.corrector, "sidecar", None), "source", None)
+    return {
+        "uptime_s": round(now - started, 1),
+        "frames": dec.frames,
+        "damaged": damaged,
+        "undecodable": dec.undecodable,
+        "invalid": dec.invalid,
+        "last_wheel_age_s": age(pipeline.last_wheel_t),
+        "last_gnss_fix_age_s": age(pipeline.last_gnss_fix_t),
+        "bus": bus,
+        "model": Path(model).name if model else pipeline.corrector.name,
+        "calibration": {
+            "wheel_scale": round(flt.wheel_scale, 5),
+            "yaw_bias_deg_s": round(flt.yaw_bias_rad_s * 57.29577951308232, 4),
+        },
+    }
+
+
+async def replay(
+    config: Config,
+    options: RunOptions,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+) -> ReplaySummary:
+    """Feed a recorded log through the pipeline to the configured outputs."""
+    assert options.replay is not None
+    frames = LogFrames(options.replay)
+    pipeline = build_pipeline(config, outages=options.outages)
+    publisher = Publisher()
+    jsonl = JsonlSink(options.output_jsonl) if options.output_jsonl else None
+    if jsonl:
+        publisher.sinks.append(jsonl)
+    server = None
+    started = clock()
+    socket_path = options.socket
+    if socket_path is not None or options.tcp:
+        from whonetd.server import FixServer
+
+        server = FixServer(
+            unix_path=str(socket_path) if socket_path else None,
+            tcp=options.tcp,
+            status=lambda: status_of(
+                pipeline, started=started, now=clock(), bus="replay", damaged=frames.damaged
+            ),
+            release=__version__,
+        )
+        await server.start()
+        publisher.sinks.append(server)
+    pacer = None if options.fast else Pacer(options.speed, clock)
+    first_t: float | None = None
+    last_t = 0.0
+    try:
+        for count, msg in enumerate(frames, 1):
+            t = float(msg.timestamp)
+            if first_t is None:
+                first_t = t
+            last_t = max(last_t, t)
+            if pacer is not None:
+                wait = pacer.delay(t)
+                if wait > 0:
+                    await asyncio.sleep(wait)
+            elif count % YIELD_EVERY_FRAMES == 0:
+                await asyncio.sleep(0)
+            publisher.publish(pipeline.feed(msg))
+        publisher.publish(pipeline.finish())
+    finally:
+        if jsonl:
+            jsonl.close()
+        if server is not None:
+            await server.close()
+    if first_t is None:
+        raise LogError(f"{options.replay}: no readable frame in the log")
+    return ReplaySummary(
+        path=options.replay,
+        frames=frames.frames,
+        damaged=frames.damaged,
+        undecodable=pipeline.decoder.counters.undecodable,
+        fixes=pipeline.counters.fixes,
+        log_s=last_t - first_t,
+        wall_s=clock() - started,
+    )

@@ -1,0 +1,347 @@
+"""The config file (TOML) as typed, validated records.
+
+Every path in the file is relative to the file itself. Validation errors raise
+:class:`~whonetd.errors.ConfigError` with a message that names the file and the key,
+e.g. ``whonetd.toml: [signals] wheel_fl: expected "MESSAGE.SIGNAL", got "speed"``.
+Whether a mapped signal exists in the DBC is checked where the DBC is loaded
+(:mod:`whonetd.signals`).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any, Final
+
+from whonetd.errors import ConfigError
+
+SYSTEM_CONFIG: Final = Path("/etc/whonetd/whonetd.toml")
+
+WHEEL_ROLES: Final = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
+DIR_ROLES: Final = ("wheel_dir_fl", "wheel_dir_fr", "wheel_dir_rl", "wheel_dir_rr")
+GNSS_ROLES: Final = (
+    "gnss_lat",
+    "gnss_lon",
+    "gnss_fix",
+    "gnss_hdop",
+    "gnss_speed",
+    "gnss_course",
+)
+ROLES: Final = (*WHEEL_ROLES, "yaw_rate", *GNSS_ROLES, *DIR_ROLES)
+
+#: Unit spellings (lower case, spaces removed) -> canonical unit.
+WHEEL_UNITS: Final = {
+    **dict.fromkeys(
+        ("rad/s", "rad/sec", "radians/second", "radians/s", "radian/s", "radians/sec", "rads"),
+        "rad/s",
+    ),
+    **dict.fromkeys(("rpm", "1/min", "rev/min", "u/min", "revs/min"), "rpm"),
+    **dict.fromkeys(("km/h", "kph", "km/hr", "kmh", "kmph", "km/hour", "kilometers/hour"), "km/h"),
+    **dict.fromkeys(("m/s", "mps", "m/sec", "meters/second", "metres/second", "m/s1"), "m/s"),
+    **dict.fromkeys(("mph", "mi/h", "miles/hour", "mi/hr"), "mph"),
+}
+YAW_UNITS: Final = {
+    **dict.fromkeys(("rad/s", "rad/sec", "radians/second", "radians/s", "radian/s"), "rad/s"),
+    **dict.fromkeys(
+        ("deg/s", "deg/sec", "degrees/second", "degrees/s", "degree/s", "°/s", "dps", "degs/s"),
+        "deg/s",
+    ),
+}
+GNSS_SOURCES: Final = ("can", "gpsd", "nmea", "none")
+
+
+def normalise_unit(text: str) -> str:
+    """Fold a unit string for lookup: lower case, no white space."""
+    return "".join(text.split()).lower()
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """Where frames come from and how to decode them."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int | None = None
+    dbc: tuple[Path, ...] = ()
+
+
+@dataclass(frozen=True)
+class UnitsConfig:
+    """Unit overrides; ``None`` means the DBC signal's own unit string."""
+
+    wheel: str | None = None
+    yaw_rate: str | None = None
+    yaw_rate_sign: int = 1
+    wheel_dir_backward: float | None = None
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Geometry of the car: nominal rolling radius and track in metres."""
+
+    wheel_radius_m: float = 0.30
+    track_width_m: float = 1.47
+    antenna_forward_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class GnssConfig:
+    """Where GNSS comes from: the CAN bus, a gpsd, an NMEA serial device, or nowhere."""
+
+    source: str = "can"
+    gpsd: str = "127.0.0.1:2947"
+    nmea: str | None = None
+    nmea_baud: int = 9600
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """Where fixes go: Unix socket, optional loopback TCP, publishing rate."""
+
+    socket: Path | None = None
+    rate_hz: float = 10.0
+    tcp: str | None = None
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole validated config. ``path`` is the file it came from (for messages)."""
+
+    path: Path | None = None
+    can: CanConfig = field(default_factory=CanConfig)
+    signals: dict[str, tuple[str, str]] = field(default_factory=dict)
+    units: UnitsConfig = field(default_factory=UnitsConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    calibrate: bool = True
+    gnss: GnssConfig = field(default_factory=GnssConfig)
+    model: Path | None = None
+    output: OutputConfig = field(default_factory=OutputConfig)
+    state: Path | None = None
+
+    @property
+    def label(self) -> str:
+        """How messages name this config: its path, or "config" when built in code."""
+        return str(self.path) if self.path else "config"
+
+    def with_changes(self, **changes: Any) -> Config:
+        """A copy with some top-level fields replaced (command-line overrides)."""
+        return replace(self, **changes)
+
+
+def packaged_config_path() -> Path:
+    """The default config shipped inside the package (reference layout, shipped model)."""
+    return Path(str(resources.files("whonetd") / "data" / "whonetd.toml"))
+
+
+def default_config_path() -> Path:
+    """``/etc/whonetd/whonetd.toml`` when it exists, else the packaged default."""
+    return SYSTEM_CONFIG if SYSTEM_CONFIG.is_file() else packaged_config_path()
+
+
+def load_config(path: Path) -> Config:
+    """Read and validate a config file; every fault is a :class:`ConfigError`."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: cannot read config: {err}") from None
+    return parse_config(text, path)
+
+
+class _Table:
+    """One TOML table being validated: typed getters that name file, table and key on error."""
+
+    def __init__(self, path: Path, name: str, data: Any, known: tuple[str, ...]) -> None:
+        self.path, self.name = path, name
+        if not isinstance(data, dict):
+            self.fail("", "expected a table")
+        self.data: dict[str, Any] = data
+        for key in data:
+            if key not in known:
+                self.fail(key, f"unknown key (expected one of: {', '.join(known)})")
+
+    def fail(self, key: str, message: str) -> None:
+        where = f"[{self.name}] {key}".rstrip()
+        raise ConfigError(f"{self.path}: {where}: {message}")
+
+    def get(self, key: str, kind: type | tuple[type, ...], default: Any) -> Any:
+        if key not in self.data:
+            return default
+        value = self.data[key]
+        if isinstance(value, bool) and kind is not bool:
+            self.fail(key, f"expected {_kind_name(kind)}, got {value!r}")
+        if kind is float and isinstance(value, int):
+            value = float(value)
+        if not isinstance(value, kind):
+            self.fail(key, f"expected {_kind_name(kind)}, got {value!r}")
+        return value
+
+    def positive(self, key: str, default: float) -> float:
+        value = self.get(key, float, default)
+        if not value > 0:
+            self.fail(key, f"must be > 0, got {value!r}")
+        return value
+
+    def file(self, key: str, value: str, must_exist: bool = True) -> Path:
+        resolved = (self.path.parent / value).resolve()
+        if must_exist and not resolved.is_file():
+            self.fail(key, f"no such file: {resolved}")
+        return resolved
+
+
+def _kind_name(kind: type | tuple[type, ...]) -> str:
+    names = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+_SECTIONS: Final = (
+    "can",
+    "signals",
+    "units",
+    "vehicle",
+    "fusion",
+    "gnss",
+    "model",
+    "output",
+    "state",
+)
+
+
+def parse_config(text: str, path: Path) -> Config:
+    """Validate the TOML text of the config at ``path`` (used to resolve relative paths)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    top = _Table(path, "", data, _SECTIONS)
+    del top
+
+    can_t = _Table(path, "can", data.get("can", {}), ("interface", "channel", "bitrate", "dbc"))
+    dbc_value = can_t.get("dbc", (list, str), [])
+    dbc_list = [dbc_value] if isinstance(dbc_value, str) else dbc_value
+    if not all(isinstance(item, str) for item in dbc_list):
+        can_t.fail("dbc", "expected a list of file names")
+    bitrate = can_t.get("bitrate", int, None)
+    if bitrate is not None and bitrate <= 0:
+        can_t.fail("bitrate", f"must be > 0, got {bitrate}")
+    can = CanConfig(
+        interface=can_t.get("interface", str, "socketcan"),
+        channel=str(can_t.get("channel", (str, int), "can0")),
+        bitrate=bitrate,
+        dbc=tuple(can_t.file("dbc", item) for item in dbc_list),
+    )
+
+    signals = _parse_signals(_Table(path, "signals", data.get("signals", {}), ROLES))
+    units = _parse_units(
+        _Table(
+            path,
+            "units",
+            data.get("units", {}),
+            ("wheel", "yaw_rate", "yaw_rate_sign", "wheel_dir_backward"),
+        )
+    )
+
+    veh_t = _Table(
+        path,
+        "vehicle",
+        data.get("vehicle", {}),
+        ("wheel_radius_m", "track_width_m", "antenna_forward_m"),
+    )
+    vehicle = VehicleConfig(
+        wheel_radius_m=veh_t.positive("wheel_radius_m", 0.30),
+        track_width_m=veh_t.positive("track_width_m", 1.47),
+        antenna_forward_m=veh_t.get("antenna_forward_m", float, 0.0),
+    )
+
+    fusion_t = _Table(path, "fusion", data.get("fusion", {}), ("calibrate",))
+    calibrate = fusion_t.get("calibrate", bool, True)
+
+    gnss_t = _Table(path, "gnss", data.get("gnss", {}), ("source", "gpsd", "nmea", "nmea_baud"))
+    source = gnss_t.get("source", str, "can")
+    if source not in GNSS_SOURCES:
+        gnss_t.fail("source", f"expected one of {', '.join(GNSS_SOURCES)}, got {source!r}")
+    nmea = gnss_t.get("nmea", str, None)
+    if source == "nmea" and not nmea:
+        gnss_t.fail("nmea", 'source = "nmea" needs the serial device, e.g. "/dev/ttyACM0"')
+    gnss = GnssConfig(
+        source=source,
+        gpsd=gnss_t.get("gpsd", str, "127.0.0.1:2947"),
+        nmea=nmea,
+        nmea_baud=gnss_t.get("nmea_baud", int, 9600),
+    )
+    if source == "can" and signals and not {"gnss_lat", "gnss_lon"} <= signals.keys():
+        gnss = replace(gnss, source="none")
+
+    model_t = _Table(path, "model", data.get("model", {}), ("path",))
+    model_value = model_t.get("path", str, "none")
+    model = None if model_value == "none" else model_t.file("path", model_value, must_exist=False)
+
+    out_t = _Table(path, "output", data.get("output", {}), ("socket", "rate_hz", "tcp"))
+    socket_value = out_t.get("socket", str, None)
+    output = OutputConfig(
+        socket=out_t.file("socket", socket_value, must_exist=False) if socket_value else None,
+        rate_hz=out_t.positive("rate_hz", 10.0),
+        tcp=out_t.get("tcp", str, None),
+    )
+    if output.rate_hz > 100:
+        out_t.fail("rate_hz", f"must be at most 100, got {output.rate_hz}")
+
+    state_t = _Table(path, "state", data.get("state", {}), ("path",))
+    state_value = state_t.get("path", str, None)
+    state = state_t.file("path", state_value, must_exist=False) if state_value else None
+
+    return Config(
+        path=path,
+        can=can,
+        signals=signals,
+        units=units,
+        vehicle=vehicle,
+        calibrate=calibrate,
+        gnss=gnss,
+        model=model,
+        output=output,
+        state=state,
+    )
+
+
+def _parse_signals(table: _Table) -> dict[str, tuple[str, str]]:
+    """Role -> (message, signal); the four wheels are required, lat/lon go together."""
+    signals: dict[str, tuple[str, str]] = {}
+    for role in ROLES:
+        value = table.get(role, str, None)
+        if value is None:
+            continue
+        message, dot, signal = value.partition(".")
+        if not dot or not message or not signal or "." in signal:
+            table.fail(role, f'expected "MESSAGE.SIGNAL", got {value!r}')
+        signals[role] = (message, signal)
+    for role in WHEEL_ROLES:
+        if role not in signals:
+            table.fail(role, "missing: the four wheel speeds are required")
+    if ("gnss_lat" in signals) != ("gnss_lon" in signals):
+        missing = "gnss_lon" if "gnss_lat" in signals else "gnss_lat"
+        table.fail(missing, "missing: gnss_lat and gnss_lon go together")
+    dirs = [role for role in DIR_ROLES if role in signals]
+    if dirs and len(dirs) != len(DIR_ROLES):
+        absent = next(role for role in DIR_ROLES if role not in signals)
+        table.fail(absent, "missing: give a direction signal for all four wheels or none")
+    return signals
+
+
+def _parse_units(table: _Table) -> UnitsConfig:
+    """Unit overrides, checked against the spellings we can convert."""
+    wheel = table.get("wheel", str, None)
+    if wheel is not None and normalise_unit(wheel) not in WHEEL_UNITS:
+        table.fail("wheel", f"unknown unit {wheel!r} (expected rad/s, rpm, km/h, m/s or mph)")
+    yaw = table.get("yaw_rate", str, None)
+    if yaw is not None and normalise_unit(yaw) not in YAW_UNITS:
+        table.fail("yaw_rate", f"unknown unit {yaw!r} (expected rad/s or deg/s)")
+    sign = table.get("yaw_rate_sign", int, 1)
+    if sign not in (1, -1):
+        table.fail("yaw_rate_sign", f"expected 1 or -1, got {sign}")
+    backward = table.get("wheel_dir_backward", float, None)
+    return UnitsConfig(wheel=wheel, yaw_rate=yaw, yaw_rate_sign=sign, wheel_dir_backward=backward)

@@ -1,0 +1,64 @@
+"""The published fix: gpsd's TPV report with whonetd's own fields (contract section 4).
+
+Attributes with no value are omitted, never null, as gpsd's protocol asks; numbers are
+rounded to fixed precision per field (like gpsd's golden files) so output is stable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any, Final
+
+DEVICE: Final = "whonetd"
+MODE_NO_FIX: Final = 1
+MODE_2D: Final = 2
+STATUS_GNSS: Final = 6
+STATUS_DR: Final = 5
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    """One published estimate; ``t`` s since the origin, ``time_unix`` its UTC in POSIX s."""
+
+    t: float
+    time_unix: float
+    mode: int
+    status: int
+    lat: float | None
+    lon: float | None
+    track_deg: float | None
+    speed_mps: float
+    eph_m: float | None
+    outage_s: float
+    corrector: str
+
+    def tpv(self) -> dict[str, Any]:
+        """The TPV object as a dict, ready for ``json.dumps``."""
+        out: dict[str, Any] = {
+            "class": "TPV",
+            "device": DEVICE,
+            "time": iso_time(self.time_unix),
+            "t": round(self.t, 3),
+            "mode": self.mode,
+            "status": self.status,
+        }
+        if self.mode >= MODE_2D and self.lat is not None and self.lon is not None:
+            out["lat"] = round(self.lat, 9)
+            out["lon"] = round(self.lon, 9)
+            if self.track_deg is not None:
+                out["track"] = round(self.track_deg % 360.0, 3)
+        out["speed"] = round(self.speed_mps, 3)
+        if self.eph_m is not None and math.isfinite(self.eph_m):
+            out["eph"] = round(self.eph_m, 3)
+        out["outage_s"] = round(self.outage_s, 3)
+        out["corrector"] = self.corrector
+        return out
+
+
+def iso_time(unix_s: float) -> str:
+    """ISO 8601 UTC with milliseconds and a Z, as gpsd writes ``time``."""
+    ms = round(unix_s * 1000.0)
+    stamp = datetime.fromtimestamp(ms // 1000, tz=UTC)
+    return f"{stamp:%Y-%m-%dT%H:%M:%S}.{ms % 1000:03d}Z"

@@ -1,0 +1,298 @@
+"""The one way through: frames in, fixes out, with no I/O and no clock.
+
+``Pipeline.feed(msg)`` takes a python-can message and returns the fixes that became due.
+Replay, the live bus and the tests all drive this same object; time comes only from
+the frames' timestamps (and from ``advance(t)`` when the live bus is silent).
+
+Order of work for each fix time ``T`` on the grid (every ``1/rate_hz`` s from the origin):
+every frame stamped at or before ``T`` has been decoded and dead-reckoned; the 0.1 s bins
+ending at or before ``T`` are closed, and when a whole second closes its WhONet
+correction is applied; then the fix is read off the filter.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from can import Message
+
+from whonetd.fix import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS, Fix
+from whonetd.fusion import Filter, FilterConfig, UpdateResult
+from whonetd.geodesy import LocalFrame
+from whonetd.model import Corrector, PhysicsOnly
+from whonetd.odometry import Odometry
+from whonetd.samples import GnssFix, WheelSpeeds, YawRate
+from whonetd.signals import Decoder
+from whonetd.window import GRID_EPS_S, ClosedSecond, Window
+
+#: A silence longer than this between frames is not filled with fixes: the log was paused
+#: or the car was off; fixes resume on the grid after it (s).
+MAX_FILL_S: Final = 10.0
+#: GNSS 1-sigma per axis per unit of HDOP, and its floor (m).
+GNSS_SIGMA_PER_HDOP_M: Final = 2.5
+GNSS_SIGMA_FLOOR_M: Final = 1.5
+#: Seconds before ``T`` in which a fused fix makes the fix at ``T`` a GNSS fix (status 6).
+FUSED_WINDOW_S: Final = 1.0
+
+
+@dataclass(frozen=True)
+class Outage:
+    """An assumed GNSS outage: GNSS is ignored in ``[start_s, start_s + duration_s)``."""
+
+    start_s: float
+    duration_s: float
+
+    def covers(self, t: float) -> bool:
+        """Whether ``t`` (s from the origin) lies inside the window."""
+        return self.start_s <= t < self.start_s + self.duration_s
+
+
+@dataclass
+class PipelineCounters:
+    """Run-time counts for ``?STATUS;`` and the replay summary."""
+
+    fixes: int = 0
+    out_of_order: int = 0
+    gnss_fused: int = 0
+    gnss_rejected: int = 0
+    gnss_ignored_outage: int = 0
+    gnss_ignored: int = 0
+    corrections: int = 0
+    corrections_skipped: int = 0
+    skipped_gaps: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class Pipeline:
+    """Decoder -> window -> odometry -> WhONet -> filter -> fixes, driven by frame time."""
+
+    def __init__(
+        self,
+        decoder: Decoder,
+        *,
+        corrector: Corrector | None = None,
+        wheel_radius_m: float = 0.30,
+        track_width_m: float = 1.47,
+        antenna_forward_m: float = 0.0,
+        calibrate: bool = True,
+        rate_hz: float = 10.0,
+        outages: Sequence[Outage] = (),
+        origin_unix: float | None = None,
+    ) -> None:
+        self.decoder = decoder
+        self.corrector: Corrector = corrector or PhysicsOnly()
+        radius = self.corrector.radius_m or wheel_radius_m
+        self.odometry = Odometry(radius, track_width_m)
+        self.filter = Filter(FilterConfig(calibrate=calibrate, antenna_forward_m=antenna_forward_m))
+        self.step_s = 1.0 / rate_hz
+        self.outages = tuple(outages)
+        self.origin_unix = origin_unix
+        self.counters = PipelineCounters()
+        self.frame: LocalFrame | None = None
+        self.window: Window | None = None
+        self.grid_t0: float | None = None
+        self._next_index = 0
+        self.last_frame_t: float | None = None
+        self.last_wheel_t: float | None = None
+        self.last_gnss_fix_t: float | None = None
+        self._last_fused_rel: float | None = None
+        self._speed_mps = 0.0
+        self.latest: Fix | None = None
+
+    # --- input -------------------------------------------------------------------------
+
+    def feed(self, msg: Message) -> list[Fix]:
+        """Decode one frame and return the fixes that are due before it."""
+        t = float(msg.timestamp)
+        if self.grid_t0 is None:
+            self._start(t)
+        elif self.last_frame_t is not None and t < self.last_frame_t:
+            self.decoder.counters.frames += 1
+            self.counters.out_of_order += 1
+            return []
+        fixes = self._emit_before(t)
+        self.last_frame_t = t
+        for sample in self.decoder.decode(msg):
+            if isinstance(sample, WheelSpeeds):
+                self._wheel(sample)
+            elif isinstance(sample, YawRate):
+                self.odometry.yaw(sample)
+            else:
+                self._gnss(sample)
+        return fixes
+
+    def feed_gnss(self, fix: GnssFix) -> list[Fix]:
+        """A fix from a source beside the bus (gpsd, NMEA), stamped on the frames' clock."""
+        if self.grid_t0 is None:
+            return []
+        fixes = self._emit_before(fix.t)
+        self._gnss(fix)
+        return fixes
+
+    def advance(self, t: float) -> list[Fix]:
+        """The clock reached ``t`` with no frame after it (silent live bus): emit due fixes."""
+        if self.grid_t0 is None:
+            return []
+        return self._emit_before(t)
+
+    def finish(self) -> list[Fix]:
+        """End of the log: emit the fix at the last grid time at or before the last frame."""
+        if self.grid_t0 is None or self.last_frame_t is None:
+            return []
+        return self._emit_through(self.last_frame_t)
+
+    # --- state -------------------------------------------------------------------------
+
+    def rel(self, t: float) -> float:
+        """Seconds from the origin (first frame, or start for the live bus)."""
+        origin = self.origin_unix if self.origin_unix is not None else self.grid_t0
+        return t - (origin or 0.0)
+
+    def in_outage(self, t_rel: float) -> bool:
+        """Whether ``t_rel`` falls in an assumed outage window."""
+        return any(o.covers(t_rel) for o in self.outages)
+
+    def snapshot(self) -> dict[str, Any] | None:
+        """What the state file keeps: the tangent plane's origin and the filter."""
+        if self.frame is None or not self.filter.initialised:
+            return None
+        return {
+            "origin": [self.frame.lat0, self.frame.lon0],
+            "filter": self.filter.snapshot(),
+        }
+
+    def restore(self, snap: dict[str, Any], off_s: float) -> None:
+        """Resume from :meth:`snapshot` after ``off_s`` seconds off; ValueError if malformed."""
+        try:
+            lat0, lon0 = (float(v) for v in snap["origin"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"pipeline snapshot: bad origin: {err}") from err
+        self.filter.restore(snap["filter"], off_s)
+        self.frame = LocalFrame(lat0, lon0)
+
+    # --- internals ---------------------------------------------------------------------
+
+    def _start(self, t: float) -> None:
+        self.grid_t0 = t
+        self.window = Window(t, self.corrector.seq_len)
+        self._next_index = 0
+
+    def _wheel(self, s: WheelSpeeds) -> None:
+        assert self.window is not None
+        self.last_wheel_t = s.t
+        for second in self.window.add(s):
+            self._correct(second)
+        step = self.odometry.wheel(s)
+        if step is None:
+            return
+        self.filter.predict(step.ds_m, step.dpsi_rad, step.dt_s, gyro=step.gyro)
+        self._speed_mps = step.speed_mps
+
+    def _correct(self, second: ClosedSecond) -> None:
+        """Apply WhONet's correction of one closed second to the filter."""
+        if isinstance(self.corrector, PhysicsOnly):
+            return
+        steps = second.steps
+        if not second.valid or steps is None:
+            self.counters.corrections_skipped += 1
+            return
+        metres = self.corrector.correct(steps)
+        if not math.isfinite(metres):
+            self.counters.corrections_skipped += 1
+            return
+        self.filter.displace(metres)
+        self.counters.corrections += 1
+
+    def _gnss(self, fix: GnssFix) -> None:
+        t_rel = self.rel(fix.t)
+        if self.in_outage(t_rel):
+            self.counters.gnss_ignored_outage += 1
+            return
+        if not (math.isfinite(fix.lat) and math.isfinite(fix.lon)) or fix.fix_type < 2:
+            self.counters.gnss_ignored += 1
+            return
+        if self.frame is None:
+            self.frame = LocalFrame(fix.lat, fix.lon)
+        east, north = self.frame.to_local(fix.lat, fix.lon)
+        hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
+        sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
+        result = self.filter.update_position(east, north, sigma)
+        if result in (UpdateResult.ACCEPTED, UpdateResult.INITIALISED):
+            self.counters.gnss_fused += 1
+            self._last_fused_rel = t_rel
+            self.last_gnss_fix_t = fix.t
+            if fix.course_deg is not None and fix.speed_mps is not None:
+                self.filter.update_course(fix.course_deg, fix.speed_mps)
+        elif result is UpdateResult.REJECTED:
+            self.counters.gnss_rejected += 1
+        else:
+            self.counters.gnss_ignored += 1
+
+    def _emit_before(self, t: float) -> list[Fix]:
+        """Emit every grid fix strictly before ``t`` (a frame at ``t`` belongs after them)."""
+        assert self.grid_t0 is not None
+        last = math.ceil((t - self.grid_t0) / self.step_s - GRID_EPS_S) - 1
+        return self._emit_to_index(last, t)
+
+    def _emit_through(self, t: float) -> list[Fix]:
+        """Emit every grid fix at or before ``t``."""
+        assert self.grid_t0 is not None
+        last = math.floor((t - self.grid_t0) / self.step_s + GRID_EPS_S)
+        return self._emit_to_index(last, t)
+
+    def _emit_to_index(self, last: int, t: float) -> list[Fix]:
+        assert self.grid_t0 is not None and self.window is not None
+        if last < self._next_index:
+            return []
+        if (last - self._next_index) * self.step_s > MAX_FILL_S:
+            self.counters.skipped_gaps += 1
+            skip_to = last - round(1.0 / self.step_s)
+            self.window.close_through_time(self.grid_t0 + skip_to * self.step_s)
+            self._next_index = skip_to
+        fixes = []
+        for index in range(self._next_index, last + 1):
+            t_fix = self.grid_t0 + index * self.step_s
+            for second in self.window.close_through_time(t_fix):
+                self._correct(second)
+            fixes.append(self._fix(t_fix))
+        self._next_index = last + 1
+        return fixes
+
+    def _fix(self, t_fix: float) -> Fix:
+        t_rel = self.rel(t_fix)
+        flt = self.filter
+        fused = self._last_fused_rel
+        gnss_now = (
+            fused is not None
+            and t_rel - FUSED_WINDOW_S < fused <= t_rel + GRID_EPS_S
+            and not self.in_outage(t_rel)
+        )
+        lat = lon = track = eph = None
+        mode = MODE_NO_FIX
+        if flt.initialised and self.frame is not None:
+            mode = MODE_2D
+            lat, lon = self.frame.to_wgs84(flt.east_m, flt.north_m)
+            track = flt.track_deg if flt.heading_known else None
+            eph = flt.eph_m()
+        outage = 0.0
+        if not gnss_now and fused is not None:
+            outage = max(0.0, t_rel - fused)
+        fix = Fix(
+            t=t_rel,
+            time_unix=t_fix,
+            mode=mode,
+            status=STATUS_GNSS if gnss_now else STATUS_DR,
+            lat=lat,
+            lon=lon,
+            track_deg=track,
+            speed_mps=self._speed_mps * flt.wheel_scale,
+            eph_m=eph,
+            outage_s=outage,
+            corrector=self.corrector.name,
+        )
+        self.counters.fixes += 1
+        self.latest = fix
+        return fix

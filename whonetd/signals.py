@@ -1,0 +1,351 @@
+"""From CAN frames to samples: DBC loading, the role mapping and unit conversion.
+
+The mapping is compiled once (cantools ``refresh()`` style): a dict from frame ID to the
+cantools message and the roles it carries, so a frame with any other ID is dropped by one
+dict lookup before any decoding. Bad frames are counted, never raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import cantools
+import cantools.database
+from can import Message
+
+from whonetd.config import (
+    DIR_ROLES,
+    WHEEL_ROLES,
+    WHEEL_UNITS,
+    YAW_UNITS,
+    Config,
+    normalise_unit,
+)
+from whonetd.errors import ConfigError, DbcError
+from whonetd.samples import GnssFix, Sample, WheelSpeeds, YawRate
+
+LOG = logging.getLogger(__name__)
+
+#: Two halves of one GNSS position from different frames must be this close (s).
+GNSS_PAIR_WINDOW_S: Final = 0.1
+#: A fix-type, HDOP, speed or course sample older than this no longer describes a position (s).
+GNSS_STATUS_AGE_S: Final = 1.0
+#: Fix types that make a lat/lon pair a fix (2 = 2D, 3 = 3D and better).
+MIN_FIX_TYPE: Final = 2
+MPH_TO_MPS: Final = 0.44704
+KNOT_TO_MPS: Final = 0.514444
+
+_GNSS_SPEED_UNITS: Final = {
+    "m/s": 1.0,
+    "mps": 1.0,
+    "km/h": 1 / 3.6,
+    "kph": 1 / 3.6,
+    "km/hr": 1 / 3.6,
+    "kn": KNOT_TO_MPS,
+    "knots": KNOT_TO_MPS,
+    "kt": KNOT_TO_MPS,
+    "mph": MPH_TO_MPS,
+}
+
+
+def load_databases(paths: Iterable[Path]) -> list[tuple[Path, cantools.database.can.Database]]:
+    """Load each DBC file; one that fails strict parsing is loaded leniently with a warning."""
+    loaded = []
+    for path in paths:
+        try:
+            text = path.read_text(encoding="cp1252")
+        except OSError as err:
+            raise DbcError(f"{path}: cannot read DBC: {err.strerror or err}") from None
+        loaded.append((path, parse_dbc(text, path)))
+    return loaded
+
+
+def parse_dbc(text: str, path: Path) -> cantools.database.can.Database:
+    """Parse DBC text: strictly first, then leniently (real DBCs often overlap signals)."""
+    try:
+        return cantools.database.load_string(text, database_format="dbc", strict=True)
+    except Exception as strict_err:  # noqa: BLE001 - cantools raises many kinds; we retry
+        try:
+            db = cantools.database.load_string(text, database_format="dbc", strict=False)
+        except Exception as err:  # noqa: BLE001 - any parse failure is a bad DBC
+            raise DbcError(f"{path}: not a valid DBC file: {_one_line(err)}") from None
+        LOG.warning("%s: loaded without strict checks (%s)", path, _one_line(strict_err))
+        return db
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())[:300] or type(err).__name__
+
+
+@dataclass(slots=True)
+class DecodeCounters:
+    """What the decoder saw: frames in, dropped by ID, undecodable, out of range, no-fix GNSS."""
+
+    frames: int = 0
+    unmapped: int = 0
+    undecodable: int = 0
+    invalid: int = 0
+    gnss_no_fix: int = 0
+    by_reason: dict[str, int] = field(default_factory=dict)
+
+    def count(self, reason: str) -> None:
+        self.by_reason[reason] = self.by_reason.get(reason, 0) + 1
+
+
+@dataclass(frozen=True, slots=True)
+class _RoleSignal:
+    """One mapped signal inside a message: role, signal name, factor to SI, valid range."""
+
+    role: str
+    signal: str
+    factor: float
+    minimum: float | None
+    maximum: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class _FrameCodec:
+    """A mapped frame ID: the cantools message and its mapped signals."""
+
+    message: Any
+    roles: tuple[_RoleSignal, ...]
+
+
+class Decoder:
+    """Turns python-can messages into samples through the config's role mapping.
+
+    :meth:`decode` never raises on bad data: it returns the samples it could make and
+    bumps :attr:`counters`.
+    """
+
+    def __init__(self, config: Config, databases: list[tuple[Path, Any]]) -> None:
+        self._codecs: dict[tuple[int, bool], _FrameCodec] = {}
+        self._backward = self._compile(config, databases)
+        self.counters = DecodeCounters()
+        self._has_fix_role = "gnss_fix" in config.signals
+        self._wheels: dict[str, float] = {}
+        self._dirs: dict[str, float] = {}
+        self._lat: tuple[float, float] | None = None
+        self._lon: tuple[float, float] | None = None
+        self._status: dict[str, tuple[float, float]] = {}
+
+    @classmethod
+    def from_config(cls, config: Config) -> Decoder:
+        """Load the config's DBC files and compile the mapping."""
+        if not config.can.dbc:
+            raise ConfigError(f"{config.label}: [can] dbc: no DBC file given")
+        return cls(config, load_databases(config.can.dbc))
+
+    @property
+    def frame_ids(self) -> list[tuple[int, bool]]:
+        """(arbitration ID, extended) of every mapped frame, for bus filters."""
+        return sorted(self._codecs)
+
+    def _compile(self, config: Config, databases: list[tuple[Path, Any]]) -> float | None:
+        """Resolve each role to its message and signal and precompute the unit factor."""
+        grouped: dict[tuple[int, bool], tuple[Any, list[_RoleSignal]]] = {}
+        backward: float | None = config.units.wheel_dir_backward
+        for role, (message_name, signal_name) in config.signals.items():
+            path, message = _find_message(config, databases, role, message_name)
+            try:
+                signal = message.get_signal_by_name(signal_name)
+            except KeyError:
+                raise ConfigError(
+                    f"{config.label}: [signals] {role}: message {message_name!r} in {path} "
+                    f"has no signal {signal_name!r}"
+                ) from None
+            factor = _factor(config, role, signal, path, message_name)
+            if role in DIR_ROLES and backward is None:
+                backward = _backward_value(config, role, signal)
+            key = (message.frame_id, bool(message.is_extended_frame))
+            grouped.setdefault(key, (message, []))[1].append(
+                _RoleSignal(role, signal_name, factor, signal.minimum, signal.maximum)
+            )
+        for key, (message, roles) in grouped.items():
+            self._codecs[key] = _FrameCodec(message, tuple(roles))
+        return backward
+
+    def decode(self, msg: Message) -> list[Sample]:
+        """Samples made by one frame (usually zero or one); bad frames are counted."""
+        counters = self.counters
+        counters.frames += 1
+        codec = self._codecs.get((msg.arbitration_id, msg.is_extended_id))
+        if codec is None or msg.is_error_frame or msg.is_remote_frame:
+            counters.unmapped += 1
+            return []
+        data = msg.data
+        if len(data) != codec.message.length:
+            counters.undecodable += 1
+            counters.count("wrong_dlc")
+            return []
+        try:
+            values = codec.message.decode(data, decode_choices=False, allow_truncated=False)
+        except Exception:  # noqa: BLE001 - cantools raises various errors for bad payloads
+            counters.undecodable += 1
+            counters.count("decode_error")
+            return []
+        t = float(msg.timestamp)
+        physical: dict[str, float] = {}
+        for rs in codec.roles:
+            raw = values.get(rs.signal)
+            if not isinstance(raw, int | float) or not math.isfinite(raw):
+                counters.invalid += 1
+                counters.count("not_a_number")
+                continue
+            if (rs.minimum is not None and raw < rs.minimum) or (
+                rs.maximum is not None and raw > rs.maximum
+            ):
+                counters.invalid += 1
+                counters.count(f"out_of_range:{rs.role}")
+                continue
+            physical[rs.role] = float(raw) * rs.factor
+        return self._assemble(t, physical, codec)
+
+    def _assemble(self, t: float, physical: dict[str, float], codec: _FrameCodec) -> list[Sample]:
+        """Combine the physical values of one frame with the latest of others into samples."""
+        out: list[Sample] = []
+        for role in DIR_ROLES:
+            if role in physical:
+                self._dirs[role[-2:]] = physical[role]
+        wheel_roles = [rs.role for rs in codec.roles if rs.role in WHEEL_ROLES]
+        if wheel_roles:
+            if any(role not in physical for role in wheel_roles):
+                self._wheels.clear()
+            else:
+                for role in wheel_roles:
+                    self._wheels[role[-2:]] = physical[role]
+                if len(self._wheels) == 4:
+                    out.append(self._wheel_sample(t))
+        if "yaw_rate" in physical:
+            out.append(YawRate(t, physical["yaw_rate"]))
+        for role in ("gnss_fix", "gnss_hdop", "gnss_speed", "gnss_course"):
+            if role in physical:
+                self._status[role] = (t, physical[role])
+        fix = self._gnss(t, physical)
+        if fix is not None:
+            out.append(fix)
+        return out
+
+    def _wheel_sample(self, t: float) -> WheelSpeeds:
+        w = self._wheels
+        if self._dirs and self._backward is not None:
+            sign = {k: -1.0 if self._dirs.get(k) == self._backward else 1.0 for k in w}
+            return WheelSpeeds(
+                t,
+                w["fl"] * sign["fl"],
+                w["fr"] * sign["fr"],
+                w["rl"] * sign["rl"],
+                w["rr"] * sign["rr"],
+            )
+        return WheelSpeeds(t, w["fl"], w["fr"], w["rl"], w["rr"])
+
+    def _gnss(self, t: float, physical: dict[str, float]) -> GnssFix | None:
+        """Pair latitude and longitude (same frame or within 0.1 s) and check the fix type."""
+        if "gnss_lat" in physical:
+            self._lat = (t, physical["gnss_lat"])
+        if "gnss_lon" in physical:
+            self._lon = (t, physical["gnss_lon"])
+        if self._lat is None or self._lon is None:
+            return None
+        (t_lat, lat), (t_lon, lon) = self._lat, self._lon
+        if abs(t_lat - t_lon) > GNSS_PAIR_WINDOW_S:
+            if t_lat < t_lon:
+                self._lat = None
+            else:
+                self._lon = None
+            return None
+        self._lat = self._lon = None
+        t_fix = max(t_lat, t_lon)
+        fix_type = 3
+        if self._has_fix_role:
+            status = self._fresh("gnss_fix", t_fix)
+            if status is None or status < MIN_FIX_TYPE:
+                self.counters.gnss_no_fix += 1
+                return None
+            fix_type = int(status)
+        return GnssFix(
+            t_fix,
+            lat,
+            lon,
+            fix_type=fix_type,
+            hdop=self._fresh("gnss_hdop", t_fix),
+            speed_mps=self._fresh("gnss_speed", t_fix),
+            course_deg=self._fresh("gnss_course", t_fix),
+        )
+
+    def _fresh(self, role: str, t: float) -> float | None:
+        """The latest value of a GNSS status role from the second before ``t``."""
+        entry = self._status.get(role)
+        if entry is None or t - entry[0] > GNSS_STATUS_AGE_S:
+            return None
+        return entry[1]
+
+
+def _find_message(
+    config: Config, databases: list[tuple[Path, Any]], role: str, name: str
+) -> tuple[Path, Any]:
+    for path, db in databases:
+        try:
+            return path, db.get_message_by_name(name)
+        except KeyError:
+            continue
+    searched = ", ".join(str(path) for path, _ in databases)
+    raise ConfigError(
+        f"{config.label}: [signals] {role}: no DBC has a message {name!r} (searched {searched})"
+    )
+
+
+def _factor(config: Config, role: str, signal: Any, path: Path, message: str) -> float:
+    """Multiplier from the signal's physical value to SI (rad/s for wheels and yaw)."""
+    if role in WHEEL_ROLES:
+        unit = config.units.wheel or signal.unit or ""
+        canonical = WHEEL_UNITS.get(normalise_unit(unit))
+        if canonical is None:
+            raise _unit_error(config, path, message, signal, unit, "wheel")
+        radius = config.vehicle.wheel_radius_m
+        return {
+            "rad/s": 1.0,
+            "rpm": 2 * math.pi / 60,
+            "km/h": 1 / 3.6 / radius,
+            "m/s": 1 / radius,
+            "mph": MPH_TO_MPS / radius,
+        }[canonical]
+    if role == "yaw_rate":
+        unit = config.units.yaw_rate or signal.unit or ""
+        canonical = YAW_UNITS.get(normalise_unit(unit))
+        if canonical is None:
+            raise _unit_error(config, path, message, signal, unit, "yaw_rate")
+        base = 1.0 if canonical == "rad/s" else math.pi / 180
+        return base * config.units.yaw_rate_sign
+    if role == "gnss_speed":
+        unit = normalise_unit(signal.unit or "m/s")
+        if unit not in _GNSS_SPEED_UNITS:
+            raise _unit_error(config, path, message, signal, signal.unit, "gnss speed")
+        return _GNSS_SPEED_UNITS[unit]
+    return 1.0
+
+
+def _unit_error(
+    config: Config, path: Path, message: str, signal: Any, unit: str, key: str
+) -> ConfigError:
+    shown = f"unit {unit!r}" if unit else "no unit"
+    return ConfigError(
+        f"{config.label}: {message}.{signal.name} in {path} has {shown}; "
+        f"set [units] {key} to one this decoder knows"
+    )
+
+
+def _backward_value(config: Config, role: str, signal: Any) -> float:
+    """The raw value meaning 'backwards', from the DBC's value table when not configured."""
+    for value, name in (signal.choices or {}).items():
+        if "backward" in str(name).lower() or "reverse" in str(name).lower():
+            return float(value)
+    raise ConfigError(
+        f"{config.label}: [units] wheel_dir_backward: needed for {role} "
+        f"({signal.name} has no 'Backward' value in its DBC value table)"
+    )

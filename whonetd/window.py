@@ -1,0 +1,120 @@
+"""10 Hz resampling of the four wheel speeds and the rolling window of whole seconds.
+
+Bins lie on the fixes' grid: bin ``b`` holds the frames stamped in
+``(t0 + (b-1)/10, t0 + b/10]``, so the fix at ``t0 + b/10`` and the bin it closes see the
+same frames. Each bin is the mean of its frames, which makes the window indifferent to
+50 or 100 Hz input and to timing jitter. An empty bin (lost frames) repeats the last
+value; a second with too many of them is marked invalid and gets no correction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from whonetd.samples import WheelSpeeds
+
+BIN_S: Final = 0.1
+BINS_PER_SECOND: Final = 10
+N_FEATURES: Final = 4 * BINS_PER_SECOND
+#: A second with more empty bins than this is not fit for the model.
+MAX_EMPTY_BINS: Final = 3
+#: Slack when placing a timestamp on the grid (s), well below CAN timestamp resolution.
+GRID_EPS_S: Final = 1e-6
+
+
+def grid_index(t: float, t0: float, step_s: float) -> int:
+    """The grid point at or after ``t``: index ``i`` with ``t0 + (i-1)*step < t <= t0 + i*step``."""
+    return math.ceil((t - t0) / step_s - GRID_EPS_S)
+
+
+@dataclass(frozen=True, slots=True)
+class ClosedSecond:
+    """One whole second ``index`` s after t0: its 40 features (rad/s), the integral of the
+    mean rear angular speed over it (rad), whether it is fit for the model, and the last
+    ``seq_len`` seconds as the model's [seq_len, 40] input (None until there are enough)."""
+
+    index: int
+    features: np.ndarray
+    rear_rad: float
+    valid: bool
+    steps: np.ndarray | None
+
+
+class Window:
+    """Accumulates wheel samples into 0.1 s bins and hands out closed seconds."""
+
+    def __init__(self, t0: float, seq_len: int = 1) -> None:
+        self.t0 = t0
+        self._bin = 0
+        self._sums = [0.0, 0.0, 0.0, 0.0]
+        self._count = 0
+        self._last = (0.0, 0.0, 0.0, 0.0)
+        self._second = np.zeros((4, BINS_PER_SECOND), dtype=np.float32)
+        self._empty = 0
+        self._seen_any = False
+        self._seconds: deque[np.ndarray] = deque(maxlen=max(1, seq_len))
+        self.seq_len = max(1, seq_len)
+        self.empty_bins = 0
+
+    def add(self, s: WheelSpeeds) -> list[ClosedSecond]:
+        """Put one sample in its bin; returns the seconds that closed before it."""
+        b = grid_index(s.t, self.t0, BIN_S)
+        closed = self.close_through(b - 1) if b > self._bin else []
+        if b >= self._bin:
+            sums = self._sums
+            sums[0] += s.fl
+            sums[1] += s.fr
+            sums[2] += s.rl
+            sums[3] += s.rr
+            self._count += 1
+        return closed
+
+    def close_through_time(self, t: float) -> list[ClosedSecond]:
+        """Close every bin that ends at or before ``t`` (all its frames have been seen)."""
+        return self.close_through(math.floor((t - self.t0) / BIN_S + GRID_EPS_S))
+
+    def close_through(self, last_bin: int) -> list[ClosedSecond]:
+        """Close bins up to and including ``last_bin``; returns the seconds completed."""
+        closed: list[ClosedSecond] = []
+        while self._bin <= last_bin:
+            closed_second = self._close_bin()
+            if closed_second is not None:
+                closed.append(closed_second)
+        return closed
+
+    def _close_bin(self) -> ClosedSecond | None:
+        b = self._bin
+        if self._count:
+            n = self._count
+            self._last = (
+                self._sums[0] / n,
+                self._sums[1] / n,
+                self._sums[2] / n,
+                self._sums[3] / n,
+            )
+            self._seen_any = True
+        elif b > 0:
+            self._empty += 1
+            self.empty_bins += 1
+        self._sums = [0.0, 0.0, 0.0, 0.0]
+        self._count = 0
+        self._bin = b + 1
+        if b <= 0:
+            self._empty = 0
+            return None
+        k = (b - 1) % BINS_PER_SECOND
+        self._second[:, k] = self._last
+        if k != BINS_PER_SECOND - 1:
+            return None
+        features = self._second.reshape(N_FEATURES).copy()
+        valid = self._seen_any and self._empty <= MAX_EMPTY_BINS
+        self._empty = 0
+        self._seconds.append(features)
+        rear = float((features[20:30].sum() + features[30:40].sum()) * 0.5 * BIN_S)
+        steps = np.stack(self._seconds) if len(self._seconds) == self.seq_len else None
+        return ClosedSecond(b // BINS_PER_SECOND, features, rear, valid, steps)
