@@ -657,3 +657,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Rebuild the shipped WhONet model, models/whonet.onnx and models/whonet.json.
+#
+#   tools/train_shipped_model.sh [SCRATCH_DIR]
+#
+# 1. whonet-sim writes its corpus (fixed seed) into SCRATCH_DIR/corpus (a fresh temporary
+#    directory by default, removed afterwards);
+# 2. whonet-train fits the RNN on the corpus's train split only (its own validation split
+#    holds out whole drives of it; the test split is left to whonet-eval) with the shipped
+#    config, seed 0;
+# 3. the pair is written to SCRATCH_DIR first and copied into whonetd/data/models/ (the
+#    target of the models/ symlink) only when training succeeded.
+# Needs the train extra: pip install -e '.[train]'. Takes a few minutes on 2 cores.
+set -euo pipefail
+
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+corpus_seed=${WHONET_CORPUS_SEED:-1}
+train_seed=${WHONET_TRAIN_SEED:-0}
+config="$repo/whonetd/data/whonetd.toml"
+models="$repo/whonetd/data/models"
+
+if [[ $# -ge 1 ]]; then
+    scratch=$1
+    mkdir -p "$scratch"
+else
+    scratch=$(mktemp -d)
+    trap 'rm -rf "$scratch"' EXIT
+fi
+
+rm -rf "$scratch/corpus"
+whonet-sim --corpus "$scratch/corpus" --seed "$corpus_seed"
+
+mapfile -t logs < <(python - "$scratch/corpus/manifest.json" <<'PY'
+import json, sys
+from pathlib import Path
+manifest = Path(sys.argv[1])
+for entry in json.loads(manifest.read_text())["files"]:
+    if entry["split"] == "train":
+        print(manifest.parent / entry["log"])
+PY
+)
+if [[ ${#logs[@]} -eq 0 ]]; then
+    echo "train_shipped_model: no train logs in $scratch/corpus/manifest.json" >&2
+    exit 1
+fi
+
+whonet-train --config "$config" -o "$scratch/whonet.onnx" \
+    --arch rnn --hidden 72 --seq-len 2 --seed "$train_seed" \
+    --manifest "$scratch/corpus/manifest.json" \
+    --what "simulated drives of the reference car (whonet-sim --corpus, seed $corpus_seed, train split)" \
+    "${logs[@]}"
+
+mkdir -p "$models"
+cp "$scratch/whonet.onnx" "$models/whonet.onnx"
+cp "$scratch/whonet.json" "$models/whonet.json"
+echo "train_shipped_model: wrote $models/whonet.onnx and $models/whonet.json" >&2
