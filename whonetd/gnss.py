@@ -25,6 +25,7 @@ from typing import Any, Final
 
 from whonetd.errors import ConfigError
 from whonetd.nmea import NmeaParser
+from whonetd.ratelimit import RateLimitedLogger
 from whonetd.samples import GnssFix
 
 LOG = logging.getLogger(__name__)
@@ -156,12 +157,12 @@ def fix_from_tpv(report: dict[str, Any], t: float, hdop: float | None) -> GnssFi
     )
 
 
-def _log_counted(counters: dict[str, int], name: str, message: str, *args: object) -> None:
-    """Bump ``counters[name]``; log a warning on its 1st, 2nd, 4th, 8th, ... occurrence."""
+def _count(
+    counters: dict[str, int], log: RateLimitedLogger, name: str, msg: str, *args: object
+) -> None:
+    """Bump ``counters[name]`` and log it as a warning, rate-limited per counter name."""
     counters[name] += 1
-    count = counters[name]
-    if count & (count - 1) == 0:
-        LOG.warning(message + " (%d so far)", *args, count)
+    log.warning(name, msg + " (%d so far)", *args, counters[name])
 
 
 async def _wait_stop(stop: asyncio.Event, delay_s: float) -> None:
@@ -197,6 +198,11 @@ class GpsdClient:
         self.counters: dict[str, int] = dict.fromkeys(GPSD_COUNTERS, 0)
         self.hdop: float | None = None
         self.last_fix: GnssFix | None = None
+        self._log = RateLimitedLogger(LOG)
+
+    def _count(self, name: str, msg: str, *args: object) -> None:
+        """Bump a counter and log it, rate-limited per counter name."""
+        _count(self.counters, self._log, name, msg, *args)
 
     async def run(self, on_fix: OnFix, stop: asyncio.Event) -> None:
         """Deliver fixes to ``on_fix`` until ``stop`` is set; never raises on gpsd's faults."""
@@ -208,9 +214,7 @@ class GpsdClient:
                         self.connect_timeout_s,
                     )
                 except (OSError, TimeoutError) as err:
-                    _log_counted(
-                        self.counters, "connect_failures", "gpsd %s: %s", self.address, err
-                    )
+                    self._count("connect_failures", "gpsd %s: %s", self.address, err)
                     await _wait_stop(stop, self.backoff.next())
                     continue
                 self.counters["connects"] += 1
@@ -224,7 +228,7 @@ class GpsdClient:
                     with contextlib.suppress(OSError):
                         await writer.wait_closed()
                 if not stop.is_set():
-                    _log_counted(self.counters, "disconnects", "gpsd %s: lost", self.address)
+                    self._count("disconnects", "gpsd %s: lost", self.address)
                     await _wait_stop(stop, self.backoff.next())
         finally:
             self.state = "down"
@@ -254,7 +258,7 @@ class GpsdClient:
                 try:
                     line = line_task.result()
                 except ValueError:
-                    _log_counted(self.counters, "too_long", "gpsd %s: line too long", self.address)
+                    self._count("too_long", "gpsd %s: line too long", self.address)
                     continue
                 if line == b"":
                     return
@@ -275,7 +279,7 @@ class GpsdClient:
         except (ValueError, UnicodeDecodeError):
             report = None
         if not isinstance(report, dict) or not isinstance(report.get("class"), str):
-            _log_counted(self.counters, "malformed", "gpsd %s: malformed report", self.address)
+            self._count("malformed", "gpsd %s: malformed report", self.address)
             return None
         kind = report["class"]
         if kind == "SKY":
@@ -286,7 +290,7 @@ class GpsdClient:
             return None
         if kind == "ERROR":
             message = report.get("message")
-            _log_counted(self.counters, "gpsd_error", "gpsd %s: %r", self.address, message)
+            self._count("gpsd_error", "gpsd %s: %r", self.address, message)
             return None
         if kind != "TPV":
             self.counters["ignored"] += 1
@@ -338,6 +342,11 @@ class NmeaSerialReader:
         self.last_fix: GnssFix | None = None
         self._buffer = bytearray()
         self._discarding = False
+        self._log = RateLimitedLogger(LOG)
+
+    def _count(self, name: str, msg: str, *args: object) -> None:
+        """Bump one of the reader's own counters and log it, rate-limited per counter name."""
+        _count(self.own_counters, self._log, name, msg, *args)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -362,7 +371,7 @@ class NmeaSerialReader:
                     self.state = "down"
                     os.close(fd)
                 if not stop.is_set():
-                    _log_counted(self.own_counters, "disconnects", "NMEA %s: lost", self.path)
+                    self._count("disconnects", "NMEA %s: lost", self.path)
                     await _wait_stop(stop, self.backoff.next())
         finally:
             self.state = "down"
@@ -372,14 +381,14 @@ class NmeaSerialReader:
         try:
             fd = os.open(self.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError as err:
-            _log_counted(self.own_counters, "open_failures", "NMEA %s: %s", self.path, err)
+            self._count("open_failures", "NMEA %s: %s", self.path, err)
             return None
         try:
             if os.isatty(fd):
                 self._configure_tty(fd)
         except (OSError, termios.error) as err:
             os.close(fd)
-            _log_counted(self.own_counters, "open_failures", "NMEA %s: %s", self.path, err)
+            self._count("open_failures", "NMEA %s: %s", self.path, err)
             return None
         self.own_counters["opens"] += 1
         self.state = "up"
@@ -474,14 +483,14 @@ class NmeaSerialReader:
                 continue
             self._line(line, t, on_fix)
         if len(self._buffer) > self.max_line_bytes:
-            _log_counted(self.own_counters, "line_overflow", "NMEA %s: runaway line", self.path)
+            self._count("line_overflow", "NMEA %s: runaway line", self.path)
             self._buffer.clear()
             self._discarding = True
 
     def _line(self, line: bytes, t: float, on_fix: OnFix) -> None:
         """Parse one line; hand a completed fix on."""
         if len(line) > self.max_line_bytes:
-            _log_counted(self.own_counters, "line_overflow", "NMEA %s: runaway line", self.path)
+            self._count("line_overflow", "NMEA %s: runaway line", self.path)
             return
         fix = self.parser.feed(line.decode("ascii", "replace"), t)
         if fix is not None:

@@ -10,6 +10,7 @@ counter named after the reason (see :data:`COUNTERS`).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -42,10 +43,12 @@ COUNTERS: Final = (
     "unsupported",  # valid sentence of a type not used here (GSV, GLL, TXT, ...)
     "no_fix",  # GGA quality 0, RMC status V, GNS/RMC mode N
     "estimated",  # dead-reckoned by the receiver (GGA quality 6, mode E): not a GNSS fix
+    "superseded",  # an unfinished epoch dropped for the next one, completed by the same line
     "resync",  # garbage before a '$' on the same line, dropped and the sentence kept
 )
 """Every counter name of :attr:`NmeaParser.counters`, with its meaning."""
 
+_LEARN_EPOCHS: Final = 3  # epochs whose position sentences make up the expected set
 _GGA_QUALITY_ESTIMATED: Final = 6
 _FIX_MODES_OK: Final = frozenset("ADPRFS")  # autonomous, differential, precise, RTK, float, sim
 _FIX_MODES_ESTIMATED: Final = frozenset("E")
@@ -190,11 +193,15 @@ class NmeaParser:
 
     An epoch is the set of position sentences (GGA, RMC, GNS) with one UTC time of day. GGA
     and GNS give position, quality and HDOP; RMC gives status, speed and course; VTG (no time
-    field) adds speed and course to the epoch in progress; GSA gives 2D/3D (``fix_type``,
-    default 3 without it) and HDOP. The parser learns which position sentences the receiver
-    sends per epoch and returns the fix as soon as all of them have arrived, so a GGA+RMC
-    receiver gets its fix on the second sentence and a GGA-only one on the first. The first
-    epoch, and one cut short (a lost sentence), is returned when the next epoch starts. The
+    field) adds speed and course to the epoch in progress. GSA gives 2D/3D (``fix_type``, 3
+    without it) and HDOP; it has no time field, so its mode applies to the fixes completed
+    after it, and its mode 1 does not veto a fix that GGA or RMC call valid.
+
+    The parser learns which position sentences the receiver sends per epoch (those seen in
+    the last three epochs) and returns the fix as soon as all of them have arrived: a GGA+RMC
+    receiver gets its fix on the later of the two, a GGA-only one on every GGA. The first
+    epoch, and one cut short (a lost sentence), is returned when the next epoch starts. Any
+    'not a fix' verdict (GGA quality 0 or 6, RMC status V, mode N or E) vetoes the epoch. The
     fix's ``t`` is the receive time of the epoch's first sentence, the one closest to the
     measurement.
     """
@@ -204,7 +211,7 @@ class NmeaParser:
         self.require_checksum = require_checksum
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self._epoch: _Epoch | None = None
-        self._expected: frozenset[str] | None = None  # position sentences per epoch, once known
+        self._recent: deque[frozenset[str]] = deque(maxlen=_LEARN_EPOCHS)
         self._gsa_mode: int | None = None
         self._gsa_hdop: float | None = None
 
@@ -222,15 +229,21 @@ class NmeaParser:
             if resync:
                 self.counters["resync"] += 1
             self.counters["sentences"] += 1
-            return self._dispatch(fields, t)
+            fix = self._dispatch(fields, t)
         except _Reject as reject:
             self.counters[reject.reason] += 1
             return None
+        if fix is not None:
+            self.counters["fixes"] += 1
+        return fix
 
     def flush(self) -> GnssFix | None:
         """Return the epoch in progress as a fix if it has not been returned (end of input)."""
         epoch, self._epoch = self._epoch, None
-        return self._finish(epoch)
+        fix = self._finish(epoch)
+        if fix is not None:
+            self.counters["fixes"] += 1
+        return fix
 
     def _dispatch(self, fields: list[str], t: float) -> GnssFix | None:
         """Route one checked sentence by its type (address without the talker)."""
@@ -258,17 +271,20 @@ class NmeaParser:
         if epoch is None or epoch.tod_s != tod_s:
             if epoch is not None:
                 done = self._finish(epoch)
-                self._expected = frozenset(epoch.kinds)
+                self._recent.append(frozenset(epoch.kinds))
             epoch = self._epoch = _Epoch(tod_s=tod_s, t=t)
         if kind in epoch.kinds:
             return done
         epoch.kinds.add(kind)
         _merge(epoch, parsed)
-        if done is not None:
-            return done  # one fix per call: the new epoch completes on its next sentence
-        if not epoch.emitted and self._expected is not None and self._expected <= epoch.kinds:
-            return self._finish(epoch)
-        return None
+        expected = frozenset[str]().union(*self._recent)
+        if epoch.emitted or not self._recent or not expected <= epoch.kinds:
+            return done
+        fix = self._finish(epoch)
+        if fix is not None and done is not None:
+            self.counters["superseded"] += 1  # one fix per call: the newer one wins
+            done = None
+        return fix if fix is not None else done
 
     def _finish(self, epoch: _Epoch | None) -> GnssFix | None:
         """Turn an epoch into a fix once (None if it is not one, with the reason counted)."""
@@ -280,7 +296,6 @@ class NmeaParser:
             return None
         if epoch.lat is None or epoch.lon is None:
             return None
-        self.counters["fixes"] += 1
         return GnssFix(
             t=epoch.t,
             lat=epoch.lat,
