@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 from can import Message
 
@@ -23,7 +23,7 @@ from whonetd.fix import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS, Fix
 from whonetd.fusion import Filter, FilterConfig, UpdateResult
 from whonetd.geodesy import LocalFrame
 from whonetd.model import Corrector, PhysicsOnly
-from whonetd.odometry import Odometry
+from whonetd.odometry import Odometry, OdometryStep
 from whonetd.samples import GnssFix, WheelSpeeds, YawRate
 from whonetd.signals import Decoder
 from whonetd.window import GRID_EPS_S, ClosedSecond, Window
@@ -48,6 +48,19 @@ class Outage:
     def covers(self, t: float) -> bool:
         """Whether ``t`` (s from the origin) lies inside the window."""
         return self.start_s <= t < self.start_s + self.duration_s
+
+
+class Observer(Protocol):
+    """Sees the pipeline's intermediate results (the trainer and evaluator record them)."""
+
+    def on_step(self, step: OdometryStep) -> None:
+        """An odometry step was dead-reckoned."""
+
+    def on_second(self, second: ClosedSecond) -> None:
+        """A whole second of wheel speeds closed (before its correction is applied)."""
+
+    def on_gnss(self, fix: GnssFix, fused: bool) -> None:
+        """A GNSS fix reached the filter; ``fused`` tells whether it was used."""
 
 
 @dataclass
@@ -81,8 +94,10 @@ class Pipeline:
         rate_hz: float = 10.0,
         outages: Sequence[Outage] = (),
         origin_unix: float | None = None,
+        observer: Observer | None = None,
     ) -> None:
         self.decoder = decoder
+        self.observer = observer
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
         self.odometry = Odometry(radius, track_width_m)
@@ -190,9 +205,13 @@ class Pipeline:
             return
         self.filter.predict(step.ds_m, step.dpsi_rad, step.dt_s, gyro=step.gyro)
         self._speed_mps = step.speed_mps
+        if self.observer is not None:
+            self.observer.on_step(step)
 
     def _correct(self, second: ClosedSecond) -> None:
         """Apply WhONet's correction of one closed second to the filter."""
+        if self.observer is not None:
+            self.observer.on_second(second)
         if isinstance(self.corrector, PhysicsOnly):
             return
         steps = second.steps
@@ -220,7 +239,10 @@ class Pipeline:
         hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
         sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
         result = self.filter.update_position(east, north, sigma)
-        if result in (UpdateResult.ACCEPTED, UpdateResult.INITIALISED):
+        fused = result in (UpdateResult.ACCEPTED, UpdateResult.INITIALISED)
+        if self.observer is not None:
+            self.observer.on_gnss(fix, fused)
+        if fused:
             self.counters.gnss_fused += 1
             self._last_fused_rel = t_rel
             self.last_gnss_fix_t = fix.t
