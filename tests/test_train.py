@@ -33,6 +33,7 @@ class Seconds:
     gnss_lon: np.ndarray
     t_end: np.ndarray
     valid: np.ndarray
+    contiguous: np.ndarray
 
 
 def synthetic_drive(seconds: int, seed: int, reverse_from: int | None = None) -> Seconds:
@@ -68,6 +69,7 @@ def synthetic_drive(seconds: int, seed: int, reverse_from: int | None = None) ->
         gnss_lon=lon,
         t_end=np.arange(1, seconds + 1, dtype=float),
         valid=np.ones(seconds, dtype=bool),
+        contiguous=np.ones(seconds, dtype=bool),
     )
 
 
@@ -95,12 +97,16 @@ def test_labels_are_gnss_minus_physics_and_windows_need_valid_history():
     seconds = synthetic_drive(30, seed=1)
     seconds.valid[10] = False
     seconds.gnss_lat[20] = np.nan  # seconds 19 and 20 lose a fix at one end
+    seconds.contiguous[25] = False  # a gap before second 25: its start boundary is unknown
     drive = drive_from_arrays("d", seconds)
     data = build_training_set([drive], seq_len=2, radius_m=0.3)
     usable = np.flatnonzero(drive.usable)
-    assert 10 not in usable and 19 not in usable and 20 not in usable
-    # ends: usable, with the second before valid: not 0 (no history), 11 (10 invalid)
+    assert not {10, 19, 20, 25} & set(usable)
+    assert {9, 11, 18, 21, 24, 26} <= set(usable)
+    # ends: usable, with the second before valid and adjacent: not 0 (no history),
+    # 11 (10 invalid); 26 is fine (25 is valid and 26 follows it)
     expected_ends = [i for i in usable if i >= 1 and i != 11]
+    assert 26 in expected_ends
     assert len(data.y) == len(expected_ends)
     np.testing.assert_allclose(data.y, data.gnss_m - data.physics_m, atol=1e-5)
     np.testing.assert_allclose(data.physics_m, 0.3 * seconds.rear_rad[expected_ends], rtol=1e-6)

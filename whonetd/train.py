@@ -69,6 +69,7 @@ class LogArrays(Protocol):
     gnss_lat: np.ndarray  # (N+1,) antenna latitude at the second boundaries, NaN no fix
     gnss_lon: np.ndarray  # (N+1,)
     valid: np.ndarray  # (N,) bool, every bin had wheel data
+    contiguous: np.ndarray  # (N,) bool, second i directly follows second i-1
 
 
 @dataclass
@@ -81,6 +82,7 @@ class Drive:
     gnss_m: np.ndarray  # (N,) signed GNSS displacement along the heading, m; NaN unusable
     valid: np.ndarray  # (N,) bool wheel data complete
     usable: np.ndarray  # (N,) bool: valid, a fix at both ends and a heading
+    contiguous: np.ndarray  # (N,) bool: second i directly follows second i-1
 
 
 @dataclass
@@ -121,7 +123,13 @@ def drive_from_arrays(name: str, seconds: LogArrays) -> Drive:
         np.asarray(seconds.gnss_lon, dtype=np.float64),
         np.asarray(seconds.heading_deg, dtype=np.float64),
     )
-    return Drive(name, features, rear, gnss, valid, valid & np.isfinite(gnss))
+    contiguous = np.asarray(seconds.contiguous, dtype=bool).copy()
+    # after a gap, boundary i is the end of the previous second, not the start of second i
+    starts_ok = contiguous.copy()
+    if len(starts_ok):
+        starts_ok[0] = True
+    gnss[~starts_ok] = np.nan
+    return Drive(name, features, rear, gnss, valid, valid & np.isfinite(gnss), contiguous)
 
 
 def fit_radius(gnss_m: np.ndarray, rear_rad: np.ndarray) -> float:
@@ -143,6 +151,11 @@ def fit_radius(gnss_m: np.ndarray, rear_rad: np.ndarray) -> float:
     return float(g[inliers] @ th[inliers]) / den_in if den_in > 0 else radius
 
 
+def sliding_all(flags: np.ndarray, width: int) -> np.ndarray:
+    """``out[j]`` = all of ``flags[j : j + width]`` (length ``len(flags) - width + 1``)."""
+    return np.lib.stride_tricks.sliding_window_view(flags, width).all(axis=1)
+
+
 def build_training_set(drives: Sequence[Drive], seq_len: int, radius_m: float) -> TrainingSet:
     """Windows of ``seq_len`` consecutive valid seconds ending on a usable one, with labels."""
     xs, ys, phys, gnss, idx = [], [], [], [], []
@@ -152,10 +165,11 @@ def build_training_set(drives: Sequence[Drive], seq_len: int, radius_m: float) -
         seconds += int(drive.usable.sum())
         if n < seq_len:
             continue
+        # the window's seconds are all valid and follow each other without a gap
         history_ok = np.zeros(n, dtype=bool)
-        history_ok[seq_len - 1 :] = np.lib.stride_tricks.sliding_window_view(
-            drive.valid, seq_len
-        ).all(axis=1)
+        history_ok[seq_len - 1 :] = sliding_all(drive.valid, seq_len)
+        if seq_len > 1:
+            history_ok[seq_len - 1 :] &= sliding_all(drive.contiguous[1:], seq_len - 1)
         ends = np.flatnonzero(drive.usable & history_ok)
         if len(ends) == 0:
             continue
@@ -223,6 +237,7 @@ def _blocks(drive: Drive, block_s: int) -> list[Drive]:
                 drive.gnss_m[s],
                 drive.valid[s],
                 drive.usable[s],
+                drive.contiguous[s],
             )
         )
     return out
