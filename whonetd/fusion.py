@@ -95,6 +95,10 @@ class FilterConfig:
     course_speed_sigma_mps: float = 0.2  # m/s, velocity noise: course sigma = atan(this / speed)
     course_corr_time_s: float = 1.0  # s, correlation time of the course error
     course_reinit_after_s: float = 10.0  # s of consecutive rejected courses that reset the heading
+    # GNSS speed over ground (Doppler): observes the wheel scale directly.
+    fuse_speed: bool = True  # update_course() also fuses its speed through update_speed()
+    speed_sigma_mps: float = 0.2  # m/s: receiver noise plus wheel/fix timing in accelerations
+    speed_corr_time_s: float = 1.0  # s, correlation time of the speed error
     # Restore after the car was off.
     off_position_sigma_m: float = 1.0  # m, always added (parking manoeuvre not logged)
     off_position_rate_mps: float = 0.01  # m/s of being off, up to the cap (towing)
@@ -133,6 +137,8 @@ class Filter:
         self._last_fused_course_t_s: float | None = None
         self._motion_sign = 1.0  # sign of the last non-negligible displacement
         self._speed_mps = 0.0  # signed rear-axle speed of the last prediction
+        self._raw_speed_mps = 0.0  # the same before the wheel scale
+        self._last_fused_speed_t_s: float | None = None
         self._track_rate_rad_s = 0.0  # clockwise track rate of the last prediction
         self._dist_since_fix_m = 0.0  # m travelled since the last fix, while heading is unknown
         self._anchor_m: np.ndarray | None = None  # antenna fix where the two-fix heading starts
@@ -233,7 +239,8 @@ class Filter:
         if abs(ds_m) > MOTION_EPS_M:
             self._motion_sign = math.copysign(1.0, ds_m)
         if dt_s > 0.0:
-            self._speed_mps = self.wheel_scale * ds_m / dt_s
+            self._raw_speed_mps = ds_m / dt_s
+            self._speed_mps = self.wheel_scale * self._raw_speed_mps
         self._finish()
 
     def displace(self, ds_m: float) -> None:
@@ -448,12 +455,15 @@ class Filter:
         sign of the last non-negligible odometry displacement. The antenna's sideways motion
         in a turn (lever arm times track rate) is part of the prediction. The first usable
         course sets an unknown heading (INITIALISED); a run of rejections lasting
-        ``course_reinit_after_s`` resets it.
+        ``course_reinit_after_s`` resets it. With ``fuse_speed`` the speed is fused too
+        (:meth:`update_speed`); the result returned is the course's.
         """
         if not _finite(course_deg, speed_mps) or speed_mps < 0.0 or speed_mps > MAX_SPEED_MPS:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
         cfg = self.config
+        if cfg.fuse_speed:
+            self.update_speed(speed_mps)
         if speed_mps < cfg.course_min_speed_mps:
             return UpdateResult.IGNORED
         backwards = (self._motion_sign < 0.0) if reversing is None else reversing
@@ -492,6 +502,38 @@ class Filter:
         R = var * self._correlation_weight(cfg.course_corr_time_s, self._last_fused_course_t_s)
         self._kalman(np.array([y]), H, np.array([[R]]))
         self._last_fused_course_t_s = self._t_s
+        return UpdateResult.ACCEPTED
+
+    def update_speed(self, speed_mps: float) -> UpdateResult:
+        """Fuse a GNSS speed over ground (m/s, unsigned) as a wheel-scale measurement.
+
+        The prediction is the antenna's speed from the last odometry step: the scaled axle
+        speed and the lever arm's sideways speed in a turn. IGNORED below
+        ``course_min_speed_mps`` (either speed), uncalibrated, or on invalid input;
+        REJECTED outside ``course_gate_chi2``.
+        """
+        if not _finite(speed_mps) or speed_mps < 0.0 or speed_mps > MAX_SPEED_MPS:
+            self.ignored_inputs += 1
+            return UpdateResult.IGNORED
+        cfg = self.config
+        raw = abs(self._raw_speed_mps)
+        if (
+            not cfg.calibrate
+            or speed_mps < cfg.course_min_speed_mps
+            or raw < cfg.course_min_speed_mps
+        ):
+            return UpdateResult.IGNORED
+        scale = self._x[States.WHEEL_SCALE]
+        h = math.hypot(scale * raw, cfg.antenna_forward_m * self._track_rate_rad_s)
+        H = np.zeros((1, N_STATES))
+        H[0, States.WHEEL_SCALE] = scale * raw * raw / h
+        y = speed_mps - h
+        var = cfg.speed_sigma_mps**2
+        if y * y / (float((H @ self._P @ H.T)[0, 0]) + var) > cfg.course_gate_chi2:
+            return UpdateResult.REJECTED
+        R = var * self._correlation_weight(cfg.speed_corr_time_s, self._last_fused_speed_t_s)
+        self._kalman(np.array([y]), H, np.array([[R]]))
+        self._last_fused_speed_t_s = self._t_s
         return UpdateResult.ACCEPTED
 
     def _set_heading(self, track_rad: float, var_rad2: float) -> None:
@@ -599,6 +641,7 @@ class Filter:
         self._P[States.TRACK_RAD, States.TRACK_RAD] += grow_track**2
         self._last_fused_fix_t_s = None
         self._last_fused_course_t_s = None
+        self._last_fused_speed_t_s = None
         self._reject_count = 0
         self._anchor_m = None
         self._dist_since_fix_m = 0.0
