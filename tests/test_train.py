@@ -222,3 +222,51 @@ def test_tiny_training_exports_a_model_the_pipeline_loads(tmp_path):
     assert corr.correct(va.x[0]) == pytest.approx(float(pred[0]), abs=1e-5)
     mae = float(np.mean(np.abs(va.y - pred)))
     assert mae == pytest.approx(result.val_mae_m, rel=1e-3, abs=1e-4)  # ONNX == torch
+
+
+# --- the command on real logs ------------------------------------------------------------
+
+
+def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
+
+    from whonetd.train import main
+
+    config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
+    logs = [
+        write_asc(tmp_path / "a.asc", straight_drive(40, speed_mps=15.0, radius_m=0.31)),
+        write_asc(tmp_path / "b.asc", straight_drive(30, speed_mps=15.5, radius_m=0.31)),
+    ]
+    out = tmp_path / "out" / "m.onnx"
+    argv = ["--config", str(config), "-o", str(out), *map(str, logs)]
+    assert main([*argv, "--epochs", "2", "--no-progress", "--what", "two straight drives"]) == 0
+    assert "whonet-train: wrote" in capsys.readouterr().err
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["parameters"] == 8281 and side["seq_len"] == 2 and side["architecture"] == "rnn"
+    assert side["radius_m"] == pytest.approx(0.31, rel=2e-3)  # wheels say v/0.31, GNSS says v
+    assert side["trained_on"]["what"] == "two straight drives"
+    assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == 2
+    assert side["metrics"]["split"] == "validation" and side["metrics"]["seconds"] > 20
+    assert side["created"].endswith("Z")
+    corr = load_model(out, wheel_radius_m=0.30)
+    assert np.isfinite(corr.correct(np.full((2, FEATURES), 48.0, np.float32)))
+
+
+def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
+
+    from whonetd.train import main
+
+    config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
+    log = write_asc(tmp_path / "a.asc", straight_drive(10, gnss=False))
+    out = tmp_path / "m.onnx"
+    assert main(["--config", str(config), "-o", str(out), str(log), "--no-progress"]) == 2
+    assert capsys.readouterr().err == (
+        "whonet-train: no second with GNSS at both ends in the training logs\n"
+    )
+    assert not out.exists()
