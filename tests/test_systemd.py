@@ -1,0 +1,104 @@
+"""The systemd files: the settings the daemon relies on, checked by systemd's own tools."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+SYSTEMD = Path(__file__).parents[1] / "systemd"
+
+
+def unit_settings(path: Path) -> dict[str, list[str]]:
+    """``Section.Key`` -> every value assigned to it, in order (systemd keys may repeat)."""
+    settings: dict[str, list[str]] = {}
+    section = ""
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            continue
+        key, _, value = line.partition("=")
+        settings.setdefault(f"{section}.{key.strip()}", []).append(value.strip())
+    return settings
+
+
+def test_service_settings() -> None:
+    unit = unit_settings(SYSTEMD / "whonetd.service")
+    expected = {
+        "Service.Type": "notify",
+        "Service.NotifyAccess": "main",
+        "Service.WatchdogSec": "10",
+        "Service.Restart": "on-failure",
+        "Service.RestartPreventExitStatus": "2",
+        "Service.User": "whonetd",
+        "Service.Group": "whonetd",
+        "Service.RuntimeDirectory": "whonetd",
+        "Service.RuntimeDirectoryMode": "0750",
+        "Service.StateDirectory": "whonetd",
+        "Service.ConfigurationDirectory": "whonetd",
+        "Service.ProtectSystem": "strict",
+        "Service.ProtectHome": "yes",
+        "Service.NoNewPrivileges": "yes",
+        "Service.PrivateTmp": "yes",
+        "Service.CapabilityBoundingSet": "",
+        "Service.AmbientCapabilities": "",
+        "Service.RestrictAddressFamilies": "AF_UNIX AF_CAN AF_INET AF_INET6 AF_NETLINK",
+        "Service.MemoryDenyWriteExecute": "yes",
+        "Service.SystemCallArchitectures": "native",
+        "Install.WantedBy": "multi-user.target",
+    }
+    assert {key: unit.get(key, ["<absent>"])[-1] for key in expected} == expected
+    (exec_start,) = unit["Service.ExecStart"]
+    assert exec_start.split()[1:] == [
+        "--config",
+        "/etc/whonetd/whonetd.toml",
+        "--socket",
+        "/run/whonetd/whonetd.sock",
+    ]
+
+
+def test_networkd_files() -> None:
+    can0 = unit_settings(SYSTEMD / "network" / "80-can0.network")
+    assert can0["Match.Name"] == ["can0"]
+    assert can0["CAN.BitRate"] == ["500K"]
+    assert can0["CAN.RestartSec"] == ["100ms"]
+    vcan = unit_settings(SYSTEMD / "network" / "80-vcan0.netdev")
+    assert (vcan["NetDev.Name"], vcan["NetDev.Kind"]) == (["vcan0"], ["vcan"])
+    assert unit_settings(SYSTEMD / "network" / "80-vcan0.network")["Match.Name"] == ["vcan0"]
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+@pytest.mark.parametrize("name", ["whonetd.service", "can-up@.service"])
+def test_systemd_analyze_verify(tmp_path: Path, name: str) -> None:
+    # verify also checks that ExecStart's program exists: point it at one that does.
+    text = (SYSTEMD / name).read_text().replace("/usr/local/bin/whonetd", "/bin/true")
+    unit = tmp_path / name.replace("@.", "@can0.")
+    unit.write_text(text)
+    done = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", str(unit)], capture_output=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr.decode()
+    assert done.stderr.decode().strip() == ""
+
+
+@pytest.mark.skipif(shutil.which("systemd-sysusers") is None, reason="systemd-sysusers missing")
+def test_sysusers_creates_user_and_group(tmp_path: Path) -> None:
+    etc = tmp_path / "etc"
+    etc.mkdir()
+    for name in ("passwd", "group", "shadow", "gshadow"):
+        (etc / name).write_text("root:x:0:0:root:/root:/bin/sh\n" if name == "passwd" else "")
+    done = subprocess.run(
+        ["systemd-sysusers", f"--root={tmp_path}", str(SYSTEMD / "sysusers.d" / "whonetd.conf")],
+        capture_output=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr.decode()
+    (user,) = [line for line in (etc / "passwd").read_text().splitlines() if "whonetd" in line]
+    assert user.startswith("whonetd:x:")
+    assert user.split(":")[5] == "/var/lib/whonetd"
+    assert any(line.startswith("whonetd:") for line in (etc / "group").read_text().splitlines())
