@@ -74,3 +74,16 @@ def test_watchdog_interval() -> None:
     assert notify.watchdog_interval_s({**mine, "WATCHDOG_PID": "1"}, pid=1) == 5.0
     assert notify.watchdog_interval_s({**mine, "WATCHDOG_PID": "1"}, pid=2) is None
     assert notify.watchdog_interval_s({**mine, "WATCHDOG_PID": "x"}) is None
+
+
+def test_watchdog_ticks_at_half_the_timeout(
+    path_socket: tuple[socket.socket, dict[str, str]],
+) -> None:
+    sock, env = path_socket
+    dog = notify.Watchdog({**env, "WATCHDOG_USEC": "10000000"})
+    assert dog.enabled
+    sent = [dog.tick(t) for t in (100.0, 101.0, 104.9, 105.0, 109.0, 110.0)]
+    assert sent == [True, False, False, True, False, True]
+    assert [sock.recv(64) for _ in range(3)] == [b"WATCHDOG=1"] * 3
+    assert not notify.Watchdog(env).enabled
+    assert notify.Watchdog(env).tick(0.0) is False

@@ -91,3 +91,34 @@ def watchdog_interval_s(
         except ValueError:
             return None
     return value / 1e6
+
+
+class Watchdog:
+    """Sends WATCHDOG=1 at half systemd's watchdog timeout; call :meth:`tick` from the main loop.
+
+    Ticking only from the loop that does the work (not from a timer thread) is what makes
+    the watchdog meaningful: a stalled pipeline stops the pings and systemd restarts it.
+    """
+
+    def __init__(self, env: Mapping[str, str] = os.environ, pid: int | None = None) -> None:
+        """Read WATCHDOG_USEC/WATCHDOG_PID from ``env``; disabled when systemd asks for none."""
+        self._env = env
+        self.timeout_s = watchdog_interval_s(env, pid)
+        self._last_s: float | None = None
+
+    @property
+    def enabled(self) -> bool:
+        """True when systemd expects pings."""
+        return self.timeout_s is not None
+
+    def tick(self, now_s: float) -> bool:
+        """Ping if half the timeout has passed since the last ping; ``now_s`` monotonic seconds.
+
+        :return: True when a ping was sent.
+        """
+        if self.timeout_s is None:
+            return False
+        if self._last_s is not None and now_s - self._last_s < self.timeout_s / 2:
+            return False
+        self._last_s = now_s
+        return watchdog(self._env)
