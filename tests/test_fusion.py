@@ -1,0 +1,457 @@
+"""The EKF on synthetic drives generated here: calibration, gating, outages, persistence, edges.
+
+Each drive is integrated at 50 Hz from a speed and yaw-rate profile (corners of 90 degrees
+between straight legs, the way a route from A to B looks), then reported at 10 Hz the way
+the pipeline feeds the filter: wheel odometry that under-reads distance by 0.9 % and a gyro
+reading -0.4 deg/s with no rotation (the RAV4 of issue 4), and a GNSS antenna 1.2 m ahead of
+the rear axle whose fixes carry a 3 m Gauss-Markov error (tau 60 s) plus 0.3 m white noise,
+with a Doppler course and speed (0.1 m/s white noise per axis).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from whonetd.fusion import (
+    N_STATES,
+    Filter,
+    FilterConfig,
+    States,
+    UpdateResult,
+)
+
+DT_S = 0.1  # filter step, s
+SUBSTEPS = 5  # truth integration steps per filter step
+ODO_FACTOR = 0.991  # odometry reports 0.991 of the true distance (under-reads 0.9 %)
+TRUE_SCALE = 1.0 / ODO_FACTOR  # what the wheel scale must converge to
+BIAS_DEG_S = -0.4  # gyro bias, deg/s, counter-clockwise positive
+ANTENNA_M = 1.2
+GNSS_SIGMA_M = 3.0
+
+
+@dataclass
+class Drive:
+    """Truth at the end of each 10 Hz step and what the sensors said over it."""
+
+    east: np.ndarray  # m, rear axle
+    north: np.ndarray
+    track: np.ndarray  # rad, clockwise from north
+    ds: np.ndarray  # m, odometry over the step, before any scale
+    dpsi: np.ndarray  # rad, integrated gyro reading over the step, CCW
+    fix_e: np.ndarray  # m, antenna fix
+    fix_n: np.ndarray
+    course: np.ndarray  # deg
+    speed: np.ndarray  # m/s, unsigned
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def t(self, j: int) -> float:
+        return (j + 1) * DT_S
+
+
+def make_drive(
+    duration_s: float,
+    seed: int,
+    *,
+    straight: bool = False,
+    speed_mps: float | None = None,
+    reverse: tuple[float, float, float] | None = None,
+    tau_s: float = 60.0,
+    track0_rad: float = 0.3,
+) -> Drive:
+    """A synthetic drive; ``reverse`` = (start s, end s, speed m/s < 0) replaces the profile."""
+    rng = np.random.default_rng(seed)
+    n = round(duration_s / DT_S)
+    speed = np.empty(n)
+    yaw = np.empty(n)
+    k, v, sign, leg = 0, 12.0, 1.0, True
+    while k < n:
+        if straight or leg:
+            seg = int(rng.uniform(15, 40) / DT_S)
+            target = speed_mps or rng.uniform(11, 20)
+            turn = 0.0 if straight else rng.uniform(-0.015, 0.015)
+        else:
+            rate = rng.uniform(0.15, 0.3)
+            seg = int(math.pi / 2 / rate / DT_S)
+            target, turn, sign = 8.0, sign * rate, -sign
+        leg = not leg
+        for j in range(k, min(k + seg, n)):
+            v += (target - v) * 0.03
+            speed[j] = v
+            yaw[j] = turn
+        k += seg
+    if reverse is not None:
+        i0, i1 = round(reverse[0] / DT_S), round(reverse[1] / DT_S)
+        speed[i0:i1] = reverse[2]
+        yaw[i0:i1] = 0.03
+    east = np.empty(n)
+    north = np.empty(n)
+    track = np.empty(n)
+    ds = np.empty(n)
+    ve = np.empty(n)
+    vn = np.empty(n)
+    e = nn = 0.0
+    psi = track0_rad
+    h = DT_S / SUBSTEPS
+    for j in range(n):
+        for _ in range(SUBSTEPS):
+            mid = psi - 0.5 * yaw[j] * h
+            e += speed[j] * h * math.sin(mid)
+            nn += speed[j] * h * math.cos(mid)
+            psi -= yaw[j] * h
+        east[j], north[j], track[j] = e, nn, psi
+        ds[j] = speed[j] * DT_S * ODO_FACTOR
+        # antenna velocity: v * nose + a * (clockwise track rate) * right
+        ve[j] = speed[j] * math.sin(psi) - ANTENNA_M * yaw[j] * math.cos(psi)
+        vn[j] = speed[j] * math.cos(psi) + ANTENNA_M * yaw[j] * math.sin(psi)
+    dpsi = (yaw + math.radians(BIAS_DEG_S)) * DT_S + rng.normal(0.0, 1.5e-4, n)
+    phi = math.exp(-DT_S / tau_s)
+    gm = np.empty((n, 2))
+    g = rng.normal(0.0, GNSS_SIGMA_M, 2)
+    for j in range(n):
+        g = phi * g + rng.normal(0.0, GNSS_SIGMA_M * math.sqrt(1.0 - phi * phi), 2)
+        gm[j] = g
+    fix_e = east + ANTENNA_M * np.sin(track) + gm[:, 0] + rng.normal(0.0, 0.3, n)
+    fix_n = north + ANTENNA_M * np.cos(track) + gm[:, 1] + rng.normal(0.0, 0.3, n)
+    ve += rng.normal(0.0, 0.1, n)
+    vn += rng.normal(0.0, 0.1, n)
+    course = np.degrees(np.arctan2(ve, vn)) % 360.0
+    return Drive(east, north, track, ds, dpsi, fix_e, fix_n, course, np.hypot(ve, vn))
+
+
+def config(**kw) -> FilterConfig:
+    return FilterConfig(antenna_forward_m=ANTENNA_M, **kw)
+
+
+def run(
+    flt: Filter,
+    drive: Drive,
+    *,
+    start: int = 0,
+    stop: int | None = None,
+    gnss_until_s: float = math.inf,
+    course: bool = True,
+) -> tuple[np.ndarray, np.ndarray, Counter]:
+    """Feed steps [start, stop); GNSS only before ``gnss_until_s``. Returns error, eph, results."""
+    stop = len(drive) if stop is None else stop
+    err = np.empty(stop - start)
+    eph = np.empty(stop - start)
+    results: Counter = Counter()
+    for i, j in enumerate(range(start, stop)):
+        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        if drive.t(j) < gnss_until_s:
+            results[flt.update_position(drive.fix_e[j], drive.fix_n[j], GNSS_SIGMA_M)] += 1
+            if course:
+                flt.update_course(drive.course[j], drive.speed[j])
+        err[i] = math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j])
+        eph[i] = flt.eph_m()
+    return err, eph, results
+
+
+def scale_error(flt: Filter) -> float:
+    return abs(flt.wheel_scale / TRUE_SCALE - 1.0)
+
+
+def bias_error_deg_s(flt: Filter) -> float:
+    return abs(math.degrees(flt.yaw_bias_rad_s) - BIAS_DEG_S)
+
+
+def track_error_deg(flt: Filter, drive: Drive, j: int) -> float:
+    return abs((flt.track_deg - math.degrees(drive.track[j]) + 180.0) % 360.0 - 180.0)
+
+
+# --- (1) calibration ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_calibrates_from_positions_alone(seed):
+    """Fixes only, no course or speed: scale within 0.2 % and bias within 0.05 deg/s in 10 min."""
+    drive = make_drive(600.0, seed)
+    flt = Filter(config())
+    _, _, results = run(flt, drive, stop=3000, course=False)
+    assert bias_error_deg_s(flt) < 0.05  # after 5 minutes
+    run(flt, drive, start=3000, course=False)
+    assert scale_error(flt) < 0.002
+    assert bias_error_deg_s(flt) < 0.05
+    assert results[UpdateResult.REJECTED] == 0
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_calibrates_in_minutes_with_doppler(seed):
+    """Fixes with course and speed: scale within 0.2 % and bias within 0.05 deg/s in 3 min."""
+    drive = make_drive(180.0, seed)
+    flt = Filter(config())
+    run(flt, drive)
+    assert scale_error(flt) < 0.002
+    assert bias_error_deg_s(flt) < 0.05
+    assert math.sqrt(flt.P[States.WHEEL_SCALE, States.WHEEL_SCALE]) < 0.002
+
+
+# --- (2) gating ----------------------------------------------------------------------------
+
+
+def test_rejects_a_100_m_jump_and_accepts_the_fixes_after_it():
+    drive = make_drive(120.0, 5)
+    flt = Filter(config())
+    run(flt, drive, stop=600)
+    for j in range(600, 610):  # one second of multipath 100 m east
+        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        jumped = flt.update_position(drive.fix_e[j] + 100.0, drive.fix_n[j], GNSS_SIGMA_M)
+        assert jumped is UpdateResult.REJECTED
+    err, _, results = run(flt, drive, start=610)
+    assert results[UpdateResult.ACCEPTED] == len(drive) - 610
+    assert err.max() < 10.0
+
+
+def test_reinitialises_after_persistent_rejections():
+    """A filter that really is off (GNSS 200 m away for seconds) re-initialises on the fixes."""
+    drive = make_drive(120.0, 6)
+    flt = Filter(config())
+    run(flt, drive, stop=300)
+    flt.restore(flt.snapshot() | {"x": (flt.x + np.array([200.0, 0, 0, 0, 0])).tolist()}, off_s=0.0)
+    results = []
+    for j in range(300, 400):
+        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        results.append(flt.update_position(drive.fix_e[j], drive.fix_n[j], GNSS_SIGMA_M))
+    first = results.index(UpdateResult.INITIALISED)
+    assert set(results[:first]) == {UpdateResult.REJECTED}
+    assert 5.0 <= first * DT_S <= 6.0  # FilterConfig.reinit_after_s
+    assert set(results[first + 1 :]) == {UpdateResult.ACCEPTED}
+    assert math.hypot(flt.east_m - drive.east[399], flt.north_m - drive.north[399]) < 10.0
+
+
+# --- (3) --no-calibrate ------------------------------------------------------------------
+
+
+def test_no_calibrate_keeps_scale_one_and_bias_zero_exactly():
+    drive = make_drive(120.0, 7)
+    flt = Filter(config(calibrate=False))
+    run(flt, drive)
+    assert flt.wheel_scale == 1.0
+    assert flt.yaw_bias_rad_s == 0.0
+    assert not flt.P[States.CALIBRATION, :].any()
+    assert not flt.P[:, States.CALIBRATION].any()
+    assert flt.update_speed(15.0) is UpdateResult.IGNORED
+
+
+# --- (4) and (5) outages -----------------------------------------------------------------
+
+
+def outage_errors(drive: Drive, gnss_s: float, outage_s: float) -> tuple[float, float]:
+    """End errors (m) of the calibrated and the uncalibrated filter after the outage."""
+    stop = round((gnss_s + outage_s) / DT_S)
+    ends = []
+    for calibrate in (True, False):
+        flt = Filter(config(calibrate=calibrate))
+        err, _, _ = run(flt, drive, stop=stop, gnss_until_s=gnss_s)
+        ends.append(float(err[-1]))
+    return ends[0], ends[1]
+
+
+@pytest.mark.parametrize("seed", [8, 9])
+def test_120_s_outage_error_at_least_10x_below_uncalibrated(seed):
+    drive = make_drive(300.0 + 120.0, seed)
+    calibrated, uncalibrated = outage_errors(drive, 300.0, 120.0)
+    assert calibrated * 10.0 < uncalibrated
+    assert calibrated < 25.0
+
+
+def test_rav4_story_40_s_outage_after_20_s_of_gnss():
+    """Issue 4: uncalibrated about 94 m off after 40 s, calibrated from 20 s about 4 m."""
+    drive = make_drive(60.0, 10, straight=True, speed_mps=15.0)
+    calibrated, uncalibrated = outage_errors(drive, 20.0, 40.0)
+    assert 50.0 < uncalibrated < 150.0
+    assert calibrated < 10.0
+
+
+# --- (6) persistence -----------------------------------------------------------------------
+
+
+def test_snapshot_restore_round_trip_and_covariance_growth():
+    drive = make_drive(60.0, 11)
+    flt = Filter(config())
+    run(flt, drive)
+    snap = json.loads(json.dumps(flt.snapshot()))
+    back = Filter(config())
+    back.restore(snap, off_s=0.0)
+    assert back.initialised and back.heading_known
+    np.testing.assert_array_equal(back.x, flt.x)
+    grown = back.P - flt.P
+    cfg = config()
+    pos = States.POSITION_M
+    np.testing.assert_allclose(np.diag(grown)[pos], cfg.off_position_sigma_m**2)
+    assert grown[States.TRACK_RAD, States.TRACK_RAD] == pytest.approx(
+        math.radians(cfg.off_track_sigma_deg) ** 2
+    )
+    np.testing.assert_allclose(grown[States.CALIBRATION, States.CALIBRATION], 0.0)
+    assert back.eph_m() > flt.eph_m()
+
+    hour, week = Filter(config()), Filter(config())
+    hour.restore(snap, off_s=3600.0)
+    week.restore(snap, off_s=7 * 86400.0)
+    cap = cfg.off_position_sigma_m + cfg.off_position_cap_m
+    assert back.eph_m() < hour.eph_m() < week.eph_m()
+    assert week.P[States.EAST_M, States.EAST_M] == pytest.approx(
+        flt.P[States.EAST_M, States.EAST_M] + cap**2
+    )
+
+
+def test_restore_rejects_a_malformed_snapshot():
+    flt = Filter(config())
+    with pytest.raises(ValueError, match="expected x of 5 and P of 5x5"):
+        flt.restore({"x": [0.0] * 4, "P": np.eye(N_STATES).tolist(), "initialised": True}, 0.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        flt.restore({"x": [math.nan] * 5, "P": np.eye(5).tolist(), "initialised": True}, 0.0)
+    with pytest.raises(ValueError, match="missing or malformed"):
+        flt.restore({"x": [0.0] * 5}, 0.0)
+    assert not flt.initialised
+
+
+def test_uncalibrated_restore_stays_frozen():
+    flt = Filter(config())
+    run(flt, make_drive(60.0, 12))
+    frozen = Filter(config(calibrate=False))
+    frozen.restore(flt.snapshot(), off_s=10.0)
+    assert frozen.wheel_scale == 1.0
+    assert frozen.yaw_bias_rad_s == 0.0
+
+
+# --- (7) eph -----------------------------------------------------------------------------
+
+
+def test_eph_grows_through_an_outage_and_shrinks_after():
+    drive = make_drive(240.0, 13)
+    flt = Filter(config())
+    assert flt.eph_m() == math.inf
+    _, eph, _ = run(flt, drive, stop=1800, gnss_until_s=120.0)
+    outage = eph[1200:]
+    assert np.all(np.diff(outage) >= 0.0)
+    assert outage[-1] > 2.0 * outage[0]
+    _, after, _ = run(flt, drive, start=1800)
+    assert after[-1] < outage[-1]
+
+
+# --- (8) bad input -----------------------------------------------------------------------
+
+
+def test_non_finite_input_is_ignored_and_state_stays_finite():
+    drive = make_drive(60.0, 14)
+    flt = Filter(config())
+    run(flt, drive, stop=300)
+    x, p = flt.x, flt.P
+    nan, inf = math.nan, math.inf
+    assert flt.update_position(nan, 0.0, 3.0) is UpdateResult.IGNORED
+    assert flt.update_position(0.0, inf, 3.0) is UpdateResult.IGNORED
+    assert flt.update_position(0.0, 0.0, nan) is UpdateResult.IGNORED
+    assert flt.update_position(0.0, 0.0, -1.0) is UpdateResult.IGNORED
+    assert flt.update_course(nan, 10.0) is UpdateResult.IGNORED
+    assert flt.update_course(90.0, inf) is UpdateResult.IGNORED
+    assert flt.update_speed(nan) is UpdateResult.IGNORED
+    flt.predict(nan, 0.0, DT_S, gyro=True)
+    flt.predict(1.0, inf, DT_S, gyro=True)
+    flt.predict(1.0, 0.0, nan, gyro=False)
+    flt.predict(50.0, 0.0, DT_S, gyro=True)  # 500 m/s
+    flt.displace(nan)
+    assert flt.ignored_inputs == 12
+    np.testing.assert_array_equal(flt.x, x)
+    np.testing.assert_array_equal(flt.P, p)
+    err, _, _ = run(flt, drive, start=300)
+    assert err.max() < 10.0
+
+
+def test_non_finite_state_falls_back_to_the_last_good_one():
+    drive = make_drive(30.0, 15)
+    flt = Filter(config())
+    run(flt, drive, stop=200)
+    good = flt.x
+    flt._x[States.TRACK_RAD] = math.nan  # what a numerical blow-up would leave
+    flt.predict(1.0, 0.0, DT_S, gyro=True)
+    assert np.all(np.isfinite(flt.x)) and np.all(np.isfinite(flt.P))
+    np.testing.assert_array_equal(flt.x, good)
+    assert flt.finite_resets == 1
+
+
+# --- (9) reversing and heading ----------------------------------------------------------
+
+
+def test_reversing_moves_backwards_and_course_keeps_the_nose():
+    """Reverse at 4 m/s for 15 s: the course points behind the nose and must not flip it."""
+    drive = make_drive(90.0, 16, straight=True, speed_mps=10.0, reverse=(40.0, 55.0, -4.0))
+    flt = Filter(config())
+    run(flt, drive, stop=390)
+    assert flt.speed_mps > 0.0
+    before = (flt.east_m, flt.north_m, flt.track_deg)
+    err, _, results = run(flt, drive, start=390, stop=550)
+    assert flt.speed_mps < 0.0
+    moved = np.array([flt.east_m - before[0], flt.north_m - before[1]])
+    nose = np.array([math.sin(math.radians(before[2])), math.cos(math.radians(before[2]))])
+    true_moved = np.array([drive.east[549] - drive.east[389], drive.north[549] - drive.north[389]])
+    assert moved @ nose < -45.0  # 1 s at 10 m/s forwards, then 15 s at 4 m/s backwards
+    assert np.hypot(*(moved - true_moved)) < 2.0
+    assert track_error_deg(flt, drive, 549) < 2.0
+    assert err.max() < 8.0
+    assert results[UpdateResult.REJECTED] == 0
+    course_back = (math.degrees(drive.track[549]) + 180.0) % 360.0
+    assert flt.update_course(course_back, 4.0, reversing=True) is UpdateResult.ACCEPTED
+    assert flt.update_course(course_back, 4.0) is UpdateResult.ACCEPTED  # sign of the last ds
+    assert track_error_deg(flt, drive, 549) < 2.0
+
+
+@pytest.mark.parametrize("true_track_deg", [30.0, 200.0])
+def test_heading_from_two_fixes_without_course(true_track_deg):
+    drive = make_drive(
+        30.0, 17, straight=True, speed_mps=12.0, track0_rad=math.radians(true_track_deg)
+    )
+    flt = Filter(config())
+    _, _, results = run(flt, drive, stop=20, course=False)
+    assert results[UpdateResult.INITIALISED] == 1
+    assert not flt.heading_known
+    run(flt, drive, start=20, course=False)
+    assert flt.heading_known
+    assert track_error_deg(flt, drive, len(drive) - 1) < 5.0
+
+
+def test_heading_from_the_first_course():
+    drive = make_drive(10.0, 18, track0_rad=math.radians(250.0))
+    flt = Filter(config())
+    flt.predict(drive.ds[0], drive.dpsi[0], DT_S, gyro=True)
+    assert flt.update_position(drive.fix_e[0], drive.fix_n[0], GNSS_SIGMA_M) is (
+        UpdateResult.INITIALISED
+    )
+    assert flt.update_course(drive.course[0], drive.speed[0]) is UpdateResult.INITIALISED
+    assert flt.heading_known
+    assert track_error_deg(flt, drive, 0) < 2.0
+    assert flt.update_course(drive.course[0], 2.0) is UpdateResult.IGNORED  # too slow
+
+
+def test_wheel_heading_holds_the_bias_and_scales_the_turn():
+    flt = Filter(config())
+    flt.update_position(0.0, 0.0, 1.0)
+    flt.update_course(90.0, 10.0)
+    bias = flt.yaw_bias_rad_s
+    p_bias = flt.P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S]
+    east, north = flt.east_m, flt.north_m
+    flt.predict(1.0, 0.1, DT_S, gyro=False)  # left turn of 0.1 rad from the wheels
+    assert flt.track_deg == pytest.approx(90.0 - math.degrees(0.1))
+    assert flt.east_m - east == pytest.approx(math.sin(math.radians(90.0) - 0.05))
+    assert flt.north_m - north == pytest.approx(math.cos(math.radians(90.0) - 0.05))
+    assert flt.yaw_bias_rad_s == bias
+    assert flt.P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] > p_bias  # random walk only
+    assert flt.P[States.TRACK_RAD, States.YAW_BIAS_RAD_S] == 0.0
+
+
+def test_displace_moves_along_the_nose_times_the_scale():
+    flt = Filter(config())
+    flt.update_position(0.0, 0.0, 1.0)
+    flt.update_course(0.0, 10.0)
+    north = flt.north_m
+    flt.displace(0.5)
+    assert flt.north_m - north == pytest.approx(0.5 * flt.wheel_scale)
+    assert flt.east_m == pytest.approx(0.0, abs=1e-12)
