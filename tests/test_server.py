@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import shutil
@@ -319,6 +320,25 @@ def test_client_that_never_reads_is_dropped_and_others_get_every_tpv(tmp_path: P
         while await asyncio.wait_for(stuck.reader.read(1 << 20), TIMEOUT_S):
             pass
         stuck.close()
+        good.close()
+
+    run(test, make_server(tmp_path, queue_limit=8))
+
+
+def test_flood_of_requests_without_reading_replies_drops_only_that_client(
+    tmp_path: Path,
+) -> None:
+    async def test(server: FixServer) -> None:
+        good = await connect(server)
+        flood = await connect(server)
+        flood.writer.write(b"?VERSION;" * 40000)  # 360 KB of requests, replies never read
+        with contextlib.suppress(ConnectionError):
+            await flood.writer.drain()
+        await settle(lambda: server.dropped_clients == 1)
+        await good.send(b"?POLL;\n")
+        assert (await good.obj())["class"] == "POLL"
+        assert server.clients == 1
+        flood.close()
         good.close()
 
     run(test, make_server(tmp_path, queue_limit=8))
