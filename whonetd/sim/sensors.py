@@ -1,0 +1,215 @@
+"""Sensors: what the ABS/ESC module and the GNSS receiver make of the true motion.
+
+Every function is pure: true motion and a numpy Generator in, readings out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from whonetd.sim.vehicle import NOMINAL_RADIUS_M, Motion, ar1, gauss_markov
+
+TEETH: Final = 48  # tone-ring teeth per revolution
+WHEEL_PERIOD_S: Final = 0.02  # WHEEL_SPEEDS and YAW_RATE frame period (50 Hz)
+GNSS_PERIOD_S: Final = 0.1  # GNSS fix period (10 Hz)
+EARTH_RATE_RAD_S: Final = 7.2921159e-5
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Per-drive sensor errors. Angles in deg/s, distances in m, speeds in m/s."""
+
+    dropout_speed_mps: float = 0.7
+    tooth_pitch_sd: float = 0.002
+    yaw_bias_deg_s: float = 0.0
+    yaw_scale_error: float = 0.0
+    yaw_drift_sd_deg_s: float = 0.05
+    yaw_drift_tau_s: float = 300.0
+    yaw_noise_deg_s: float = 0.08
+    accel_bias_mps2: tuple[float, float] = (0.0, 0.0)
+    accel_noise_mps2: float = 0.03
+    gnss_sigma_m: float = 2.0
+    gnss_tau_s: float = 40.0
+    gnss_white_m: float = 0.03
+    antenna_forward_m: float = 1.2
+    jitter_s: float = 0.0003
+    noise: bool = True
+
+
+def frame_times(
+    rng: np.random.Generator, duration_s: float, period_s: float, offset_s: float, jitter_s: float
+) -> np.ndarray:
+    """Send times (s) of a periodic frame: ``k period + offset`` plus clipped Gaussian jitter.
+
+    Bus arbitration and ECU task scheduling delay a periodic frame by a fraction of a
+    millisecond at 500 kbit/s; jitter is clipped to +-3 sigma and never reorders frames.
+    """
+    k = np.arange(int(np.floor((duration_s - offset_s) / period_s)) + 1)
+    j = np.clip(rng.normal(0.0, jitter_s, len(k)), -3 * jitter_s, 3 * jitter_s)
+    return k * period_s + offset_s + j
+
+
+def wheel_readings(
+    motion: Motion, times_s: np.ndarray, p: SensorParams, rng: np.random.Generator
+) -> np.ndarray:
+    """Wheel speeds (rad/s, signed, shape ``(4, n)``) as the ABS module reports them.
+
+    Each wheel carries a 48-tooth tone ring read by an active (Hall, direction-sensing)
+    sensor. At each frame the module divides the teeth that passed since the last edge
+    before the previous frame by the time between those edges (edge-period timing over one
+    20 ms frame period), ``w = n 2pi/48 / (t_last - t_first)``. With no edge in the frame
+    it reports at most ``2pi/48 / (t - t_last)`` (the speed is no larger than that), and
+    once no edge has come for ``(2pi/48) R / v_drop`` it reports 0: below walking pace
+    (``dropout_speed_mps``, 0.5-1 m/s) a stopped wheel cannot be told from a slow one.
+    Teeth are not evenly spaced (pitch error ``tooth_pitch_sd`` of a pitch, fixed per
+    wheel), which adds a ripple at the wheel's rotation frequency. The sign is the wheel's
+    sense of rotation at its last edge. CAN quantisation (0.01 rad/s) is applied by the
+    frame encoder.
+    """
+    pitch = 2 * np.pi / TEETH
+    timeout = pitch * NOMINAL_RADIUS_M / p.dropout_speed_mps
+    t = motion.t_s
+    out = np.zeros((4, len(times_s)))
+    for w in range(4):
+        om = motion.omega_rad_s[w]
+        travel = np.concatenate([[0.0], np.cumsum(0.5 * (np.abs(om[1:]) + np.abs(om[:-1])))])
+        travel *= t[1] - t[0]
+        phase = rng.uniform(0.0, 1.0)
+        n_edges = int(travel[-1] / pitch) + 2
+        idx = np.arange(n_edges)
+        err = rng.normal(0.0, p.tooth_pitch_sd, TEETH) if p.noise else np.zeros(TEETH)
+        edge_angle = (idx + phase + err[idx % TEETH]) * pitch
+        edge_angle = edge_angle[edge_angle <= travel[-1]]
+        # travel is non-decreasing; edges at a standstill plateau map to its start
+        edge_t = np.interp(edge_angle, travel, t)
+        j = np.searchsorted(edge_t, times_s, side="right") - 1
+        j0 = np.searchsorted(edge_t, times_s - WHEEL_PERIOD_S, side="right") - 1
+        valid = j0 >= 0
+        jj, jj0 = np.maximum(j, 0), np.maximum(j0, 0)
+        span = edge_t[jj] - edge_t[jj0]
+        counted = (jj - jj0) * pitch / np.where(span > 0, span, np.inf)
+        prev = np.maximum(jj - 1, 0)
+        last_period = edge_t[jj] - edge_t[prev]
+        held = np.where(last_period > 0, pitch / np.where(last_period > 0, last_period, 1), 0.0)
+        since = times_s - edge_t[jj]
+        bound = pitch / np.maximum(since, 1e-9)
+        idle = np.minimum(held, bound)
+        speed = np.where(jj > jj0, counted, idle)
+        speed = np.where(valid & (j >= 1) & (since <= timeout), speed, 0.0)
+        sense = np.sign(np.interp(edge_t[jj], t, om))
+        out[w] = speed * np.where(sense == 0, 1.0, sense)
+    return out
+
+
+def yaw_readings(
+    motion: Motion, times_s: np.ndarray, p: SensorParams, lat_deg: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Yaw rate (rad/s, CCW positive) from the ESC's MEMS gyro.
+
+    ``r_m = (1 + e_s) r + b + d(t) + Omega_E sin(lat) + n``: per-drive bias ``b``
+    (``yaw_bias_deg_s``, a few tenths of a deg/s after power-up, typical of automotive MEMS
+    rate sensors), scale error ``e_s`` (+-1 %), a slow Gauss-Markov drift ``d`` (0.05 deg/s,
+    300 s: temperature), white noise (0.08 deg/s at 50 Hz, about 0.016 deg/s/sqrt(Hz)), and
+    the vertical component of the Earth's rotation (CCW in the northern hemisphere,
+    +0.0033 deg/s in Coventry), which a gyro cannot help sensing.
+    """
+    r = np.interp(times_s, motion.t_s, motion.yaw_rate_rad_s)
+    earth = EARTH_RATE_RAD_S * np.sin(np.radians(lat_deg))
+    out = (1 + p.yaw_scale_error) * r + np.radians(p.yaw_bias_deg_s) + earth
+    if p.noise:
+        dt = WHEEL_PERIOD_S
+        out = out + np.radians(gauss_markov(rng, (len(times_s),), p.yaw_drift_sd_deg_s,
+                                            p.yaw_drift_tau_s, dt))
+        out = out + np.radians(rng.normal(0.0, p.yaw_noise_deg_s, len(times_s)))
+    return out
+
+
+def accel_readings(
+    motion: Motion, times_s: np.ndarray, p: SensorParams, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Body accelerations (m/s^2): longitudinal ``dv/dt`` and lateral ``v r`` plus bias, noise."""
+    ax = np.interp(times_s, motion.t_s, motion.a_x_mps2) + p.accel_bias_mps2[0]
+    ay = np.interp(times_s, motion.t_s, motion.a_y_mps2) + p.accel_bias_mps2[1]
+    if p.noise:
+        ax = ax + rng.normal(0.0, p.accel_noise_mps2, len(times_s))
+        ay = ay + rng.normal(0.0, p.accel_noise_mps2, len(times_s))
+    return ax, ay
+
+
+def gnss_error_m(rng: np.random.Generator, n: int, p: SensorParams) -> np.ndarray:
+    """Horizontal GNSS position error (m), shape ``(2, n)`` east/north at 10 Hz.
+
+    A second-order Gauss-Markov process per axis (white noise through two first-order lags
+    of time constant ``gnss_tau_s``), scaled to ``gnss_sigma_m`` per axis: about 3 m
+    horizontal RMS, the +-3 m the paper quotes for its receiver, wandering over tens of
+    seconds (atmosphere, multipath, orbit errors) yet smooth from fix to fix as a
+    carrier-smoothed receiver's is; plus ``gnss_white_m`` of white noise.
+    """
+    if not p.noise:
+        return np.zeros((2, n))
+    a = float(np.exp(-GNSS_PERIOD_S / p.gnss_tau_s))
+    warm = int(5 * p.gnss_tau_s / GNSS_PERIOD_S)
+    w = rng.normal(0.0, 1.0, (2, n + warm))
+    x = ar1(ar1(w, a), a)[:, warm:]
+    var = (1 + a * a) / (1 - a * a) ** 3  # stationary variance of two cascaded AR(1) lags
+    x = x * p.gnss_sigma_m / np.sqrt(var)
+    return x + rng.normal(0.0, p.gnss_white_m, (2, n))
+
+
+@dataclass
+class GnssTrack:
+    """Antenna positions in the local plane (m) and what the receiver reports at each fix."""
+
+    t_s: np.ndarray
+    east_m: np.ndarray
+    north_m: np.ndarray
+    speed_mps: np.ndarray
+    course_deg: np.ndarray
+    hdop: np.ndarray
+    num_sats: np.ndarray
+
+
+def gnss_track(
+    motion: Motion, epochs_s: np.ndarray, p: SensorParams, rng: np.random.Generator
+) -> GnssTrack:
+    """GNSS fixes of the antenna, ``antenna_forward_m`` ahead of the rear axle on the body axis.
+
+    Speed and course over ground are the antenna's own velocity (rear-axle velocity plus
+    ``r x d``) with 0.05 m/s and 0.3 deg of noise; course is held below 0.5 m/s where
+    receivers stop updating it. HDOP (0.7-1.6) and satellites (7-14) wander slowly.
+    """
+    t = motion.t_s
+    h = np.interp(epochs_s, t, motion.heading_rad)
+    v = np.interp(epochs_s, t, motion.v_mps)
+    r = np.interp(epochs_s, t, motion.yaw_rate_rad_s)
+    d = p.antenna_forward_m
+    err = gnss_error_m(rng, len(epochs_s), p)
+    east = np.interp(epochs_s, t, motion.east_m) + d * np.cos(h) + err[0]
+    north = np.interp(epochs_s, t, motion.north_m) + d * np.sin(h) + err[1]
+    # antenna velocity in the plane: v along the body axis, r d across it (to the left)
+    ve = v * np.cos(h) - r * d * np.sin(h)
+    vn = v * np.sin(h) + r * d * np.cos(h)
+    speed = np.hypot(ve, vn)
+    course = np.degrees(np.arctan2(ve, vn)) % 360.0
+    noisy = p.noise
+    if noisy:
+        speed = np.abs(speed + rng.normal(0.0, 0.05, len(speed)))
+        course = (course + rng.normal(0.0, 0.3, len(course))) % 360.0
+    moving = speed > 0.5
+    if moving.any():
+        last = np.maximum.accumulate(np.where(moving, np.arange(len(course)), 0))
+        first = int(np.argmax(moving))
+        course = course[np.where(last > 0, last, first)]
+    slow = gauss_markov(rng, (2, len(epochs_s)), 1.0, 120.0, GNSS_PERIOD_S)
+    hdop = np.clip(1.05 + 0.2 * slow[0], 0.7, 1.6)
+    sats = np.clip(np.round(10.5 + 1.8 * slow[1]), 7, 14).astype(int)
+    return GnssTrack(epochs_s, east, north, speed, course, hdop, sats)
+
+
+def heading_to_track_deg(heading_rad: np.ndarray) -> np.ndarray:
+    """Plane heading (CCW from east, rad) to grid track (deg clockwise from north)."""
+    return (90.0 - np.degrees(heading_rad)) % 360.0
+

@@ -1,0 +1,332 @@
+"""The car: planar rigid-body kinematics, tyre rolling radius and longitudinal slip.
+
+The body follows the kinematic bicycle model at the rear-axle centre (Rajamani, *Vehicle
+Dynamics and Control*, sect. 2.2): heading rate ``r = v k``, so the rear axle has no side
+slip. Each wheel's ground speed comes from rigid-body kinematics at its own position
+``(x_i, y_i)`` (x forward from the rear axle, y left): ``u_i = (v - r y_i, r x_i)``. Rear
+wheels roll along the body axis, ``v_rl = v - r T/2`` and ``v_rr = v + r T/2``; front wheels
+are steered to Ackermann angles and roll along their velocity, ``|v_f| = hypot(v - r y, r L)``
+with the sign of ``v`` (inner and outer wheels differ in a turn, fronts faster than rears).
+
+Wheel angular speed is ``w_i = v_i (1 + s_i) / R_i``: ``R_i`` the effective rolling radius
+(:func:`rolling_radius`) and ``s_i`` the longitudinal slip ratio, positive when driving
+(SAE J670), from :func:`slip_ratio`.
+
+Car: a Ford-Fiesta-like front-wheel-drive hatchback (mk7: 1.0 EcoBoost, 195/50 R16):
+mass with driver 1250 kg, wheelbase 2.49 m, track 1.47 m, 60 % of the weight on the front
+axle, centre of gravity 0.53 m high, drag area Cd A = 0.70 m^2, rolling resistance 0.011.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from whonetd.sim.routes import DT_S, G, Profile
+
+MASS_KG: Final = 1250.0
+WHEELBASE_M: Final = 2.49
+TRACK_M: Final = 1.47
+FRONT_WEIGHT: Final = 0.60
+CG_HEIGHT_M: Final = 0.53
+FRONT_ROLL_SHARE: Final = 0.55  # share of lateral load transfer taken by the front axle
+DRAG_AREA_M2: Final = 0.70
+AIR_KG_M3: Final = 1.2
+ROLL_RESIST: Final = 0.011
+BRAKE_FRONT: Final = 0.68  # front share of friction-brake force
+ENGINE_BRAKE_MPS2: Final = 0.5  # deceleration the engine gives on the front axle off-throttle
+ABS_MIN_SPEED_MPS: Final = 2.0  # ABS stops cycling below this wheel speed
+
+NOMINAL_RADIUS_M: Final = 0.30  # the config's wheel_radius_m
+PLACARD_BAR: Final = 2.2
+REFERENCE_TREAD_MM: Final = 6.0
+SPEED_GROWTH_S2_M2: Final = 1.5e-6  # centrifugal growth of the radius, per (m/s)^2
+
+PRESSURE_CLASSES: Final = {"A": 2.6, "B": 2.4, "C": 2.2, "D": 2.0, "E": 1.8}
+"""Cold inflation pressure (bar) of each of the paper's tyre-pressure classes.
+
+The paper (and IO-VNBD's description) names classes A-E without publishing pressures; this
+assignment spans a plausible range around the Fiesta's 2.2 bar placard (C). Through
+:func:`vertical_stiffness` and :func:`rolling_radius` it moves the rear effective rolling
+radius by about +0.16 % (A) to -0.22 % (E): radial tyres roll on their stiff belt, so
+inflation changes the rolling radius only by tenths of a percent (what indirect TPMS must
+detect: roughly 0.1-0.3 % for a 20-30 % pressure loss).
+"""
+
+SURFACE_SLIP_STIFFNESS: Final = {0: 1.0, 1: 0.85, 2: 0.45, 3: 0.35}
+"""Slip stiffness relative to dry asphalt (dry, wet, gravel, dirt): loose surfaces shear.
+
+Loose gravel and dirt give peak force only at large slip (20-30 %), wet asphalt slightly
+lower stiffness than dry (Wong, *Theory of Ground Vehicles*, ch. 1; Pacejka ch. 4).
+"""
+
+SURFACE_SLIP_NOISE: Final = {0: 0.0015, 1: 0.002, 2: 0.008, 3: 0.010}
+"""RMS of the fast random slip (texture, bumps, suspension fore-aft motion) per surface."""
+
+SLIP_STIFFNESS_PER_LOAD: Final = 18.0  # C_x / F_z on dry asphalt, per unit slip
+MF_SHAPE_C: Final = 1.65  # Pacejka magic-formula shape factor, longitudinal
+
+
+@dataclass(frozen=True)
+class Tyres:
+    """Per-drive tyre state, order fl, fr, rl, rr: pressure (bar), tread (mm)."""
+
+    pressure_bar: tuple[float, float, float, float]
+    tread_mm: tuple[float, float, float, float]
+    ideal: bool = False
+
+
+def static_loads_n() -> np.ndarray:
+    """Static vertical load on each wheel (N), order fl, fr, rl, rr."""
+    front = MASS_KG * G * FRONT_WEIGHT / 2
+    rear = MASS_KG * G * (1 - FRONT_WEIGHT) / 2
+    return np.array([front, front, rear, rear])
+
+
+def vertical_stiffness(pressure_bar: np.ndarray) -> np.ndarray:
+    """Tyre vertical stiffness (N/m) at inflation ``pressure_bar``.
+
+    ``k_z = 40 kN/m + 80 kN/m/bar * p``: a carcass term plus an air term linear in pressure,
+    216 kN/m at the 2.2 bar placard, typical of a 195/50 R16 (Pacejka, *Tire and Vehicle
+    Dynamics*, 3rd ed., sect. 9.2; Rill, *Road Vehicle Dynamics*, sect. 3.2).
+    """
+    return 40e3 + 80e3 * np.asarray(pressure_bar, dtype=float)
+
+
+def unloaded_radius_m(tread_mm: np.ndarray) -> np.ndarray:
+    """Free radius (m) at rest for a tread depth: 1 mm of radius per mm of tread worn.
+
+    Calibrated so that a rear tyre at the placard, with 6 mm of tread and its static load,
+    rolls on exactly the nominal 0.300 m (a new tyre has 8 mm, the UK legal minimum is 1.6).
+    """
+    rear_static = static_loads_n()[2]
+    r_ref = NOMINAL_RADIUS_M + rear_static / (3 * vertical_stiffness(PLACARD_BAR))
+    return r_ref + (np.asarray(tread_mm, dtype=float) - REFERENCE_TREAD_MM) * 1e-3
+
+
+def rolling_radius(
+    tyres: Tyres, loads_n: np.ndarray, speed_mps: np.ndarray, effects: bool = True
+) -> np.ndarray:
+    """Effective rolling radius (m) of each wheel, shape ``(4, n)``.
+
+    ``R_e = R_u (1 + c_v v^2) - F_z / (3 k_z(p))``. A radial tyre's effective rolling radius
+    sinks by about a third of its vertical deflection ``F_z / k_z`` (Pacejka sect. 9.2.2:
+    ``R_e ~ R_u - delta/3``), so load transfer under braking, acceleration and cornering and
+    the inflation pressure both move it through ``F_z / k_z``. ``c_v = 1.5e-6 s^2/m^2``
+    is centrifugal growth of the belt: +0.1 % at 93 km/h, +0.2 % at 130 km/h (measured
+    dynamic rolling circumferences grow by 0.1-0.3 % between 60 and 150 km/h). With
+    ``tyres.ideal`` every radius is the nominal 0.300 m; with ``effects`` off, speed and load
+    transfer are frozen at rest and static load.
+    """
+    n = len(speed_mps)
+    if tyres.ideal:
+        return np.full((4, n), NOMINAL_RADIUS_M)
+    r_u = unloaded_radius_m(np.array(tyres.tread_mm))[:, None]
+    k_z = vertical_stiffness(np.array(tyres.pressure_bar))[:, None]
+    if not effects:
+        return np.repeat(r_u - static_loads_n()[:, None] / (3 * k_z), n, axis=1)
+    growth = 1.0 + SPEED_GROWTH_S2_M2 * np.asarray(speed_mps)[None, :] ** 2
+    return r_u * growth - loads_n / (3 * k_z)
+
+
+def wheel_loads_n(a_x: np.ndarray, a_y: np.ndarray) -> np.ndarray:
+    """Vertical load (N) on each wheel under body accelerations (m/s^2), shape ``(4, n)``.
+
+    Steady-state load transfer (Gillespie ch. 2 and 8): longitudinal ``dF = m a_x h / L``
+    from the front axle to the rear (accelerating), lateral ``dF = m a_y h / T`` from the
+    inner to the outer side, shared 55/45 front/rear by roll stiffness. Loads are kept above
+    5 % of static (a wheel about to lift).
+    """
+    fz0 = static_loads_n()[:, None]
+    dx = MASS_KG * a_x * CG_HEIGHT_M / WHEELBASE_M / 2  # per wheel
+    dy = MASS_KG * a_y * CG_HEIGHT_M / TRACK_M
+    dyf, dyr = FRONT_ROLL_SHARE * dy, (1 - FRONT_ROLL_SHARE) * dy
+    loads = fz0 + np.stack([-dx - dyf, -dx + dyf, dx - dyr, dx + dyr])
+    return np.maximum(loads, 0.05 * fz0)
+
+
+def longitudinal_forces_n(speed_mps: np.ndarray, accel_along_mps2: np.ndarray) -> np.ndarray:
+    """Longitudinal tyre force (N, positive along the motion) of each wheel, ``(4, n)``.
+
+    Newton along the path: ``F = m du/dt + 1/2 rho CdA u^2 + f_r m g`` (u = |v|). Positive
+    (traction) goes to the driven front wheels only, half each (open differential). Negative
+    (braking): the first ``m * 0.5 m/s^2`` is engine braking on the front axle; the rest is
+    friction braking shared 68/32 front/rear, a typical fixed proportioning of a small
+    front-heavy car. At rest there is no force.
+    """
+    u = np.abs(speed_mps)
+    f = MASS_KG * accel_along_mps2 + 0.5 * AIR_KG_M3 * DRAG_AREA_M2 * u**2
+    f = f + ROLL_RESIST * MASS_KG * G * (u > 0.05)
+    traction = np.maximum(f, 0.0)
+    brake = np.maximum(-f, 0.0)
+    engine = np.minimum(brake, MASS_KG * ENGINE_BRAKE_MPS2)
+    friction = brake - engine
+    front = traction - engine - BRAKE_FRONT * friction
+    rear = -(1 - BRAKE_FRONT) * friction
+    moving = u > 0.05
+    front, rear = front * moving, rear * moving
+    return np.stack([front / 2, front / 2, rear / 2, rear / 2])
+
+
+def slip_ratio(
+    force_n: np.ndarray, load_n: np.ndarray, mu: np.ndarray, stiffness_factor: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Slip ratio that produces ``force_n``, and the friction utilisation ``|F| / (mu F_z)``.
+
+    Inverse of Pacejka's magic formula ``F = D sin(C atan(B s))`` with ``D = mu F_z``,
+    ``C = 1.65`` and ``B C D = C_x``, the slip stiffness ``C_x = 18 F_z`` on dry asphalt
+    (about 1 % slip per 0.18 g a wheel carries), scaled by the surface:
+    ``s = tan(asin(F/D) / C) / B``. Utilisation is capped at 0.97 (the stable branch below
+    the peak; beyond it ABS or traction control take over).
+    """
+    d = mu * load_n
+    util = np.abs(force_n) / np.maximum(d, 1e-9)
+    b = SLIP_STIFFNESS_PER_LOAD * stiffness_factor / (MF_SHAPE_C * mu)
+    s = np.tan(np.arcsin(np.minimum(util, 0.97)) / MF_SHAPE_C) / b
+    return np.sign(force_n) * s, util
+
+
+def peak_slip(mu: np.ndarray, stiffness_factor: np.ndarray) -> np.ndarray:
+    """Slip ratio at the magic formula's force peak, ``tan(pi / 2C) / B``."""
+    b = SLIP_STIFFNESS_PER_LOAD * stiffness_factor / (MF_SHAPE_C * mu)
+    return np.tan(np.pi / (2 * MF_SHAPE_C)) / b
+
+
+def _triangle(phase: np.ndarray) -> np.ndarray:
+    """Triangle wave in [0, 1] of a phase in cycles."""
+    return 1.0 - np.abs(2.0 * (phase % 1.0) - 1.0)
+
+
+def ar1(white: np.ndarray, a: float) -> np.ndarray:
+    """First-order autoregression ``x_k = a x_{k-1} + w_k`` along the last axis, vectorised.
+
+    Solved in blocks as ``x = a^k (x_0 + cumsum(w_j a^-j))`` with blocks short enough that
+    ``a^-j`` stays far from overflow.
+    """
+    w = np.atleast_2d(np.asarray(white, dtype=float))
+    out = np.empty_like(w)
+    if a <= 0.0:
+        return w.reshape(np.shape(white)).copy()
+    block = max(1, min(w.shape[-1], int(30.0 / max(-np.log(a), 1e-12))))
+    prev = np.zeros(w.shape[0])
+    for start in range(0, w.shape[-1], block):
+        seg = w[:, start : start + block]
+        k = np.arange(1, seg.shape[-1] + 1)
+        pw = a ** k
+        out[:, start : start + block] = pw * (prev[:, None] + np.cumsum(seg / pw, axis=-1))
+        prev = out[:, start + seg.shape[-1] - 1]
+    return out.reshape(np.shape(white))
+
+
+def gauss_markov(
+    rng: np.random.Generator, shape: tuple[int, ...], sigma: float, tau_s: float, dt_s: float
+) -> np.ndarray:
+    """Stationary first-order Gauss-Markov process of std ``sigma`` and time constant ``tau_s``."""
+    a = float(np.exp(-dt_s / tau_s))
+    w = rng.normal(0.0, sigma * np.sqrt(1 - a * a), size=shape)
+    w[..., 0] = rng.normal(0.0, sigma, size=shape[:-1])
+    return ar1(w, a)
+
+
+@dataclass
+class Motion:
+    """The car's true state on the physics grid (all arrays over time, wheels fl, fr, rl, rr).
+
+    ``heading_rad`` is the rear axle's heading in the local plane, counter-clockwise from
+    east; ``east_m``/``north_m`` its position; ``omega`` the wheels' true angular speeds
+    (rad/s, signed), ``radius_m`` and ``slip`` what made them, ``abs_active`` where ABS cycles.
+    """
+
+    t_s: np.ndarray
+    v_mps: np.ndarray
+    a_x_mps2: np.ndarray
+    a_y_mps2: np.ndarray
+    yaw_rate_rad_s: np.ndarray
+    heading_rad: np.ndarray
+    east_m: np.ndarray
+    north_m: np.ndarray
+    distance_m: np.ndarray
+    wheel_ground_mps: np.ndarray
+    radius_m: np.ndarray
+    slip: np.ndarray
+    omega_rad_s: np.ndarray
+    abs_active: np.ndarray
+    surface: np.ndarray
+
+
+def simulate_motion(
+    prof: Profile,
+    tyres: Tyres,
+    friction: dict[int, float],
+    rng: np.random.Generator,
+    heading0_rad: float,
+    slip: bool = True,
+    radius_effects: bool = True,
+) -> Motion:
+    """Integrate the body and derive every wheel's true angular speed from ``prof``."""
+    t, v, k = prof.t_s, prof.v_mps, prof.kappa_1pm
+    r = v * k
+    a_x = np.gradient(v, DT_S)
+    a_y = v * r
+    heading = heading0_rad + np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * DT_S)])
+    hm = 0.5 * (heading[1:] + heading[:-1])
+    vm = 0.5 * (v[1:] + v[:-1])
+    east = np.concatenate([[0.0], np.cumsum(vm * np.cos(hm) * DT_S)])
+    north = np.concatenate([[0.0], np.cumsum(vm * np.sin(hm) * DT_S)])
+    dist = np.concatenate([[0.0], np.cumsum(vm * DT_S)])
+    i0 = int(np.searchsorted(t, 0.0 - 1e-9))
+    east, north, dist = east - east[i0], north - north[i0], dist - dist[i0]
+
+    half = TRACK_M / 2
+    y = np.array([half, -half, half, -half])[:, None]
+    lon = v[None, :] - r[None, :] * y
+    sgn = np.where(v >= 0, 1.0, -1.0)[None, :]
+    front = sgn * np.hypot(lon[:2], (r * WHEELBASE_M)[None, :])
+    ground = np.vstack([front, lon[2:]])
+
+    loads = wheel_loads_n(a_x, a_y)
+    radius = rolling_radius(tyres, loads, np.abs(v), effects=radius_effects)
+    mu = np.vectorize(lambda s: friction[int(s)])(prof.surface).astype(float)
+    stiff = np.vectorize(lambda s: SURFACE_SLIP_STIFFNESS[int(s)])(prof.surface).astype(float)
+    noise_sd = np.vectorize(lambda s: SURFACE_SLIP_NOISE[int(s)])(prof.surface).astype(float)
+    abs_on = np.zeros(len(t), dtype=bool)
+    if slip:
+        accel_along = a_x * sgn[0]
+        forces = longitudinal_forces_n(v, accel_along)
+        s, util = slip_ratio(forces, loads, mu[None, :], stiff[None, :])
+        s_peak = peak_slip(mu, stiff)[None, :]
+        # ABS: the driver asks for more than the road gives; wheels cycle around the peak
+        braking = a_x * sgn[0] < -0.3 * mu * G
+        abs_on = prof.abs_demand & braking & (np.abs(v) > ABS_MIN_SPEED_MPS)
+        freq = rng.uniform(4.0, 8.0)
+        phase = freq * t[None, :] + rng.uniform(0, 1, size=(4, 1))
+        cyc = -s_peak * (0.3 + 1.7 * _triangle(phase))
+        s = np.where(abs_on[None, :] & (forces < 0), cyc, s)
+        # traction control: a front wheel at its limit spins up and is cut back, ~3 Hz
+        spin = (util > 0.95) & (forces > 0)
+        tcs = s_peak * (1.0 + 0.8 * _triangle(3.0 * t[None, :] + rng.uniform(0, 1, (4, 1))))
+        s = np.where(spin, tcs, s)
+        s = s + noise_sd[None, :] * gauss_markov(rng, (4, len(t)), 1.0, 0.15, DT_S)
+        s = np.where(np.abs(v)[None, :] > 0.05, s, 0.0)
+    else:
+        s = np.zeros((4, len(t)))
+    omega = ground * (1.0 + s) / radius
+    return Motion(
+        t_s=t,
+        v_mps=v,
+        a_x_mps2=a_x,
+        a_y_mps2=a_y,
+        yaw_rate_rad_s=r,
+        heading_rad=heading,
+        east_m=east,
+        north_m=north,
+        distance_m=dist,
+        wheel_ground_mps=ground,
+        radius_m=radius,
+        slip=s,
+        omega_rad_s=omega,
+        abs_active=abs_on,
+        surface=prof.surface,
+    )
