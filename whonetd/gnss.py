@@ -79,6 +79,44 @@ SERIAL_COUNTERS: Final = (
 """Counter names of :class:`NmeaSerialReader` itself; its ``counters`` adds the parser's."""
 
 
+class LineSplitter:
+    """Splits a byte stream into lines at LF; a line over ``max_line_bytes`` is dropped whole."""
+
+    def __init__(self, max_line_bytes: int) -> None:
+        """Keep at most ``max_line_bytes`` of an unfinished line; count the lines dropped."""
+        self.max_line_bytes = max_line_bytes
+        self.overflows = 0
+        self._buffer = bytearray()
+        self._discarding = False
+
+    def feed(self, data: bytes) -> list[bytes]:
+        """The lines completed by ``data``, without their LF (a CR is left to the parser)."""
+        self._buffer += data
+        lines = []
+        while (end := self._buffer.find(b"\n")) >= 0:
+            line = bytes(self._buffer[:end])
+            del self._buffer[: end + 1]
+            if self._discarding:
+                self._discarding = False
+            elif len(line) > self.max_line_bytes:
+                self.overflows += 1
+            else:
+                lines.append(line)
+        if len(self._buffer) > self.max_line_bytes:
+            if not self._discarding:
+                self.overflows += 1
+            self._buffer.clear()
+            self._discarding = True
+        return lines
+
+    def end(self) -> bytes:
+        """The unfinished line at the end of the stream (b"" if none), and start afresh."""
+        rest = b"" if self._discarding else bytes(self._buffer)
+        self._buffer.clear()
+        self._discarding = False
+        return rest
+
+
 class Backoff:
     """Capped exponential delays between reconnection attempts, in seconds."""
 
@@ -210,7 +248,7 @@ class GpsdClient:
             while not stop.is_set():
                 try:
                     reader, writer = await asyncio.wait_for(
-                        asyncio.open_connection(self.host, self.port, limit=GPSD_MAX_LINE_BYTES),
+                        asyncio.open_connection(self.host, self.port),
                         self.connect_timeout_s,
                     )
                 except (OSError, TimeoutError) as err:
@@ -245,27 +283,28 @@ class GpsdClient:
         try:
             writer.write(GPSD_WATCH)
             await writer.drain()
+            lines = LineSplitter(GPSD_MAX_LINE_BYTES)
             while True:
-                line_task = asyncio.ensure_future(reader.readline())
-                done, _ = await asyncio.wait(
-                    {line_task, stopped}, return_when=asyncio.FIRST_COMPLETED
-                )
-                if line_task not in done:
-                    line_task.cancel()
-                    with contextlib.suppress(asyncio.CancelledError, OSError, ValueError):
-                        await line_task
+                read = asyncio.ensure_future(reader.read(_READ_CHUNK_BYTES))
+                done, _ = await asyncio.wait({read, stopped}, return_when=asyncio.FIRST_COMPLETED)
+                if read not in done:
+                    read.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, OSError):
+                        await read
                     return
-                try:
-                    line = line_task.result()
-                except ValueError:
-                    self._count("too_long", "gpsd %s: line too long", self.address)
-                    continue
-                if line == b"":
+                data = read.result()
+                t = self.clock()
+                overflows = lines.overflows
+                complete = lines.feed(data) if data else [lines.end()]
+                if lines.overflows > overflows:
+                    self._count("too_long", "gpsd %s: report too long", self.address)
+                for line in complete:
+                    self.backoff.reset()
+                    fix = self.handle_line(line, t) if line else None
+                    if fix is not None:
+                        on_fix(fix)
+                if not data:
                     return
-                self.backoff.reset()
-                fix = self.handle_line(line, self.clock())
-                if fix is not None:
-                    on_fix(fix)
         except OSError as err:
             LOG.info("gpsd %s: %s", self.address, err)
         finally:
@@ -340,8 +379,7 @@ class NmeaSerialReader:
         self.state = "down"
         self.own_counters: dict[str, int] = dict.fromkeys(SERIAL_COUNTERS, 0)
         self.last_fix: GnssFix | None = None
-        self._buffer = bytearray()
-        self._discarding = False
+        self._lines = LineSplitter(max_line_bytes)
         self._log = RateLimitedLogger(LOG)
 
     def _count(self, name: str, msg: str, *args: object) -> None:
@@ -392,8 +430,7 @@ class NmeaSerialReader:
             return None
         self.own_counters["opens"] += 1
         self.state = "up"
-        self._buffer.clear()
-        self._discarding = False
+        self._lines = LineSplitter(self.max_line_bytes)
         LOG.info("NMEA %s: opened", self.path)
         return fd
 
@@ -458,11 +495,10 @@ class NmeaSerialReader:
         while not stop.is_set():
             data = os.read(fd, _READ_CHUNK_BYTES)
             if data == b"":
-                self._feed(b"\n", on_fix)
-                fix = self.parser.flush()
-                if fix is not None:
-                    self.last_fix = fix
-                    on_fix(fix)
+                rest = self._lines.end()
+                if rest:
+                    self._parse(rest, self.clock(), on_fix)
+                self._deliver(self.parser.flush(), on_fix)
                 return
             self._feed(data, on_fix)
             await asyncio.sleep(0)
@@ -471,28 +507,19 @@ class NmeaSerialReader:
         """Split bytes into lines, stamp them with one clock reading and parse them."""
         self.own_counters["bytes"] += len(data)
         t = self.clock()
-        self._buffer += data
-        while True:
-            end = self._buffer.find(b"\n")
-            if end < 0:
-                break
-            line = bytes(self._buffer[:end])
-            del self._buffer[: end + 1]
-            if self._discarding:
-                self._discarding = False
-                continue
-            self._line(line, t, on_fix)
-        if len(self._buffer) > self.max_line_bytes:
-            self._count("line_overflow", "NMEA %s: runaway line", self.path)
-            self._buffer.clear()
-            self._discarding = True
+        overflows = self._lines.overflows
+        lines = self._lines.feed(data)
+        if self._lines.overflows > overflows:
+            self._count("line_overflow", "NMEA %s: runaway line dropped", self.path)
+        for line in lines:
+            self._parse(line, t, on_fix)
 
-    def _line(self, line: bytes, t: float, on_fix: OnFix) -> None:
-        """Parse one line; hand a completed fix on."""
-        if len(line) > self.max_line_bytes:
-            self._count("line_overflow", "NMEA %s: runaway line", self.path)
-            return
-        fix = self.parser.feed(line.decode("ascii", "replace"), t)
+    def _parse(self, line: bytes, t: float, on_fix: OnFix) -> None:
+        """Parse one line received at ``t`` (non-ASCII bytes become U+FFFD: counted garbage)."""
+        self._deliver(self.parser.feed(line.decode("ascii", "replace"), t), on_fix)
+
+    def _deliver(self, fix: GnssFix | None, on_fix: OnFix) -> None:
+        """Hand a completed fix on."""
         if fix is not None:
             self.last_fix = fix
             on_fix(fix)
