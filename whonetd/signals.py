@@ -167,7 +167,7 @@ class Decoder:
                 _RoleSignal(role, signal_name, factor, signal.minimum, signal.maximum)
             )
         for key, (message, roles) in grouped.items():
-            self._codecs[key] = _FrameCodec(message, tuple(roles))
+            self._codecs[key] = _FrameCodec(_mapped_only(message, roles), tuple(roles))
         return backward
 
     def decode(self, msg: Message) -> list[Sample]:
@@ -284,6 +284,20 @@ class Decoder:
         if entry is None or t - entry[0] > GNSS_STATUS_AGE_S:
             return None
         return entry[1]
+
+
+def _mapped_only(message: Any, roles: list[_RoleSignal]) -> Any:
+    """A copy of ``message`` with only the mapped signals: faster to decode, and immune to
+    the overlapping unmapped signals of real DBCs that cantools cannot unpack together."""
+    names = {rs.signal for rs in roles}
+    return cantools.database.can.Message(
+        frame_id=message.frame_id,
+        name=message.name,
+        length=message.length,
+        signals=[sig for sig in message.signals if sig.name in names],
+        is_extended_frame=message.is_extended_frame,
+        strict=False,
+    )
 
 
 def _find_message(

@@ -1,0 +1,142 @@
+"""Shared test helpers: paths, a reference-layout frame encoder and a tiny ASC writer."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from pathlib import Path
+
+import can
+import cantools
+from pyproj import Geod
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGED_CONFIG = REPO / "whonetd" / "data" / "whonetd.toml"
+REFERENCE_DBC = REPO / "whonetd" / "data" / "dbc" / "whonet.dbc"
+SHARED = REPO.parent / "shared"
+FORD_DBC = SHARED / "dbc" / "ford_lincoln_base_pt.dbc"
+T0 = 1765533600.0  # 2025-12-12 10:00:00 UTC
+
+_DB = cantools.database.load_file(REFERENCE_DBC)
+
+
+def encode(name: str, t: float, **signals: float) -> can.Message:
+    """A reference-layout frame encoded by cantools from the shipped DBC."""
+    message = _DB.get_message_by_name(name)
+    full = {s.name: 0 for s in message.signals}
+    full.update(signals)
+    return can.Message(
+        timestamp=t,
+        arbitration_id=message.frame_id,
+        is_extended_id=False,
+        data=message.encode(full),
+        dlc=8,
+    )
+
+
+def straight_drive(
+    seconds: float,
+    speed_mps: float = 20.0,
+    radius_m: float = 0.30,
+    course_deg: float = 90.0,
+    lat0: float = 52.40,
+    lon0: float = -1.50,
+    gnss: bool = True,
+) -> list[can.Message]:
+    """A straight constant-speed drive: wheels and yaw at 50 Hz, GNSS at 10 Hz."""
+    geod = Geod(ellps="WGS84")
+    w = speed_mps / radius_m
+    frames: list[can.Message] = []
+    for i in range(round(seconds * 50)):
+        t = T0 + i * 0.02
+        frames.append(
+            encode(
+                "WHEEL_SPEEDS",
+                t,
+                WHEEL_SPEED_FL=w,
+                WHEEL_SPEED_FR=w,
+                WHEEL_SPEED_RL=w,
+                WHEEL_SPEED_RR=w,
+            )
+        )
+        frames.append(encode("YAW_RATE", t + 0.001, YAW_RATE=0.0))
+        if gnss and i % 5 == 0:
+            lon, lat, _ = geod.fwd(lon0, lat0, course_deg, speed_mps * i * 0.02)
+            frames.append(
+                encode(
+                    "GNSS_STATUS",
+                    t + 0.002,
+                    FIX_TYPE=3,
+                    NUM_SATS=10,
+                    HDOP=0.9,
+                    SPEED=speed_mps,
+                    COURSE=course_deg,
+                )
+            )
+            frames.append(encode("GNSS_POSITION", t + 0.003, LATITUDE=lat, LONGITUDE=lon))
+    return frames
+
+
+def asc_line(msg: can.Message, t0: float = T0) -> str:
+    """One ASC frame line, timestamps relative to the header date ``t0``."""
+    data = " ".join(f"{b:02X}" for b in msg.data)
+    return f"{msg.timestamp - t0:.6f} 1  {msg.arbitration_id:X} Rx d {len(msg.data)} {data}"
+
+
+def write_asc(path: Path, frames: Iterable[can.Message | str], t0: float = T0) -> Path:
+    """An ASC log whose header date is ``t0`` (UTC); strings are written as raw lines."""
+    stamp = _asc_date(t0)
+    lines = [
+        f"date {stamp}",
+        "base hex  timestamps absolute",
+        "internal events logged",
+        f"Begin Triggerblock {stamp}",
+    ]
+    lines += [item if isinstance(item, str) else asc_line(item, t0) for item in frames]
+    lines.append("End TriggerBlock")
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def _asc_date(t0: float) -> str:
+    from datetime import UTC, datetime
+
+    d = datetime.fromtimestamp(t0, tz=UTC)
+    hour = d.hour % 12 or 12
+    ampm = "am" if d.hour < 12 else "pm"
+    ms = round((t0 - math.floor(t0)) * 1000)
+    return f"{d:%a %b %d} {hour:02d}:{d:%M:%S}.{ms:03d} {ampm} {d.year}"
+
+
+def write_config(path: Path, text: str) -> Path:
+    """A config file next to a copy-free reference to the shipped DBC (absolute path)."""
+    path.write_text(text.replace("@DBC@", str(REFERENCE_DBC)), encoding="utf-8")
+    return path
+
+
+REFERENCE_SIGNALS = """
+[signals]
+wheel_fl = "WHEEL_SPEEDS.WHEEL_SPEED_FL"
+wheel_fr = "WHEEL_SPEEDS.WHEEL_SPEED_FR"
+wheel_rl = "WHEEL_SPEEDS.WHEEL_SPEED_RL"
+wheel_rr = "WHEEL_SPEEDS.WHEEL_SPEED_RR"
+yaw_rate = "YAW_RATE.YAW_RATE"
+gnss_lat = "GNSS_POSITION.LATITUDE"
+gnss_lon = "GNSS_POSITION.LONGITUDE"
+gnss_fix = "GNSS_STATUS.FIX_TYPE"
+gnss_hdop = "GNSS_STATUS.HDOP"
+gnss_speed = "GNSS_STATUS.SPEED"
+gnss_course = "GNSS_STATUS.COURSE"
+"""
+
+REFERENCE_CONFIG = (
+    """
+[can]
+dbc = ["@DBC@"]
+"""
+    + REFERENCE_SIGNALS
+    + """
+[model]
+path = "none"
+"""
+)

@@ -1,0 +1,143 @@
+"""The pure pipeline: the fix grid, mode and status, outages, reversing, standstill."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import pytest
+from helpers import REFERENCE_CONFIG, T0, encode, straight_drive, write_config
+
+from whonetd.app import build_pipeline
+from whonetd.config import load_config
+from whonetd.fix import Fix
+from whonetd.geodesy import geodesic
+from whonetd.pipeline import Outage, Pipeline
+
+
+def _pipeline(tmp_path: Path, **kwargs: object) -> Pipeline:
+    config = load_config(write_config(tmp_path / "c.toml", REFERENCE_CONFIG))
+    return build_pipeline(config, **kwargs)  # type: ignore[arg-type]
+
+
+def _run(pipeline: Pipeline, frames: list[can.Message]) -> list[Fix]:
+    fixes: list[Fix] = []
+    for msg in frames:
+        fixes += pipeline.feed(msg)
+    return fixes + pipeline.finish()
+
+
+def test_fixes_lie_on_the_grid_of_frame_time_from_the_first_frame(tmp_path: Path) -> None:
+    fixes = _run(_pipeline(tmp_path), straight_drive(5.0))
+    assert [round(f.t, 6) for f in fixes] == [round(0.1 * i, 6) for i in range(50)]
+    assert fixes[12].time_unix == pytest.approx(T0 + 1.2)
+    assert fixes[12].tpv()["time"] == "2025-12-12T10:00:01.200Z"
+
+
+def test_a_fix_includes_every_frame_at_or_before_its_time(tmp_path: Path) -> None:
+    pipeline = _pipeline(tmp_path)
+    w = 10.0
+    wheels = dict(WHEEL_SPEED_FL=w, WHEEL_SPEED_FR=w, WHEEL_SPEED_RL=w, WHEEL_SPEED_RR=w)
+    assert pipeline.feed(encode("WHEEL_SPEEDS", T0, **wheels)) == []
+    assert pipeline.feed(encode("WHEEL_SPEEDS", T0 + 0.1, **wheels)) == [pipeline.latest]
+    # The frame stamped exactly at 0.1 s belongs to the fix at 0.1 s, emitted by the next one.
+    [fix] = pipeline.feed(encode("WHEEL_SPEEDS", T0 + 0.12, **wheels))
+    assert fix.t == pytest.approx(0.1) and fix.speed_mps == pytest.approx(3.0)
+
+
+def test_mode_1_until_gnss_then_status_6(tmp_path: Path) -> None:
+    fixes = _run(_pipeline(tmp_path), straight_drive(3.0))
+    assert fixes[0].mode == 1 and "lat" not in fixes[0].tpv()
+    assert all(f.mode == 2 and f.status == 6 for f in fixes[2:])
+    tpv = fixes[-1].tpv()
+    assert set(tpv) >= {
+        "class",
+        "device",
+        "time",
+        "t",
+        "mode",
+        "status",
+        "lat",
+        "lon",
+        "track",
+        "speed",
+        "eph",
+        "outage_s",
+        "corrector",
+    }
+    assert tpv["corrector"] == "physics" and tpv["speed"] == pytest.approx(20.0, abs=0.01)
+
+
+def test_outage_window_turns_fixes_to_status_5(tmp_path: Path) -> None:
+    pipeline = _pipeline(tmp_path, outages=(Outage(10.0, 20.0),))
+    fixes = _run(pipeline, straight_drive(40.0))
+    inside = [f for f in fixes if 10.0 <= f.t < 30.0]
+    after = [f for f in fixes if f.t >= 31.0]
+    assert inside and all(f.status == 5 for f in inside)
+    assert all(f.status == 6 and f.outage_s == 0.0 for f in after)
+    last_inside = inside[-1]
+    assert last_inside.outage_s == pytest.approx(last_inside.t - 9.903, abs=0.11)
+    assert pipeline.counters.gnss_ignored_outage == 200
+
+
+def test_status_5_when_gnss_stops(tmp_path: Path) -> None:
+    frames = [
+        m for m in straight_drive(20.0) if not (m.arbitration_id == 0x3C0 and m.timestamp > T0 + 10)
+    ]
+    fixes = _run(_pipeline(tmp_path), frames)
+    assert fixes[95].status == 6 and fixes[150].status == 5
+    assert fixes[150].outage_s == pytest.approx(15.0 - 9.903, abs=0.11)
+
+
+def test_dead_reckoned_distance_matches_the_wheels(tmp_path: Path) -> None:
+    frames = [
+        m for m in straight_drive(30.0) if not (m.arbitration_id == 0x3C0 and m.timestamp > T0 + 5)
+    ]
+    fixes = _run(_pipeline(tmp_path), frames)
+    a, b = fixes[100], fixes[-1]
+    dist, az = geodesic(a.lat, a.lon, b.lat, b.lon)
+    assert dist == pytest.approx(20.0 * (b.t - a.t), rel=2e-3)
+    assert az == pytest.approx(90.0, abs=0.5)
+
+
+def test_reversing_moves_backwards_with_negative_speed(tmp_path: Path) -> None:
+    pipeline = _pipeline(tmp_path)
+    fixes = _run(pipeline, straight_drive(5.0, speed_mps=5.0))
+    start = fixes[-1]
+    w = -2.0 / 0.30
+    back = [
+        encode(
+            "WHEEL_SPEEDS",
+            T0 + 5.0 + i * 0.02,
+            WHEEL_SPEED_FL=w,
+            WHEEL_SPEED_FR=w,
+            WHEEL_SPEED_RL=w,
+            WHEEL_SPEED_RR=w,
+        )
+        for i in range(250)
+    ]
+    fixes = _run(pipeline, back)
+    end = fixes[-1]
+    assert end.speed_mps == pytest.approx(-2.0, abs=0.05)
+    dist, az = geodesic(start.lat, start.lon, end.lat, end.lon)
+    assert dist == pytest.approx(2.0 * (end.t - 5.0) - 5.0 * (5.0 - start.t), abs=0.2)
+    assert az == pytest.approx(270.0, abs=2.0), "reversing east-facing car moves west"
+    assert end.track_deg == pytest.approx(90.0, abs=1.0), "the nose still points east"
+
+
+def test_standstill_stays_put(tmp_path: Path) -> None:
+    pipeline = _pipeline(tmp_path)
+    fixes = _run(pipeline, straight_drive(3.0, speed_mps=5.0))
+    start = fixes[-1]
+    still = [encode("WHEEL_SPEEDS", T0 + 3.0 + i * 0.02) for i in range(500)]
+    end = _run(pipeline, still)[-1]
+    assert end.speed_mps == 0.0
+    assert geodesic(start.lat, start.lon, end.lat, end.lon)[0] < 0.5
+
+
+def test_out_of_order_frames_are_counted_not_fatal(tmp_path: Path) -> None:
+    pipeline = _pipeline(tmp_path)
+    frames = straight_drive(2.0)
+    frames.insert(50, encode("WHEEL_SPEEDS", T0 - 5.0))
+    fixes = _run(pipeline, frames)
+    assert pipeline.counters.out_of_order == 1 and len(fixes) == 20

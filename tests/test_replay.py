@@ -1,0 +1,146 @@
+"""Replay of recorded logs: every format, damage counted, UTC timestamps, summary, exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import can
+import pytest
+from helpers import T0, asc_line, encode, straight_drive, write_asc
+
+from whonetd.cli import main
+from whonetd.replay import LogFrames, Pacer
+
+
+def _frames(seconds: float = 3.0) -> list[can.Message]:
+    return straight_drive(seconds)
+
+
+def test_asc_header_date_is_read_as_utc_absolute(tmp_path: Path) -> None:
+    frames = _frames(1.0)
+    log = write_asc(tmp_path / "d.asc", frames)
+    read = list(LogFrames(log))
+    assert len(read) == len(frames)
+    assert read[0].timestamp == pytest.approx(T0, abs=1e-6)
+    assert read[-1].timestamp == pytest.approx(frames[-1].timestamp, abs=1e-6)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".csv", ".trc", ".blf"])
+def test_python_can_formats_round_trip(tmp_path: Path, suffix: str) -> None:
+    frames = _frames(1.0)
+    path = tmp_path / f"d{suffix}"
+    with can.Logger(path) as writer:
+        for msg in frames:
+            writer.on_message_received(msg)
+    reader = LogFrames(path)
+    read = list(reader)
+    assert len(read) == len(frames) and reader.damaged == 0
+    assert read[10].arbitration_id == frames[10].arbitration_id
+    assert bytes(read[10].data) == bytes(frames[10].data)
+    assert read[10].timestamp == pytest.approx(frames[10].timestamp, abs=1e-3)
+
+
+def test_damaged_asc_lines_are_counted_and_reading_resumes(tmp_path: Path) -> None:
+    frames = _frames(1.0)
+    lines: list[can.Message | str] = list(frames)
+    lines.insert(10, "0.200000 1  B0 Rx d 8 ZZ 1A 0B 1A 0B 1A 0B 1A")  # bad hex: reader raises
+    lines.insert(20, "0.300000 1  garbage")  # frame-like, skipped silently by python-can
+    log = write_asc(tmp_path / "d.asc", lines)
+    reader = LogFrames(log)
+    read = list(reader)
+    assert len(read) == len(frames)
+    assert reader.damaged == 2
+    assert [m.timestamp for m in read] == pytest.approx([m.timestamp for m in frames])
+
+
+def test_damaged_candump_line_is_counted(tmp_path: Path) -> None:
+    frames = _frames(0.5)
+    path = tmp_path / "d.log"
+    with can.Logger(path) as writer:
+        for msg in frames:
+            writer.on_message_received(msg)
+    text = path.read_text().splitlines()
+    text.insert(5, "(1765533600.1) vcan0 0B0#ZZ")
+    path.write_text("\n".join(text) + "\n")
+    reader = LogFrames(path)
+    assert len(list(reader)) == len(frames) and reader.damaged == 1
+
+
+def test_truncated_blf_stops_at_the_damage(tmp_path: Path) -> None:
+    path = tmp_path / "d.blf"
+    with can.Logger(path) as writer:
+        for msg in _frames(2.0):
+            writer.on_message_received(msg)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3] + b"\x00garbage" * 20)
+    reader = LogFrames(path)
+    read = list(reader)
+    assert 0 < len(read) < len(_frames(2.0))
+
+
+def test_replay_summary_line_and_exit_0(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    lines: list[can.Message | str] = list(_frames(3.0))
+    lines.insert(7, "0.100000 1  B0 Rx d 8 ZZ")
+    bad_dlc = encode("WHEEL_SPEEDS", T0 + 1.5)
+    lines.insert(30, asc_line(bad_dlc).replace("d 8 ", "d 4 ").rsplit(" ", 4)[0])
+    lines.insert(
+        40,
+        asc_line(
+            can.Message(
+                timestamp=T0 + 1.6, arbitration_id=0x7FF, is_extended_id=False, data=bytes(8)
+            )
+        ),
+    )
+    log = write_asc(tmp_path / "drive.asc", lines)
+    out = tmp_path / "fixes.jsonl"
+    assert (
+        main(["--replay", str(log), "--fast", "--model", "none", "--output-jsonl", str(out)]) == 0
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert err[0].startswith(
+        "whonetd: replayed drive.asc: 362 frames (1 damaged, 1 undecodable), "
+        "30 fixes, 3.0 s of log in "
+    )
+    fixes = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(fixes) == 30 and fixes[0]["t"] == 0.0 and fixes[-1]["t"] == 2.9
+
+
+def test_missing_log_is_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--replay", str(tmp_path / "none.asc"), "--model", "none"]) == 2
+    assert capsys.readouterr().err == f"whonetd: {tmp_path / 'none.asc'}: no such log file\n"
+
+
+def test_log_without_readable_frame_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = write_asc(tmp_path / "empty.asc", ["0.1 1  B0 Rx d 8 QQ"])
+    assert main(["--replay", str(log), "--fast", "--model", "none"]) == 2
+    assert capsys.readouterr().err == f"whonetd: {log}: no readable frame in the log\n"
+
+
+def test_unsupported_format_is_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "drive.txt"
+    log.write_text("x")
+    assert main(["--replay", str(log), "--model", "none"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"whonetd: {log}: unsupported log format '.txt'") and err.count("\n") == 1
+
+
+def test_bad_arguments_are_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--outage", "10"]) == 2
+    assert capsys.readouterr().err == (
+        "whonetd: command line: --outage '10': expected START:DURATION in seconds\n"
+    )
+    assert main(["--frobnicate"]) == 2
+    assert "unrecognized arguments: --frobnicate" in capsys.readouterr().err
+
+
+def test_pacer_holds_frames_to_recorded_pace() -> None:
+    now = [100.0]
+    pacer = Pacer(speed=10.0, clock=lambda: now[0])
+    assert pacer.delay(T0) == 0.0
+    assert pacer.delay(T0 + 5.0) == pytest.approx(0.5)
+    now[0] = 101.0
+    assert pacer.delay(T0 + 5.0) == 0.0

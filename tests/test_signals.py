@@ -1,0 +1,378 @@
+"""Decoding through the config mapping, checked against independent encodings (contract §2-3)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+from cantools.database.can import Database, Message, Signal
+from helpers import FORD_DBC, REFERENCE_CONFIG, REFERENCE_DBC, T0, encode, write_config
+
+from whonetd.config import load_config
+from whonetd.samples import GnssFix, WheelSpeeds, YawRate
+from whonetd.signals import Decoder
+
+# The contract's table (section 3), typed in independently of dbc/whonet.dbc:
+# (message, id, [(signal, start, length, signed, scale, unit, min, max)]).
+CONTRACT_TABLE = [
+    (
+        "WHEEL_SPEEDS",
+        0x0B0,
+        [
+            ("WHEEL_SPEED_FL", 0, 16, True, 0.01, "rad/s", -300, 300),
+            ("WHEEL_SPEED_FR", 16, 16, True, 0.01, "rad/s", -300, 300),
+            ("WHEEL_SPEED_RL", 32, 16, True, 0.01, "rad/s", -300, 300),
+            ("WHEEL_SPEED_RR", 48, 16, True, 0.01, "rad/s", -300, 300),
+        ],
+    ),
+    (
+        "YAW_RATE",
+        0x0B1,
+        [
+            ("YAW_RATE", 0, 16, True, 0.0001, "rad/s", -3, 3),
+            ("ACCEL_X", 16, 16, True, 0.001, "m/s^2", -30, 30),
+            ("ACCEL_Y", 32, 16, True, 0.001, "m/s^2", -30, 30),
+        ],
+    ),
+    (
+        "GNSS_POSITION",
+        0x3C0,
+        [
+            ("LATITUDE", 0, 32, True, 1e-7, "deg", -90, 90),
+            ("LONGITUDE", 32, 32, True, 1e-7, "deg", -180, 180),
+        ],
+    ),
+    (
+        "GNSS_STATUS",
+        0x3C1,
+        [
+            ("FIX_TYPE", 0, 3, False, 1, "", 0, 7),
+            ("NUM_SATS", 8, 6, False, 1, "", 0, 63),
+            ("HDOP", 16, 8, False, 0.1, "", 0, 25.5),
+            ("SPEED", 24, 16, False, 0.01, "m/s", 0, 655.35),
+            ("COURSE", 40, 16, False, 0.01, "deg", 0, 360),
+        ],
+    ),
+]
+
+
+def _contract_db() -> Database:
+    messages = []
+    for name, frame_id, signals in CONTRACT_TABLE:
+        sigs = [
+            Signal(
+                sig,
+                start,
+                length,
+                byte_order="little_endian",
+                is_signed=signed,
+                conversion=cantools.database.conversion.BaseConversion.factory(scale, 0),
+                minimum=lo,
+                maximum=hi,
+                unit=unit or None,
+            )
+            for sig, start, length, signed, scale, unit, lo, hi in signals
+        ]
+        messages.append(Message(frame_id, name, 8, sigs))
+    return Database(messages)
+
+
+def _decoder(tmp_path: Path, text: str = REFERENCE_CONFIG) -> Decoder:
+    return Decoder.from_config(load_config(write_config(tmp_path / "c.toml", text)))
+
+
+def _frame(db: Database, name: str, t: float, **values: float) -> can.Message:
+    message = db.get_message_by_name(name)
+    full = {s.name: 0 for s in message.signals} | values
+    return can.Message(
+        timestamp=t,
+        arbitration_id=message.frame_id,
+        is_extended_id=False,
+        data=message.encode(full),
+    )
+
+
+def test_shipped_dbc_is_exactly_the_contract_table() -> None:
+    shipped = cantools.database.load_file(REFERENCE_DBC)
+    for name, frame_id, signals in CONTRACT_TABLE:
+        message = shipped.get_message_by_name(name)
+        assert (message.frame_id, message.length) == (frame_id, 8)
+        for sig, start, length, signed, scale, unit, lo, hi in signals:
+            s = message.get_signal_by_name(sig)
+            assert (s.start, s.length, s.is_signed, s.byte_order) == (
+                start,
+                length,
+                signed,
+                "little_endian",
+            )
+            assert s.scale == pytest.approx(scale) and s.offset == 0
+            assert (s.unit or "") == unit and (s.minimum, s.maximum) == (lo, hi)
+
+
+def test_reference_layout_decodes_independent_encodings(tmp_path: Path) -> None:
+    db = _contract_db()
+    decoder = _decoder(tmp_path)
+    [wheels] = decoder.decode(
+        _frame(
+            db,
+            "WHEEL_SPEEDS",
+            T0,
+            WHEEL_SPEED_FL=66.67,
+            WHEEL_SPEED_FR=-12.34,
+            WHEEL_SPEED_RL=0.01,
+            WHEEL_SPEED_RR=299.99,
+        )
+    )
+    assert isinstance(wheels, WheelSpeeds) and wheels.t == T0
+    assert (wheels.fl, wheels.fr, wheels.rl, wheels.rr) == pytest.approx(
+        (66.67, -12.34, 0.01, 299.99), abs=1e-9
+    )
+    [yaw] = decoder.decode(_frame(db, "YAW_RATE", T0, YAW_RATE=-0.1234))
+    assert isinstance(yaw, YawRate) and yaw.rad_s == pytest.approx(-0.1234)
+    assert (
+        decoder.decode(_frame(db, "GNSS_STATUS", T0, FIX_TYPE=3, HDOP=1.2, SPEED=13.9, COURSE=87.5))
+        == []
+    )
+    [fix] = decoder.decode(
+        _frame(db, "GNSS_POSITION", T0 + 0.05, LATITUDE=52.4068123, LONGITUDE=-1.5197456)
+    )
+    assert isinstance(fix, GnssFix)
+    assert (fix.lat, fix.lon) == pytest.approx((52.4068123, -1.5197456), abs=1e-9)
+    assert (fix.fix_type, fix.hdop, fix.speed_mps, fix.course_deg) == pytest.approx(
+        (3, 1.2, 13.9, 87.5)
+    )
+
+
+def test_unmapped_ids_are_dropped_before_decoding(tmp_path: Path) -> None:
+    decoder = _decoder(tmp_path)
+    assert decoder.decode(can.Message(timestamp=T0, arbitration_id=0x123, data=b"\xff" * 8)) == []
+    assert (
+        decoder.decode(
+            can.Message(timestamp=T0, arbitration_id=0x0B0, is_extended_id=True, data=bytes(8))
+        )
+        == []
+    )
+    assert (decoder.counters.frames, decoder.counters.unmapped) == (2, 2)
+    assert decoder.counters.undecodable == 0
+
+
+def test_wrong_dlc_is_counted_and_skipped(tmp_path: Path) -> None:
+    decoder = _decoder(tmp_path)
+    good = encode("WHEEL_SPEEDS", T0, WHEEL_SPEED_FL=1)
+    short = can.Message(
+        timestamp=T0, arbitration_id=0x0B0, is_extended_id=False, data=good.data[:5], dlc=5
+    )
+    assert decoder.decode(short) == []
+    assert decoder.counters.undecodable == 1
+    assert decoder.counters.by_reason == {"wrong_dlc": 1}
+    assert len(decoder.decode(good)) == 1
+
+
+def test_values_outside_the_dbc_range_are_invalid(tmp_path: Path) -> None:
+    decoder = _decoder(tmp_path)
+    raw = bytearray(encode("YAW_RATE", T0, YAW_RATE=0.0).data)
+    raw[0:2] = (31000).to_bytes(2, "little", signed=True)  # 3.1 rad/s > max 3
+    assert (
+        decoder.decode(
+            can.Message(timestamp=T0, arbitration_id=0x0B1, is_extended_id=False, data=raw)
+        )
+        == []
+    )
+    assert decoder.counters.invalid == 1
+
+
+def test_gnss_pairs_within_100_ms_and_needs_a_fix_type(tmp_path: Path) -> None:
+    decoder = _decoder(tmp_path)
+    decoder.decode(encode("GNSS_STATUS", T0, FIX_TYPE=1))
+    assert decoder.decode(encode("GNSS_POSITION", T0 + 0.01, LATITUDE=52.0, LONGITUDE=-1.0)) == []
+    assert decoder.counters.gnss_no_fix == 1
+    decoder.decode(encode("GNSS_STATUS", T0 + 0.1, FIX_TYPE=2))
+    [fix] = decoder.decode(encode("GNSS_POSITION", T0 + 0.11, LATITUDE=52.0, LONGITUDE=-1.0))
+    assert fix.fix_type == 2
+    # The fix type is stale after a second without GNSS_STATUS.
+    assert decoder.decode(encode("GNSS_POSITION", T0 + 1.2, LATITUDE=52.0, LONGITUDE=-1.0)) == []
+
+
+def test_split_lat_lon_frames_pair_only_when_close(tmp_path: Path) -> None:
+    dbc = tmp_path / "split.dbc"
+    dbc.write_text(
+        'VERSION ""\nNS_ :\nBS_:\nBU_: X\n'
+        'BO_ 16 LAT: 8 X\n SG_ LAT : 0|32@1- (1e-07,0) [-90|90] "deg" X\n'
+        'BO_ 17 LON: 8 X\n SG_ LON : 0|32@1- (1e-07,0) [-180|180] "deg" X\n'
+        + REFERENCE_DBC.read_text().split("BU_: ABS GNSS WHONETD\n", 1)[1]
+    )
+    text = (
+        REFERENCE_CONFIG.replace(str(REFERENCE_DBC), "@X@")
+        .replace("@DBC@", str(dbc))
+        .replace('"GNSS_POSITION.LATITUDE"', '"LAT.LAT"')
+        .replace('"GNSS_POSITION.LONGITUDE"', '"LON.LON"')
+        .replace('gnss_fix = "GNSS_STATUS.FIX_TYPE"\n', "")
+    )
+    decoder = _decoder(tmp_path, text)
+    db = cantools.database.load_file(dbc)
+    assert decoder.decode(_frame(db, "LAT", T0, LAT=52.1)) == []
+    assert decoder.decode(_frame(db, "LON", T0 + 0.15, LON=-1.1)) == []  # too far apart
+    [fix] = decoder.decode(_frame(db, "LAT", T0 + 0.2, LAT=52.2))
+    assert (fix.lat, fix.lon, fix.t) == pytest.approx((52.2, -1.1, T0 + 0.2))
+
+
+FORD_CONFIG = """
+[can]
+dbc = ["@FORD@"]
+[signals]
+wheel_fl = "WheelSpeed.WhlFl_W_Meas"
+wheel_fr = "WheelSpeed.WhlFr_W_Meas"
+wheel_rl = "WheelSpeed.WhlRl_W_Meas"
+wheel_rr = "WheelSpeed.WhlRr_W_Meas"
+wheel_dir_fl = "WheelData.WhlDirFl_D_Actl"
+wheel_dir_fr = "WheelData.WhlDirFr_D_Actl"
+wheel_dir_rl = "WheelData.WhlDirRl_D_Actl"
+wheel_dir_rr = "WheelData.WhlDirRr_D_Actl"
+[model]
+path = "none"
+"""
+
+
+@pytest.mark.skipif(not FORD_DBC.is_file(), reason=f"real Ford DBC not found at {FORD_DBC}")
+def test_ford_wheelspeed_big_endian_rad_s_with_direction(tmp_path: Path) -> None:
+    decoder = _decoder(tmp_path, FORD_CONFIG.replace("@FORD@", str(FORD_DBC)))
+    assert (0x217, False) in decoder.frame_ids and (0x216, False) in decoder.frame_ids
+    ford = cantools.database.load_file(FORD_DBC, strict=False)
+    [forward] = decoder.decode(
+        _frame(
+            ford,
+            "WheelSpeed",
+            T0,
+            WhlFl_W_Meas=40.5,
+            WhlFr_W_Meas=40.25,
+            WhlRl_W_Meas=39.99,
+            WhlRr_W_Meas=40.0,
+        )
+    )
+    assert (forward.fl, forward.fr, forward.rl, forward.rr) == pytest.approx(
+        (40.5, 40.25, 39.99, 40.0), abs=1e-9
+    )
+    # WheelData says backward (value table: 1 "Backward") for all four wheels.
+    decoder.decode(
+        _frame(
+            ford,
+            "WheelData",
+            T0 + 0.01,
+            WhlDirFl_D_Actl=1,
+            WhlDirFr_D_Actl=1,
+            WhlDirRl_D_Actl=1,
+            WhlDirRr_D_Actl=1,
+        )
+    )
+    [backward] = decoder.decode(
+        _frame(
+            ford,
+            "WheelSpeed",
+            T0 + 0.02,
+            WhlFl_W_Meas=3.0,
+            WhlFr_W_Meas=3.0,
+            WhlRl_W_Meas=3.0,
+            WhlRr_W_Meas=3.0,
+        )
+    )
+    assert (backward.fl, backward.rl) == pytest.approx((-3.0, -3.0))
+
+
+TOYOTA_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: ABS
+BO_ 170 WHEEL_SPEEDS: 8 ABS
+ SG_ WHEEL_SPEED_FR : 7|16@0+ (0.01,-67.67) [0|250] "kph" XXX
+ SG_ WHEEL_SPEED_FL : 23|16@0+ (0.01,-67.67) [0|250] "kph" XXX
+ SG_ WHEEL_SPEED_RR : 39|16@0+ (0.01,-67.67) [0|250] "kph" XXX
+ SG_ WHEEL_SPEED_RL : 55|16@0+ (0.01,-67.67) [0|250] "kph" XXX
+BO_ 36 KINEMATICS: 8 ABS
+ SG_ YAW_RATE : 1|10@0+ (1,-512) [-500|500] "deg/sec" XXX
+ SG_ ACCEL_Y : 33|10@0+ (1,-512) [-500|500] "" XXX
+ SG_ STEERING_TORQUE : 29|10@0+ (1,-512) [-500|500] "" XXX
+ SG_ OVERLAP : 30|4@0+ (1,0) [0|15] "" XXX
+"""
+
+TOYOTA_CONFIG = """
+[can]
+dbc = ["@TOYOTA@"]
+[signals]
+wheel_fl = "WHEEL_SPEEDS.WHEEL_SPEED_FL"
+wheel_fr = "WHEEL_SPEEDS.WHEEL_SPEED_FR"
+wheel_rl = "WHEEL_SPEEDS.WHEEL_SPEED_RL"
+wheel_rr = "WHEEL_SPEEDS.WHEEL_SPEED_RR"
+yaw_rate = "KINEMATICS.YAW_RATE"
+[units]
+yaw_rate_sign = -1
+[vehicle]
+wheel_radius_m = 0.35
+[model]
+path = "none"
+"""
+
+
+def test_toyota_style_kph_big_endian_deg_s_and_lenient_dbc(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    dbc = tmp_path / "toyota.dbc"
+    dbc.write_text(TOYOTA_DBC)
+    with pytest.raises(Exception):  # noqa: B017 - cantools' own error type for overlaps
+        cantools.database.load_file(dbc, strict=True)
+    with caplog.at_level(logging.WARNING):
+        decoder = _decoder(tmp_path, TOYOTA_CONFIG.replace("@TOYOTA@", str(dbc)))
+    warnings = [r for r in caplog.records if "without strict checks" in r.getMessage()]
+    assert len(warnings) == 1 and str(dbc) in warnings[0].getMessage()
+    # Encode with the same layout minus the overlapping signal (cantools cannot encode overlaps).
+    db = cantools.database.load_string(
+        TOYOTA_DBC.replace(' SG_ OVERLAP : 30|4@0+ (1,0) [0|15] "" XXX\n', "")
+    )
+    [w] = decoder.decode(
+        _frame(
+            db,
+            "WHEEL_SPEEDS",
+            T0,
+            WHEEL_SPEED_FL=36.0,
+            WHEEL_SPEED_FR=36.0,
+            WHEEL_SPEED_RL=72.0,
+            WHEEL_SPEED_RR=0.0,
+        )
+    )
+    assert w.fl == pytest.approx(10.0 / 0.35) and w.rl == pytest.approx(20.0 / 0.35)
+    [y] = decoder.decode(_frame(db, "KINEMATICS", T0, YAW_RATE=10))
+    assert y.rad_s == pytest.approx(-math.radians(10))
+
+
+def test_units_override_the_dbc_unit_string(tmp_path: Path) -> None:
+    text = REFERENCE_CONFIG + '\n[units]\nwheel = "rpm"\n'
+    decoder = _decoder(tmp_path, text)
+    [w] = decoder.decode(
+        encode(
+            "WHEEL_SPEEDS",
+            T0,
+            WHEEL_SPEED_FL=60.0,
+            WHEEL_SPEED_FR=60.0,
+            WHEEL_SPEED_RL=60.0,
+            WHEEL_SPEED_RR=60.0,
+        )
+    )
+    assert w.fl == pytest.approx(2 * math.pi)
+
+
+def test_several_dbc_files_at_once(tmp_path: Path) -> None:
+    extra = tmp_path / "extra.dbc"
+    extra.write_text(
+        'VERSION ""\nNS_ :\nBS_:\nBU_: X\n'
+        'BO_ 512 GYRO: 8 X\n SG_ Z : 0|16@1- (0.01,0) [-300|300] "deg/s" X\n'
+    )
+    text = REFERENCE_CONFIG.replace('dbc = ["@DBC@"]', f'dbc = ["@DBC@", "{extra}"]').replace(
+        '"YAW_RATE.YAW_RATE"', '"GYRO.Z"'
+    )
+    decoder = _decoder(tmp_path, text)
+    gyro = cantools.database.load_file(extra)
+    [y] = decoder.decode(_frame(gyro, "GYRO", T0, Z=90.0))
+    assert y.rad_s == pytest.approx(math.pi / 2)
