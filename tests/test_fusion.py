@@ -455,3 +455,34 @@ def test_displace_moves_along_the_nose_times_the_scale():
     flt.displace(0.5)
     assert flt.north_m - north == pytest.approx(0.5 * flt.wheel_scale)
     assert flt.east_m == pytest.approx(0.0, abs=1e-12)
+
+
+def test_standing_still_measures_the_gyro_bias_and_holds_the_heading():
+    """Zero angular-rate update: 20 s at a red light learn the RAV4's -0.4 deg/s."""
+    rng = np.random.default_rng(19)
+    flt = Filter(config())
+    flt.update_position(0.0, 0.0, 3.0)
+    flt.update_course(45.0, 10.0)
+    bias = math.radians(BIAS_DEG_S)
+    for _ in range(200):
+        flt.predict(0.0, (bias + rng.normal(0.0, 1.5e-3)) * DT_S, DT_S, gyro=True)
+    assert bias_error_deg_s(flt) < 0.02
+    assert abs(flt.track_deg - 45.0) < 0.1  # only the first second integrated the bias
+
+    uncalibrated = Filter(config(calibrate=False))
+    uncalibrated.update_position(0.0, 0.0, 3.0)
+    uncalibrated.update_course(45.0, 10.0)
+    for _ in range(200):
+        uncalibrated.predict(0.0, bias * DT_S, DT_S, gyro=True)
+    assert uncalibrated.track_deg == pytest.approx(45.0 - BIAS_DEG_S * 20.0)
+
+
+def test_turning_on_the_spot_is_not_taken_for_a_bias():
+    """Wheels read zero while creeping (below the sensors' threshold) but the car turns."""
+    flt = Filter(config())
+    flt.update_position(0.0, 0.0, 3.0)
+    flt.update_course(0.0, 10.0)
+    for _ in range(50):
+        flt.predict(0.0, math.radians(-5.0) * DT_S, DT_S, gyro=True)  # 5 deg/s to the right
+    assert flt.track_deg == pytest.approx(25.0, abs=0.5)
+    assert flt.yaw_bias_rad_s == 0.0

@@ -32,6 +32,7 @@ MIN_GNSS_SIGMA_M: Final = 0.1  # m, floor on a fix's claimed 1-sigma
 MAX_GNSS_SIGMA_M: Final = 1000.0  # m, a fix claiming worse is useless
 MIN_FUSE_INTERVAL_S: Final = 0.01  # s, floor on the interval used for the correlation weight
 MAX_CORRECTION_M: Final = 10.0  # m, largest displacement correction accepted by displace()
+STILL_SPEED_MPS: Final = 0.05  # m/s, slower wheels count as standing still
 MOTION_EPS_M: Final = 1e-3  # m, smaller displacements do not change the remembered direction
 
 CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of freedom
@@ -79,6 +80,8 @@ class FilterConfig:
     wheel_heading_var_rad2_per_m: float = 1e-5  # rad^2/m: heading from the wheel speed difference
     wheel_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): tyre radius drift (warm-up, pressure)
     yaw_bias_rw_rad_s_per_sqrt_s: float = 5e-6  # rad/s/sqrt(s): gyro bias drift (temperature)
+    zaru_after_s: float = 1.0  # s standing still before the gyro reading is taken as its bias
+    zaru_max_rate_deg_s: float = 1.0  # deg/s, larger readings at a standstill are a real turn
     # Initial uncertainty.
     wheel_scale_sigma0: float = 0.03  # 1: tyres within 3 % of the nominal radius
     yaw_bias_sigma0_rad_s: float = math.radians(1.0)  # rad/s
@@ -138,6 +141,7 @@ class Filter:
         self._motion_sign = 1.0  # sign of the last non-negligible displacement
         self._speed_mps = 0.0  # signed rear-axle speed of the last prediction
         self._raw_speed_mps = 0.0  # the same before the wheel scale
+        self._still_s = 0.0  # s the wheels have been standing still
         self._last_fused_speed_t_s: float | None = None
         self._track_rate_rad_s = 0.0  # clockwise track rate of the last prediction
         self._dist_since_fix_m = 0.0  # m travelled since the last fix, while heading is unknown
@@ -224,6 +228,11 @@ class Filter:
         integral of the measured yaw rate (``gyro=True``, the bias is subtracted) or the rear
         wheels' distance difference over the track width (``gyro=False``, scaled by the wheel
         scale like ``ds_m``; the bias is held). The position moves along the midpoint heading.
+
+        Standing still (``zaru_after_s`` of wheels below ``STILL_SPEED_MPS``) with the gyro
+        reading within ``zaru_max_rate_deg_s`` of the bias, the car is not turning: the
+        heading is held and the reading is fused as a measurement of the bias (a zero
+        angular-rate update), unless uncalibrated.
         """
         if (
             not _finite(ds_m, dpsi_rad, dt_s)
@@ -234,7 +243,20 @@ class Filter:
         ):
             self.ignored_inputs += 1
             return
-        self._propagate(ds_m, dpsi_rad, dt_s, gyro=gyro)
+        cfg = self.config
+        still = abs(ds_m) <= STILL_SPEED_MPS * dt_s
+        self._still_s = self._still_s + dt_s if still else 0.0
+        if (
+            gyro
+            and cfg.calibrate
+            and dt_s > 0.0
+            and self._still_s >= cfg.zaru_after_s
+            and abs(dpsi_rad / dt_s - self._x[States.YAW_BIAS_RAD_S])
+            < math.radians(cfg.zaru_max_rate_deg_s)
+        ):
+            self._zero_rate_update(dpsi_rad / dt_s, dt_s)
+        else:
+            self._propagate(ds_m, dpsi_rad, dt_s, gyro=gyro)
         self._t_s += dt_s
         if abs(ds_m) > MOTION_EPS_M:
             self._motion_sign = math.copysign(1.0, ds_m)
@@ -251,6 +273,19 @@ class Filter:
             return
         self._propagate(ds_m, 0.0, 0.0, gyro=True)
         self._finish()
+
+    def _zero_rate_update(self, rate_rad_s: float, dt_s: float) -> None:
+        """Standing still: the gyro's mean reading over ``dt_s`` is the bias plus white noise."""
+        cfg = self.config
+        self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += (
+            cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
+        )
+        self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] += cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
+        H = np.zeros((1, N_STATES))
+        H[0, States.YAW_BIAS_RAD_S] = 1.0
+        R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
+        self._kalman(np.array([rate_rad_s - self._x[States.YAW_BIAS_RAD_S]]), H, np.array([[R]]))
+        self._track_rate_rad_s = 0.0
 
     def _propagate(self, ds_m: float, dpsi_rad: float, dt_s: float, *, gyro: bool) -> None:
         """EKF time update for one odometry step (inputs already checked)."""
