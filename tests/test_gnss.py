@@ -24,7 +24,14 @@ from typing import Any
 import pytest
 
 from whonetd.errors import ConfigError
-from whonetd.gnss import GPSD_WATCH, GpsdClient, NmeaSerialReader, fix_from_tpv, parse_address
+from whonetd.gnss import (
+    GPSD_WATCH,
+    GpsdClient,
+    LineSplitter,
+    NmeaSerialReader,
+    fix_from_tpv,
+    parse_address,
+)
 from whonetd.nmea import NmeaParser
 from whonetd.samples import GnssFix
 
@@ -428,3 +435,41 @@ def test_serial_reader_refuses_a_non_standard_baud() -> None:
     with pytest.raises(ConfigError) as err:
         NmeaSerialReader("/dev/ttyACM0", baud=12345)
     assert str(err.value).startswith("NMEA device /dev/ttyACM0: baud 12345 is not one of 4800,")
+
+
+def test_serial_reader_on_a_fifo_waits_for_writers_and_outlives_them(tmp_path: Path) -> None:
+    fifo = tmp_path / "nmea.fifo"
+    os.mkfifo(fifo)
+    lines = DRIVE.read_bytes().splitlines(keepends=True)
+    reader = NmeaSerialReader(fifo, clock=counting_clock(), backoff_initial_s=0.01)
+
+    def write(data: bytes) -> None:
+        fd = os.open(fifo, os.O_WRONLY)
+        try:
+            os.write(fd, data)
+        finally:
+            os.close(fd)
+
+    async def body(fixes: list[GnssFix]) -> None:
+        await until(lambda: reader.state == "up")
+        await asyncio.sleep(0.05)
+        assert reader.counters["disconnects"] == 0  # no writer yet is not a hangup
+        write(b"".join(lines[:70]))
+        await until(lambda: len(fixes) == 10)
+        await until(lambda: reader.counters["disconnects"] == 1 and reader.state == "up")
+        write(b"".join(lines[70:]))
+        await until(lambda: len(fixes) == 20)
+
+    fixes = asyncio.run(with_source(reader, body))
+    assert check_against_drive(fixes, drive_fixes()) == list(range(20))
+
+
+def test_line_splitter_drops_overlong_lines_whole() -> None:
+    lines = LineSplitter(8)
+    assert lines.feed(b"ab\r\ncd") == [b"ab\r"]
+    assert lines.feed(b"efghijkl") == []  # 10 bytes without LF: dropped, up to the next LF
+    assert lines.feed(b"mn\nop\n") == [b"op"]
+    assert lines.feed(b"0123456789\nxy") == []  # a whole line over the limit
+    assert lines.overflows == 2
+    assert lines.end() == b"xy"
+    assert lines.end() == b""

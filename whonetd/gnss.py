@@ -170,7 +170,7 @@ def fix_from_tpv(report: dict[str, Any], t: float, hdop: float | None) -> GnssFi
 
     ``fix_type`` is the TPV ``mode`` (2 or 3); ``speed`` (m/s) and ``track`` (degrees from
     true north) become ``speed_mps`` and ``course_deg``; TPV has no HDOP, so ``hdop`` is the
-    latest SKY report's, passed in by the caller.
+    latest SKY report's (kept across reconnections), passed in by the caller.
     """
     mode = report.get("mode")
     if not isinstance(mode, int) or isinstance(mode, bool) or mode < 2:
@@ -196,10 +196,10 @@ def fix_from_tpv(report: dict[str, Any], t: float, hdop: float | None) -> GnssFi
 
 
 def _count(
-    counters: dict[str, int], log: RateLimitedLogger, name: str, msg: str, *args: object
+    counters: dict[str, int], log: RateLimitedLogger, name: str, msg: str, *args: object, n: int = 1
 ) -> None:
-    """Bump ``counters[name]`` and log it as a warning, rate-limited per counter name."""
-    counters[name] += 1
+    """Add ``n`` to ``counters[name]`` and log it as a warning, rate-limited per counter name."""
+    counters[name] += n
     log.warning(name, msg + " (%d so far)", *args, counters[name])
 
 
@@ -238,12 +238,16 @@ class GpsdClient:
         self.last_fix: GnssFix | None = None
         self._log = RateLimitedLogger(LOG)
 
-    def _count(self, name: str, msg: str, *args: object) -> None:
-        """Bump a counter and log it, rate-limited per counter name."""
-        _count(self.counters, self._log, name, msg, *args)
+    def _count(self, name: str, msg: str, *args: object, n: int = 1) -> None:
+        """Add ``n`` to a counter and log it, rate-limited per counter name."""
+        _count(self.counters, self._log, name, msg, *args, n=n)
 
     async def run(self, on_fix: OnFix, stop: asyncio.Event) -> None:
-        """Deliver fixes to ``on_fix`` until ``stop`` is set; never raises on gpsd's faults."""
+        """Deliver fixes to ``on_fix`` until ``stop`` is set; never raises on gpsd's faults.
+
+        ``on_fix`` runs in the event loop's thread and must not block; an exception from it
+        is a bug of the caller and ends ``run``.
+        """
         try:
             while not stop.is_set():
                 try:
@@ -297,10 +301,11 @@ class GpsdClient:
                 overflows = lines.overflows
                 complete = lines.feed(data) if data else [lines.end()]
                 if lines.overflows > overflows:
-                    self._count("too_long", "gpsd %s: report too long", self.address)
+                    n = lines.overflows - overflows
+                    self._count("too_long", "gpsd %s: report too long", self.address, n=n)
                 for line in complete:
                     self.backoff.reset()
-                    fix = self.handle_line(line, t) if line else None
+                    fix = self.handle_line(line, t) if line.strip() else None
                     if fix is not None:
                         on_fix(fix)
                 if not data:
@@ -382,9 +387,9 @@ class NmeaSerialReader:
         self._lines = LineSplitter(max_line_bytes)
         self._log = RateLimitedLogger(LOG)
 
-    def _count(self, name: str, msg: str, *args: object) -> None:
-        """Bump one of the reader's own counters and log it, rate-limited per counter name."""
-        _count(self.own_counters, self._log, name, msg, *args)
+    def _count(self, name: str, msg: str, *args: object, n: int = 1) -> None:
+        """Add ``n`` to one of the reader's own counters and log it, rate-limited per name."""
+        _count(self.own_counters, self._log, name, msg, *args, n=n)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -510,7 +515,8 @@ class NmeaSerialReader:
         overflows = self._lines.overflows
         lines = self._lines.feed(data)
         if self._lines.overflows > overflows:
-            self._count("line_overflow", "NMEA %s: runaway line dropped", self.path)
+            n = self._lines.overflows - overflows
+            self._count("line_overflow", "NMEA %s: runaway line dropped", self.path, n=n)
         for line in lines:
             self._parse(line, t, on_fix)
 
