@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -102,3 +103,40 @@ def test_sysusers_creates_user_and_group(tmp_path: Path) -> None:
     assert user.startswith("whonetd:x:")
     assert user.split(":")[5] == "/var/lib/whonetd"
     assert any(line.startswith("whonetd:") for line in (etc / "group").read_text().splitlines())
+
+
+MDWE_PROBE = """
+import ctypes, mmap, sys
+if ctypes.CDLL(None, use_errno=True).prctl(65, 1, 0, 0, 0) != 0:  # PR_SET_MDWE, REFUSE_EXEC_GAIN
+    sys.exit(77)
+try:
+    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+    sys.exit("W+X memory still allowed")
+except OSError:
+    pass
+import numpy as np
+import onnxruntime as ort
+from onnx import TensorProto, helper
+h = 8
+w = helper.make_tensor("W", TensorProto.FLOAT, [1, 3 * h, 40], [0.01] * (3 * h * 40))
+r = helper.make_tensor("R", TensorProto.FLOAT, [1, 3 * h, h], [0.01] * (3 * h * h))
+graph = helper.make_graph(
+    [helper.make_node("GRU", ["x", "W", "R"], ["", "y"], hidden_size=h)], "g",
+    [helper.make_tensor_value_info("x", TensorProto.FLOAT, [5, None, 40])],
+    [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, None, h])], [w, r])
+model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 14)])
+model.ir_version = 8
+session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+print(session.run(None, {"x": np.ones((5, 2, 40), np.float32)})[0].shape)
+import can, pyproj, whonetd.server
+"""
+
+
+def test_runtime_needs_no_writable_executable_memory() -> None:
+    # MemoryDenyWriteExecute=yes in the unit: the kernel's PR_SET_MDWE enforces the same rule.
+    pytest.importorskip("onnx")
+    done = subprocess.run([sys.executable, "-c", MDWE_PROBE], capture_output=True, timeout=120)
+    if done.returncode == 77:
+        pytest.skip("kernel without PR_SET_MDWE (Linux < 6.3)")
+    assert done.returncode == 0, done.stderr.decode()
+    assert done.stdout.decode().strip() == "(1, 2, 8)"
