@@ -23,6 +23,7 @@ from typing import Any
 
 import pytest
 
+from whonetd.config import GnssConfig
 from whonetd.errors import ConfigError
 from whonetd.gnss import (
     GPSD_WATCH,
@@ -31,6 +32,7 @@ from whonetd.gnss import (
     NmeaSerialReader,
     fix_from_tpv,
     parse_address,
+    source_from_config,
 )
 from whonetd.nmea import NmeaParser
 from whonetd.samples import GnssFix
@@ -473,3 +475,14 @@ def test_line_splitter_drops_overlong_lines_whole() -> None:
     assert lines.overflows == 2
     assert lines.end() == b"xy"
     assert lines.end() == b""
+
+
+def test_source_from_config() -> None:
+    gpsd = source_from_config(GnssConfig(source="gpsd", gpsd="127.0.0.1:2948"))
+    assert isinstance(gpsd, GpsdClient) and (gpsd.host, gpsd.port) == ("127.0.0.1", 2948)
+    nmea = source_from_config(GnssConfig(source="nmea", nmea="/dev/ttyACM0", nmea_baud=115200))
+    assert isinstance(nmea, NmeaSerialReader) and (nmea.path, nmea.baud) == ("/dev/ttyACM0", 115200)
+    assert source_from_config(GnssConfig(source="can")) is None
+    assert source_from_config(GnssConfig(source="none")) is None
+    with pytest.raises(ConfigError):
+        source_from_config(GnssConfig(source="nmea", nmea=None))

@@ -303,6 +303,16 @@ def test_quality_zero_and_void_status_are_not_fixes() -> None:
     assert parser.counters["fixes"] == 0
 
 
+def test_no_fix_sentences_without_time_are_no_fix_not_bad_fields() -> None:
+    parser = NmeaParser()
+    parser.feed(sentence("GPRMC,,V,,,,,,,,,,N"), 0.0)
+    parser.feed(sentence("GPGGA,,,,,,0,00,99.99,,,,,,"), 0.1)
+    parser.feed(sentence("GPGGA,,5224.40800,N,00131.18200,W,1,08,1.0,95.0,M,48.0,M,,"), 0.2)
+    assert parser.flush() is None
+    assert parser.counters["no_fix"] == 2
+    assert parser.counters["bad_field"] == 1  # a fix claimed without a time is damaged
+
+
 def test_void_rmc_vetoes_the_gga_of_the_same_epoch() -> None:
     parser = NmeaParser()
     parser.feed(sentence("GPGGA,120000.00,5224.40800,N,00131.18200,W,1,08,1.0,95.0,M,48.0,M,,"), 0)

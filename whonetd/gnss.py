@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Final
 
+from whonetd.config import GnssConfig
 from whonetd.errors import ConfigError
 from whonetd.nmea import NmeaParser
 from whonetd.ratelimit import RateLimitedLogger
@@ -529,3 +530,19 @@ class NmeaSerialReader:
         if fix is not None:
             self.last_fix = fix
             on_fix(fix)
+
+
+def source_from_config(
+    config: GnssConfig, clock: Clock = time.time
+) -> GpsdClient | NmeaSerialReader | None:
+    """The live GNSS source that ``[gnss].source`` names; None for "can" and "none".
+
+    :raises ConfigError: for a malformed gpsd address or an unsupported baud rate.
+    """
+    if config.source == "gpsd":
+        return GpsdClient(config.gpsd, clock=clock)
+    if config.source == "nmea":
+        if not config.nmea:
+            raise ConfigError('[gnss] source = "nmea" needs nmea = the serial device path')
+        return NmeaSerialReader(config.nmea, config.nmea_baud, clock=clock)
+    return None

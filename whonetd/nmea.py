@@ -264,8 +264,10 @@ class NmeaParser:
         needed = {"GGA": 10, "RMC": 10, "GNS": 9}[kind]
         if len(fields) < needed:
             raise _Reject("truncated")
-        tod_s = _time_of_day_s(fields[1])
         parsed = _parse_position(kind, fields)
+        if fields[1] == "" and parsed.reject == "no_fix":
+            raise _Reject("no_fix")  # receivers without a fix often send no time either
+        tod_s = _time_of_day_s(fields[1])
         done: GnssFix | None = None
         epoch = self._epoch
         if epoch is None or epoch.tod_s != tod_s:
