@@ -156,8 +156,12 @@ def test_gpsd_from_gpsfake_gives_the_logs_fixes(tmp_path: Path) -> None:
     )
 
     async def body(fixes: list[GnssFix]) -> None:
+        def last_epoch_or_gone() -> bool:
+            last = bool(fixes) and abs(fixes[-1].lat - expected[-1].lat) < 1e-6
+            return last or client.counters["disconnects"] > 0  # gpsfake ends with its log
+
         with gpsfake(DRIVE, port):
-            await until(lambda: bool(fixes) and abs(fixes[-1].lat - expected[-1].lat) < 1e-6)
+            await until(last_epoch_or_gone)
 
     fixes = asyncio.run(with_source(client, body))
     indices = check_against_drive(fixes, expected)
