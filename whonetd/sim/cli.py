@@ -39,6 +39,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--test-hours", type=float, default=corpus.DEFAULT_TEST_HOURS,
                    help=f"test-set hours (default {corpus.DEFAULT_TEST_HOURS:g})")
     p.add_argument("--workers", type=int, default=2, help="corpus worker processes (default 2)")
+    p.add_argument("--short-per-scenario", type=int, default=corpus.SHORT_PER_SCENARIO,
+                   metavar="N", help="short test drives per challenging scenario (default 5)")
+    p.add_argument("--short-seconds", type=float, nargs=2, default=(60.0, 180.0),
+                   metavar=("MIN", "MAX"), help="length of short drives (default 60 180)")
+    p.add_argument("--long-seconds", type=float, nargs=2, default=(900.0, 1800.0),
+                   metavar=("MIN", "MAX"), help="length of long test drives (default 900 1800)")
     tune = p.add_argument_group("one drive's knobs (default: drawn from the seed)")
     tune.add_argument("--pressure-class", choices=sorted(PRESSURE_CLASSES))
     tune.add_argument("--surface", choices=SURFACES, help="one surface for the whole drive")
@@ -96,7 +102,11 @@ def _corpus(args: argparse.Namespace) -> int:
     if args.hours < 0 or args.test_hours < 0 or args.workers < 1:
         print("whonet-sim: --hours, --test-hours must be >= 0, --workers >= 1", file=sys.stderr)
         return 2
-    jobs = corpus.plan_corpus(args.seed, args.hours, args.test_hours)
+    if min(*args.short_seconds, *args.long_seconds) <= 0 or args.short_per_scenario < 0:
+        print("whonet-sim: drive lengths must be positive", file=sys.stderr)
+        return 2
+    jobs = corpus.plan_corpus(args.seed, args.hours, args.test_hours, args.short_per_scenario,
+                              tuple(args.short_seconds), tuple(args.long_seconds))
     corpus.prepare_dirs(root)
     entries = []
     total = int(sum(j.duration_s for j in jobs))

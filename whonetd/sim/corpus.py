@@ -47,13 +47,20 @@ def _file_seed(seed: int, split: str, index: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
-def plan_corpus(seed: int, train_hours: float, test_hours: float) -> list[Job]:
+def plan_corpus(
+    seed: int,
+    train_hours: float,
+    test_hours: float,
+    short_per_scenario: int = SHORT_PER_SCENARIO,
+    short_s: tuple[float, float] = (60.0, 180.0),
+    long_s: tuple[float, float] = (900.0, 1800.0),
+) -> list[Job]:
     """The corpus plan: train drives filling ``train_hours``, test drives ``test_hours``.
 
     Train: 70 % of the time in long drives (town, country, mixed: 10-40 min), 10 % motorway
-    (5-20 min), 20 % challenging scenarios (1-3 min each). Test: ``SHORT_PER_SCENARIO``
-    short drives of each challenging scenario, then long drives in turn (15-30 min), at least
-    one of each, until ``test_hours`` is filled.
+    (5-20 min), 20 % challenging scenarios (``short_s``, 1-3 min). Test:
+    ``short_per_scenario`` short drives of each challenging scenario, then long drives in
+    turn (``long_s``, 15-30 min), at least one of each, until ``test_hours`` is filled.
     """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7]))
     jobs: list[Job] = []
@@ -65,17 +72,17 @@ def plan_corpus(seed: int, train_hours: float, test_hours: float) -> list[Job]:
         elif u < 0.8:
             sc, dur = "motorway", rng.uniform(300.0, 1200.0)
         else:
-            sc, dur = str(rng.choice(CHALLENGING)), rng.uniform(60.0, 180.0)
-        dur = float(round(min(dur, max(budget - total, 60.0))))
+            sc, dur = str(rng.choice(CHALLENGING)), rng.uniform(*short_s)
+        dur = float(round(min(dur, max(budget - total, short_s[0]))))
         jobs.append(Job("train", len(jobs), sc, dur, _file_seed(seed, "train", len(jobs))))
         total += dur
     test: list[tuple[str, float]] = []
     for sc in CHALLENGING:
-        test += [(sc, float(round(rng.uniform(60.0, 180.0)))) for _ in range(SHORT_PER_SCENARIO)]
+        test += [(sc, float(round(rng.uniform(*short_s)))) for _ in range(short_per_scenario)]
     total, budget = sum(d for _, d in test), test_hours * 3600.0
     k = 0
     while k < len(LONG) or total < budget:
-        dur = float(round(rng.uniform(900.0, 1800.0)))
+        dur = float(round(rng.uniform(*long_s)))
         test.append((LONG[k % len(LONG)], dur))
         total += dur
         k += 1

@@ -21,7 +21,7 @@ from whonetd.sim.routes import DT_S, SURFACES
 TRUTH_COLUMNS: Final = ("t", "lat", "lon", "track_deg", "speed_mps", "distance_m")
 TRUTH_PERIOD_S: Final = 0.1
 YAW_OFFSET_S: Final = 0.0011  # YAW_RATE follows WHEEL_SPEEDS from the same module
-GNSS_OFFSET_S: Final = 0.0065  # GNSS_POSITION goes out 6.5 ms after its epoch
+GNSS_OFFSET_S: Final = 0.0065  # GNSS_POSITION goes out 6.5 ms after its fix epoch
 STATUS_AFTER_S: Final = 0.0003  # GNSS_STATUS right after GNSS_POSITION
 
 FRICTION_RANGE: Final = {0: (0.85, 1.0), 1: (0.45, 0.7), 2: (0.45, 0.6), 3: (0.35, 0.55)}
@@ -200,9 +200,13 @@ def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
             ) -> tuple[asc.Frames, np.ndarray, np.ndarray]:
     """Encode all frames of the drive; also returns the GNSS error (m) for the record."""
     db = asc.load_reference_dbc()
-    tw = sensors.frame_times(rng[4], duration_s, sensors.WHEEL_PERIOD_S, 0.0, sp.jitter_s)
-    tw[0] = 0.0  # the log starts with the first WHEEL_SPEEDS frame
-    tw = np.maximum.accumulate(np.maximum(tw, 0.0))
+    # The ABS module's 50 Hz schedule has its own phase and its own clock (+-50 ppm against
+    # the logger's), so wheel frames drift slowly across any grid the logger defines.
+    phase = float(rng[4].uniform(0.002, 0.018))
+    ppm = float(rng[4].uniform(-50e-6, 50e-6))
+    tw = sensors.frame_times(rng[4], duration_s, sensors.WHEEL_PERIOD_S, phase, sp.jitter_s)
+    tw = np.maximum.accumulate(phase + (tw - phase) * (1.0 + ppm))
+    tw = tw[tw <= duration_s]
     wheels = sensors.wheel_readings(motion, tw, sp, rng[5])
     ws = asc.encode(db, "WHEEL_SPEEDS", {f"WHEEL_SPEED_{k}": wheels[i]
                                           for i, k in enumerate(("FL", "FR", "RL", "RR"))})
@@ -210,11 +214,14 @@ def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
     yaw = sensors.yaw_readings(motion, ty, sp, params.lat0, rng[6])
     ax, ay = sensors.accel_readings(motion, ty, sp, rng[6])
     yr = asc.encode(db, "YAW_RATE", {"YAW_RATE": yaw, "ACCEL_X": ax, "ACCEL_Y": ay})
-    epochs = np.arange(1, int(np.floor(duration_s / sensors.GNSS_PERIOD_S)) + 1) * 0.1
-    epochs = epochs[epochs + GNSS_OFFSET_S + 0.005 <= duration_s]
+    # The log starts with a GNSS_POSITION frame: fix epochs every 0.1 s, each sent
+    # GNSS_OFFSET_S after its epoch, the first at t = 0.
+    tg = np.arange(0, int(np.floor(duration_s / sensors.GNSS_PERIOD_S)) + 1) * 0.1
+    tg[1:] += np.abs(rng[4].normal(0.0, 0.001, len(tg) - 1))
+    tg = tg[tg + STATUS_AFTER_S <= duration_s]
+    epochs = tg - GNSS_OFFSET_S
     g = sensors.gnss_track(motion, epochs, sp, rng[7])
     lon, lat = _to_lonlat(params, g.east_m, g.north_m)
-    tg = epochs + GNSS_OFFSET_S + np.abs(rng[4].normal(0.0, 0.001, len(epochs)))
     pos = asc.encode(db, "GNSS_POSITION", {"LATITUDE": lat, "LONGITUDE": lon})
     status = asc.encode(db, "GNSS_STATUS", {
         "FIX_TYPE": np.full(len(epochs), 3), "NUM_SATS": g.num_sats, "HDOP": g.hdop,

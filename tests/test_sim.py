@@ -1,0 +1,312 @@
+"""whonet-sim: determinism, the log read back by python-can, decoded values against the truth."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from whonetd.sim import SCENARIOS, TRUTH_COLUMNS, simulate, vehicle, write_drive
+from whonetd.sim import asc as sim_asc
+from whonetd.sim.cli import main
+
+DBC = Path(__file__).resolve().parents[1] / "whonetd" / "data" / "dbc" / "whonet.dbc"
+G = 9.80665
+
+
+@pytest.fixture
+def utc(monkeypatch: pytest.MonkeyPatch):
+    """Run with TZ=UTC (python-can's ASCReader takes the header date as local time)."""
+    monkeypatch.setenv("TZ", "UTC")
+    time.tzset()
+    yield
+    monkeypatch.undo()
+    time.tzset()
+
+
+@pytest.fixture(scope="module")
+def db():
+    return cantools.database.load_file(str(DBC))
+
+
+def _read(path: Path, db, relative: bool = True):
+    """Frames of a log through python-can, decoded with cantools: {name: (t, {signal: array})}."""
+    rows: dict[str, list] = {}
+    for msg in can.LogReader(str(path), relative_timestamp=relative):
+        name = db.get_message_by_frame_id(msg.arbitration_id).name
+        rows.setdefault(name, []).append((msg.timestamp, db.decode_message(
+            msg.arbitration_id, msg.data, decode_choices=False)))
+    out = {}
+    for name, items in rows.items():
+        t = np.array([i[0] for i in items])
+        sig = {k: np.array([i[1][k] for i in items], dtype=float) for k in items[0][1]}
+        out[name] = (t, sig)
+    return out
+
+
+def _truth(path: Path) -> dict[str, np.ndarray]:
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def _physics_distance(t: np.ndarray, sig: dict[str, np.ndarray], end_s: float) -> float:
+    """R_nom x mean rear wheel speed, each reading held over the interval it closes."""
+    rear = vehicle.NOMINAL_RADIUS_M * 0.5 * (sig["WHEEL_SPEED_RL"] + sig["WHEEL_SPEED_RR"])
+    cum = np.concatenate([[0.0], np.cumsum(rear[1:] * np.diff(t))])
+    return float(np.interp(end_s, t, cum) - np.interp(t[0], t, cum))
+
+
+def test_list_prints_one_scenario_a_line(capsys):
+    assert main(["--list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == list(SCENARIOS)
+    for name in ("motorway", "roundabout", "acceleration_changes", "hard_brake", "sharp_turns",
+                 "wet_road", "town", "country", "mixed"):
+        assert name in lines
+
+
+def test_same_seed_gives_same_bytes(tmp_path):
+    a, b, c = tmp_path / "a.asc", tmp_path / "b.asc", tmp_path / "c.asc"
+    assert main(["--scenario", "mixed", "--duration", "20", "--seed", "4", "-o", str(a)]) == 0
+    assert main(["--scenario", "mixed", "--duration", "20", "--seed", "4", "-o", str(b)]) == 0
+    assert main(["--scenario", "mixed", "--duration", "20", "--seed", "5", "-o", str(c)]) == 0
+    assert a.read_bytes() == b.read_bytes()
+    assert a.with_suffix(".csv").read_bytes() == b.with_suffix(".csv").read_bytes()
+    assert a.read_bytes() != c.read_bytes()
+    assert a.read_text().splitlines()[0] != c.read_text().splitlines()[0]  # date from the seed
+
+
+def test_logreader_reads_every_frame_with_absolute_utc_timestamps(tmp_path, db, utc):
+    drive = simulate("roundabout", 30.0, seed=7)
+    log, _ = write_drive(drive, tmp_path / "r.asc")
+    msgs = list(can.LogReader(str(log), relative_timestamp=False))
+    assert len(msgs) == len(drive.frames)
+    start = drive.params.start_epoch_s
+    header = log.read_text().splitlines()[0]
+    assert header == "date " + datetime.fromtimestamp(start, tz=UTC).strftime(
+        "%a %b %d %H:%M:%S.000 %Y")
+    t_abs = np.array([m.timestamp for m in msgs])
+    assert t_abs[0] == pytest.approx(start, abs=1e-6)
+    assert np.allclose(t_abs - start, drive.frames.t_s, atol=2e-6)
+    assert np.all(np.diff(t_abs) >= 0)
+    assert {m.dlc for m in msgs} == {8}
+    rel = np.array([m.timestamp for m in can.LogReader(str(log))])  # default: relative
+    assert rel[0] == 0.0 and np.allclose(rel, t_abs - start, atol=2e-6)
+    ids = np.array([m.arbitration_id for m in msgs])
+    for fid, hz in ((0xB0, 50), (0xB1, 50), (0x3C0, 10), (0x3C1, 10)):
+        t = t_abs[ids == fid]
+        assert 1.0 / np.median(np.diff(t)) == pytest.approx(hz, rel=0.01)
+        assert len(t) == pytest.approx(30.0 * hz, abs=2)
+    wheel_gaps = np.diff(t_abs[ids == 0xB0])
+    assert wheel_gaps.std() > 0  # jitter
+
+
+def test_csv_columns_rate_and_start(tmp_path):
+    drive = simulate("town", 25.0, seed=2)
+    _, path = write_drive(drive, tmp_path / "t.asc")
+    with path.open() as fh:
+        header = fh.readline().strip()
+    assert header == ",".join(TRUTH_COLUMNS) == "t,lat,lon,track_deg,speed_mps,distance_m"
+    truth = _truth(path)
+    assert truth["t"][0] == 0.0 and np.allclose(np.diff(truth["t"]), 0.1)
+    assert truth["t"][-1] == pytest.approx(25.0)
+    assert truth["lat"].min() > 52.2 and truth["lat"].max() < 52.6  # Coventry area
+    assert truth["lon"].min() > -1.8 and truth["lon"].max() < -1.2
+    assert np.all((truth["track_deg"] >= 0) & (truth["track_deg"] < 360))
+
+
+def test_vectorised_encoder_matches_cantools(db):
+    rng = np.random.default_rng(0)
+    vals = {f"WHEEL_SPEED_{w}": rng.uniform(-299, 299, 50) for w in ("FL", "FR", "RL", "RR")}
+    vals["WHEEL_SPEED_FL"][0] = -0.004  # rounds to zero
+    ours = sim_asc.encode(db, "WHEEL_SPEEDS", vals)
+    gnss = {"LATITUDE": rng.uniform(52, 53, 50), "LONGITUDE": rng.uniform(-2, -1, 50)}
+    ours_g = sim_asc.encode(db, "GNSS_POSITION", gnss)
+    st = {"FIX_TYPE": np.full(50, 3.0), "NUM_SATS": rng.integers(5, 15, 50).astype(float),
+          "HDOP": rng.uniform(0.5, 2, 50), "SPEED": rng.uniform(0, 40, 50),
+          "COURSE": rng.uniform(0, 359.99, 50)}
+    ours_s = sim_asc.encode(db, "GNSS_STATUS", st)
+    for i in range(50):
+        ref = db.encode_message("WHEEL_SPEEDS", {k: round(v[i], 2) for k, v in vals.items()})
+        assert bytes(ours[i]) == ref
+        ref = db.encode_message("GNSS_POSITION", {k: round(v[i], 7) for k, v in gnss.items()})
+        assert bytes(ours_g[i]) == ref
+        back = db.decode_message("GNSS_STATUS", bytes(ours_s[i]), decode_choices=False)
+        assert back["SPEED"] == pytest.approx(st["SPEED"][i], abs=0.005)
+        assert back["COURSE"] == pytest.approx(st["COURSE"][i], abs=0.005)
+
+
+def test_nominal_tyres_without_slip_physics_matches_truth_within_0_2_percent(tmp_path, db):
+    drive = simulate("motorway", 90.0, seed=3, ideal_tyres=True, slip=False)
+    log, csv_path = write_drive(drive, tmp_path / "m.asc")
+    t, sig = _read(log, db)["WHEEL_SPEEDS"]
+    truth = _truth(csv_path)
+    phys = _physics_distance(t, sig, 90.0)
+    assert truth["distance_m"][-1] > 2000
+    assert phys == pytest.approx(truth["distance_m"][-1], rel=0.002)
+
+
+def test_pressure_class_and_slip_error_has_predicted_sign_and_size(tmp_path, db):
+    """Class E (1.8 bar) shrinks the rear rolling radius: the physics model overestimates.
+
+    On a motorway the static radius change (E: -0.22 %, A: +0.16 %) dominates; centrifugal
+    growth takes back about 0.1 % at 90 km/h and slip adds little; the model's own
+    prediction (true rear wheel speeds x nominal radius) holds to 0.05 % after the sensors.
+    """
+    errs = {}
+    for pc in ("A", "E"):
+        drive = simulate("motorway", 90.0, seed=8, pressure_class=pc,
+                         tread_mm=(6.0, 6.0), pressure_spread_bar=0.0, slip=True)
+        log, csv_path = write_drive(drive, tmp_path / f"{pc}.asc")
+        t, sig = _read(log, db)["WHEEL_SPEEDS"]
+        true_d = _truth(csv_path)["distance_m"][-1]
+        rel = _physics_distance(t, sig, 90.0) / true_d - 1
+        predicted = drive.predicted_physics_distance_m() / true_d - 1
+        assert rel == pytest.approx(predicted, abs=5e-4)  # sensors add no bias
+        static = vehicle.NOMINAL_RADIUS_M / drive.info["rear_radius_m"] - 1
+        assert rel == pytest.approx(static, abs=2e-3)  # radius dominates; slip, speed add little
+        errs[pc] = rel
+    assert errs["E"] > 0.0008
+    assert errs["A"] < -0.0018
+    assert errs["E"] - errs["A"] == pytest.approx(0.0038, abs=0.0005)
+
+
+def test_braking_slip_makes_rear_wheels_read_slow(db):
+    """Hard brakes: braking slip on the rear wheels (and ABS on low friction) under-read."""
+    slip = simulate("hard_brake", 90.0, seed=1, ideal_tyres=True)
+    none = simulate("hard_brake", 90.0, seed=1, ideal_tyres=True, slip=False)
+    m = slip.motion
+    braking = (m.a_x_mps2 < -4.0) & (m.v_mps > 3.0)
+    assert braking.any()
+    assert np.all(m.slip[2:, braking] < 0.0)
+    assert slip.predicted_physics_distance_m() < none.predicted_physics_distance_m()
+    wet = simulate("hard_brake", 120.0, seed=1, surface="wet")
+    assert wet.info["abs_active_s"] > 0.5
+    abs_slip = wet.motion.slip[2:, wet.motion.abs_active]
+    assert abs_slip.min() < -0.1  # ABS lets the wheels cycle deep into slip
+
+
+def test_reversing_gives_negative_speeds_and_decreasing_distance(tmp_path, db):
+    drive = next(d for s in range(20) if (d := simulate("town", 120.0, seed=s)).info[
+        "reversing_s"] > 3)
+    log, csv_path = write_drive(drive, tmp_path / "rev.asc")
+    truth = _truth(csv_path)
+    back = truth["speed_mps"] < -0.8
+    assert back.any()
+    assert np.all(np.diff(truth["distance_m"])[back[1:]] < 0)
+    t, sig = _read(log, db)["WHEEL_SPEEDS"]
+    v = np.interp(t, truth["t"], truth["speed_mps"])
+    for w in ("FL", "FR", "RL", "RR"):
+        assert np.all(sig[f"WHEEL_SPEED_{w}"][v < -0.9] < 0)
+        assert np.all(sig[f"WHEEL_SPEED_{w}"][v > 0.9] > 0)
+
+
+def test_hard_brake_reaches_minus_0_45_g(tmp_path, db):
+    drive = simulate("hard_brake", 60.0, seed=5)
+    assert drive.info["min_accel_g"] <= -0.45
+    log, _ = write_drive(drive, tmp_path / "hb.asc")
+    _, sig = _read(log, db)["YAW_RATE"]
+    assert sig["ACCEL_X"].min() <= -0.45 * G
+
+
+def test_turn_wheel_speeds_differ_inner_outer_and_front_rear():
+    drive = simulate("sharp_turns", 60.0, seed=2, sensor_noise=False, slip=False,
+                     ideal_tyres=True)
+    m = drive.motion
+    left = (m.yaw_rate_rad_s > 0.3) & (m.v_mps > 3)
+    right = (m.yaw_rate_rad_s < -0.3) & (m.v_mps > 3)
+    assert left.any() and right.any()
+    fl, fr, rl, rr = m.omega_rad_s
+    assert np.all(fr[left] > fl[left]) and np.all(rr[left] > rl[left])
+    assert np.all(fl[right] > fr[right]) and np.all(rl[right] > rr[right])
+    assert np.all(fl[left] > rl[left]) and np.all(fr[right] > rr[right])  # steered fronts
+    # rear difference over the track is the yaw rate (the heading source without a gyro)
+    r = (rr - rl) * vehicle.NOMINAL_RADIUS_M / vehicle.TRACK_M
+    assert np.allclose(r[left], m.yaw_rate_rad_s[left], rtol=1e-9)
+
+
+def test_wheel_readings_drop_to_zero_below_walking_pace(db, tmp_path):
+    drive = simulate("town", 150.0, seed=3, dropout_speed_mps=0.8)
+    log, _csv_path = write_drive(drive, tmp_path / "slow.asc")
+    t, sig = _read(log, db)["WHEEL_SPEEDS"]
+    v = np.abs(np.interp(t, drive.motion.t_s, drive.motion.v_mps))
+    rl = sig["WHEEL_SPEED_RL"]
+    recent = np.max(np.lib.stride_tricks.sliding_window_view(np.pad(v, (10, 0)), 11), axis=1)
+    assert (recent < 0.4).sum() > 100
+    assert np.all(rl[recent < 0.4] == 0.0)  # slower than walking pace for 0.2 s: reads 0
+    assert np.all(rl[v > 1.2] != 0.0)
+    assert np.all(np.abs(np.round(rl * 100) - rl * 100) < 1e-6)  # 0.01 rad/s resolution
+
+
+def test_yaw_rate_bias_and_gnss_error(db, tmp_path):
+    drive = simulate("motorway", 120.0, seed=6, yaw_bias_deg_s=0.4)
+    log, csv_path = write_drive(drive, tmp_path / "y.asc")
+    frames = _read(log, db)
+    t, sig = frames["YAW_RATE"]
+    true_r = np.interp(t, drive.motion.t_s, drive.motion.yaw_rate_rad_s)
+    err = np.degrees(sig["YAW_RATE"] - true_r * (1 + drive.params.yaw_scale_error))
+    assert err.mean() == pytest.approx(0.4 + drive.info["yaw_earth_rate_deg_s"], abs=0.1)
+    tp, pos = frames["GNSS_POSITION"]
+    ts, st = frames["GNSS_STATUS"]
+    assert len(tp) == len(ts) and np.all(np.abs(ts - tp) < 0.1)
+    assert np.all(st["FIX_TYPE"] == 3)
+    assert np.all((st["HDOP"] > 0.5) & (st["HDOP"] < 2))
+    assert 0.5 < drive.info["gnss_error_rms_m"] < 8.0
+    truth = _truth(csv_path)
+    # antenna 1.2 m ahead of the rear axle: GNSS sits ahead along the track on average
+    lat = np.interp(tp, truth["t"], truth["lat"])
+    lon = np.interp(tp, truth["t"], truth["lon"])
+    trk = np.radians(np.interp(tp, truth["t"], truth["track_deg"]))
+    de = (pos["LONGITUDE"] - lon) * 111320 * np.cos(np.radians(lat))
+    dn = (pos["LATITUDE"] - lat) * 110540
+    assert np.hypot(de, dn).mean() < 10
+    speed = np.interp(ts, truth["t"], truth["speed_mps"])
+    assert np.allclose(st["SPEED"], np.abs(speed), atol=0.5)
+    course = np.degrees(trk[-len(st["COURSE"]):]) if len(trk) else trk
+    diff = (st["COURSE"] - course + 180) % 360 - 180
+    assert np.abs(diff).mean() < 2.0
+
+
+def test_unknown_override_and_scenario_are_refused():
+    with pytest.raises(TypeError, match="tyre_colour"):
+        simulate("town", 10.0, 1, tyre_colour="red")
+    with pytest.raises(ValueError, match="unknown scenario"):
+        simulate("moon", 10.0, 1)
+
+
+def test_cli_bad_output_is_one_line_exit_2(tmp_path, capsys):
+    assert main(["--scenario", "town", "-o", str(tmp_path / "x.txt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("whonet-sim: ")
+
+
+def test_corpus_manifest_structure(tmp_path):
+    root = tmp_path / "corpus"
+    assert main(["--corpus", str(root), "--seed", "3", "--hours", "0.01", "--test-hours", "0",
+                 "--short-per-scenario", "1", "--short-seconds", "12", "15",
+                 "--long-seconds", "20", "25", "--workers", "2"]) == 0
+    doc = json.loads((root / "manifest.json").read_text())
+    files = doc["files"]
+    assert {f["split"] for f in files} == {"train", "test"}
+    test_sc = {f["scenario"] for f in files if f["split"] == "test"}
+    assert test_sc == set(SCENARIOS)
+    for f in files:
+        assert (root / f["log"]).is_file() and (root / f["truth"]).is_file()
+        assert not Path(f["log"]).is_absolute()
+        assert Path(f["log"]).parts[0] == f["split"]
+        for key in ("tyre_pressure_class", "rear_radius_m", "friction", "yaw_bias_deg_s",
+                    "duration_s", "distance_m", "seed"):
+            assert key in f
+    again = tmp_path / "again"
+    assert main(["--corpus", str(again), "--seed", "3", "--hours", "0.01", "--test-hours", "0",
+                 "--short-per-scenario", "1", "--short-seconds", "12", "15",
+                 "--long-seconds", "20", "25", "--workers", "1"]) == 0
+    assert (again / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
