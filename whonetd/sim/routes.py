@@ -414,8 +414,7 @@ def plan(
         else:
             _scenario_block(scenario, r)
     g = r.arrays()
-    mu = np.vectorize(lambda s: friction[int(s)])(g["surface"]) if len(friction) else 1.0
-    g["mu"] = np.asarray(mu, dtype=float)
+    g["mu"] = np.array([friction[i] for i in range(len(SURFACES))])[g["surface"].astype(int)]
     g["abs_demand"] = g["hard"] & (g["brake"] > 0.85 * g["mu"] * G)
     g["brake"] = np.minimum(g["brake"], 0.85 * g["mu"] * G)
     g["accel"] = np.minimum(g["accel"], 0.9 * g["mu"] * G * 0.55)

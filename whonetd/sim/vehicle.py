@@ -288,9 +288,10 @@ def simulate_motion(
 
     loads = wheel_loads_n(a_x, a_y)
     radius = rolling_radius(tyres, loads, np.abs(v), effects=radius_effects)
-    mu = np.vectorize(lambda s: friction[int(s)])(prof.surface).astype(float)
-    stiff = np.vectorize(lambda s: SURFACE_SLIP_STIFFNESS[int(s)])(prof.surface).astype(float)
-    noise_sd = np.vectorize(lambda s: SURFACE_SLIP_NOISE[int(s)])(prof.surface).astype(float)
+    codes = np.asarray(prof.surface, dtype=int)
+    mu = np.array([friction[i] for i in range(len(SURFACE_SLIP_NOISE))])[codes]
+    stiff = np.array([SURFACE_SLIP_STIFFNESS[i] for i in range(len(SURFACE_SLIP_NOISE))])[codes]
+    noise_sd = np.array([SURFACE_SLIP_NOISE[i] for i in range(len(SURFACE_SLIP_NOISE))])[codes]
     abs_on = np.zeros(len(t), dtype=bool)
     if slip:
         accel_along = a_x * sgn[0]
