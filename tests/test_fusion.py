@@ -486,3 +486,20 @@ def test_turning_on_the_spot_is_not_taken_for_a_bias():
         flt.predict(0.0, math.radians(-5.0) * DT_S, DT_S, gyro=True)  # 5 deg/s to the right
     assert flt.track_deg == pytest.approx(25.0, abs=0.5)
     assert flt.yaw_bias_rad_s == 0.0
+
+
+@pytest.mark.parametrize("course", [True, False])
+def test_towed_car_recovers_position_and_heading_keeping_the_calibration(course):
+    """Restored 500 m and 115 degrees off: re-initialised twice (position, then heading)."""
+    drive = make_drive(120.0, 20)
+    flt = Filter(config())
+    run(flt, drive, stop=600)
+    snap = flt.snapshot()
+    x = np.array(snap["x"]) + np.array([500.0, 0.0, 2.0, 0.0, 0.0])
+    towed = Filter(config())
+    towed.restore(snap | {"x": x.tolist()}, off_s=3600.0)
+    err, _, results = run(towed, drive, start=600, course=course)
+    assert results[UpdateResult.INITIALISED] == 2
+    assert err[300:].max() < 10.0  # from 30 s after the restart
+    assert scale_error(towed) < 0.005
+    assert bias_error_deg_s(towed) < 0.05
