@@ -115,6 +115,8 @@ class Pipeline:
         self.last_gnss_fix_t: float | None = None
         self._last_fused_rel: float | None = None
         self._speed_mps = 0.0
+        self._pending_ds = self._pending_dpsi = self._pending_dt = 0.0
+        self._pending_gyro = True
         self.latest: Fix | None = None
 
     # --- input -------------------------------------------------------------------------
@@ -172,6 +174,7 @@ class Pipeline:
 
     def snapshot(self) -> dict[str, Any] | None:
         """What the state file keeps: the tangent plane's origin and the filter."""
+        self._flush()
         if self.frame is None or not self.filter.initialised:
             return None
         return {
@@ -203,10 +206,28 @@ class Pipeline:
         step = self.odometry.wheel(s)
         if step is None:
             return
-        self.filter.predict(step.ds_m, step.dpsi_rad, step.dt_s, gyro=step.gyro)
+        if self._pending_dt and step.gyro != self._pending_gyro:
+            self._flush()
+        self._pending_ds += step.ds_m
+        self._pending_dpsi += step.dpsi_rad
+        self._pending_dt += step.dt_s
+        self._pending_gyro = step.gyro
         self._speed_mps = step.speed_mps
         if self.observer is not None:
             self.observer.on_step(step)
+
+    def _flush(self) -> None:
+        """Hand the odometry accumulated since the last flush to the filter as one step.
+
+        The wheels report at 50-100 Hz; the filter predicts once per accumulated step
+        (at most until the next fix, GNSS update or correction), which keeps its cost at
+        the fix rate while the position still includes every frame.
+        """
+        if self._pending_dt > 0.0:
+            self.filter.predict(
+                self._pending_ds, self._pending_dpsi, self._pending_dt, gyro=self._pending_gyro
+            )
+        self._pending_ds = self._pending_dpsi = self._pending_dt = 0.0
 
     def _correct(self, second: ClosedSecond) -> None:
         """Apply WhONet's correction of one closed second to the filter."""
@@ -222,6 +243,7 @@ class Pipeline:
         if not math.isfinite(metres):
             self.counters.corrections_skipped += 1
             return
+        self._flush()
         self.filter.displace(metres)
         self.counters.corrections += 1
 
@@ -236,6 +258,7 @@ class Pipeline:
         if self.frame is None:
             self.frame = LocalFrame(fix.lat, fix.lon)
         east, north = self.frame.to_local(fix.lat, fix.lon)
+        self._flush()
         hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
         sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
         result = self.filter.update_position(east, north, sigma)
@@ -284,6 +307,7 @@ class Pipeline:
         return fixes
 
     def _fix(self, t_fix: float) -> Fix:
+        self._flush()
         t_rel = self.rel(t_fix)
         flt = self.filter
         fused = self._last_fused_rel
