@@ -12,6 +12,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from pyproj import Geod
 
 from whonetd.sim import SCENARIOS, TRUTH_COLUMNS, simulate, vehicle, write_drive
 from whonetd.sim import asc as sim_asc
@@ -261,18 +262,46 @@ def test_yaw_rate_bias_and_gnss_error(db, tmp_path):
     assert np.all((st["HDOP"] > 0.5) & (st["HDOP"] < 2))
     assert 0.5 < drive.info["gnss_error_rms_m"] < 8.0
     truth = _truth(csv_path)
-    # antenna 1.2 m ahead of the rear axle: GNSS sits ahead along the track on average
     lat = np.interp(tp, truth["t"], truth["lat"])
     lon = np.interp(tp, truth["t"], truth["lon"])
-    trk = np.radians(np.interp(tp, truth["t"], truth["track_deg"]))
-    de = (pos["LONGITUDE"] - lon) * 111320 * np.cos(np.radians(lat))
-    dn = (pos["LATITUDE"] - lat) * 110540
-    assert np.hypot(de, dn).mean() < 10
+    _, _, dist = Geod(ellps="WGS84").inv(lon, lat, pos["LONGITUDE"], pos["LATITUDE"])
+    assert 1.0 < np.sqrt(np.mean(dist**2)) < 8.0  # ~3 m of GNSS error plus the antenna
     speed = np.interp(ts, truth["t"], truth["speed_mps"])
     assert np.allclose(st["SPEED"], np.abs(speed), atol=0.5)
-    course = np.degrees(trk[-len(st["COURSE"]):]) if len(trk) else trk
-    diff = (st["COURSE"] - course + 180) % 360 - 180
-    assert np.abs(diff).mean() < 2.0
+
+
+def test_noise_free_gnss_is_the_antenna_ahead_of_the_rear_axle(db, tmp_path):
+    drive = simulate("country", 120.0, seed=4, sensor_noise=False, antenna_forward_m=1.2)
+    log, csv_path = write_drive(drive, tmp_path / "ant.asc")
+    tp, pos = _read(log, db)["GNSS_POSITION"]
+    truth = _truth(csv_path)
+    geod = Geod(ellps="WGS84")
+    lat = np.interp(tp, truth["t"], truth["lat"])
+    lon = np.interp(tp, truth["t"], truth["lon"])
+    track = np.interp(tp, truth["t"], np.unwrap(np.radians(truth["track_deg"])))
+    az, _, dist = geod.inv(lon, lat, pos["LONGITUDE"], pos["LATITUDE"])
+    v = np.interp(tp, truth["t"], truth["speed_mps"])
+    moving = v > 5
+    rel = np.radians(az) - track
+    # the fix is for its epoch, 6.5 ms before the frame that carries it
+    along = dist * np.cos(rel) + 0.0065 * v
+    assert np.abs(along[moving] - 1.2).max() < 0.05
+    assert np.abs(dist * np.sin(rel))[moving].max() < 0.05
+    # truth track is the heading the positions move along
+    az_step, _, _ = geod.inv(truth["lon"][:-1], truth["lat"][:-1], truth["lon"][1:],
+                             truth["lat"][1:])
+    fwd = truth["speed_mps"][:-1] > 3
+    diff = ((az_step - truth["track_deg"][:-1]) + 180) % 360 - 180
+    assert abs(diff[fwd].mean()) < 0.2 and np.abs(diff[fwd]).max() < 3
+
+
+def test_example_log_is_current():
+    """examples/drive.asc is what tools/make_example_log.py makes (same seed, same bytes)."""
+    example = Path(__file__).resolve().parents[1] / "examples" / "drive.asc"
+    drive = simulate("mixed", 180.0, seed=2)
+    start = sim_asc.start_datetime(drive.params.start_epoch_s)
+    assert example.read_text() == sim_asc.asc_text(drive.frames, start)
+    assert example.stat().st_size < 2_000_000
 
 
 def test_unknown_override_and_scenario_are_refused():

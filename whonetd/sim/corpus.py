@@ -23,6 +23,8 @@ DEFAULT_TRAIN_HOURS: Final = 20.0
 DEFAULT_TEST_HOURS: Final = 5.0
 SHORT_PER_SCENARIO: Final = 5  # challenging test drives per scenario
 _SPLIT_CODE: Final = {"train": 1, "test": 2}
+TRAIN_SHARE: Final = {"long": 0.7, "motorway": 0.1, "challenging": 0.2}
+"""Share of the training time by kind of drive."""
 
 
 @dataclass(frozen=True)
@@ -65,17 +67,20 @@ def plan_corpus(
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7]))
     jobs: list[Job] = []
     total, budget = 0.0, train_hours * 3600.0
+    spent = dict.fromkeys(TRAIN_SHARE, 0.0)
     while total < budget:
-        u = rng.random()
-        if u < 0.7:
+        # the kind furthest below its share of the time so far goes next
+        kind = min(TRAIN_SHARE, key=lambda k: (spent[k] / TRAIN_SHARE[k], k))
+        if kind == "long":
             sc, dur = str(rng.choice(LONG)), rng.uniform(600.0, 2400.0)
-        elif u < 0.8:
+        elif kind == "motorway":
             sc, dur = "motorway", rng.uniform(300.0, 1200.0)
         else:
             sc, dur = str(rng.choice(CHALLENGING)), rng.uniform(*short_s)
         dur = float(round(min(dur, max(budget - total, short_s[0]))))
         jobs.append(Job("train", len(jobs), sc, dur, _file_seed(seed, "train", len(jobs))))
         total += dur
+        spent[kind] += dur
     test: list[tuple[str, float]] = []
     for sc in CHALLENGING:
         test += [(sc, float(round(rng.uniform(*short_s)))) for _ in range(short_per_scenario)]
