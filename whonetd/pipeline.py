@@ -279,13 +279,13 @@ class Pipeline:
     def _emit_before(self, t: float) -> list[Fix]:
         """Emit every grid fix strictly before ``t`` (a frame at ``t`` belongs after them)."""
         assert self.grid_t0 is not None
-        last = math.ceil((t - self.grid_t0) / self.step_s - GRID_EPS_S) - 1
+        last = math.ceil((t - self.grid_t0 - GRID_EPS_S) / self.step_s) - 1
         return self._emit_to_index(last, t)
 
     def _emit_through(self, t: float) -> list[Fix]:
         """Emit every grid fix at or before ``t``."""
         assert self.grid_t0 is not None
-        last = math.floor((t - self.grid_t0) / self.step_s + GRID_EPS_S)
+        last = math.floor((t - self.grid_t0 + GRID_EPS_S) / self.step_s)
         return self._emit_to_index(last, t)
 
     def _emit_to_index(self, last: int, t: float) -> list[Fix]:

@@ -23,13 +23,14 @@ BINS_PER_SECOND: Final = 10
 N_FEATURES: Final = 4 * BINS_PER_SECOND
 #: A second with more empty bins than this is not fit for the model.
 MAX_EMPTY_BINS: Final = 3
-#: Slack when placing a timestamp on the grid (s), well below CAN timestamp resolution.
-GRID_EPS_S: Final = 1e-6
+#: A frame this close to a grid point counts as stamped at it (s): above float64's
+#: resolution of POSIX timestamps (0.24 us), below any CAN frame spacing.
+GRID_EPS_S: Final = 1e-5
 
 
 def grid_index(t: float, t0: float, step_s: float) -> int:
     """The grid point at or after ``t``: index ``i`` with ``t0 + (i-1)*step < t <= t0 + i*step``."""
-    return math.ceil((t - t0) / step_s - GRID_EPS_S)
+    return math.ceil((t - t0 - GRID_EPS_S) / step_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,7 +77,7 @@ class Window:
 
     def close_through_time(self, t: float) -> list[ClosedSecond]:
         """Close every bin that ends at or before ``t`` (all its frames have been seen)."""
-        return self.close_through(math.floor((t - self.t0) / BIN_S + GRID_EPS_S))
+        return self.close_through(math.floor((t - self.t0 + GRID_EPS_S) / BIN_S))
 
     def close_through(self, last_bin: int) -> list[ClosedSecond]:
         """Close bins up to and including ``last_bin``; returns the seconds completed."""
