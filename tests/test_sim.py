@@ -283,8 +283,8 @@ def test_noise_free_gnss_is_the_antenna_ahead_of_the_rear_axle(db, tmp_path):
     v = np.interp(tp, truth["t"], truth["speed_mps"])
     moving = v > 5
     rel = np.radians(az) - track
-    # the fix is for its epoch, 6.5 ms before the frame that carries it
-    along = dist * np.cos(rel) + 0.0065 * v
+    # the fix is for its epoch, 6.8 ms before the frame that carries it
+    along = dist * np.cos(rel) + 0.0068 * v
     assert np.abs(along[moving] - 1.2).max() < 0.05
     assert np.abs(dist * np.sin(rel))[moving].max() < 0.05
     # truth track is the heading the positions move along

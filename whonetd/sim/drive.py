@@ -21,8 +21,8 @@ from whonetd.sim.routes import DT_S, SURFACES
 TRUTH_COLUMNS: Final = ("t", "lat", "lon", "track_deg", "speed_mps", "distance_m")
 TRUTH_PERIOD_S: Final = 0.1
 YAW_OFFSET_S: Final = 0.0011  # YAW_RATE follows WHEEL_SPEEDS from the same module
-GNSS_OFFSET_S: Final = 0.0065  # GNSS_POSITION goes out 6.5 ms after its fix epoch
-STATUS_AFTER_S: Final = 0.0003  # GNSS_STATUS right after GNSS_POSITION
+GNSS_OFFSET_S: Final = 0.0065  # GNSS_STATUS goes out 6.5 ms after its fix epoch
+POSITION_AFTER_S: Final = 0.0003  # GNSS_POSITION right after GNSS_STATUS
 
 FRICTION_RANGE: Final = {0: (0.85, 1.0), 1: (0.45, 0.7), 2: (0.45, 0.6), 3: (0.35, 0.55)}
 """Peak friction coefficient per surface (dry, wet, gravel, dirt): Wong, *Theory of Ground
@@ -214,11 +214,12 @@ def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
     yaw = sensors.yaw_readings(motion, ty, sp, params.lat0, rng[6])
     ax, ay = sensors.accel_readings(motion, ty, sp, rng[6])
     yr = asc.encode(db, "YAW_RATE", {"YAW_RATE": yaw, "ACCEL_X": ax, "ACCEL_Y": ay})
-    # The log starts with a GNSS_POSITION frame: fix epochs every 0.1 s, each sent
-    # GNSS_OFFSET_S after its epoch, the first at t = 0.
+    # The log starts with a GNSS_STATUS frame: fix epochs every 0.1 s, each fix's status
+    # sent GNSS_OFFSET_S after its epoch (the first at t = 0) and its position right after,
+    # so even the first position has a 3D fix status before it.
     tg = np.arange(0, int(np.floor(duration_s / sensors.GNSS_PERIOD_S)) + 1) * 0.1
     tg[1:] += np.abs(rng[4].normal(0.0, 0.001, len(tg) - 1))
-    tg = tg[tg + STATUS_AFTER_S <= duration_s]
+    tg = tg[tg + POSITION_AFTER_S <= duration_s]
     epochs = tg - GNSS_OFFSET_S
     g = sensors.gnss_track(motion, epochs, sp, rng[7])
     lon, lat = _to_lonlat(params, g.east_m, g.north_m)
@@ -231,8 +232,8 @@ def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
     frames = asc.merge([
         (tw, db.get_message_by_name("WHEEL_SPEEDS").frame_id, ws),
         (ty, db.get_message_by_name("YAW_RATE").frame_id, yr),
-        (tg, db.get_message_by_name("GNSS_POSITION").frame_id, pos),
-        (tg + STATUS_AFTER_S, db.get_message_by_name("GNSS_STATUS").frame_id, status),
+        (tg, db.get_message_by_name("GNSS_STATUS").frame_id, status),
+        (tg + POSITION_AFTER_S, db.get_message_by_name("GNSS_POSITION").frame_id, pos),
     ])
     h = np.interp(epochs, motion.t_s, motion.heading_rad)
     ant_e = np.interp(epochs, motion.t_s, motion.east_m) + sp.antenna_forward_m * np.cos(h)
