@@ -158,8 +158,8 @@ def test_nominal_tyres_without_slip_physics_matches_truth_within_0_2_percent(tmp
 def test_pressure_class_and_slip_error_has_predicted_sign_and_size(tmp_path, db):
     """Class E (1.8 bar) shrinks the rear rolling radius: the physics model overestimates.
 
-    On a motorway the static radius change (E: -0.22 %, A: +0.16 %) dominates; centrifugal
-    growth takes back about 0.1 % at 90 km/h and slip adds little; the model's own
+    On a motorway the static radius change (E: -0.34 %, A: +0.26 %) dominates; centrifugal
+    growth adds about 0.13 % at 90 km/h and slip little; the model's own
     prediction (true rear wheel speeds x nominal radius) holds to 0.05 % after the sensors.
     """
     errs = {}
@@ -175,9 +175,9 @@ def test_pressure_class_and_slip_error_has_predicted_sign_and_size(tmp_path, db)
         static = vehicle.NOMINAL_RADIUS_M / drive.info["rear_radius_m"] - 1
         assert rel == pytest.approx(static, abs=2e-3)  # radius dominates; slip, speed add little
         errs[pc] = rel
-    assert errs["E"] > 0.0008
-    assert errs["A"] < -0.0018
-    assert errs["E"] - errs["A"] == pytest.approx(0.0038, abs=0.0005)
+    assert errs["E"] > 0.0012
+    assert errs["A"] < -0.003
+    assert errs["E"] - errs["A"] == pytest.approx(0.0060, abs=0.0005)
 
 
 def test_braking_slip_makes_rear_wheels_read_slow(db):

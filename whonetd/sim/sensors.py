@@ -62,7 +62,8 @@ def wheel_readings(
     before the previous frame by the time between those edges (edge-period timing over one
     20 ms frame period), ``w = n 2pi/48 / (t_last - t_first)``. With no edge in the frame
     it reports at most ``2pi/48 / (t - t_last)`` (the speed is no larger than that), and
-    once no edge has come for ``(2pi/48) R / v_drop`` it reports 0: below walking pace
+    once no edge has come for ``(2pi/48) R / v_drop``, or the last two edges were further
+    apart than that, it reports 0: below walking pace
     (``dropout_speed_mps``, 0.5-1 m/s) a stopped wheel cannot be told from a slow one.
     Teeth are not evenly spaced (pitch error ``tooth_pitch_sd`` of a pitch, fixed per
     wheel), which adds a ripple at the wheel's rotation frequency. The sign is the wheel's
@@ -98,7 +99,8 @@ def wheel_readings(
         bound = pitch / np.maximum(since, 1e-9)
         idle = np.minimum(held, bound)
         speed = np.where(jj > jj0, counted, idle)
-        speed = np.where(valid & (j >= 1) & (since <= timeout), speed, 0.0)
+        fresh = (since <= timeout) & (last_period <= timeout)
+        speed = np.where(valid & (j >= 1) & fresh, speed, 0.0)
         sense = np.sign(np.interp(edge_t[jj], t, om))
         out[w] = speed * np.where(sense == 0, 1.0, sense)
     return out

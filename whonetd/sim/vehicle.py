@@ -42,7 +42,13 @@ ABS_MIN_SPEED_MPS: Final = 2.0  # ABS stops cycling below this wheel speed
 NOMINAL_RADIUS_M: Final = 0.30  # the config's wheel_radius_m
 PLACARD_BAR: Final = 2.2
 REFERENCE_TREAD_MM: Final = 6.0
-SPEED_GROWTH_S2_M2: Final = 1.5e-6  # centrifugal growth of the radius, per (m/s)^2
+SPEED_GROWTH_S2_M2: Final = 2.0e-6  # centrifugal growth of the radius, per (m/s)^2
+NOMINAL_LOAD_N: Final = 3500.0  # the tyre's nominal load F_z0 (195/50 R16, load index 82)
+VERTICAL_STIFFNESS_N_M: Final = 216e3  # at the placard pressure
+STIFFNESS_PRESSURE_GAIN: Final = 0.7  # MF-Tyre 6.1 p_Fz1: dC_z/C_z per dp/p
+REFF_B: Final = 8.4  # MF-Tyre effective-rolling-radius parameters (B_reff, D_reff, F_reff)
+REFF_D: Final = 0.27
+REFF_F: Final = 0.07
 
 PRESSURE_CLASSES: Final = {"A": 2.6, "B": 2.4, "C": 2.2, "D": 2.0, "E": 1.8}
 """Cold inflation pressure (bar) of each of the paper's tyre-pressure classes.
@@ -50,9 +56,10 @@ PRESSURE_CLASSES: Final = {"A": 2.6, "B": 2.4, "C": 2.2, "D": 2.0, "E": 1.8}
 The paper (and IO-VNBD's description) names classes A-E without publishing pressures; this
 assignment spans a plausible range around the Fiesta's 2.2 bar placard (C). Through
 :func:`vertical_stiffness` and :func:`rolling_radius` it moves the rear effective rolling
-radius by about +0.16 % (A) to -0.22 % (E): radial tyres roll on their stiff belt, so
-inflation changes the rolling radius only by tenths of a percent (what indirect TPMS must
-detect: roughly 0.1-0.3 % for a 20-30 % pressure loss).
+radius by +0.26 % (A), +0.14 % (B), 0 (C), -0.16 % (D) and -0.34 % (E): a radial tyre
+rolls on its stiff steel belt, so inflation changes the rolling radius only by tenths of a
+percent (which is why indirect TPMS needs careful wheel-speed statistics to see a 25 %
+pressure loss).
 """
 
 SURFACE_SLIP_STIFFNESS: Final = {0: 1.0, 1: 0.85, 2: 0.45, 3: 0.35}
@@ -86,13 +93,28 @@ def static_loads_n() -> np.ndarray:
 
 
 def vertical_stiffness(pressure_bar: np.ndarray) -> np.ndarray:
-    """Tyre vertical stiffness (N/m) at inflation ``pressure_bar``.
+    """Tyre vertical stiffness C_z (N/m) at inflation ``pressure_bar``.
 
-    ``k_z = 40 kN/m + 80 kN/m/bar * p``: a carcass term plus an air term linear in pressure,
-    216 kN/m at the 2.2 bar placard, typical of a 195/50 R16 (Pacejka, *Tire and Vehicle
-    Dynamics*, 3rd ed., sect. 9.2; Rill, *Road Vehicle Dynamics*, sect. 3.2).
+    ``C_z = C_z0 (1 + p_Fz1 (p/p0 - 1))`` with ``C_z0 = 216 kN/m`` at ``p0 = 2.2 bar``
+    and ``p_Fz1 = 0.7``: MF-Tyre 6.1's inflation dependence (Pacejka, *Tire and Vehicle
+    Dynamics*, 3rd ed., sect. 4.3.2), with a stiffness typical of a 195/50 R16.
     """
-    return 40e3 + 80e3 * np.asarray(pressure_bar, dtype=float)
+    p = np.asarray(pressure_bar, dtype=float)
+    return VERTICAL_STIFFNESS_N_M * (1.0 + STIFFNESS_PRESSURE_GAIN * (p / PLACARD_BAR - 1.0))
+
+
+def _deflection_term_m(load_n: np.ndarray, pressure_bar: np.ndarray) -> np.ndarray:
+    """How far the effective rolling radius lies below the free radius (m).
+
+    MF-Tyre's effective rolling radius (Pacejka sect. 4.3.2, eq. 4.E23):
+    ``R_e = R_free - rho0 (D_reff atan(B_reff rho) + F_reff rho)`` with the nominal
+    deflection ``rho0 = F_z0 / C_z(p)`` and the deflection ratio ``rho = F_z / F_z0``.
+    Around the nominal load the slope is only about a tenth of the deflection (a radial
+    tyre's belt hardly changes length as it flattens); inflation acts through ``C_z``.
+    """
+    rho0 = NOMINAL_LOAD_N / vertical_stiffness(pressure_bar)
+    rho = np.asarray(load_n, dtype=float) / NOMINAL_LOAD_N
+    return rho0 * (REFF_D * np.arctan(REFF_B * rho) + REFF_F * rho)
 
 
 def unloaded_radius_m(tread_mm: np.ndarray) -> np.ndarray:
@@ -102,7 +124,7 @@ def unloaded_radius_m(tread_mm: np.ndarray) -> np.ndarray:
     rolls on exactly the nominal 0.300 m (a new tyre has 8 mm, the UK legal minimum is 1.6).
     """
     rear_static = static_loads_n()[2]
-    r_ref = NOMINAL_RADIUS_M + rear_static / (3 * vertical_stiffness(PLACARD_BAR))
+    r_ref = NOMINAL_RADIUS_M + _deflection_term_m(rear_static, PLACARD_BAR)
     return r_ref + (np.asarray(tread_mm, dtype=float) - REFERENCE_TREAD_MM) * 1e-3
 
 
@@ -111,24 +133,25 @@ def rolling_radius(
 ) -> np.ndarray:
     """Effective rolling radius (m) of each wheel, shape ``(4, n)``.
 
-    ``R_e = R_u (1 + c_v v^2) - F_z / (3 k_z(p))``. A radial tyre's effective rolling radius
-    sinks by about a third of its vertical deflection ``F_z / k_z`` (Pacejka sect. 9.2.2:
-    ``R_e ~ R_u - delta/3``), so load transfer under braking, acceleration and cornering and
-    the inflation pressure both move it through ``F_z / k_z``. ``c_v = 1.5e-6 s^2/m^2``
-    is centrifugal growth of the belt: +0.1 % at 93 km/h, +0.2 % at 130 km/h (measured
-    dynamic rolling circumferences grow by 0.1-0.3 % between 60 and 150 km/h). With
-    ``tyres.ideal`` every radius is the nominal 0.300 m; with ``effects`` off, speed and load
-    transfer are frozen at rest and static load.
+    ``R_e = R_free(tread) (1 + c_v v^2) - rho0(p) (D atan(B F_z/F_z0) + F F_z/F_z0)``,
+    see :func:`_deflection_term_m`. Load transfer moves ``F_z`` (about 0.6 um per N):
+    rear radii -0.08 % at 0.3 g of acceleration, +0.2 % at 0.6 g of braking, +0.14 % and
+    -0.11 % inner and outer in a 0.3 g corner. Inflation moves ``C_z``, wear the free
+    radius. ``c_v = 2.0e-6 s^2/m^2`` is the belt's centrifugal growth (MF-Tyre's ``q_V1``
+    term): +0.1 % at 80 km/h, +0.18 % at 108 km/h, +0.26 % at 130 km/h, within the
+    0.1-0.3 % that measured dynamic rolling circumferences grow by at motorway speed.
+    With ``tyres.ideal`` every radius is the nominal 0.300 m; with ``effects`` off, speed
+    and load transfer are frozen at rest and static load.
     """
     n = len(speed_mps)
     if tyres.ideal:
         return np.full((4, n), NOMINAL_RADIUS_M)
     r_u = unloaded_radius_m(np.array(tyres.tread_mm))[:, None]
-    k_z = vertical_stiffness(np.array(tyres.pressure_bar))[:, None]
+    press = np.array(tyres.pressure_bar)[:, None]
     if not effects:
-        return np.repeat(r_u - static_loads_n()[:, None] / (3 * k_z), n, axis=1)
+        return np.repeat(r_u - _deflection_term_m(static_loads_n()[:, None], press), n, axis=1)
     growth = 1.0 + SPEED_GROWTH_S2_M2 * np.asarray(speed_mps)[None, :] ** 2
-    return r_u * growth - loads_n / (3 * k_z)
+    return r_u * growth - _deflection_term_m(loads_n, press)
 
 
 def wheel_loads_n(a_x: np.ndarray, a_y: np.ndarray) -> np.ndarray:
