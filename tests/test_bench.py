@@ -1,0 +1,184 @@
+"""whonet-bench: the command runs end to end and its JSON has the contract's keys, sane values.
+
+No wall-clock thresholds: speed is what the benchmark reports, not what a test asserts.
+One tiny run (a 12 s simulated drive, about 10 s of wall time) is shared by the tests.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from whonetd import bench
+from whonetd.model import FEATURES, Sidecar, load_model
+
+CONTRACT_KEYS = (
+    "pipeline_frames_per_s",
+    "peer_frames_per_s",
+    "latency_p50_ms",
+    "latency_p99_ms",
+    "cpu_percent_of_core",
+    "rss_mb",
+    "model_step_us",
+)
+
+
+def _strict_json(text: str) -> dict:
+    """Parse JSON refusing NaN and Infinity (not JSON, and a sign of a broken measure)."""
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"non-finite number {name} in the JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, dict]:
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "whonetd.bench", "--quick", "--tiny", "--no-progress",
+         "--json", str(out)],
+        capture_output=True, text=True, timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc, _strict_json(out.read_text(encoding="utf-8"))
+
+
+def test_json_has_the_contract_keys_with_positive_numbers(tiny_run):
+    _proc, result = tiny_run
+    for key in CONTRACT_KEYS:
+        assert key in result, key
+    for key in ("pipeline_frames_per_s", "peer_frames_per_s", "latency_p50_ms",
+                "latency_p99_ms", "cpu_percent_of_core", "model_step_us",
+                "replay_file_frames_per_s", "ratio_pipeline_to_peer"):
+        value = result[key]
+        assert isinstance(value, float) and math.isfinite(value) and value > 0, (key, value)
+    assert result["latency_p50_ms"] <= result["latency_p99_ms"]
+    assert result["ratio_pipeline_to_peer"] == pytest.approx(
+        result["pipeline_frames_per_s"] / result["peer_frames_per_s"]
+    )
+
+
+def test_rss_has_start_middle_end(tiny_run):
+    _proc, result = tiny_run
+    rss = result["rss_mb"]
+    assert {"start", "middle", "end"} <= set(rss)
+    assert all(isinstance(rss[k], float) and rss[k] > 0 for k in ("start", "middle", "end"))
+    assert rss["peak"] >= max(rss["start"], rss["middle"], rss["end"])
+
+
+def test_live_runs_account_for_every_frame_and_fix(tiny_run):
+    _proc, result = tiny_run
+    assert set(result["live"]) == {"1x", "10x"}
+    for run in result["live"].values():
+        assert run["frames_processed"] == run["frames_sent"] > 0
+        assert run["tpv_received"] == run["fixes"] > 0
+        assert run["server"]["dropped_clients"] == 0
+        assert run["write_probe"] is True
+        for name in ("latency_write", "latency_client", "latency_pipeline"):
+            lat = run[name]
+            assert lat["n"] > 0
+            assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
+        # the client receives a line after the server wrote it, which is after its frame came
+        assert run["latency_client"]["all_fixes"]["p50_ms"] >= run["latency_pipeline"][
+            "all_fixes"]["p50_ms"]
+        assert run["cpu_in_feed_percent_of_core"] > 0
+    assert result["live"]["10x"]["speed"] == 10.0
+
+
+def test_json_says_what_was_measured_and_where(tiny_run):
+    _proc, result = tiny_run
+    assert result["latency_measured_to"] == "server write"
+    assert "virtual bus" in result["latency_method"] and "Unix socket" in result["latency_method"]
+    assert "load thread" in result["cpu_method"]
+    assert result["corrector"] in ("whonet", "physics")
+    if result["corrector"] == "physics":
+        assert result["model"]["reason"]
+    throughput = result["throughput"]
+    assert throughput["order"][:3] == ["pipeline", "peer", "decoder"]
+    assert all(len(throughput[name]["wall_s"]) == throughput["rounds"]
+               for name in throughput["order"])
+    assert throughput["peer"]["unknown_ids"] == 0
+    machine = result["machine"]
+    for key in ("cpu", "python", "numpy", "onnxruntime", "date_utc", "git_commit"):
+        assert key in machine
+    assert result["model"]["step"]["calls"] == bench.PROFILES["tiny"].model_calls
+
+
+def test_summary_table_is_printed(tiny_run):
+    proc, _result = tiny_run
+    assert "pipeline, frames in memory" in proc.stdout
+    assert "peer: cantools decode_message" in proc.stdout
+    assert "RSS start / middle / end" in proc.stdout
+
+
+def test_missing_model_is_one_line_and_status_2(tmp_path):
+    missing = tmp_path / "nope.onnx"
+    assert bench.main(["--model", str(missing), "--tiny"]) == 2
+
+
+@pytest.mark.parametrize("arch", ["rnn", "gru", "lstm", "idnn"])
+def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
+    pytest.importorskip("onnx")
+    from whonetd.train import onnx_model_bytes, write_sidecar
+
+    rng = np.random.default_rng(3)
+    hidden, seq_len = 8, 2
+    gates = {"rnn": 1, "gru": 3, "lstm": 4}
+    if arch == "idnn":
+        weights = {
+            "hidden.weight": rng.normal(0, 0.3, (hidden, seq_len * FEATURES)),
+            "hidden.bias": rng.normal(0, 0.3, hidden),
+        }
+    else:
+        g = gates[arch]
+        weights = {
+            "rnn.weight_ih_l0": rng.normal(0, 0.3, (g * hidden, FEATURES)),
+            "rnn.weight_hh_l0": rng.normal(0, 0.3, (g * hidden, hidden)),
+            "rnn.bias_ih_l0": rng.normal(0, 0.3, g * hidden),
+            "rnn.bias_hh_l0": rng.normal(0, 0.3, g * hidden),
+        }
+    weights["head.weight"] = rng.normal(0, 0.3, (1, hidden))
+    weights["head.bias"] = rng.normal(0, 0.3, 1)
+    path = tmp_path / "m.onnx"
+    path.write_bytes(onnx_model_bytes(weights, arch, seq_len))
+    sidecar = Sidecar(
+        seq_len=seq_len,
+        radius_m=0.3,
+        feature_min=np.zeros(FEATURES, np.float32),
+        feature_max=np.full(FEATURES, 100.0, np.float32),
+        architecture=arch,
+        hidden_units=hidden,
+    )
+    write_sidecar(path, sidecar)
+    onnx_corrector = load_model(path, wheel_radius_m=0.3)
+    twin = bench.numpy_twin(path, onnx_corrector.sidecar)
+    steps = rng.uniform(0, 100, (seq_len, FEATURES)).astype(np.float32)
+    assert twin.correct(steps) == pytest.approx(onnx_corrector.correct(steps), abs=1e-4)
+
+
+def test_rss_reads_this_process():
+    rss, peak = bench.rss_mb()
+    assert 0 < rss <= peak
+
+
+def test_cli_help_lists_the_contract_options():
+    proc = subprocess.run(
+        [sys.executable, "-m", "whonetd.bench", "--help"], capture_output=True, text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0
+    assert "--json" in proc.stdout and "--quick" in proc.stdout
+    assert "--daemon-side" not in proc.stdout and "--tiny" not in proc.stdout
+
+
+def test_packaged_config_is_the_default():
+    config, note = bench.resolve_config(None, "none")
+    assert config.model is None and note["corrector"] == "physics"
+    assert Path(config.label).name == "whonetd.toml"

@@ -1,0 +1,1167 @@
+"""whonet-bench: whonetd's speed, latency, CPU, memory and model cost, measured in one run.
+
+Everything is measured side by side in the same run on the same frames, because the
+machines this runs on are shared and noisy: throughput repetitions are interleaved
+(pipeline, peer, decoder, ... then again) and medians are taken, so a noisy spell hits
+every contender alike. Nothing here asserts a time; the numbers are reported.
+
+Phases, on one simulated drive (``whonet-sim --scenario mixed``) or a given log:
+
+1. throughput over the frames held in memory (file parsing excluded): the whole pipeline
+   (decode, window, odometry, WhONet, filter, fixes, TPV dicts) against a peer baseline,
+   cantools ``Database.decode_message`` of every frame, the least any DBC consumer does;
+2. replay from the file, as ``whonetd --replay LOG --fast`` does it (parsing included);
+3. the cost of one WhONet step (onnxruntime, and its numpy twin when ``onnx`` is there);
+4. the live path in a separate "daemon side" process: frames on python-can's virtual bus
+   at recorded pace (1x, then 10x), a ``can.Notifier`` feeding the pipeline in an asyncio
+   loop, a :class:`~whonetd.server.FixServer` on a real Unix socket, and this process as
+   the ``?WATCH`` client. It gives latency, CPU per core and resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import gc
+import json
+import math
+import os
+import platform
+import resource
+import selectors
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Final
+
+import can
+import numpy as np
+from can.interfaces.virtual import VirtualBus
+from tqdm import tqdm
+
+from whonetd import __version__
+from whonetd.config import Config, load_config, packaged_config_path
+from whonetd.errors import ConfigError, WhonetError
+from whonetd.model import (
+    FEATURES,
+    Corrector,
+    NumpyCorrector,
+    OnnxCorrector,
+    PhysicsOnly,
+    Sidecar,
+    load_model,
+)
+from whonetd.pipeline import Pipeline
+from whonetd.replay import LogFrames
+from whonetd.signals import Decoder, load_databases
+from whonetd.window import ClosedSecond
+
+EXIT_SETUP: Final = 2
+SIM_SCENARIO: Final = "mixed"
+#: Cross-process clock of the latency probes (system-wide on Linux, never stepped).
+CLOCK: Final = time.CLOCK_MONOTONIC
+#: Model step calls timed before the timed ones (caches, lazy allocations).
+MODEL_WARMUP_CALLS: Final = 50
+#: The daemon side waits this long for its client, and the bench for the daemon side (s).
+HANDSHAKE_TIMEOUT_S: Final = 60.0
+#: Extra wall time a live run may take beyond its nominal length before it is killed (s).
+LIVE_GRACE_S: Final = 60.0
+#: RSS samples taken over one live run (plus one at the start and one at the end).
+RSS_SAMPLES: Final = 20
+#: Quiet time after the last frame for the server to write the last fixes (s).
+FLUSH_S: Final = 0.2
+#: Fixes of the run's first seconds are the cold start (first GNSS fix builds the tangent
+#: plane's pyproj transformer): reported apart from the steady-state latency (s).
+WARMUP_S: Final = 1.0
+#: Slowest fixes listed with each latency (fix time and ms), to tell one-offs from a tail.
+SLOWEST_SHOWN: Final = 5
+#: Stand-in network when no model is shipped: the shipped recipe's architecture.
+STANDIN_ARCH: Final = ("rnn", 72, 2)
+#: ONNX gate blocks back to torch order (inverse of whonetd.train's torch -> ONNX order).
+_ONNX_TO_TORCH: Final = {"rnn": (0,), "gru": (1, 0, 2), "lstm": (0, 2, 3, 1)}
+
+
+def now() -> float:
+    """The probes' clock (s): CLOCK_MONOTONIC, comparable between processes on Linux."""
+    return time.clock_gettime(CLOCK)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How much of each phase a run does."""
+
+    name: str
+    log_s: float  # length of the simulated drive (s)
+    rounds: int  # interleaved throughput rounds
+    replay_reps: int  # replay-from-file repetitions
+    model_calls: int  # timed WhONet steps
+    live_1x_s: float  # wall seconds of the live run at recorded pace
+    live_10x_s: float  # wall seconds of the live run at 10x (0 = skipped)
+
+
+PROFILES: Final = {
+    "default": Profile("default", 600.0, 5, 2, 3000, 60.0, 60.0),
+    "quick": Profile("quick", 120.0, 3, 1, 1000, 10.0, 6.0),
+    "tiny": Profile("tiny", 12.0, 2, 1, 100, 2.5, 1.0),
+}
+
+
+class BenchError(WhonetError):
+    """The benchmark cannot run (bad option, broken daemon side)."""
+
+
+# ---- setup ----------------------------------------------------------------------------------
+
+
+def resolve_config(config_path: Path | None, model: str | None) -> tuple[Config, dict[str, Any]]:
+    """The config (packaged default unless given) with the model to use, and a note on it.
+
+    Without ``--model`` the config's model is used when its file exists, else physics only.
+    """
+    config = load_config(config_path or packaged_config_path())
+    if model == "none":
+        return config.with_changes(model=None), {"corrector": "physics", "reason": "--model none"}
+    path = Path(model).resolve() if model else config.model
+    if path is None:
+        return config, {"corrector": "physics", "reason": f"{config.label} names no model"}
+    if not path.is_file():
+        if model:
+            raise ConfigError(f"command line: --model {model}: no such file")
+        return config.with_changes(model=None), {
+            "corrector": "physics",
+            "reason": f"shipped model absent: no file {path}",
+        }
+    return config.with_changes(model=path), {"corrector": "whonet", "path": str(path)}
+
+
+def build_corrector(config: Config) -> Corrector:
+    """The config's WhONet corrector, or physics only."""
+    if config.model is None:
+        return PhysicsOnly()
+    return load_model(config.model, wheel_radius_m=config.vehicle.wheel_radius_m)
+
+
+def make_pipeline(
+    config: Config, databases: list[tuple[Path, Any]], corrector: Corrector
+) -> Pipeline:
+    """A fresh pipeline on already-parsed DBCs and an already-loaded model (setup not timed)."""
+    from whonetd.app import build_pipeline
+
+    return build_pipeline(config, decoder=Decoder(config, databases), corrector=corrector)
+
+
+def simulate_log(directory: Path, duration_s: float, seed: int) -> Path:
+    """Write one ``whonet-sim --scenario mixed`` drive (and its truth CSV) into ``directory``."""
+    from whonetd.sim.drive import simulate, write_drive
+
+    path = directory / f"{SIM_SCENARIO}-{int(duration_s)}s-seed{seed}.asc"
+    write_drive(simulate(SIM_SCENARIO, duration_s, seed), path)
+    return path
+
+
+def read_frames(path: Path) -> list[can.Message]:
+    """Every frame of the log, in memory."""
+    frames = list(LogFrames(path))
+    if not frames:
+        raise BenchError(f"{path}: no readable frame in the log")
+    return frames
+
+
+# ---- throughput -----------------------------------------------------------------------------
+
+
+def run_pipeline(pipeline: Pipeline, frames: Sequence[can.Message]) -> int:
+    """Feed every frame, turn every fix into its TPV dict; return the number of fixes."""
+    fixes = 0
+    feed = pipeline.feed
+    for msg in frames:
+        for fix in feed(msg):
+            fix.tpv()
+            fixes += 1
+    for fix in pipeline.finish():
+        fix.tpv()
+        fixes += 1
+    return fixes
+
+
+def run_peer(database: Any, frames: Sequence[can.Message]) -> int:
+    """The naive consumer: cantools ``decode_message`` of every frame; return unknown IDs."""
+    unknown = 0
+    decode = database.decode_message
+    for msg in frames:
+        try:
+            decode(msg.arbitration_id, msg.data)
+        except KeyError:
+            unknown += 1
+    return unknown
+
+
+def run_decoder(decoder: Decoder, frames: Sequence[can.Message]) -> int:
+    """Our decoder alone (DBC mapping, range checks, samples); return the samples made."""
+    samples = 0
+    decode = decoder.decode
+    for msg in frames:
+        samples += len(decode(msg))
+    return samples
+
+
+def timed(work: Callable[[], Any]) -> tuple[float, float, Any]:
+    """(wall s, this thread's CPU s, result) of one call, after a full garbage collection."""
+    gc.collect()
+    c0, w0 = time.thread_time(), time.perf_counter()
+    result = work()
+    w1, c1 = time.perf_counter(), time.thread_time()
+    return w1 - w0, c1 - c0, result
+
+
+def peer_database(config: Config) -> Any:
+    """One cantools database holding every DBC of the config, as a naive consumer loads it."""
+    import cantools
+
+    database = cantools.database.Database()
+    for path in config.can.dbc:
+        database.add_dbc_file(str(path), encoding="cp1252")
+    return database
+
+
+def throughput(
+    frames: Sequence[can.Message],
+    config: Config,
+    corrector: Corrector,
+    rounds: int,
+    progress: bool,
+) -> dict[str, Any]:
+    """Interleaved rounds of pipeline, peer, our decoder (and physics-only pipeline)."""
+    databases = load_databases(config.can.dbc)
+    peer_db = peer_database(config)
+    contenders: dict[str, Callable[[], Any]] = {
+        "pipeline": lambda: run_pipeline(make_pipeline(config, databases, corrector), frames),
+        "peer": lambda: run_peer(peer_db, frames),
+        "decoder": lambda: run_decoder(Decoder(config, databases), frames),
+    }
+    if not isinstance(corrector, PhysicsOnly):
+        contenders["pipeline_physics"] = lambda: run_pipeline(
+            make_pipeline(config, databases, PhysicsOnly()), frames
+        )
+    wall: dict[str, list[float]] = {name: [] for name in contenders}
+    cpu: dict[str, list[float]] = {name: [] for name in contenders}
+    results: dict[str, Any] = {}
+    bar = tqdm(
+        total=rounds * len(contenders),
+        desc="throughput (interleaved)",
+        unit="run",
+        disable=not progress,
+        file=sys.stderr,
+    )
+    for _ in range(rounds):
+        for name, work in contenders.items():
+            w, c, results[name] = timed(work)
+            wall[name].append(w)
+            cpu[name].append(c)
+            bar.update()
+    bar.close()
+    n = len(frames)
+    out: dict[str, Any] = {"frames": n, "rounds": rounds, "order": list(contenders)}
+    for name in contenders:
+        out[name] = {
+            "frames_per_s": n / statistics.median(wall[name]),
+            "frames_per_cpu_s": n / statistics.median(cpu[name]),
+            "wall_s": wall[name],
+            "cpu_s": cpu[name],
+        }
+    out["pipeline"]["fixes"] = results["pipeline"]
+    out["peer"]["unknown_ids"] = results["peer"]
+    out["decoder"]["samples"] = results["decoder"]
+    pairs = [p / q for p, q in zip(wall["peer"], wall["pipeline"], strict=True)]
+    out["ratio_pipeline_to_peer"] = out["pipeline"]["frames_per_s"] / out["peer"]["frames_per_s"]
+    out["ratio_pairs_median"] = statistics.median(pairs)
+    return out
+
+
+def replay_file(path: Path, config: Config, reps: int, progress: bool) -> dict[str, Any]:
+    """``whonetd --replay LOG --fast`` (app.replay: parsing, setup, pipeline) against parsing."""
+    from whonetd.app import RunOptions, replay
+
+    options = RunOptions(replay=path, fast=True)
+    walls: list[float] = []
+    parse_walls: list[float] = []
+    frames = 0
+    bar = tqdm(total=2 * reps, desc="replay from file", unit="run", disable=not progress,
+               file=sys.stderr)
+    for _ in range(reps):
+        w, _c, summary = timed(lambda: asyncio.run(replay(config, options)))
+        walls.append(w)
+        frames = summary.frames
+        bar.update()
+        w, _c, _n = timed(lambda: sum(1 for _ in LogFrames(path)))
+        parse_walls.append(w)
+        bar.update()
+    bar.close()
+    return {
+        "frames": frames,
+        "replay_frames_per_s": frames / statistics.median(walls),
+        "parse_frames_per_s": frames / statistics.median(parse_walls),
+        "replay_wall_s": walls,
+        "parse_wall_s": parse_walls,
+        "method": "asyncio.run(whonetd.app.replay(config, --fast)) per repetition, setup "
+        "(DBC, model) included; parse = LogFrames alone",
+    }
+
+
+# ---- model step -----------------------------------------------------------------------------
+
+
+class _SecondsSeen:
+    """Pipeline observer keeping the model inputs of the drive's closed seconds."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.steps: list[np.ndarray] = []
+
+    def on_step(self, step: Any) -> None:
+        """Not needed."""
+
+    def on_gnss(self, fix: Any, fused: bool) -> None:
+        """Not needed."""
+
+    def on_second(self, second: ClosedSecond) -> None:
+        """Keep a copy of a valid second's ``[seq_len, 40]`` input."""
+        if second.valid and second.steps is not None and len(self.steps) < self.limit:
+            self.steps.append(np.array(second.steps, dtype=np.float32))
+
+
+def drive_windows(
+    frames: Sequence[can.Message], config: Config, seq_len: int, limit: int
+) -> list[np.ndarray]:
+    """Real ``[seq_len, 40]`` model inputs taken from the drive (raw rad/s)."""
+    seen = _SecondsSeen(limit)
+    standin = PhysicsOnly()
+    standin.seq_len = seq_len
+    pipeline = Pipeline(
+        Decoder.from_config(config),
+        corrector=standin,
+        wheel_radius_m=config.vehicle.wheel_radius_m,
+        track_width_m=config.vehicle.track_width_m,
+        observer=seen,
+    )
+    for msg in frames:
+        pipeline.feed(msg)
+        if len(seen.steps) >= limit:
+            break
+    return seen.steps
+
+
+def standin_corrector(wheel_radius_m: float) -> tuple[OnnxCorrector, dict[str, Any]]:
+    """A random-weight network of the shipped recipe's shape, for the step cost only."""
+    from whonetd.train import onnx_model_bytes  # needs the onnx package
+
+    arch, hidden, seq_len = STANDIN_ARCH
+    rng = np.random.default_rng(0)
+    weights = {
+        "rnn.weight_ih_l0": rng.normal(0, 0.1, (hidden, FEATURES)),
+        "rnn.weight_hh_l0": rng.normal(0, 0.1, (hidden, hidden)),
+        "rnn.bias_ih_l0": np.zeros(hidden),
+        "rnn.bias_hh_l0": np.zeros(hidden),
+        "head.weight": rng.normal(0, 0.1, (1, hidden)),
+        "head.bias": np.zeros(1),
+    }
+    sidecar = Sidecar(
+        seq_len=seq_len,
+        radius_m=wheel_radius_m,
+        feature_min=np.zeros(FEATURES, np.float32),
+        feature_max=np.full(FEATURES, 150.0, np.float32),
+        architecture=arch,
+        hidden_units=hidden,
+    )
+    onnx_bytes = onnx_model_bytes(weights, arch, seq_len)
+    note = {"source": "stand-in", "architecture": arch, "hidden_units": hidden, "seq_len": seq_len}
+    return OnnxCorrector(onnx_bytes, sidecar, "stand-in"), note
+
+
+def numpy_twin(model_path: Path, sidecar: Sidecar) -> NumpyCorrector:
+    """The numpy twin of an ONNX model, weights read back from its initializers (needs onnx)."""
+    import onnx
+    from onnx import numpy_helper
+
+    from whonetd.model import NUMPY_NETS
+
+    graph = onnx.load_from_string(model_path.read_bytes()).graph
+    init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    arch = sidecar.architecture
+    weights = {"head.weight": init["head_W"], "head.bias": init["head_B"]}
+    if arch == "idnn":
+        weights["hidden.weight"] = init["hidden_W"]
+        weights["hidden.bias"] = init["hidden_B"]
+    else:
+        order = _ONNX_TO_TORCH[arch]
+
+        def torch_order(w: np.ndarray) -> np.ndarray:
+            blocks = np.split(w, len(order), axis=0)
+            return np.concatenate([blocks[i] for i in order], axis=0)
+
+        bias = init["B"][0]
+        half = len(bias) // 2
+        weights["rnn.weight_ih_l0"] = torch_order(init["W"][0])
+        weights["rnn.weight_hh_l0"] = torch_order(init["R"][0])
+        weights["rnn.bias_ih_l0"] = torch_order(bias[:half])
+        weights["rnn.bias_hh_l0"] = torch_order(bias[half:])
+    return NumpyCorrector(NUMPY_NETS[arch](weights), sidecar)
+
+
+def step_times_us(corrector: Corrector, windows: Sequence[np.ndarray], calls: int) -> np.ndarray:
+    """Wall time of each ``correct()`` call (µs), cycling through the drive's windows."""
+    for i in range(MODEL_WARMUP_CALLS):
+        corrector.correct(windows[i % len(windows)])
+    out = np.empty(calls)
+    clock = time.perf_counter_ns
+    for i in range(calls):
+        steps = windows[i % len(windows)]
+        t0 = clock()
+        corrector.correct(steps)
+        out[i] = (clock() - t0) / 1000.0
+    return out
+
+
+def model_step(
+    frames: Sequence[can.Message], config: Config, corrector: Corrector, calls: int
+) -> dict[str, Any]:
+    """Median µs of one WhONet step through onnxruntime, and of its numpy twin."""
+    note: dict[str, Any]
+    if isinstance(corrector, OnnxCorrector):
+        onnx_corrector = corrector
+        note = {"source": "model", "path": str(config.model)}
+    else:
+        try:
+            onnx_corrector, note = standin_corrector(config.vehicle.wheel_radius_m)
+        except ImportError as err:
+            return {"onnx_us": None, "reason": f"no model, and no onnx for a stand-in: {err}"}
+        note["reason"] = (
+            "no shipped model: the step cost of a random-weight network of the shipped "
+            "recipe's shape (tools/train_shipped_model.sh)"
+        )
+    sidecar = onnx_corrector.sidecar
+    windows = drive_windows(frames, config, sidecar.seq_len, 200)
+    if not windows:
+        windows = [np.full((sidecar.seq_len, FEATURES), 50.0, np.float32)]
+    onnx_us = step_times_us(onnx_corrector, windows, calls)
+    out: dict[str, Any] = {
+        **note,
+        "architecture": sidecar.architecture,
+        "hidden_units": sidecar.hidden_units,
+        "seq_len": sidecar.seq_len,
+        "calls": calls,
+        "windows_from_drive": len(windows),
+        "onnx_us": float(np.median(onnx_us)),
+        "onnx_p99_us": float(np.percentile(onnx_us, 99)),
+        "numpy_us": None,
+    }
+    if note["source"] == "model" and config.model is not None:
+        try:
+            twin = numpy_twin(config.model, sidecar)
+        except (ImportError, KeyError, ValueError) as err:
+            out["numpy_reason"] = f"numpy twin unavailable: {err}"
+        else:
+            numpy_us = step_times_us(twin, windows, calls)
+            out["numpy_us"] = float(np.median(numpy_us))
+            out["numpy_p99_us"] = float(np.percentile(numpy_us, 99))
+            out["numpy_max_abs_diff_m"] = max(
+                abs(onnx_corrector.correct(w) - twin.correct(w)) for w in windows
+            )
+    return out
+
+
+# ---- the daemon side (a separate process) ---------------------------------------------------
+
+
+def rss_mb() -> tuple[float, float]:
+    """(VmRSS, VmHWM) of this process in MB, from /proc/self/status (resource as fallback)."""
+    values: dict[str, float] = {}
+    with contextlib.suppress(OSError), open("/proc/self/status", encoding="ascii") as status:
+        for line in status:
+            key, _sep, rest = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                values[key] = float(rest.split()[0]) / 1024.0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return values.get("VmRSS", peak), values.get("VmHWM", peak)
+
+
+def process_cpu_s() -> float:
+    """User + system CPU time of this whole process, all threads (s)."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+class _ProbeBus(VirtualBus):
+    """python-can's virtual bus, noting when each frame reaches the daemon (the rx thread)."""
+
+    def __init__(self, channel: str, capacity: int) -> None:
+        super().__init__(channel=channel)
+        self.received_at = np.zeros(capacity)
+        self.received = 0
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg, filtered = super()._recv_internal(timeout)
+        if msg is not None:
+            if self.received < len(self.received_at):
+                self.received_at[self.received] = now()
+            self.received += 1
+        return msg, filtered
+
+
+class _Generator(threading.Thread):
+    """The load: the log's frames sent on the virtual bus at ``speed`` times recorded pace.
+
+    Frames are streamed from the file (constant memory) and stamped with the wall clock
+    rebased to the first frame, as a live bus stamps them; its CPU time is measured in this
+    thread so that the daemon side's CPU can exclude it (parsing and the bus's delivery).
+    """
+
+    def __init__(self, bus: VirtualBus, log: Path, speed: float, max_log_s: float,
+                 capacity: int) -> None:
+        super().__init__(name="whonet-bench-load", daemon=True)
+        self.bus, self.log, self.speed, self.max_log_s = bus, log, speed, max_log_s
+        self.sent_at = np.zeros(capacity)
+        self.sent = 0
+        self.cpu_s = 0.0
+        self.late_s_max = 0.0
+        self.error: str | None = None
+        self.on_done: Callable[[], Any] = lambda: None
+
+    def run(self) -> None:
+        """Send until the log or the time budget ends, then call ``on_done``."""
+        try:
+            self._send_all()
+        except Exception as err:  # noqa: BLE001 - reported to the bench, which fails the run
+            self.error = repr(err)
+        self.cpu_s = time.thread_time()  # this thread's whole CPU time
+        self.on_done()
+
+    def _send_all(self) -> None:
+        t_log0: float | None = None
+        start = wall0 = 0.0
+        for msg in LogFrames(self.log):
+            if t_log0 is None:
+                t_log0, start, wall0 = float(msg.timestamp), now(), time.time()
+            rel = float(msg.timestamp) - t_log0
+            if rel > self.max_log_s or self.sent >= len(self.sent_at):
+                break
+            delay = start + rel / self.speed - now()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                self.late_s_max = max(self.late_s_max, -delay)
+            msg.timestamp = wall0 + rel
+            self.sent_at[self.sent] = now()
+            self.bus.send(msg)
+            self.sent += 1
+
+
+class _WriteProbe:
+    """Notes when each TPV line is handed to a client's socket (after the transport write).
+
+    It wraps the write of the server's connected clients' stream writers; asyncio's Unix
+    transport sends at once when its buffer is empty, so this is the time the bytes went
+    to the kernel. When the server's internals change and no writer is found, ``ok`` is
+    False and the bench falls back to the client's receive time.
+    """
+
+    def __init__(self, server: Any, rate_hz: float, capacity: int) -> None:
+        self.rate_hz = rate_hz
+        self.written_at = np.zeros(capacity)
+        self.ok = False
+        for client in list(getattr(server, "_clients", ())):
+            writer = getattr(client, "writer", None)
+            if writer is not None and callable(getattr(writer, "write", None)):
+                writer.write = self._wrap(writer.write)
+                self.ok = True
+
+    def _wrap(self, write: Callable[[bytes], None]) -> Callable[[bytes], None]:
+        def probed(data: bytes) -> None:
+            write(data)
+            stamp = now()
+            pos = data.find(b'"t":')
+            while pos >= 0:
+                end = data.find(b",", pos)
+                with contextlib.suppress(ValueError):
+                    index = round(float(data[pos + 4 : end]) * self.rate_hz)
+                    if 0 <= index < len(self.written_at) and not self.written_at[index]:
+                        self.written_at[index] = stamp
+                pos = data.find(b'"t":', end)
+
+        return probed
+
+
+@dataclass(frozen=True)
+class _Sample:
+    """One reading on the daemon side during a live run."""
+
+    t_s: float  # since the load started
+    frames: int  # processed so far
+    rss_mb: float
+    hwm_mb: float  # peak RSS so far
+    process_cpu_s: float  # whole process, all threads
+    load_cpu_s: float  # the load thread alone
+
+
+def _cpu_percent(a: _Sample, b: _Sample) -> float:
+    """Daemon-side CPU (process minus load thread) between two readings, % of one core."""
+    wall = b.t_s - a.t_s
+    cpu = (b.process_cpu_s - a.process_cpu_s) - (b.load_cpu_s - a.load_cpu_s)
+    return 100.0 * cpu / wall if wall > 0 else 0.0
+
+
+async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
+    """Serve one live run: bus -> Notifier -> pipeline -> FixServer, measured."""
+    from whonetd.app import status_of
+    from whonetd.server import FixServer
+
+    config, _note = resolve_config(
+        Path(spec["config"]) if spec["config"] else None, spec["model"]
+    )
+    speed, max_log_s = float(spec["speed"]), float(spec["max_log_s"])
+    pipeline = make_pipeline(config, load_databases(config.can.dbc), build_corrector(config))
+    rate = config.output.rate_hz
+    fix_slots = math.ceil(max_log_s * rate) + 4 * math.ceil(rate)
+    frame_slots = int(spec["frames"]) + 16
+    started = time.monotonic()
+    server = FixServer(
+        unix_path=spec["socket"],
+        tcp=None,
+        status=lambda: status_of(
+            pipeline, started=started, now=time.monotonic(), bus="up", damaged=0
+        ),
+        release=__version__,
+    )
+    await server.start()
+    channel = f"whonet-bench-{os.getpid()}"
+    rx = _ProbeBus(channel, frame_slots)
+    tx = VirtualBus(channel=channel, preserve_timestamps=True)
+    arrival = np.zeros(fix_slots)
+    bus_sent = np.zeros(fix_slots)
+    published = np.zeros(fix_slots)
+    generator = _Generator(tx, Path(spec["log"]), speed, max_log_s, frame_slots)
+    processed = 0
+    feed_cpu_s = 0.0
+
+    def on_frame(msg: can.Message) -> None:
+        nonlocal processed, feed_cpu_s
+        c0 = time.thread_time()
+        k = processed
+        processed += 1
+        fixes = pipeline.feed(msg)
+        for fix in fixes:
+            server.publish(fix.tpv())
+            index = round(fix.t * rate)
+            if 0 <= index < fix_slots:
+                arrival[index] = rx.received_at[k] if k < frame_slots else 0.0
+                bus_sent[index] = generator.sent_at[k] if k < frame_slots else 0.0
+                published[index] = now()
+        feed_cpu_s += time.thread_time() - c0
+
+    print("READY", flush=True)
+    deadline = time.monotonic() + HANDSHAKE_TIMEOUT_S
+    while server.watchers < 1:
+        if time.monotonic() > deadline:
+            raise BenchError("daemon side: no ?WATCH client came")
+        await asyncio.sleep(0.01)
+    probe = _WriteProbe(server, rate, fix_slots)
+    loop = asyncio.get_running_loop()
+    done = asyncio.Event()
+    generator.on_done = lambda: loop.call_soon_threadsafe(done.set)
+    gc.collect()
+    notifier = can.Notifier(rx, [on_frame], timeout=0.1, loop=loop)
+    wall0 = now()
+    samples = [_Sample(0.0, 0, *rss_mb(), process_cpu_s(), 0.0)]
+    generator.start()
+    load_clock = time.pthread_getcpuclockid(generator.ident or threading.get_ident())
+
+    def sample() -> _Sample:
+        try:
+            load_cpu = time.clock_gettime(load_clock)
+        except OSError:  # the load thread has ended: its own last reading
+            load_cpu = generator.cpu_s
+        return _Sample(now() - wall0, processed, *rss_mb(), process_cpu_s(), load_cpu)
+
+    interval = max(0.1, spec["seconds"] / RSS_SAMPLES)
+    next_sample = wall0 + interval
+    while not done.is_set():
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(done.wait(), max(0.0, next_sample - now()))
+        if now() >= next_sample:
+            samples.append(sample())
+            next_sample += interval
+    tail_deadline = now() + LIVE_GRACE_S
+    while processed < generator.sent and now() < tail_deadline:
+        await asyncio.sleep(0.005)
+    samples.append(sample())
+    samples[-1] = replace(samples[-1], load_cpu_s=generator.cpu_s)
+    await asyncio.sleep(FLUSH_S)
+    notifier.stop()
+    rx.shutdown()
+    tx.shutdown()
+    clients = server.stats()
+    await server.close()
+    if generator.error:
+        raise BenchError(f"daemon side: load generator failed: {generator.error}")
+    first, last = samples[0], samples[-1]
+    warm = next((s for s in samples[1:-1] if s.t_s >= WARMUP_S / speed), first)
+    return {
+        "speed": speed,
+        "wall_s": last.t_s,
+        "frames_sent": generator.sent,
+        "frames_processed": processed,
+        "frames_per_s": processed / last.t_s if last.t_s > 0 else 0.0,
+        "cpu_percent_of_core": _cpu_percent(warm, last),
+        "cpu_percent_of_core_with_start": _cpu_percent(first, last),
+        "cpu_window_s": [warm.t_s, last.t_s],
+        "cpu_process_s": last.process_cpu_s - first.process_cpu_s,
+        "cpu_load_thread_s": last.load_cpu_s,
+        "cpu_in_feed_percent_of_core": 100.0 * feed_cpu_s / last.t_s if last.t_s > 0 else 0.0,
+        "fixes": pipeline.counters.fixes,
+        "corrections": pipeline.counters.corrections,
+        "corrector": pipeline.corrector.name,
+        "generator_late_max_ms": 1000.0 * generator.late_s_max,
+        "rss_samples": [
+            {"t_s": x.t_s, "frames": x.frames, "rss_mb": x.rss_mb, "hwm_mb": x.hwm_mb}
+            for x in samples
+        ],
+        "server": clients,
+        "write_probe": probe.ok,
+        "arrival": arrival.tolist(),
+        "bus_sent": bus_sent.tolist(),
+        "published": published.tolist(),
+        "written": probe.written_at.tolist(),
+    }
+
+
+def daemon_side(spec_path: Path) -> int:
+    """Entry of the daemon-side process: run, write the measurements to ``spec["out"]``."""
+    spec = json.loads(spec_path.read_text(encoding="utf-8"))
+    result = asyncio.run(_daemon_async(spec))
+    Path(spec["out"]).write_text(json.dumps(result), encoding="utf-8")
+    return 0
+
+
+# ---- the client side of a live run ----------------------------------------------------------
+
+
+def _wait_ready(proc: subprocess.Popen[str], timeout_s: float) -> None:
+    """Wait for the daemon side's READY line (its socket listens)."""
+    assert proc.stdout is not None
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        if not sel.select(timeout_s):
+            raise BenchError("daemon side did not start in time")
+    line = proc.stdout.readline()
+    if line.strip() != "READY":
+        proc.wait(5)
+        raise BenchError(f"daemon side failed to start (exit {proc.returncode}): {line!r}")
+
+
+def _watch(path: str) -> socket.socket:
+    """Connect to the fix socket, read VERSION, enable ?WATCH and read its answer."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.settimeout(HANDSHAKE_TIMEOUT_S)
+    sock.connect(path)
+    sock.sendall(b'?WATCH={"enable":true,"json":true};\n')
+    pending = b""
+    while b'"class":"WATCH"' not in pending:
+        chunk = sock.recv(65536)
+        if not chunk:
+            raise BenchError("fix socket closed before answering ?WATCH")
+        pending += chunk
+    return sock
+
+
+def live_run(
+    log: Path,
+    frames: int,
+    config_path: Path | None,
+    model: str | None,
+    speed: float,
+    seconds: float,
+    rate_hz: float,
+    progress: bool,
+) -> dict[str, Any]:
+    """One live run: spawn the daemon side, watch its socket, join the timestamps."""
+    workdir = Path(tempfile.mkdtemp(prefix="whonet-bench-"))
+    try:
+        spec = {
+            "log": str(log),
+            "config": str(config_path) if config_path else None,
+            "model": model,
+            "speed": speed,
+            "seconds": seconds,
+            "max_log_s": seconds * speed,
+            "frames": frames,
+            "socket": str(workdir / "fix.sock"),
+            "out": str(workdir / "result.json"),
+        }
+        spec_path = workdir / "spec.json"
+        spec_path.write_text(json.dumps(spec), encoding="utf-8")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "whonetd.bench", "--daemon-side", str(spec_path)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            _wait_ready(proc, HANDSHAKE_TIMEOUT_S)
+            chunks = _receive(_watch(spec["socket"]), seconds, speed, progress)
+            proc.wait(LIVE_GRACE_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        if proc.returncode != 0:
+            raise BenchError(f"daemon side exited with status {proc.returncode}")
+        result = json.loads(Path(spec["out"]).read_text(encoding="utf-8"))
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    return _join(result, chunks, rate_hz)
+
+
+def _receive(
+    sock: socket.socket, seconds: float, speed: float, progress: bool
+) -> list[tuple[float, bytes]]:
+    """Read the TPV stream until the daemon side closes it; (receive time, bytes) chunks."""
+    chunks: list[tuple[float, bytes]] = []
+    bar = tqdm(total=round(seconds), desc=f"live {speed:g}x", unit="s", disable=not progress,
+               file=sys.stderr)
+    shown, t0 = 0, now()
+    sock.settimeout(seconds + LIVE_GRACE_S)
+    with sock:
+        while True:
+            try:
+                chunk = sock.recv(65536)
+            except (TimeoutError, ConnectionError):
+                break
+            stamp = now()
+            if not chunk:
+                break
+            chunks.append((stamp, chunk))
+            elapsed = min(round(seconds), int(stamp - t0))
+            if elapsed > shown:
+                bar.update(elapsed - shown)
+                shown = elapsed
+    bar.close()
+    return chunks
+
+
+def _quantiles_ms(values: np.ndarray, mask: np.ndarray, rate_hz: float) -> dict[str, Any]:
+    """p50, p99 and max in ms of the masked per-fix latencies (s), and the slowest fixes."""
+    ms = values[mask] * 1000.0
+    if len(ms) == 0:
+        return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None, "slowest": []}
+    t = np.flatnonzero(mask) / rate_hz
+    worst = np.argsort(ms)[::-1][:SLOWEST_SHOWN]
+    return {
+        "n": len(ms),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "slowest": [{"t": round(float(t[i]), 3), "ms": round(float(ms[i]), 3)} for i in worst],
+    }
+
+
+def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]], rate_hz: float
+          ) -> dict[str, Any]:
+    """Latencies per fix from the daemon side's stamps and the client's receive times."""
+    arrival = np.asarray(result.pop("arrival"))
+    bus_sent = np.asarray(result.pop("bus_sent"))
+    published = np.asarray(result.pop("published"))
+    written = np.asarray(result.pop("written"))
+    received = np.zeros_like(arrival)
+    tpvs = 0
+    pending = b""
+    for stamp, chunk in chunks:
+        pending += chunk
+        *lines, pending = pending.split(b"\n")
+        for line in lines:
+            try:
+                obj = json.loads(line)
+            except ValueError:
+                continue
+            if obj.get("class") != "TPV":
+                continue
+            tpvs += 1
+            index = round(float(obj["t"]) * rate_hz)
+            if 0 <= index < len(received) and not received[index]:
+                received[index] = stamp
+    have = arrival > 0
+    warm = np.arange(len(arrival)) >= round(WARMUP_S * rate_hz)
+    measures = {
+        "latency_write": (written - arrival, have & (written > 0)),
+        "latency_client": (received - arrival, have & (received > 0)),
+        "latency_bus_to_write": (written - bus_sent, have & (written > 0) & (bus_sent > 0)),
+        "latency_pipeline": (published - arrival, have & (published > 0)),
+    }
+    result["tpv_received"] = tpvs
+    for name, (values, mask) in measures.items():
+        result[name] = _quantiles_ms(values, mask & warm, rate_hz)
+        result[name]["all_fixes"] = _quantiles_ms(values, mask, rate_hz)
+        cold = values[mask & ~warm]
+        result[name]["cold_start_max_ms"] = float(cold.max() * 1000.0) if len(cold) else None
+    samples = result["rss_samples"]
+    middle = min(samples, key=lambda s: abs(s["t_s"] - samples[-1]["t_s"] / 2))
+    result["rss_mb"] = {
+        "start": samples[0]["rss_mb"],
+        "middle": middle["rss_mb"],
+        "end": samples[-1]["rss_mb"],
+        "peak": samples[-1]["hwm_mb"],
+    }
+    return result
+
+
+# ---- machine, summary, command line ---------------------------------------------------------
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU, cores, load, Python and library versions, date and the git commit."""
+    import cantools
+    import onnxruntime
+
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as info:
+        for line in info:
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except AttributeError:
+        affinity = os.cpu_count() or 0
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "cores_usable": affinity,
+        "memory_gib": round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1),
+        "load_avg_start": list(os.getloadavg()),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "cantools": cantools.__version__,
+        "python_can": can.__version__,
+        "whonetd": __version__,
+        "date_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        **git_commit(),
+    }
+
+
+def git_commit() -> dict[str, Any]:
+    """The commit of the source tree whonetd runs from, if it is a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+             "whonetd"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"git_commit": None}
+    return {"git_commit": head, "git_dirty": bool(dirty)}
+
+
+LATENCY_METHOD: Final = (
+    "Live path in a separate daemon-side process: the log's frames are sent on python-can's "
+    "virtual bus at recorded pace by a load thread; a can.Notifier (rx thread, hands each "
+    "frame to the asyncio loop) feeds Pipeline.feed, each fix's TPV goes to FixServer.publish, "
+    "which writes it to a ?WATCH client on the real Unix socket (this bench process). "
+    "Arrival = CLOCK_MONOTONIC when the bus's recv() returns the frame that closes the fix's "
+    "interval in the Notifier's rx thread (the first frame stamped after the fix time: "
+    "feed() emits the fix before decoding it). Write = CLOCK_MONOTONIC right after the "
+    "server's transport write of the TPV line returns (asyncio's Unix transport sends at "
+    "once when its buffer is empty), noted by a probe wrapping the client's stream writer. "
+    "latency_p50_ms/latency_p99_ms = write - arrival. Also reported: client receive - arrival "
+    "(an upper bound, includes the kernel and the client's wake-up), write - bus send, and "
+    "arrival -> publish (pipeline work and the rx-thread hop). Percentiles are over the "
+    "steady state, the fixes from 1 s after the first frame on; the first second's fixes "
+    "(the first GNSS fix builds the tangent plane's pyproj transformer) are reported as "
+    "cold_start_max_ms, and every fix under all_fixes. On a socketcan bus the Notifier reads "
+    "in the loop itself (add_reader), without the rx-thread hop measured here."
+)
+CPU_METHOD: Final = (
+    "getrusage(RUSAGE_SELF) user+system time of the daemon-side process, minus the load "
+    "thread's own CPU (its pthread CPU clock: log parsing, pacing and the virtual bus's "
+    "delivery copy), divided by wall time, from the first reading after 1 s of log (the cold "
+    "start) to the last frame processed; includes the Notifier's rx thread, "
+    "the pipeline, the server, the client's socket writes and the probes. "
+    "cpu_percent_of_core_with_start counts from the first frame; cpu_in_feed_percent_of_core "
+    "is the part spent in Pipeline.feed and FixServer.publish (the rest is python-can's and "
+    "asyncio's plumbing: the rx thread, its hand-over to the loop, the socket writes)."
+)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """All phases; the result dict of the JSON file."""
+    profile = PROFILES["tiny" if args.tiny else "quick" if args.quick else "default"]
+    progress = not args.no_progress
+    config, model_note = resolve_config(args.config, args.model)
+    machine = machine_info()
+    started = time.monotonic()
+    workdir = Path(tempfile.mkdtemp(prefix="whonet-bench-log-"))
+    try:
+        if args.log is not None:
+            log = args.log.resolve()
+            source = {"log": str(log)}
+        else:
+            log = simulate_log(workdir, profile.log_s, args.seed)
+            source = {"simulated": f"whonet-sim --scenario {SIM_SCENARIO} --duration "
+                      f"{profile.log_s:g} --seed {args.seed}"}
+        frames = read_frames(log)
+        log_s = float(frames[-1].timestamp) - float(frames[0].timestamp)
+        corrector = build_corrector(config)
+        tp = throughput(frames, config, corrector, profile.rounds, progress)
+        rp = replay_file(log, config, profile.replay_reps, progress)
+        step = model_step(frames, config, corrector, profile.model_calls)
+        model_arg = "none" if config.model is None else str(config.model)
+        live: dict[str, Any] = {}
+        for speed, seconds in ((1.0, profile.live_1x_s), (10.0, profile.live_10x_s)):
+            if seconds <= 0:
+                continue
+            seconds = min(seconds, log_s / speed)
+            live[f"{speed:g}x"] = live_run(
+                log, len(frames), args.config, model_arg, speed, seconds,
+                config.output.rate_hz, progress,
+            )
+        del frames
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    machine["load_avg_end"] = list(os.getloadavg())
+    real = live["1x"]
+    longest = max(live.values(), key=lambda r: r["frames_processed"])
+    latency = real["latency_write"] if real["write_probe"] else real["latency_client"]
+    return {
+        "pipeline_frames_per_s": tp["pipeline"]["frames_per_s"],
+        "peer_frames_per_s": tp["peer"]["frames_per_s"],
+        "ratio_pipeline_to_peer": tp["ratio_pipeline_to_peer"],
+        "replay_file_frames_per_s": rp["replay_frames_per_s"],
+        "latency_p50_ms": latency["p50_ms"],
+        "latency_p99_ms": latency["p99_ms"],
+        "latency_measured_to": "server write" if real["write_probe"] else "client receive",
+        "latency_cold_start_ms": latency["cold_start_max_ms"],
+        "cpu_percent_of_core": real["cpu_percent_of_core"],
+        "cpu_percent_of_core_10x": live["10x"]["cpu_percent_of_core"] if "10x" in live else None,
+        "rss_mb": longest["rss_mb"],
+        "rss_run": f"live {longest['speed']:g}x, {longest['frames_processed']} frames, "
+        f"{longest['wall_s']:.0f} s",
+        "model_step_us": step["onnx_us"],
+        "model_step_numpy_us": step.get("numpy_us"),
+        "corrector": model_note["corrector"],
+        "model": {**model_note, "step": step},
+        "profile": asdict(profile),
+        "source": {**source, "frames": tp["frames"], "log_s": log_s},
+        "throughput": tp,
+        "replay": rp,
+        "live": live,
+        "latency_method": LATENCY_METHOD,
+        "cpu_method": CPU_METHOD,
+        "throughput_method": (
+            "frames pre-read into memory; each round runs every contender once over all "
+            "frames (order as listed), after gc.collect(), timed with perf_counter (wall) and "
+            "thread_time (CPU); medians over the rounds. pipeline = a fresh Pipeline.feed of "
+            "every frame plus Fix.tpv() of every fix (setup not timed); peer = cantools "
+            "Database.decode_message(arbitration_id, data) of every frame with the config's "
+            "DBCs; decoder = whonetd's Decoder.decode alone."
+        ),
+        "machine": machine,
+        "bench_wall_s": time.monotonic() - started,
+    }
+
+
+def _fmt(value: float | None, spec: str = ",.0f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def summary_table(r: dict[str, Any]) -> str:
+    """The human summary printed at the end."""
+    tp, live, step = r["throughput"], r["live"], r["model"]["step"]
+    rows = [
+        ("pipeline, frames in memory", f"{_fmt(r['pipeline_frames_per_s'])} frames/s"),
+        ("peer: cantools decode_message", f"{_fmt(r['peer_frames_per_s'])} frames/s"),
+        ("ratio pipeline / peer", f"{r['ratio_pipeline_to_peer']:.4f} "
+         f"(peer {1 / r['ratio_pipeline_to_peer']:.1f}x faster)"),
+        ("whonetd decoder alone", f"{_fmt(tp['decoder']['frames_per_s'])} frames/s"),
+    ]
+    if "pipeline_physics" in tp:
+        rows.append(("pipeline, physics only", f"{_fmt(tp['pipeline_physics']['frames_per_s'])}"
+                     " frames/s"))
+    rows.append(("replay from file (--fast)", f"{_fmt(r['replay_file_frames_per_s'])} frames/s"))
+    for name, run_ in live.items():
+        lw, lc = run_["latency_write"], run_["latency_client"]
+        rows.append((f"latency {name} p50 / p99 (write)",
+                     f"{_fmt(lw['p50_ms'], '.2f')} / {_fmt(lw['p99_ms'], '.2f')} ms"))
+        rows.append((f"latency {name} p50 / p99 (client)",
+                     f"{_fmt(lc['p50_ms'], '.2f')} / {_fmt(lc['p99_ms'], '.2f')} ms"))
+        rows.append((f"CPU {name} ({_fmt(run_['frames_per_s'])} frames/s)",
+                     f"{run_['cpu_percent_of_core']:.1f} % of a core"))
+    rss = r["rss_mb"]
+    rows.append(("RSS start / middle / end", f"{rss['start']:.1f} / {rss['middle']:.1f} / "
+                 f"{rss['end']:.1f} MB ({r['rss_run']})"))
+    rows.append(("model step (onnxruntime)", f"{_fmt(step.get('onnx_us'), '.1f')} µs "
+                 f"({step.get('source', '-')})"))
+    rows.append(("model step (numpy twin)", f"{_fmt(step.get('numpy_us'), '.1f')} µs"))
+    width = max(len(k) for k, _v in rows)
+    m = r["machine"]
+    head = (f"whonet-bench {r['profile']['name']}: {r['source']['frames']} frames, "
+            f"{r['source']['log_s']:.0f} s of log, corrector {r['corrector']}"
+            + ("" if r["corrector"] == "whonet" else f" ({r['model'].get('reason')})"))
+    foot = (f"{m['cpu']}, {m['cores_usable']} cores, load {m['load_avg_start'][0]:.1f} -> "
+            f"{m['load_avg_end'][0]:.1f}; python {m['python']}, numpy {m['numpy']}, "
+            f"onnxruntime {m['onnxruntime']}; {r['bench_wall_s']:.0f} s")
+    return "\n".join([head, *(f"  {k:<{width}}  {v}" for k, v in rows), foot])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line."""
+    p = argparse.ArgumentParser(
+        prog="whonet-bench",
+        description="Measure whonetd's throughput (against a bare cantools decode), latency, "
+        "CPU, memory and model step, side by side in one run.",
+    )
+    p.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
+    p.add_argument("--quick", action="store_true", help="a short run (under a minute)")
+    p.add_argument("--config", type=Path, help="whonetd config (default: the packaged one)")
+    p.add_argument("--model", help="ONNX model, or 'none' (default: the config's, if present)")
+    p.add_argument("--log", type=Path, help="a CAN log to use instead of a simulated drive")
+    p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--daemon-side", type=Path, help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``whonet-bench`` console script."""
+    args = build_parser().parse_args(argv)
+    if args.daemon_side is not None:
+        return daemon_side(args.daemon_side)
+    try:
+        result = run(args)
+    except WhonetError as err:
+        print(f"whonet-bench: {err}", file=sys.stderr)
+        return EXIT_SETUP
+    except KeyboardInterrupt:
+        return 130
+    print(summary_table(result))
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
