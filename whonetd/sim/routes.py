@@ -209,13 +209,16 @@ def _roundabout(r: _Route, approach_mps: float) -> None:
 
 
 def _lane_change(r: _Route, vlim_mps: float) -> None:
-    """An S of two shallow arcs that shifts the car one lane (3.5 m) over ~100 m."""
-    length = r.rng.uniform(60.0, 140.0)
-    angle = math.degrees(4 * 3.5 / length)
-    radius = (length / 2) / math.radians(angle)
+    """An S of two shallow arcs that shifts the car one lane (h = 3.5 m) over 80-160 m.
+
+    Each arc turns ``theta = 2 h / L`` over ``L/2``, radius ``L^2 / (4 h)`` (~700 m).
+    """
+    length = r.rng.uniform(80.0, 160.0)
+    theta = 2 * 3.5 / length
+    radius = (length / 2) / theta
     sign = 1.0 if r.rng.random() < 0.5 else -1.0
-    r.arc(sign * angle, radius, vlim_mps)
-    r.arc(-sign * angle, radius, vlim_mps)
+    r.arc(sign * math.degrees(theta), radius, vlim_mps)
+    r.arc(-sign * math.degrees(theta), radius, vlim_mps)
 
 
 def _town_block(r: _Route) -> None:
@@ -272,7 +275,7 @@ def _country_block(r: _Route) -> None:
         r.reverse(rng.uniform(6.0, 15.0), float(rng.uniform(-0.15, 0.15)))  # three-point turn
 
 
-def _motorway_block(r: _Route, lo: float = 28.0, hi: float = 33.0) -> None:
+def _motorway_block(r: _Route, lo: float = 28.0, hi: float = 33.0, traffic: bool = True) -> None:
     """Motorway: long straights, gentle curves, lane changes, now and then slower traffic."""
     rng = r.rng
     vlim = rng.uniform(lo, hi)
@@ -282,7 +285,7 @@ def _motorway_block(r: _Route, lo: float = 28.0, hi: float = 33.0) -> None:
         r.arc(float(rng.choice([-1, 1]) * rng.uniform(3.0, 25.0)), rng.uniform(900.0, 3000.0), vlim)
     elif u < 0.75:
         _lane_change(r, vlim)
-    elif u < 0.85:
+    elif u < 0.85 and traffic:
         r.straight(rng.uniform(300.0, 1200.0), rng.uniform(12.0, 22.0))  # traffic
 
 
@@ -308,7 +311,7 @@ def _scenario_block(name: str, r: _Route) -> None:
     """Append one block of the given scenario's route."""
     rng = r.rng
     if name == "motorway":
-        _motorway_block(r, 23.0, 27.0)
+        _motorway_block(r, 23.0, 27.0, traffic=False)  # Table A4: 83-97 km/h
     elif name == "roundabout":
         r.straight(rng.uniform(60.0, 300.0), rng.uniform(11.0, 16.0))
         _roundabout(r, 14.0)
@@ -317,8 +320,8 @@ def _scenario_block(name: str, r: _Route) -> None:
             r.straight(rng.uniform(60.0, 180.0), rng.uniform(10.0, 21.0))
     elif name == "hard_brake":
         vc = rng.uniform(14.0, 24.0)
-        r.straight(rng.uniform(150.0, 450.0), vc)
-        r.hard_brake(vc, float(rng.choice([0.0, rng.uniform(2.0, 9.0)])))
+        r.straight(rng.uniform(100.0, 400.0), vc)
+        r.hard_brake(vc, float(rng.choice([0.0, rng.uniform(2.0, 0.4 * vc)])))
     elif name == "sharp_turns":
         _sharp_turn_block(r)
     elif name == "wet_road":

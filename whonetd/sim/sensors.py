@@ -26,8 +26,8 @@ class SensorParams:
     tooth_pitch_sd: float = 0.002
     yaw_bias_deg_s: float = 0.0
     yaw_scale_error: float = 0.0
-    yaw_drift_sd_deg_s: float = 0.05
-    yaw_drift_tau_s: float = 300.0
+    yaw_drift_sd_deg_s: float = 0.02
+    yaw_drift_tau_s: float = 600.0
     yaw_noise_deg_s: float = 0.08
     accel_bias_mps2: tuple[float, float] = (0.0, 0.0)
     accel_noise_mps2: float = 0.03
@@ -113,10 +113,10 @@ def yaw_readings(
 
     ``r_m = (1 + e_s) r + b + d(t) + Omega_E sin(lat) + n``: per-drive bias ``b``
     (``yaw_bias_deg_s``, a few tenths of a deg/s after power-up, typical of automotive MEMS
-    rate sensors), scale error ``e_s`` (+-1 %), a slow Gauss-Markov drift ``d`` (0.05 deg/s,
-    300 s: temperature), white noise (0.08 deg/s at 50 Hz, about 0.016 deg/s/sqrt(Hz)), and
-    the vertical component of the Earth's rotation (CCW in the northern hemisphere,
-    +0.0033 deg/s in Coventry), which a gyro cannot help sensing.
+    rate sensors), scale error ``e_s`` (+-1 %), a slow Gauss-Markov drift ``d`` (0.02 deg/s,
+    600 s: temperature of a warmed-up sensor), white noise (0.08 deg/s at 50 Hz, about
+    0.016 deg/s/sqrt(Hz)), and the vertical component of the Earth's rotation (CCW in the
+    northern hemisphere, +0.0033 deg/s in Coventry), which a gyro cannot help sensing.
     """
     r = np.interp(times_s, motion.t_s, motion.yaw_rate_rad_s)
     earth = EARTH_RATE_RAD_S * np.sin(np.radians(lat_deg))
