@@ -1,0 +1,679 @@
+"""The live daemon in this process on python-can's virtual bus, watched through its real socket.
+
+A replayer thread puts a simulated drive's frames on another virtual Bus of the same channel at
+ten times the recorded pace. Both sides share one injected clock that runs ten times faster
+than the wall clock (the frames keep their stamps: ``preserve_timestamps``), so for the daemon
+the drive happens at its own pace and 30 s of log take 3 s. A client on the Unix socket sends
+``?WATCH`` and collects the TPVs. Every wait is bounded; nothing asserts on wall-clock time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import AsyncIterator, Callable, Iterator
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from helpers import REFERENCE_DBC, REFERENCE_SIGNALS
+
+from whonetd.app import build_pipeline
+from whonetd.config import load_config
+from whonetd.daemon import Daemon, DaemonOptions
+from whonetd.gnss import Backoff
+from whonetd.pipeline import Outage
+from whonetd.sim import Drive, simulate
+
+SPEED = 10.0  # the test clock runs this many times faster than the wall clock
+TIMEOUT_S = 30.0  # bound on every wait (wall-clock seconds)
+GNSS_IDS = (0x3C0, 0x3C1)
+SBIN_PATH = os.environ.get("PATH", "") + ":/usr/sbin:/sbin"
+
+
+class FastClock:
+    """UNIX seconds that advance ``speed`` times faster than the wall clock, from now."""
+
+    def __init__(self, speed: float = SPEED) -> None:
+        self.speed = speed
+        self._unix0 = time.time()
+        self._mono0 = time.monotonic()
+
+    def __call__(self) -> float:
+        return self._unix0 + (time.monotonic() - self._mono0) * self.speed
+
+    def sleep_until(self, t: float) -> None:
+        """Block the calling thread until the clock reads ``t``."""
+        ahead = t - self()
+        if ahead > 0:
+            time.sleep(ahead / self.speed)
+
+
+Frame = tuple[float, int, bytes]  # seconds since the log's first frame, ID, data
+
+
+def drive_frames(drive: Drive, without: tuple[int, ...] = ()) -> list[Frame]:
+    """The simulated drive's frames, optionally without some IDs (e.g. GNSS)."""
+    f = drive.frames
+    return [
+        (float(t), int(i), bytes(d))
+        for t, i, d in zip(f.t_s, f.ids, f.data, strict=True)
+        if int(i) not in without
+    ]
+
+
+class Replayer(threading.Thread):
+    """Sends frames on a virtual channel at the clock's pace, stamped ``base + t``."""
+
+    def __init__(self, channel: str, frames: list[Frame], clock: FastClock, base: float) -> None:
+        super().__init__(name="replayer", daemon=True)
+        self.channel, self.frames, self.clock, self.base = channel, frames, clock, base
+        self.halt = threading.Event()
+        self.sent = 0
+
+    def run(self) -> None:
+        bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
+        try:
+            for t, frame_id, data in self.frames:
+                if self.halt.is_set():
+                    return
+                stamp = self.base + t
+                self.clock.sleep_until(stamp)
+                bus.send(
+                    can.Message(
+                        timestamp=stamp, arbitration_id=frame_id, data=data, is_extended_id=False
+                    )
+                )
+                self.sent += 1
+        finally:
+            bus.shutdown()
+
+
+@contextlib.contextmanager
+def replaying(
+    channel: str, frames: list[Frame], clock: FastClock, lead_s: float = 0.5
+) -> Iterator[Replayer]:
+    """A running replayer whose first frame is due ``lead_s`` clock seconds from now."""
+    rep = Replayer(channel, frames, clock, clock() + lead_s)
+    rep.start()
+    try:
+        yield rep
+    finally:
+        rep.halt.set()
+        rep.join(TIMEOUT_S)
+
+
+class Client:
+    """A gpsd-protocol client on the daemon's Unix socket: TPVs collected, replies queued."""
+
+    def __init__(self) -> None:
+        self.tpvs: list[dict[str, Any]] = []
+        self.replies: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self._task: asyncio.Task[None] | None = None
+
+    async def connect(self, path: Path) -> None:
+        self.reader, self.writer = await asyncio.open_unix_connection(str(path))
+        self._task = asyncio.create_task(self._read())
+        assert (await self.reply("VERSION"))["proto_major"] == 3
+
+    async def _read(self) -> None:
+        while line := await self.reader.readline():
+            obj = json.loads(line)
+            if obj["class"] == "TPV":
+                self.tpvs.append(obj)
+            else:
+                await self.replies.put(obj)
+
+    async def reply(self, cls: str) -> dict[str, Any]:
+        async with asyncio.timeout(TIMEOUT_S):
+            while True:
+                obj = await self.replies.get()
+                if obj["class"] == cls:
+                    return obj
+
+    async def watch(self) -> None:
+        self.writer.write(b'?WATCH={"enable":true,"json":true};\n')
+        assert (await self.reply("WATCH"))["enable"] is True
+
+    async def status(self) -> dict[str, Any]:
+        self.writer.write(b"?STATUS;\n")
+        return await self.reply("STATUS")
+
+    async def close(self) -> None:
+        self.writer.close()
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, ConnectionError):
+                await self._task
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> None:
+    """Poll ``condition`` every 10 ms; fail the test after ``timeout_s``."""
+    async with asyncio.timeout(timeout_s):
+        while not condition():
+            await asyncio.sleep(0.01)
+
+
+@contextlib.asynccontextmanager
+async def running(daemon: Daemon) -> AsyncIterator[asyncio.Task[None]]:
+    """Run ``daemon`` until the block ends, then stop it and check it stopped cleanly."""
+    stop = asyncio.Event()
+    task = asyncio.create_task(daemon.run(stop))
+    await until(lambda: daemon.ready.is_set() or task.done())
+    if task.done():
+        task.result()
+    try:
+        yield task
+    finally:
+        stop.set()
+        async with asyncio.timeout(TIMEOUT_S):
+            await task
+
+
+@contextlib.asynccontextmanager
+async def watching(daemon: Daemon) -> AsyncIterator[Client]:
+    """A client connected to the daemon's socket with TPV streaming on."""
+    client = Client()
+    assert daemon.options.socket is not None
+    await client.connect(daemon.options.socket)
+    await client.watch()
+    try:
+        yield client
+    finally:
+        await client.close()
+
+
+@pytest.fixture
+def short_dir() -> Iterator[Path]:
+    """A short temporary directory (Unix socket paths are limited to 107 bytes)."""
+    path = Path(tempfile.mkdtemp(prefix="wd-"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture
+def channel(request: pytest.FixtureRequest) -> str:
+    """A virtual channel name no other test uses."""
+    return f"{request.node.name}-{os.getpid()}-{time.monotonic_ns()}"
+
+
+def live_config(directory: Path, channel: str, extra: str = "") -> Path:
+    """A config for the reference layout on a virtual bus, socket and state in ``directory``."""
+    path = directory / "whonetd.toml"
+    path.write_text(
+        f"""
+[can]
+interface = "virtual"
+channel = "{channel}"
+dbc = ["{REFERENCE_DBC}"]
+{REFERENCE_SIGNALS}
+[vehicle]
+antenna_forward_m = 1.2
+
+[model]
+path = "none"
+
+[output]
+socket = "whonetd.sock"
+rate_hz = 10
+
+[state]
+path = "state/state.json"
+{extra}
+""",
+        encoding="utf-8",
+    )
+    return path
+
+
+def make_daemon(
+    config_path: Path,
+    clock: Callable[[], float],
+    outages: tuple[Outage, ...] = (),
+    **kwargs: Any,
+) -> Daemon:
+    """A daemon on the config's socket and state file, with the test's clock."""
+    config = load_config(config_path)
+    options = DaemonOptions(
+        outages=outages,
+        socket=config.output.socket,
+        state_path=config.state,
+        latency_margin_s=0.5,  # 50 ms of wall time at ten times the pace
+        backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
+        backoff_max_s=kwargs.pop("backoff_max_s", 0.2),
+    )
+    return Daemon(config, options, clock=clock, env={}, **kwargs)
+
+
+def tpv_unix(tpv: dict[str, Any]) -> float:
+    """A TPV's ``time`` as UNIX seconds."""
+    return datetime.fromisoformat(tpv["time"].replace("Z", "+00:00")).timestamp()
+
+
+def error_m(drive: Drive, log_t: float, lat: float, lon: float) -> float:
+    """Horizontal distance (m) from the drive's true rear-axle centre at ``log_t``."""
+    truth = drive.truth
+    lat_true = float(np.interp(log_t, truth["t"], truth["lat"]))
+    lon_true = float(np.interp(log_t, truth["t"], truth["lon"]))
+    north = (lat - lat_true) * 111_132.0
+    east = (lon - lon_true) * 111_320.0 * math.cos(math.radians(lat_true))
+    return math.hypot(east, north)
+
+
+def errors_against_truth(
+    drive: Drive, tpvs: list[dict[str, Any]], base: float
+) -> list[tuple[float, float, int]]:
+    """(log time, 2-D error m, status) of every TPV with a position inside the drive."""
+    out = []
+    for tpv in tpvs:
+        log_t = tpv_unix(tpv) - base
+        if tpv["mode"] >= 2 and 0.0 <= log_t <= drive.duration_s:
+            out.append((log_t, error_m(drive, log_t, tpv["lat"], tpv["lon"]), tpv["status"]))
+    return out
+
+
+def offline_fixes(daemon: Daemon, frames: list[Frame], base: float) -> list[dict[str, Any]]:
+    """The TPVs a fresh pipeline gives for the same frames, with the daemon's origin."""
+    pipeline = build_pipeline(daemon.config, origin_unix=daemon.started_unix)
+    fixes = []
+    for t, frame_id, data in frames:
+        msg = can.Message(
+            timestamp=base + t, arbitration_id=frame_id, data=data, is_extended_id=False
+        )
+        fixes += pipeline.feed(msg)
+    return [fix.tpv() for fix in fixes + pipeline.finish()]
+
+
+# --- the drive ---------------------------------------------------------------------------
+
+
+def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, channel: str) -> None:
+    drive = simulate("country", 30.0, seed=11, yaw_bias_deg_s=0.3)
+    frames = drive_frames(drive)
+    clock = FastClock()
+    daemon = make_daemon(live_config(short_dir, channel), clock)
+
+    async def main() -> tuple[list[dict[str, Any]], dict[str, Any], float]:
+        async with running(daemon), watching(daemon) as client:
+            with replaying(channel, frames, clock) as rep:
+                await until(lambda: rep.sent == len(frames))
+                end = rep.base + frames[-1][0]
+                await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
+            status = await client.status()
+            return client.tpvs, status, rep.base
+
+    tpvs, status, base = asyncio.run(main())
+    # One TPV per grid time, 10 Hz, in order, none twice.
+    times = [tpv_unix(tpv) for tpv in tpvs]
+    steps = np.diff(times)
+    assert len(tpvs) >= 290
+    assert np.all(np.abs(steps - 0.1) < 2e-3)
+    # No position before the first GNSS fix, then fused GNSS fixes all the way.
+    assert tpvs[0]["mode"] == 1 and "lat" not in tpvs[0]
+    first_2d = next(i for i, tpv in enumerate(tpvs) if tpv["mode"] == 2)
+    assert all(tpv["mode"] == 2 for tpv in tpvs[first_2d:])
+    assert all(tpv["status"] == 6 for tpv in tpvs[first_2d + 10 :])
+    assert all(tpv["corrector"] == "physics" and tpv["device"] == "whonetd" for tpv in tpvs)
+    # t counts from the daemon's start, not from the first frame.
+    assert tpvs[0]["t"] > 0.0
+    # Positions track the simulator's rear-axle centre (GNSS error: 2.6 m rms on this drive).
+    errors = errors_against_truth(drive, tpvs, base)
+    settled = [err for log_t, err, _ in errors if log_t > 5.0]
+    assert len(settled) > 200
+    assert float(np.median(settled)) < 6.0
+    assert max(settled) < 10.0
+    # The live path gives what the same frames give the pipeline offline, fix for fix.
+    offline = offline_fixes(daemon, frames, base)
+    live = {tpv["time"]: tpv for tpv in tpvs}
+    common = [tpv for tpv in offline if tpv["time"] in live]
+    assert len(common) >= len(offline) - 2
+    for ref in common:
+        got = live[ref["time"]]
+        assert (got["mode"], got["status"], got["t"]) == (ref["mode"], ref["status"], ref["t"])
+        if ref["mode"] == 2:
+            assert got["lat"] == pytest.approx(ref["lat"], abs=1e-6)
+            assert got["lon"] == pytest.approx(ref["lon"], abs=1e-6)
+    # ?STATUS reports what happened.
+    assert status["bus"] == "up"
+    assert status["frames"] == len(frames)
+    assert status["undecodable"] == 0 and status["invalid"] == 0
+    assert status["interface"] == "virtual" and status["channel"] == channel
+    assert status["model"] == "physics" and status["gnss"] == "can"
+    assert status["clients"] == 1 and status["restored"] is False
+    assert set(status["calibration"]) == {"wheel_scale", "yaw_bias_deg_s"}
+    assert 0.0 <= status["last_wheel_age_s"] < 10.0
+    assert status["bus_errors"] == 0 and status["bus_dropped"] == 0
+    assert status["fixes"] >= len(tpvs)
+
+
+def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> None:
+    drive = simulate("country", 24.0, seed=12)
+    frames = drive_frames(drive)
+    clock = FastClock()
+    outage = Outage(8.0, 10.0)  # seconds from the daemon's start
+    daemon = make_daemon(live_config(short_dir, channel), clock, outages=(outage,))
+
+    async def main() -> tuple[list[dict[str, Any]], float]:
+        async with running(daemon), watching(daemon) as client:
+            with replaying(channel, frames, clock) as rep:
+                await until(lambda: rep.sent == len(frames))
+                end = rep.base + frames[-1][0]
+                await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
+            return client.tpvs, rep.base
+
+    tpvs, base = asyncio.run(main())
+    inside = [tpv for tpv in tpvs if outage.covers(tpv["t"])]
+    after = [tpv for tpv in tpvs if tpv["t"] >= outage.start_s + outage.duration_s + 1.0]
+    before = [tpv for tpv in tpvs if 5.0 <= tpv["t"] < outage.start_s]
+    assert len(inside) == pytest.approx(100, abs=1)
+    assert all(tpv["status"] == 5 and tpv["mode"] == 2 for tpv in inside)
+    assert all(tpv["status"] == 6 for tpv in before) and before
+    assert all(tpv["status"] == 6 and tpv["outage_s"] == 0.0 for tpv in after) and after
+    # outage_s counts from the last fused fix before the window and grows through it.
+    outage_s = [tpv["outage_s"] for tpv in inside]
+    assert outage_s == sorted(outage_s)
+    assert outage_s[0] == pytest.approx(0.1, abs=0.15)
+    assert outage_s[-1] == pytest.approx(outage.duration_s, abs=0.3)
+    # eph grows while dead reckoning; the position stays near the truth (10 s of odometry).
+    assert inside[-1]["eph"] > inside[0]["eph"]
+    errors = {round(log_t, 1): err for log_t, err, _ in errors_against_truth(drive, inside, base)}
+    assert max(errors.values()) < 10.0
+
+
+# --- state across restarts ----------------------------------------------------------------
+
+
+def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: str) -> None:
+    drive = simulate("country", 16.0, seed=13)
+    clock = FastClock()
+    config = live_config(short_dir, channel)
+    state_file = short_dir / "state" / "state.json"
+
+    async def first_run() -> dict[str, Any]:
+        daemon = make_daemon(config, clock)
+        frames = drive_frames(drive)
+        async with running(daemon), watching(daemon) as client:
+            with replaying(channel, frames, clock) as rep:
+                await until(lambda: rep.sent == len(frames))
+                end = rep.base + frames[-1][0]
+                await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
+            last = [tpv for tpv in client.tpvs if tpv["status"] == 6][-1]
+        assert daemon.state_saves >= 1
+        return last
+
+    async def second_run() -> tuple[Daemon, list[dict[str, Any]]]:
+        daemon = make_daemon(config, clock)
+        standstill = [
+            (i * 0.02, 0xB0, bytes(8))
+            for i in range(150)  # 3 s of wheels at rest, no GNSS
+        ]
+        async with running(daemon), watching(daemon) as client:
+            assert daemon.restored
+            with replaying(channel, standstill, clock) as rep:
+                await until(lambda: rep.sent == len(standstill))
+                await until(lambda: len(client.tpvs) >= 20)
+            tpvs = client.tpvs
+        return daemon, tpvs
+
+    last = asyncio.run(first_run())
+    saved = json.loads(state_file.read_text())
+    assert saved["class"] == "WHONETD_STATE" and "pipeline" in saved["data"]
+    daemon, tpvs = asyncio.run(second_run())
+    first = tpvs[0]
+    assert first["mode"] == 2 and first["status"] == 5
+    assert all(tpv["mode"] == 2 and tpv["status"] == 5 for tpv in tpvs)
+    north = (first["lat"] - last["lat"]) * 111_132.0
+    east = (first["lon"] - last["lon"]) * 111_320.0 * math.cos(math.radians(last["lat"]))
+    assert math.hypot(east, north) < 1.0  # the car stood where it was parked
+    assert first["eph"] > last["eph"]  # grown with the time the car was off
+    assert daemon.state_saves >= 1  # frames came, so the state was saved again
+
+
+def test_corrupt_state_file_is_set_aside(short_dir: Path, channel: str) -> None:
+    config = live_config(short_dir, channel)
+    state_dir = short_dir / "state"
+    state_dir.mkdir()
+    (state_dir / "state.json").write_text('{"class": "WHONETD_STATE", "format": 1, "da')
+    daemon = make_daemon(config, FastClock())
+
+    async def main() -> None:
+        async with running(daemon), watching(daemon) as client:
+            status = await client.status()
+            assert status["restored"] is False
+
+    asyncio.run(main())
+    assert not daemon.restored
+    names = sorted(p.name for p in state_dir.iterdir())
+    assert len(names) == 1 and names[0].startswith("state.json.corrupt-"), names
+
+
+# --- the bus going away -------------------------------------------------------------------
+
+
+class FlakyBuses:
+    """A bus factory: absent at first (ENODEV), then virtual buses opened when the test allows."""
+
+    def __init__(self, channel: str) -> None:
+        self.channel = channel
+        self.calls = 0
+        self.gate = threading.Semaphore(0)
+        self.opened: list[can.BusABC] = []
+
+    def __call__(self) -> can.BusABC:
+        self.calls += 1
+        if self.calls == 1:
+            raise can.CanInitializationError("failed to bind: No such device", errno.ENODEV)
+        self.gate.acquire(timeout=TIMEOUT_S)
+        bus = can.Bus(interface="virtual", channel=self.channel)
+        self.opened.append(bus)
+        return bus
+
+
+class Sender(threading.Thread):
+    """Wheel frames at rest every 20 ms of wall time on a virtual channel, stamped on send."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(name="sender", daemon=True)
+        self.channel = channel
+        self.halt = threading.Event()
+
+    def run(self) -> None:
+        bus = can.Bus(interface="virtual", channel=self.channel)
+        try:
+            while not self.halt.wait(0.02):
+                bus.send(can.Message(arbitration_id=0xB0, data=bytes(8), is_extended_id=False))
+        finally:
+            bus.shutdown()
+
+
+def test_bus_absent_at_start_then_lost_is_reconnected(short_dir: Path, channel: str) -> None:
+    buses = FlakyBuses(channel)
+    daemon = make_daemon(
+        live_config(short_dir, channel),
+        time.time,
+        bus=buses,
+        backoff_initial_s=1.0,
+        backoff_max_s=2.0,
+    )
+    sender = Sender(channel)
+
+    async def main() -> list[str]:
+        seen = []
+        async with running(daemon), watching(daemon) as client:
+            # can0 missing at start is not fatal: the daemon is up and says so.
+            assert daemon.bus.counters.open_failures == 1
+            seen.append((await client.status())["bus"])
+            await until(lambda: daemon.bus.state == "connecting")
+            seen.append((await client.status())["bus"])
+            buses.gate.release()
+            await until(lambda: daemon.bus.state == "up")
+            sender.start()
+            await until(lambda: daemon.bus.counters.frames >= 10)
+            seen.append((await client.status())["bus"])
+            # The interface disappears under the reader.
+            buses.opened[0].shutdown()
+            await until(lambda: daemon.bus.counters.losses == 1)
+            seen.append((await client.status())["bus"])
+            frames = daemon.bus.counters.frames
+            buses.gate.release()
+            await until(lambda: daemon.bus.state == "up")
+            await until(lambda: daemon.bus.counters.frames >= frames + 10)
+            status = await client.status()
+            seen.append(status["bus"])
+            assert status["bus_losses"] == 1
+            assert status["frames"] >= frames + 10
+            assert len(client.tpvs) > 0  # fixes (mode 1: no GNSS here) kept coming
+        return seen
+
+    try:
+        seen = asyncio.run(main())
+    finally:
+        sender.halt.set()
+        sender.join(TIMEOUT_S)
+    assert seen == ["down", "connecting", "up", "down", "up"]
+    assert daemon.bus.counters.opens == 2
+    assert daemon.bus.state == "down"  # after stop
+
+
+def test_bad_recv_errors_are_counted_and_survived(short_dir: Path, channel: str) -> None:
+    class ErrorBus(can.BusABC):
+        """A bus whose recv fails twice with a bus error, delivers an error frame, then frames."""
+
+        def __init__(self) -> None:
+            super().__init__(channel="errors")
+            self.calls = 0
+
+        def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+            self.calls += 1
+            if self.calls <= 2:
+                raise can.CanOperationError("Error receiving: bus-off", 5)
+            if self.calls == 3:
+                return can.Message(is_error_frame=True, timestamp=time.time()), False
+            time.sleep(0.01)
+            data = bytes(8)
+            return can.Message(arbitration_id=0xB0, data=data, is_extended_id=False), False
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            raise NotImplementedError
+
+    daemon = make_daemon(live_config(short_dir, channel), time.time, bus=ErrorBus)
+
+    async def main() -> dict[str, Any]:
+        async with running(daemon), watching(daemon) as client:
+            await until(lambda: daemon.bus.counters.frames >= 5)
+            return await client.status()
+
+    status = asyncio.run(main())
+    assert status["bus"] == "up" and status["bus_errors"] == 3
+    assert daemon.bus.counters.recv_errors == 2 and daemon.bus.counters.error_frames == 1
+    assert daemon.bus.counters.losses == 0
+
+
+# --- GNSS from gpsd -----------------------------------------------------------------------
+
+
+def nmea_sentence(body: str) -> str:
+    """``$body*CS`` with its XOR checksum."""
+    checksum = 0
+    for char in body:
+        checksum ^= ord(char)
+    return f"${body}*{checksum:02X}"
+
+
+def parked_nmea(path: Path, lat: float, lon: float, epochs: int) -> Path:
+    """An NMEA log of a receiver standing at (lat, lon): RMC, GGA, GSA once a second."""
+    lat_text = f"{int(abs(lat)):02d}{(abs(lat) % 1) * 60:08.5f},{'N' if lat >= 0 else 'S'}"
+    lon_text = f"{int(abs(lon)):03d}{(abs(lon) % 1) * 60:08.5f},{'E' if lon >= 0 else 'W'}"
+    lines = []
+    for i in range(epochs):
+        hhmmss = f"10{15 + i // 60:02d}{i % 60:02d}"
+        lines.append(nmea_sentence(f"GPRMC,{hhmmss}.00,A,{lat_text},{lon_text},0.0,0.0,121226,,,A"))
+        lines.append(
+            nmea_sentence(f"GPGGA,{hhmmss}.00,{lat_text},{lon_text},1,09,0.9,95.4,M,48.1,M,,")
+        )
+        lines.append(nmea_sentence("GPGSA,A,3,02,05,07,09,13,15,20,24,30,,,,1.6,0.9,1.3"))
+    path.write_text("\r\n".join(lines) + "\r\n", encoding="ascii")
+    return path
+
+
+def free_port() -> int:
+    """A loopback TCP port nobody listens on right now."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def gpsfake(log: Path, port: int) -> Iterator[subprocess.Popen[bytes]]:
+    """Debian's gpsd on 127.0.0.1:``port`` replaying ``log`` once, 30 ms between sentences."""
+    if shutil.which("gpsfake") is None:
+        pytest.skip("gpsfake not installed (apt: gpsd-clients)")
+    if shutil.which("gpsd", path=SBIN_PATH) is None:
+        pytest.skip("gpsd not installed (apt: gpsd)")
+    proc = subprocess.Popen(
+        ["gpsfake", "-1", "-q", "-n", "-c", "0.03", "-P", str(port), str(log)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PATH": SBIN_PATH},
+        start_new_session=True,
+    )
+    try:
+        yield proc
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -> None:
+    lat, lon = 52.40680, -1.51970
+    port = free_port()
+    log = parked_nmea(short_dir / "parked.nmea", lat, lon, epochs=60)
+    config = live_config(
+        short_dir, channel, extra=f'\n[gnss]\nsource = "gpsd"\ngpsd = "127.0.0.1:{port}"\n'
+    )
+    daemon = make_daemon(config, time.time)
+    assert daemon.gnss is not None
+    daemon.gnss.backoff = Backoff(0.05, 0.2)
+    sender = Sender(channel)
+
+    async def main() -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        async with running(daemon), watching(daemon) as client:
+            sender.start()
+            with gpsfake(log, port):
+                await until(lambda: any(tpv["status"] == 6 for tpv in client.tpvs))
+                status = await client.status()
+            return client.tpvs, status
+
+    try:
+        tpvs, status = asyncio.run(main())
+    finally:
+        sender.halt.set()
+        sender.join(TIMEOUT_S)
+    fused = [tpv for tpv in tpvs if tpv["status"] == 6]
+    assert fused[0]["mode"] == 2
+    assert abs(fused[0]["lat"] - lat) < 2e-5 and abs(fused[0]["lon"] - lon) < 3e-5
+    assert status["gnss"] == "gpsd" and status["gnss_state"] == "up"
+    assert status["last_gnss_fix_age_s"] is not None
+    assert daemon.pipeline.counters.gnss_fused >= 1
+    # With gpsd as the source the bus filters do not even pass CAN GNSS frames.
+    assert {frame_id for frame_id, _ in daemon.pipeline.decoder.frame_ids} == {0xB0, 0xB1}

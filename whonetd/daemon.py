@@ -1,0 +1,410 @@
+"""The live daemon: bus and GNSS in, fixes out on the socket, state kept across restarts.
+
+:class:`Daemon` is the asyncio shell around one :class:`~whonetd.pipeline.Pipeline`. Frames
+from :class:`~whonetd.live.LiveBus` and fixes from a gpsd or NMEA source are fed in time
+order on the event loop's thread; a tick every ``1/rate_hz`` s of the clock advances the
+pipeline to ``now - latency margin`` so fixes keep coming while the bus is silent (the
+pipeline emits each grid time once, whoever triggers it). The clock is the frames' clock,
+:func:`time.time` (socketcan stamps frames with the kernel's realtime clock); ``t`` counts
+from start. Nothing on the hot path blocks: the server's publish only queues bytes.
+
+systemd: ``READY=1`` once the socket listens, ``WATCHDOG=1`` from the tick (a stalled loop
+stops the pings), ``STATUS=`` now and then, ``STOPPING=1`` on SIGTERM/SIGINT; then the state
+is saved, the server closed and the process exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import math
+import os
+import signal
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Final
+
+from can import Message
+
+from whonetd import __version__, notify, state
+from whonetd.app import JsonlSink, Publisher, build_pipeline, status_of
+from whonetd.config import GNSS_ROLES, Config
+from whonetd.errors import StateError
+from whonetd.fix import Fix
+from whonetd.gnss import GpsdClient, NmeaSerialReader, source_from_config
+from whonetd.live import BusFactory, LiveBus, bus_factory
+from whonetd.pipeline import Outage, Pipeline
+from whonetd.ratelimit import RateLimitedLogger
+from whonetd.samples import GnssFix
+from whonetd.signals import Decoder
+
+LOG = logging.getLogger(__name__)
+
+#: Fixes are emitted up to this long before the clock's now while the bus is silent, so a
+#: frame still on its way (kernel, reader thread, loop) lands before its fix (s).
+LATENCY_MARGIN_S: Final = 0.05
+SAVE_INTERVAL_S: Final = 5.0  # s between state saves (monotonic)
+STATUS_INTERVAL_S: Final = 10.0  # s between sd_notify STATUS= lines (monotonic)
+PENDING_GNSS: Final = 100  # external fixes waiting for the frames to catch up
+STATE_KEY: Final = "pipeline"
+DEG_PER_RAD: Final = 180.0 / math.pi
+
+Clock = Callable[[], float]
+
+
+@dataclasses.dataclass(frozen=True)
+class DaemonOptions:
+    """What the command line and the environment add to the config for a live run."""
+
+    outages: tuple[Outage, ...] = ()
+    socket: Path | None = None
+    tcp: str | None = None
+    output_jsonl: str | None = None
+    state_path: Path | None = None
+    latency_margin_s: float = LATENCY_MARGIN_S
+    save_interval_s: float = SAVE_INTERVAL_S
+    status_interval_s: float = STATUS_INTERVAL_S
+    backoff_initial_s: float = 0.5
+    backoff_max_s: float = 30.0
+
+
+def live_config(config: Config) -> Config:
+    """The config as the live decoder needs it: CAN GNSS roles dropped unless source is "can".
+
+    With gpsd, NMEA or no GNSS, positions on the bus (if the DBC has them) are not used,
+    and their frames are not even let through the bus filters.
+    """
+    if config.gnss.source == "can":
+        return config
+    signals = {role: sig for role, sig in config.signals.items() if role not in GNSS_ROLES}
+    return config.with_changes(signals=signals)
+
+
+class Daemon:
+    """One live run: pipeline, bus, GNSS source, server, sinks, state file and sd_notify.
+
+    :param config: the validated config (flags applied).
+    :param options: outages, outputs, state path and timing.
+    :param clock: the frames' clock, UNIX seconds (default :func:`time.time`); it stamps
+        gpsd/NMEA fixes and drives the tick. Tests pass a faster one.
+    :param monotonic: seconds for intervals (uptime, saves, watchdog).
+    :param bus: factory opening the bus; default from ``[can]`` with the decoder's filters.
+    :param env: the environment (NOTIFY_SOCKET, WATCHDOG_USEC).
+
+    Setup errors (model, DBC, state directory, socket) raise
+    :class:`~whonetd.errors.WhonetError` from the constructor or from :meth:`run` before
+    ``READY=1``.
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        options: DaemonOptions,
+        *,
+        clock: Clock = time.time,
+        monotonic: Clock = time.monotonic,
+        bus: BusFactory | None = None,
+        env: Mapping[str, str] = os.environ,
+    ) -> None:
+        """Build the pipeline and sources; nothing is opened or bound yet."""
+        self.config = live_config(config)
+        self.options = options
+        self.clock = clock
+        self.monotonic = monotonic
+        self.env = env
+        decoder = Decoder.from_config(self.config)
+        self.pipeline: Pipeline = build_pipeline(
+            self.config, decoder=decoder, outages=options.outages
+        )
+        can_cfg = self.config.can
+        self.bus = LiveBus(
+            bus if bus is not None else bus_factory(can_cfg, decoder.frame_ids),
+            self._on_frame,
+            label=f"{can_cfg.interface} {can_cfg.channel}",
+            backoff_initial_s=options.backoff_initial_s,
+            backoff_max_s=options.backoff_max_s,
+        )
+        self.gnss: GpsdClient | NmeaSerialReader | None = source_from_config(
+            self.config.gnss, clock=clock
+        )
+        self.publisher = Publisher()
+        self.server: Any = None
+        self.jsonl: JsonlSink | None = None
+        self.restored = False
+        self.started_unix: float | None = None
+        self.started_mono = monotonic()
+        self.state_saves = 0
+        self.state_errors = 0
+        self.gnss_before_bus = 0
+        self.gnss_dropped = 0
+        self._pending_gnss: deque[GnssFix] = deque()
+        self._frames_at_save = 0
+        self._rlog = RateLimitedLogger(LOG)
+        self.ready = asyncio.Event()  # set once the server listens and the bus was tried
+
+    # --- the event loop's work ---------------------------------------------------------
+
+    def _on_frame(self, msg: Message) -> None:
+        """A frame from the bus: earlier external GNSS first, then the frame; publish fixes."""
+        if self._pending_gnss:
+            self._flush_gnss(float(msg.timestamp))
+        self.publisher.publish(self.pipeline.feed(msg))
+
+    def _on_gnss(self, fix: GnssFix) -> None:
+        """A gpsd/NMEA fix: held until the frames (or the tick) pass its time."""
+        if len(self._pending_gnss) >= PENDING_GNSS:
+            self._pending_gnss.popleft()
+            self.gnss_dropped += 1
+        self._pending_gnss.append(fix)
+
+    def _flush_gnss(self, until_t: float) -> None:
+        """Feed external fixes stamped at or before ``until_t`` (s), oldest first."""
+        pending = self._pending_gnss
+        while pending and pending[0].t <= until_t:
+            fix = pending.popleft()
+            if self.pipeline.grid_t0 is None:
+                self.gnss_before_bus += 1
+                continue
+            self.publisher.publish(self.pipeline.feed_gnss(fix))
+
+    def tick(self) -> list[Fix]:
+        """Advance to the clock's now minus the latency margin; publish and return the fixes."""
+        until = self.clock() - self.options.latency_margin_s
+        self._flush_gnss(until)
+        fixes = self.pipeline.advance(until)
+        self.publisher.publish(fixes)
+        return fixes
+
+    # --- status ------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """The ``?STATUS;`` object (the server adds ``clients``); ages against the clock."""
+        body = status_of(
+            self.pipeline,
+            started=self.started_mono,
+            now=self.monotonic(),
+            bus=self.bus.state,
+            damaged=0,
+        )
+        now = self.clock()
+        for key, t in (
+            ("last_wheel_age_s", self.pipeline.last_wheel_t),
+            ("last_gnss_fix_age_s", self.pipeline.last_gnss_fix_t),
+        ):
+            body[key] = None if t is None else round(max(0.0, now - t), 3)
+        counters = self.bus.counters
+        body["bus_errors"] = counters.error_frames + counters.recv_errors
+        body["bus_dropped"] = counters.dropped
+        body["bus_losses"] = counters.losses
+        body["interface"] = self.config.can.interface
+        body["channel"] = self.config.can.channel
+        body["gnss"] = self.config.gnss.source
+        if self.gnss is not None:
+            body["gnss_state"] = self.gnss.state
+        body["fixes"] = self.pipeline.counters.fixes
+        body["restored"] = self.restored
+        return body
+
+    def status_line(self) -> str:
+        """One line for ``systemctl status`` (sd_notify STATUS=)."""
+        latest = self.pipeline.latest
+        where = "no fix yet"
+        if latest is not None:
+            kind = {6: "GNSS", 5: "dead reckoning"}.get(latest.status, str(latest.status))
+            where = f"mode {latest.mode} {kind}"
+            if latest.eph_m is not None and math.isfinite(latest.eph_m):
+                where += f", eph {latest.eph_m:.1f} m"
+        flt = self.pipeline.filter
+        return (
+            f"bus {self.bus.state}, {self.pipeline.decoder.counters.frames} frames, {where}, "
+            f"scale {flt.wheel_scale:.4f}, yaw bias {flt.yaw_bias_rad_s * DEG_PER_RAD:.3f} deg/s"
+        )
+
+    # --- state file --------------------------------------------------------------------
+
+    def state_path(self) -> Path | None:
+        """The state file: the option, else the config's, else $STATE_DIRECTORY/state.json."""
+        if self.options.state_path is not None:
+            return self.options.state_path
+        return state.default_state_path(self.config.state, self.env)
+
+    def restore_state(self, path: Path) -> bool:
+        """Resume from the state file; a malformed snapshot is a warning (next save replaces it)."""
+        now = self.clock()
+        data = state.load_state(path, now, required=(STATE_KEY,))
+        if data is None:
+            return False
+        snap = data[STATE_KEY]
+        try:
+            if not isinstance(snap, dict):
+                raise ValueError("pipeline snapshot is not an object")
+            self.pipeline.restore(snap, float(data["age_s"]))
+        except (ValueError, TypeError) as err:
+            LOG.warning("state file %s: cannot restore (%s); starting without state", path, err)
+            return False
+        LOG.info("state restored from %s (saved %.0f s ago)", path, data["age_s"])
+        return True
+
+    def save_state(self, path: Path) -> bool:
+        """Save the pipeline's snapshot atomically if there is one and frames came since."""
+        frames = self.pipeline.decoder.counters.frames
+        snap = self.pipeline.snapshot()
+        if snap is None or frames == self._frames_at_save:
+            return False
+        flt = self.pipeline.filter
+        data = {
+            STATE_KEY: snap,
+            "calibration": {
+                "wheel_scale": flt.wheel_scale,
+                "yaw_bias_deg_s": flt.yaw_bias_rad_s * DEG_PER_RAD,
+            },
+            "release": __version__,
+        }
+        try:
+            state.save_state(path, data, now_unix=self.clock())
+        except StateError as err:
+            self.state_errors += 1
+            self._rlog.error("state", "%s", err)
+            return False
+        self._frames_at_save = frames
+        self.state_saves += 1
+        return True
+
+    # --- lifecycle ---------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Run until ``stop`` is set, then stop gracefully (save state, close, STOPPING=1).
+
+        :raises WhonetError: for setup faults found before READY=1 (bad interface name,
+            state directory, socket path); runtime faults are counted and survived.
+        """
+        self.started_unix = self.clock()
+        self.started_mono = self.monotonic()
+        self.pipeline.origin_unix = self.started_unix
+        state_path = self.state_path()
+        if state_path is not None:
+            state.prepare_state_dir(state_path)
+            self.restored = self.restore_state(state_path)
+        tasks: list[asyncio.Task[None]] = []
+        try:
+            await self._start_outputs()
+            await self.bus.open()
+            tasks.append(asyncio.create_task(self.bus.run(stop), name="bus"))
+            if self.gnss is not None:
+                tasks.append(asyncio.create_task(self.gnss.run(self._on_gnss, stop), name="gnss"))
+            notify.ready(self.env)
+            self.ready.set()
+            notify.status(self.status_line(), self.env)
+            LOG.info("whonetd %s: running (%s)", __version__, self.bus.label)
+            tasks.append(asyncio.create_task(self._ticker(stop, state_path), name="tick"))
+            await self._until_stop_or_failure(stop, tasks)
+        finally:
+            notify.stopping(self.env)
+            stop.set()
+            for task in tasks:
+                if task.get_name() == "tick":
+                    task.cancel()
+            results = await asyncio.gather(*tasks, return_exceptions=True)
+            if state_path is not None:
+                self.save_state(state_path)
+            await self._close_outputs()
+        for result in results:
+            if isinstance(result, BaseException) and not isinstance(result, asyncio.CancelledError):
+                raise result
+
+    async def _until_stop_or_failure(
+        self, stop: asyncio.Event, tasks: list[asyncio.Task[None]]
+    ) -> None:
+        """Wait for ``stop``, or for a task to end on its own (a bug: re-raised by run)."""
+        stopped = asyncio.ensure_future(stop.wait())
+        try:
+            await asyncio.wait({stopped, *tasks}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+
+    async def _ticker(self, stop: asyncio.Event, state_path: Path | None) -> None:
+        """Every 1/rate_hz: advance, ping the watchdog, save state and STATUS= when due."""
+        watchdog = notify.Watchdog(self.env)
+        period = 1.0 / self.config.output.rate_hz
+        last_save = last_status = self.monotonic()
+        while not stop.is_set():
+            self.tick()
+            now = self.monotonic()
+            watchdog.tick(now)
+            if state_path is not None and now - last_save >= self.options.save_interval_s:
+                last_save = now
+                self.save_state(state_path)
+            if now - last_status >= self.options.status_interval_s:
+                last_status = now
+                notify.status(self.status_line(), self.env)
+            await asyncio.sleep(period)
+
+    async def _start_outputs(self) -> None:
+        """The JSONL sink and the socket server (whose bind errors are setup errors)."""
+        if self.options.output_jsonl:
+            self.jsonl = JsonlSink(self.options.output_jsonl)
+            self.publisher.sinks.append(self.jsonl)
+        if self.options.socket is None and self.options.tcp is None:
+            LOG.warning("no [output] socket or tcp configured: fixes go nowhere but JSONL")
+            return
+        from whonetd.server import FixServer
+
+        self.server = FixServer(
+            unix_path=self.options.socket,
+            tcp=self.options.tcp,
+            status=self.status,
+            release=__version__,
+        )
+        await self.server.start()
+        self.publisher.sinks.append(self.server)
+
+    async def _close_outputs(self) -> None:
+        """Close the server (removing its socket) and flush the JSONL sink."""
+        if self.server is not None:
+            await self.server.close()
+            self.server = None
+        if self.jsonl is not None:
+            self.jsonl.close()
+            self.jsonl = None
+
+
+def options_from_args(
+    config: Config, args: argparse.Namespace, outages: tuple[Outage, ...]
+) -> DaemonOptions:
+    """DaemonOptions from the command line: ``--socket`` overrides ``[output].socket``."""
+    socket_path = getattr(args, "socket", None) or config.output.socket
+    return DaemonOptions(
+        outages=outages,
+        socket=socket_path,
+        tcp=config.output.tcp,
+        output_jsonl=getattr(args, "output_jsonl", None),
+        state_path=config.state,
+    )
+
+
+def run_live(config: Config, args: argparse.Namespace, outages: tuple[Outage, ...]) -> int:
+    """The ``whonetd`` live entry: run until SIGTERM/SIGINT, then exit 0.
+
+    :raises WhonetError: for setup faults (the command line prints one line, exit 2).
+    """
+    daemon = Daemon(config, options_from_args(config, args, outages))
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, stop.set)
+        try:
+            await daemon.run(stop)
+        finally:
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                with contextlib.suppress(ValueError, RuntimeError):
+                    loop.remove_signal_handler(signum)
+
+    asyncio.run(main())
+    return 0
