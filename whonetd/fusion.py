@@ -76,10 +76,12 @@ class FilterConfig:
     along_track_var_m2_per_m: float = 2e-4  # m^2/m: 1 km of driving adds 0.45 m (1-sigma)
     cross_track_var_m2_per_m: float = 1e-3  # m^2/m: lateral slip
     gyro_arw_rad_sqrt_s: float = 3e-4  # rad/sqrt(s): gyro angle random walk (0.017 deg/sqrt(s))
-    gyro_scale_sigma: float = 5e-3  # 1: gyro scale-factor error, white per step
+    # rad^2 per rad turned: a heading source's scale error (gyro sensitivity, track width) of
+    # ~1 % errs 0.9 deg over a 90 deg corner; 1.6e-4 rad^2/rad gives that variance per corner.
+    turn_var_rad2_per_rad: float = 1.6e-4
     wheel_heading_var_rad2_per_m: float = 1e-5  # rad^2/m: heading from the wheel speed difference
     wheel_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): tyre radius drift (warm-up, pressure)
-    yaw_bias_rw_rad_s_per_sqrt_s: float = 5e-6  # rad/s/sqrt(s): gyro bias drift (temperature)
+    yaw_bias_rw_rad_s_per_sqrt_s: float = 3e-5  # rad/s/sqrt(s): bias drift, 0.03 deg/s in 5 min
     zaru_after_s: float = 1.0  # s standing still before the gyro reading is taken as its bias
     zaru_max_rate_deg_s: float = 1.0  # deg/s, larger readings at a standstill are a real turn
     # Initial uncertainty.
@@ -301,7 +303,7 @@ class Filter:
             dtrack = -scale * dpsi_rad
             dtrack_dscale, dtrack_dbias = -dpsi_rad, 0.0
             heading_var = cfg.wheel_heading_var_rad2_per_m * abs(scale * ds_m)
-        heading_var += (cfg.gyro_scale_sigma * dpsi_rad) ** 2
+        heading_var += cfg.turn_var_rad2_per_rad * abs(dpsi_rad)
         mid = x[States.TRACK_RAD] + 0.5 * dtrack
         sin_m, cos_m = math.sin(mid), math.cos(mid)
         step = scale * ds_m
