@@ -339,3 +339,21 @@ def test_corpus_manifest_structure(tmp_path):
                  "--short-per-scenario", "1", "--short-seconds", "12", "15",
                  "--long-seconds", "20", "25", "--workers", "1"]) == 0
     assert (again / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
+
+
+def test_default_corpus_plan_is_paper_scale_and_covers_every_scenario():
+    from whonetd.sim.corpus import plan_corpus
+
+    jobs = plan_corpus(1, 20.0, 5.0)
+    train = [j for j in jobs if j.split == "train"]
+    test = [j for j in jobs if j.split == "test"]
+    assert sum(j.duration_s for j in train) / 3600 == pytest.approx(20.0, abs=0.1)
+    assert sum(j.duration_s for j in test) / 3600 >= 5.0
+    for sc in SCENARIOS[:6]:
+        short = [j for j in test if j.scenario == sc]
+        assert len(short) >= 5 and all(60 <= j.duration_s <= 180 for j in short)
+    for sc in ("town", "country", "mixed"):
+        assert [j for j in test if j.scenario == sc and j.duration_s >= 900]
+    assert {j.scenario for j in train} == set(SCENARIOS)
+    assert len({j.seed for j in jobs}) == len(jobs)
+    assert plan_corpus(1, 20.0, 5.0) == jobs
