@@ -237,7 +237,7 @@ def ar1(white: np.ndarray, a: float) -> np.ndarray:
     for start in range(0, w.shape[-1], block):
         seg = w[:, start : start + block]
         k = np.arange(1, seg.shape[-1] + 1)
-        pw = a ** k
+        pw = a**k
         out[:, start : start + block] = pw * (prev[:, None] + np.cumsum(seg / pw, axis=-1))
         prev = out[:, start + seg.shape[-1] - 1]
     return out.reshape(np.shape(white))
@@ -288,7 +288,26 @@ def simulate_motion(
     slip: bool = True,
     radius_effects: bool = True,
 ) -> Motion:
-    """Integrate the body and derive every wheel's true angular speed from ``prof``."""
+    """Integrate the body and derive every wheel's true angular speed from ``prof``.
+
+    Body: ``r = v k``, heading and position integrated by the trapezoid and midpoint rules
+    at 100 Hz; ``a_x = dv/dt``, ``a_y = v r``. Wheels: :func:`wheel_loads_n` ->
+    :func:`rolling_radius`; :func:`longitudinal_forces_n` -> :func:`slip_ratio` on the
+    surface's friction and slip stiffness. Three slip regimes beyond the tyre curve:
+
+    - ABS, where the driver brakes harder than ``0.85 mu g`` (``prof.abs_demand``) above
+      2 m/s: each braked wheel's slip cycles as a triangle wave between 0.3 and 2 times
+      the slip of peak friction at 4-8 Hz (one frequency per drive, a phase per wheel), the
+      pressure build/hold/release cycle of a production ABS (Bosch *Automotive Handbook*,
+      "Antilock braking system": 4-10 cycles/s, slip held around the friction peak);
+    - traction control, where a front wheel's demand exceeds 95 % of its grip: slip cycles
+      between 1 and 1.8 times the peak slip at 3 Hz;
+    - surface texture: a fast Gauss-Markov slip (tau 0.15 s) of 0.15 % RMS on dry asphalt,
+      0.2 % wet, 0.8 % gravel, 1 % dirt (:data:`SURFACE_SLIP_NOISE`), not learnable.
+
+    ``slip=False`` removes all three and the tyre-curve slip; ``radius_effects=False``
+    freezes the rolling radius at rest and static load.
+    """
     t, v, k = prof.t_s, prof.v_mps, prof.kappa_1pm
     r = v * k
     a_x = np.gradient(v, DT_S)
