@@ -126,6 +126,7 @@ class Daemon:
             bus if bus is not None else bus_factory(can_cfg, decoder.frame_ids),
             self._on_frame,
             label=f"{can_cfg.interface} {can_cfg.channel}",
+            setup_label=f"{self.config.label}: [can] interface {can_cfg.interface!r}",
             backoff_initial_s=options.backoff_initial_s,
             backoff_max_s=options.backoff_max_s,
         )

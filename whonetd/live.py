@@ -190,6 +190,7 @@ class LiveBus:
     :param on_frame: called in the event loop's thread for every frame, oldest first; it
         must not block. An exception from it is a bug of the caller and ends :meth:`run`.
     :param label: how logs name the bus (e.g. ``"socketcan can0"``).
+    :param setup_label: how a setup error names its source (config file and key).
     :param queue_frames: frames that may wait for the loop before new ones are dropped.
 
     ``state`` is ``"connecting"`` before and during an attempt to open, ``"up"`` while
@@ -202,6 +203,7 @@ class LiveBus:
         on_frame: OnFrame,
         *,
         label: str = "bus",
+        setup_label: str = "[can] interface",
         queue_frames: int = QUEUE_FRAMES,
         recv_timeout_s: float = RECV_TIMEOUT_S,
         backoff_initial_s: float = BACKOFF_INITIAL_S,
@@ -211,6 +213,7 @@ class LiveBus:
         self.factory = factory
         self.on_frame = on_frame
         self.label = label
+        self.setup_label = setup_label
         self.queue_frames = queue_frames
         self.recv_timeout_s = recv_timeout_s
         self.backoff = Backoff(backoff_initial_s, backoff_max_s)
@@ -275,7 +278,7 @@ class LiveBus:
             bus = await asyncio.to_thread(self.factory)
         except can.CanInterfaceNotImplementedError as err:
             self.state = STATE_DOWN
-            raise ConfigError(f"[can] interface: {self.label}: {err}") from None
+            raise ConfigError(f"{self.setup_label}: {err}") from None
         except Exception as err:  # noqa: BLE001 - any driver fault while opening is retried
             self.state = STATE_DOWN
             self._retry = True
