@@ -521,16 +521,30 @@ class _ProbeBus(VirtualBus):
 class _Generator(threading.Thread):
     """The load: the log's frames sent on the virtual bus at ``speed`` times recorded pace.
 
-    Frames are streamed from the file (constant memory) and stamped with the wall clock
-    rebased to the first frame, as a live bus stamps them; its CPU time is measured in this
-    thread so that the daemon side's CPU can exclude it (parsing and the bus's delivery).
+    The frames are loaded into compact arrays before the run (no parsing while measuring,
+    so the load holds the GIL as little as possible) and stamped with the wall clock rebased
+    to the first frame, as a live bus stamps them. Its CPU time is its own thread's, so that
+    the daemon side's CPU can exclude it (building each message, pacing, the bus's delivery).
     """
 
-    def __init__(self, bus: VirtualBus, log: Path, speed: float, max_log_s: float,
-                 capacity: int) -> None:
+    def __init__(self, bus: VirtualBus, log: Path, speed: float, max_log_s: float) -> None:
         super().__init__(name="whonet-bench-load", daemon=True)
-        self.bus, self.log, self.speed, self.max_log_s = bus, log, speed, max_log_s
-        self.sent_at = np.zeros(capacity)
+        self.bus, self.speed = bus, speed
+        rel, ids, flags, data = [], [], [], []
+        t_log0: float | None = None
+        for msg in LogFrames(log):
+            t_log0 = float(msg.timestamp) if t_log0 is None else t_log0
+            if float(msg.timestamp) - t_log0 > max_log_s:
+                break
+            rel.append(float(msg.timestamp) - t_log0)
+            ids.append(msg.arbitration_id)
+            flags.append((msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd))
+            data.append(bytes(msg.data))
+        self.rel_s = np.asarray(rel)
+        self.ids = ids
+        self.flags = flags
+        self.data = data
+        self.sent_at = np.zeros(len(rel))
         self.sent = 0
         self.cpu_s = 0.0
         self.late_s_max = 0.0
@@ -538,7 +552,7 @@ class _Generator(threading.Thread):
         self.on_done: Callable[[], Any] = lambda: None
 
     def run(self) -> None:
-        """Send until the log or the time budget ends, then call ``on_done``."""
+        """Send until the frames end, then call ``on_done``."""
         try:
             self._send_all()
         except Exception as err:  # noqa: BLE001 - reported to the bench, which fails the run
@@ -547,32 +561,38 @@ class _Generator(threading.Thread):
         self.on_done()
 
     def _send_all(self) -> None:
-        t_log0: float | None = None
-        start = wall0 = 0.0
-        for msg in LogFrames(self.log):
-            if t_log0 is None:
-                t_log0, start, wall0 = float(msg.timestamp), now(), time.time()
-            rel = float(msg.timestamp) - t_log0
-            if rel > self.max_log_s or self.sent >= len(self.sent_at):
-                break
-            delay = start + rel / self.speed - now()
+        start, wall0 = now(), time.time()
+        send, speed = self.bus.send, self.speed
+        for k, rel in enumerate(self.rel_s.tolist()):
+            delay = start + rel / speed - now()
             if delay > 0:
                 time.sleep(delay)
             else:
                 self.late_s_max = max(self.late_s_max, -delay)
-            msg.timestamp = wall0 + rel
-            self.sent_at[self.sent] = now()
-            self.bus.send(msg)
-            self.sent += 1
+            extended, remote, error, fd = self.flags[k]
+            msg = can.Message(
+                timestamp=wall0 + rel,
+                arbitration_id=self.ids[k],
+                is_extended_id=extended,
+                is_remote_frame=remote,
+                is_error_frame=error,
+                is_fd=fd,
+                data=self.data[k],
+                check=False,
+            )
+            self.sent_at[k] = now()
+            send(msg)
+            self.sent = k + 1
 
 
 class _WriteProbe:
-    """Notes when each TPV line is handed to a client's socket (after the transport write).
+    """Notes when each TPV line is handed to a client's socket (as the transport write starts).
 
     It wraps the write of the server's connected clients' stream writers; asyncio's Unix
-    transport sends at once when its buffer is empty, so this is the time the bytes went
-    to the kernel. When the server's internals change and no writer is found, ``ok`` is
-    False and the bench falls back to the client's receive time.
+    transport sends at once when its buffer is empty, so this is when the bytes go to the
+    kernel (stamped before the call: a daemon preempted right after its send would otherwise
+    stamp the write after the client has read it). When the server's internals change and
+    no writer is found, ``ok`` is False and the bench falls back to the client's receive time.
     """
 
     def __init__(self, server: Any, rate_hz: float, capacity: int) -> None:
@@ -587,8 +607,8 @@ class _WriteProbe:
 
     def _wrap(self, write: Callable[[bytes], None]) -> Callable[[bytes], None]:
         def probed(data: bytes) -> None:
-            write(data)
             stamp = now()
+            write(data)
             pos = data.find(b'"t":')
             while pos >= 0:
                 end = data.find(b",", pos)
@@ -599,6 +619,28 @@ class _WriteProbe:
                 pos = data.find(b'"t":', end)
 
         return probed
+
+
+class _GcPauses:
+    """Garbage-collector pauses during a run (gc.callbacks): count and longest per generation."""
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.max_ms = [0.0, 0.0, 0.0]
+        self._start = 0.0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        """gc.callbacks hook."""
+        if phase == "start":
+            self._start = now()
+            return
+        generation = info.get("generation", 0)
+        self.count[generation] += 1
+        self.max_ms[generation] = max(self.max_ms[generation], 1000.0 * (now() - self._start))
+
+    def report(self) -> dict[str, Any]:
+        """What the JSON keeps."""
+        return {"count": self.count, "max_ms": self.max_ms}
 
 
 @dataclass(frozen=True)
@@ -632,7 +674,6 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     pipeline = make_pipeline(config, load_databases(config.can.dbc), build_corrector(config))
     rate = config.output.rate_hz
     fix_slots = math.ceil(max_log_s * rate) + 4 * math.ceil(rate)
-    frame_slots = int(spec["frames"]) + 16
     started = time.monotonic()
     server = FixServer(
         unix_path=spec["socket"],
@@ -644,12 +685,13 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     )
     await server.start()
     channel = f"whonet-bench-{os.getpid()}"
-    rx = _ProbeBus(channel, frame_slots)
     tx = VirtualBus(channel=channel, preserve_timestamps=True)
+    generator = _Generator(tx, Path(spec["log"]), speed, max_log_s)
+    frame_slots = len(generator.sent_at)
+    rx = _ProbeBus(channel, frame_slots)
     arrival = np.zeros(fix_slots)
     bus_sent = np.zeros(fix_slots)
     published = np.zeros(fix_slots)
-    generator = _Generator(tx, Path(spec["log"]), speed, max_log_s, frame_slots)
     processed = 0
     feed_cpu_s = 0.0
 
@@ -663,8 +705,8 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
             server.publish(fix.tpv())
             index = round(fix.t * rate)
             if 0 <= index < fix_slots:
-                arrival[index] = rx.received_at[k] if k < frame_slots else 0.0
-                bus_sent[index] = generator.sent_at[k] if k < frame_slots else 0.0
+                arrival[index] = rx.received_at[k]
+                bus_sent[index] = generator.sent_at[k]
                 published[index] = now()
         feed_cpu_s += time.thread_time() - c0
 
@@ -679,6 +721,8 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     done = asyncio.Event()
     generator.on_done = lambda: loop.call_soon_threadsafe(done.set)
     gc.collect()
+    pauses = _GcPauses()
+    gc.callbacks.append(pauses)
     notifier = can.Notifier(rx, [on_frame], timeout=0.1, loop=loop)
     wall0 = now()
     samples = [_Sample(0.0, 0, *rss_mb(), process_cpu_s(), 0.0)]
@@ -705,6 +749,7 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         await asyncio.sleep(0.005)
     samples.append(sample())
     samples[-1] = replace(samples[-1], load_cpu_s=generator.cpu_s)
+    gc.callbacks.remove(pauses)
     await asyncio.sleep(FLUSH_S)
     notifier.stop()
     rx.shutdown()
@@ -731,6 +776,7 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         "corrections": pipeline.counters.corrections,
         "corrector": pipeline.corrector.name,
         "generator_late_max_ms": 1000.0 * generator.late_s_max,
+        "gc_pauses": pauses.report(),
         "rss_samples": [
             {"t_s": x.t_s, "frames": x.frames, "rss_mb": x.rss_mb, "hwm_mb": x.hwm_mb}
             for x in samples
@@ -785,7 +831,6 @@ def _watch(path: str) -> socket.socket:
 
 def live_run(
     log: Path,
-    frames: int,
     config_path: Path | None,
     model: str | None,
     speed: float,
@@ -803,7 +848,6 @@ def live_run(
             "speed": speed,
             "seconds": seconds,
             "max_log_s": seconds * speed,
-            "frames": frames,
             "socket": str(workdir / "fix.sock"),
             "out": str(workdir / "result.json"),
         }
@@ -977,32 +1021,33 @@ def git_commit() -> dict[str, Any]:
 
 
 LATENCY_METHOD: Final = (
-    "Live path in a separate daemon-side process: the log's frames are sent on python-can's "
-    "virtual bus at recorded pace by a load thread; a can.Notifier (rx thread, hands each "
-    "frame to the asyncio loop) feeds Pipeline.feed, each fix's TPV goes to FixServer.publish, "
-    "which writes it to a ?WATCH client on the real Unix socket (this bench process). "
-    "Arrival = CLOCK_MONOTONIC when the bus's recv() returns the frame that closes the fix's "
-    "interval in the Notifier's rx thread (the first frame stamped after the fix time: "
-    "feed() emits the fix before decoding it). Write = CLOCK_MONOTONIC right after the "
-    "server's transport write of the TPV line returns (asyncio's Unix transport sends at "
-    "once when its buffer is empty), noted by a probe wrapping the client's stream writer. "
-    "latency_p50_ms/latency_p99_ms = write - arrival. Also reported: client receive - arrival "
-    "(an upper bound, includes the kernel and the client's wake-up), write - bus send, and "
-    "arrival -> publish (pipeline work and the rx-thread hop). Percentiles are over the "
-    "steady state, the fixes from 1 s after the first frame on; the first second's fixes "
-    "(the first GNSS fix builds the tangent plane's pyproj transformer) are reported as "
-    "cold_start_max_ms, and every fix under all_fixes. On a socketcan bus the Notifier reads "
-    "in the loop itself (add_reader), without the rx-thread hop measured here."
+    "Live path in a separate daemon-side process: a load thread sends the log's frames on "
+    "python-can's virtual bus at recorded pace (1x; 10x for the second run); a can.Notifier "
+    "(its rx thread hands each frame to the asyncio loop) calls Pipeline.feed; each fix's TPV "
+    "goes to FixServer.publish, which writes it to a ?WATCH client on the real Unix socket "
+    "(the bench process). Arrival = CLOCK_MONOTONIC when the bus's recv() returns, in the "
+    "Notifier's rx thread, the frame that closes the fix's interval (the first frame stamped "
+    "after the fix time: feed() emits the fix before decoding that frame). Write = "
+    "CLOCK_MONOTONIC as the server's transport write of the TPV line starts (asyncio's Unix "
+    "transport sends at once when its buffer is empty), noted by a probe wrapping the "
+    "client's stream writer. latency_p50_ms and latency_p99_ms = write - arrival. Also "
+    "reported per run: client receive - arrival (an upper bound: adds the kernel and the "
+    "client's wake-up), write - bus send, and arrival -> publish (the rx-thread hop and the "
+    "pipeline's work); gc_pauses and generator_late_max_ms (how late the load thread sent: a "
+    "busy machine) tell a tail of ours from the machine's. Percentiles cover the steady "
+    "state, the fixes from 1 s of log on; the first second's fixes (the first GNSS fix builds "
+    "the tangent plane's pyproj transformer) give cold_start_max_ms, and all_fixes has every "
+    "fix. On socketcan the Notifier reads in the loop itself (add_reader), without the "
+    "rx-thread hop measured here."
 )
 CPU_METHOD: Final = (
     "getrusage(RUSAGE_SELF) user+system time of the daemon-side process, minus the load "
-    "thread's own CPU (its pthread CPU clock: log parsing, pacing and the virtual bus's "
-    "delivery copy), divided by wall time, from the first reading after 1 s of log (the cold "
-    "start) to the last frame processed; includes the Notifier's rx thread, "
-    "the pipeline, the server, the client's socket writes and the probes. "
-    "cpu_percent_of_core_with_start counts from the first frame; cpu_in_feed_percent_of_core "
-    "is the part spent in Pipeline.feed and FixServer.publish (the rest is python-can's and "
-    "asyncio's plumbing: the rx thread, its hand-over to the loop, the socket writes)."
+    "thread's own CPU (its pthread CPU clock: building and pacing the frames, the virtual "
+    "bus's delivery copy), divided by wall time, from the first reading after 1 s of log "
+    "(past the cold start) to the last frame processed. It includes the Notifier's rx thread, "
+    "the pipeline, the server's socket writes and the probes. cpu_percent_of_core_with_start "
+    "counts from the first frame; cpu_in_feed_percent_of_core is the part spent in "
+    "Pipeline.feed and FixServer.publish (the rest is python-can's and asyncio's plumbing)."
 )
 
 
@@ -1035,8 +1080,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 continue
             seconds = min(seconds, log_s / speed)
             live[f"{speed:g}x"] = live_run(
-                log, len(frames), args.config, model_arg, speed, seconds,
-                config.output.rate_hz, progress,
+                log,
+                args.config,
+                model_arg,
+                speed,
+                seconds,
+                config.output.rate_hz,
+                progress,
             )
         del frames
     finally:
