@@ -503,3 +503,19 @@ def test_towed_car_recovers_position_and_heading_keeping_the_calibration(course)
     assert err[300:].max() < 10.0  # from 30 s after the restart
     assert scale_error(towed) < 0.005
     assert bias_error_deg_s(towed) < 0.05
+
+
+def test_a_creeping_turn_after_calibration_is_not_taken_for_a_bias():
+    """Once the bias is known, 0.5 deg/s with still wheels is outside the bias gate: a turn."""
+    flt = Filter(config())
+    flt.update_position(0.0, 0.0, 3.0)
+    flt.update_course(0.0, 10.0)
+    bias = math.radians(BIAS_DEG_S)
+    for _ in range(300):
+        flt.predict(0.0, bias * DT_S, DT_S, gyro=True)
+    learned = flt.yaw_bias_rad_s
+    track = flt.track_deg
+    for _ in range(100):
+        flt.predict(0.0, (bias + math.radians(0.5)) * DT_S, DT_S, gyro=True)
+    assert flt.yaw_bias_rad_s == pytest.approx(learned, abs=math.radians(0.005))
+    assert (track - flt.track_deg) % 360.0 == pytest.approx(5.0, abs=0.1)  # 10 s at 0.5 deg/s

@@ -84,6 +84,7 @@ class FilterConfig:
     yaw_bias_rw_rad_s_per_sqrt_s: float = 3e-5  # rad/s/sqrt(s): bias drift, 0.03 deg/s in 5 min
     zaru_after_s: float = 1.0  # s standing still before the gyro reading is taken as its bias
     zaru_max_rate_deg_s: float = 1.0  # deg/s, larger readings at a standstill are a real turn
+    zaru_gate_chi2: float = CHI2_1DOF_999  # ... and so are readings outside this bias gate
     # Initial uncertainty.
     wheel_scale_sigma0: float = 0.03  # 1: tyres within 3 % of the nominal radius
     yaw_bias_sigma0_rad_s: float = math.radians(1.0)  # rad/s
@@ -232,9 +233,10 @@ class Filter:
         scale like ``ds_m``; the bias is held). The position moves along the midpoint heading.
 
         Standing still (``zaru_after_s`` of wheels below ``STILL_SPEED_MPS``) with the gyro
-        reading within ``zaru_max_rate_deg_s`` of the bias, the car is not turning: the
-        heading is held and the reading is fused as a measurement of the bias (a zero
-        angular-rate update), unless uncalibrated.
+        reading within ``zaru_max_rate_deg_s`` of the bias and inside the bias's innovation
+        gate (``zaru_gate_chi2``: a creeping turn the wheels cannot see stays out), the car is
+        not turning: the heading is held and the reading is fused as a measurement of the
+        bias (a zero angular-rate update), unless uncalibrated.
         """
         if (
             not _finite(ds_m, dpsi_rad, dt_s)
@@ -255,8 +257,9 @@ class Filter:
             and self._still_s >= cfg.zaru_after_s
             and abs(dpsi_rad / dt_s - self._x[States.YAW_BIAS_RAD_S])
             < math.radians(cfg.zaru_max_rate_deg_s)
+            and self._zero_rate_update(dpsi_rad / dt_s, dt_s)
         ):
-            self._zero_rate_update(dpsi_rad / dt_s, dt_s)
+            pass
         else:
             self._propagate(ds_m, dpsi_rad, dt_s, gyro=gyro)
         self._t_s += dt_s
@@ -276,18 +279,24 @@ class Filter:
         self._propagate(ds_m, 0.0, 0.0, gyro=True)
         self._finish()
 
-    def _zero_rate_update(self, rate_rad_s: float, dt_s: float) -> None:
-        """Standing still: the gyro's mean reading over ``dt_s`` is the bias plus white noise."""
+    def _zero_rate_update(self, rate_rad_s: float, dt_s: float) -> bool:
+        """Standing still: fuse the gyro's mean reading over ``dt_s`` as the bias plus white
+        noise; False (nothing changed) when it is outside the gate, i.e. the car turns."""
         cfg = self.config
-        self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += (
-            cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
-        )
+        q_bias = cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
+        R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
+        y = rate_rad_s - self._x[States.YAW_BIAS_RAD_S]
+        if y * y / (self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] + q_bias + R) > (
+            cfg.zaru_gate_chi2
+        ):
+            return False
+        self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += q_bias
         self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] += cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
         H = np.zeros((1, N_STATES))
         H[0, States.YAW_BIAS_RAD_S] = 1.0
-        R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
-        self._kalman(np.array([rate_rad_s - self._x[States.YAW_BIAS_RAD_S]]), H, np.array([[R]]))
+        self._kalman(np.array([y]), H, np.array([[R]]))
         self._track_rate_rad_s = 0.0
+        return True
 
     def _propagate(self, ds_m: float, dpsi_rad: float, dt_s: float, *, gyro: bool) -> None:
         """EKF time update for one odometry step (inputs already checked)."""
