@@ -629,6 +629,7 @@ def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
 
 
 _COLOURS: Final = {"physics": "tab:red", "calibrated": "tab:orange", "whonet": "tab:blue"}
+_STYLES: Final = {"physics": "--", "calibrated": "-.", "whonet": "-"}
 
 
 def write_figures(
@@ -707,7 +708,13 @@ def write_figures(
         ax.plot(ref[:, 0], ref[:, 1], color="black", lw=2, label="reference")
         for method in methods:
             p = sample.path(method)
-            ax.plot(p[:, 0], p[:, 1], color=_COLOURS[method], label=METHOD_TITLES[method])
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                _STYLES[method],
+                color=_COLOURS[method],
+                label=METHOD_TITLES[method],
+            )
         ax.plot(ref[0, 0], ref[0, 1], "ko")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("east (m)")
