@@ -43,7 +43,9 @@ def test_nominal_tyres_without_slip_match_the_truth_within_0_2_percent(tmp_path:
 def test_pressure_class_errs_with_the_sign_and_size_the_tyre_model_predicts(
     tmp_path: Path, pressure_class: str
 ) -> None:
-    physics, true, motion = _physics_vs_truth(tmp_path, pressure_class=pressure_class, slip=False)
+    physics, true, motion = _physics_vs_truth(
+        tmp_path, pressure_class=pressure_class, tread_mm=(6.0, 6.0), slip=False
+    )
     # The simulator's rolling-radius model: the rear wheels turn at v / r_eff, read with the
     # nominal 0.300 m, so physics over-reads by the speed-weighted mean of 0.300 / r_eff.
     rear_radius = motion.radius_m[2:4].mean(axis=0)
