@@ -12,7 +12,15 @@ drag scale and bias after the wander. Each fix is therefore weighted as the shar
 independent information it carries: its variance is multiplied by ``2 tau / interval``
 (``gnss_corr_time_s``, the interval since the last fused fix), so the information rate is
 that of one independent sample per ``2 tau`` whatever the fix rate. The innovation gate
-uses the receiver's own sigma, so a 100 m jump is still far outside it.
+uses the receiver's own sigma, so a 100 m jump is still far outside it. Course and speed
+over ground (Doppler, nearly white) get the same treatment with a 1 s correlation time.
+
+What observes what: the wheel scale comes from the distance between fixes far apart and,
+much faster, from the GNSS speed; the yaw-rate bias from the heading drifting against the
+GNSS course (or the track of the fixes), and directly at every standstill (zero
+angular-rate update). The heading starts unknown and is set by the first course above
+``course_min_speed_mps`` or by two fixes ``heading_init_distance_m`` apart (rotated by the
+odometry's own turn between them); until then fixes only move the position.
 """
 
 from __future__ import annotations
@@ -355,14 +363,19 @@ class Filter:
 
     # --- GNSS position -------------------------------------------------------------------
 
-    def update_position(self, east_m: float, north_m: float, sigma_m: float) -> UpdateResult:
-        """Fuse one GNSS antenna position (m, tangent plane) with its 1-sigma per axis (m).
+    def update_position(
+        self, east_m: float, north_m: float, sigma_m: float | None = None
+    ) -> UpdateResult:
+        """Fuse one GNSS antenna position (m, tangent plane) with its 1-sigma per axis (m;
+        None: ``gnss_sigma_m``).
 
         The first fix initialises the position; a fix outside the innovation gate is
         REJECTED, unless ``reinit_rejections`` of them in a row span ``reinit_after_s``, in
         which case the position is re-initialised there (INITIALISED). Non-finite input and
         sigmas outside [0, 1000] m are IGNORED (a sigma below 0.1 m is raised to 0.1 m).
         """
+        if sigma_m is None:
+            sigma_m = self.config.gnss_sigma_m
         if not _finite(east_m, north_m, sigma_m) or not 0.0 <= sigma_m <= MAX_GNSS_SIGMA_M:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
