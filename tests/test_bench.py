@@ -42,9 +42,19 @@ def _strict_json(text: str) -> dict:
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "whonetd.bench", "--quick", "--tiny", "--no-progress",
-         "--json", str(out)],
-        capture_output=True, text=True, timeout=180,
+        [
+            sys.executable,
+            "-m",
+            "whonetd.bench",
+            "--quick",
+            "--tiny",
+            "--no-progress",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
     )
     assert proc.returncode == 0, proc.stderr
     return proc, _strict_json(out.read_text(encoding="utf-8"))
@@ -54,9 +64,16 @@ def test_json_has_the_contract_keys_with_positive_numbers(tiny_run):
     _proc, result = tiny_run
     for key in CONTRACT_KEYS:
         assert key in result, key
-    for key in ("pipeline_frames_per_s", "peer_frames_per_s", "latency_p50_ms",
-                "latency_p99_ms", "cpu_percent_of_core", "model_step_us",
-                "replay_file_frames_per_s", "ratio_pipeline_to_peer"):
+    for key in (
+        "pipeline_frames_per_s",
+        "peer_frames_per_s",
+        "latency_p50_ms",
+        "latency_p99_ms",
+        "cpu_percent_of_core",
+        "model_step_us",
+        "replay_file_frames_per_s",
+        "ratio_pipeline_to_peer",
+    ):
         value = result[key]
         assert isinstance(value, float) and math.isfinite(value) and value > 0, (key, value)
     assert result["latency_p50_ms"] <= result["latency_p99_ms"]
@@ -86,8 +103,10 @@ def test_live_runs_account_for_every_frame_and_fix(tiny_run):
             assert lat["n"] > 0
             assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
         # the client receives a line after the server wrote it, which is after its frame came
-        assert run["latency_client"]["all_fixes"]["p50_ms"] >= run["latency_pipeline"][
-            "all_fixes"]["p50_ms"]
+        assert (
+            run["latency_client"]["all_fixes"]["p50_ms"]
+            >= run["latency_pipeline"]["all_fixes"]["p50_ms"]
+        )
         assert run["cpu_in_feed_percent_of_core"] > 0
     assert result["live"]["10x"]["speed"] == 10.0
 
@@ -102,8 +121,9 @@ def test_json_says_what_was_measured_and_where(tiny_run):
         assert result["model"]["reason"]
     throughput = result["throughput"]
     assert throughput["order"][:3] == ["pipeline", "peer", "decoder"]
-    assert all(len(throughput[name]["wall_s"]) == throughput["rounds"]
-               for name in throughput["order"])
+    assert all(
+        len(throughput[name]["wall_s"]) == throughput["rounds"] for name in throughput["order"]
+    )
     assert throughput["peer"]["unknown_ids"] == 0
     machine = result["machine"]
     for key in ("cpu", "python", "numpy", "onnxruntime", "date_utc", "git_commit"):
@@ -170,7 +190,9 @@ def test_rss_reads_this_process():
 
 def test_cli_help_lists_the_contract_options():
     proc = subprocess.run(
-        [sys.executable, "-m", "whonetd.bench", "--help"], capture_output=True, text=True,
+        [sys.executable, "-m", "whonetd.bench", "--help"],
+        capture_output=True,
+        text=True,
         timeout=60,
     )
     assert proc.returncode == 0

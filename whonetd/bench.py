@@ -12,10 +12,10 @@ Phases, on one simulated drive (``whonet-sim --scenario mixed``) or a given log:
    cantools ``Database.decode_message`` of every frame, the least any DBC consumer does;
 2. replay from the file, as ``whonetd --replay LOG --fast`` does it (parsing included);
 3. the cost of one WhONet step (onnxruntime, and its numpy twin when ``onnx`` is there);
-4. the live path in a separate "daemon side" process: frames on python-can's virtual bus
-   at recorded pace (1x, then 10x), a ``can.Notifier`` feeding the pipeline in an asyncio
-   loop, a :class:`~whonetd.server.FixServer` on a real Unix socket, and this process as
-   the ``?WATCH`` client. It gives latency, CPU per core and resident memory.
+4. the live path: whonetd's own :class:`~whonetd.daemon.Daemon` in a separate "daemon
+   side" process, reading python-can's virtual bus on which a load thread puts the frames
+   at recorded pace (1x, then 10x), serving its real Unix socket to this process as the
+   ``?WATCH`` client. It gives latency, CPU per core and resident memory.
 """
 
 from __future__ import annotations
@@ -296,8 +296,9 @@ def replay_file(path: Path, config: Config, reps: int, progress: bool) -> dict[s
     walls: list[float] = []
     parse_walls: list[float] = []
     frames = 0
-    bar = tqdm(total=2 * reps, desc="replay from file", unit="run", disable=not progress,
-               file=sys.stderr)
+    bar = tqdm(
+        total=2 * reps, desc="replay from file", unit="run", disable=not progress, file=sys.stderr
+    )
     for _ in range(reps):
         w, _c, summary = timed(lambda: asyncio.run(replay(config, options)))
         walls.append(w)
@@ -502,48 +503,51 @@ def process_cpu_s() -> float:
 
 
 class _ProbeBus(VirtualBus):
-    """python-can's virtual bus, noting when each frame reaches the daemon (the rx thread)."""
+    """python-can's virtual bus, noting when recv() hands each frame to the daemon's reader."""
 
-    def __init__(self, channel: str, capacity: int) -> None:
-        super().__init__(channel=channel)
+    def __init__(self, channel: str, capacity: int, can_filters: list[dict[str, Any]]) -> None:
+        super().__init__(channel=channel, can_filters=can_filters)  # type: ignore[arg-type]
         self.received_at = np.zeros(capacity)
         self.received = 0
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        msg, filtered = super()._recv_internal(timeout)
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The bus's recv (software filters applied), stamped on return."""
+        msg = super().recv(timeout)
         if msg is not None:
             if self.received < len(self.received_at):
                 self.received_at[self.received] = now()
             self.received += 1
-        return msg, filtered
+        return msg
 
 
 class _Generator(threading.Thread):
     """The load: the log's frames sent on the virtual bus at ``speed`` times recorded pace.
 
-    The frames are loaded into compact arrays before the run (no parsing while measuring,
-    so the load holds the GIL as little as possible) and stamped with the wall clock rebased
-    to the first frame, as a live bus stamps them. Its CPU time is its own thread's, so that
+    Only the frames the daemon maps are sent (on socketcan the kernel filters the rest).
+    They are loaded into compact lists before the run (no parsing while measuring, so the
+    load holds the GIL as little as possible) and stamped with the wall clock rebased to
+    the first frame, as a live bus stamps them. Its CPU time is its own thread's, so that
     the daemon side's CPU can exclude it (building each message, pacing, the bus's delivery).
     """
 
-    def __init__(self, bus: VirtualBus, log: Path, speed: float, max_log_s: float) -> None:
+    def __init__(
+        self, log: Path, speed: float, max_log_s: float, keep: set[tuple[int, bool]]
+    ) -> None:
         super().__init__(name="whonet-bench-load", daemon=True)
-        self.bus, self.speed = bus, speed
-        rel, ids, flags, data = [], [], [], []
+        self.bus: VirtualBus | None = None
+        self.speed = speed
+        rel: list[float] = []
+        self.frames: list[tuple[int, bool, bool, bytes]] = []
         t_log0: float | None = None
         for msg in LogFrames(log):
             t_log0 = float(msg.timestamp) if t_log0 is None else t_log0
             if float(msg.timestamp) - t_log0 > max_log_s:
                 break
+            if msg.is_error_frame or (msg.arbitration_id, msg.is_extended_id) not in keep:
+                continue
             rel.append(float(msg.timestamp) - t_log0)
-            ids.append(msg.arbitration_id)
-            flags.append((msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd))
-            data.append(bytes(msg.data))
-        self.rel_s = np.asarray(rel)
-        self.ids = ids
-        self.flags = flags
-        self.data = data
+            self.frames.append((msg.arbitration_id, msg.is_extended_id, msg.is_fd, bytes(msg.data)))
+        self.rel_s = rel
         self.sent_at = np.zeros(len(rel))
         self.sent = 0
         self.cpu_s = 0.0
@@ -561,28 +565,88 @@ class _Generator(threading.Thread):
         self.on_done()
 
     def _send_all(self) -> None:
+        assert self.bus is not None
         start, wall0 = now(), time.time()
         send, speed = self.bus.send, self.speed
-        for k, rel in enumerate(self.rel_s.tolist()):
+        for k, rel in enumerate(self.rel_s):
             delay = start + rel / speed - now()
             if delay > 0:
                 time.sleep(delay)
             else:
                 self.late_s_max = max(self.late_s_max, -delay)
-            extended, remote, error, fd = self.flags[k]
+            frame_id, extended, fd, data = self.frames[k]
             msg = can.Message(
                 timestamp=wall0 + rel,
-                arbitration_id=self.ids[k],
+                arbitration_id=frame_id,
                 is_extended_id=extended,
-                is_remote_frame=remote,
-                is_error_frame=error,
                 is_fd=fd,
-                data=self.data[k],
+                data=data,
                 check=False,
             )
             self.sent_at[k] = now()
             send(msg)
             self.sent = k + 1
+
+
+class _FixProbe:
+    """Numbers the daemon's fixes in publishing order; notes each one's closing frame.
+
+    It wraps the daemon's ``pipeline.feed`` (the frame that returns a fix closed its
+    interval), ``advance`` and ``feed_gnss`` (fixes without a closing frame: the daemon's
+    tick during a silence) and ``publisher.publish`` (the fix is on the server's queues).
+    """
+
+    def __init__(
+        self, daemon: Any, bus: Callable[[], _ProbeBus | None], generator: _Generator, capacity: int
+    ) -> None:
+        self.arrival = np.zeros(capacity)
+        self.bus_sent = np.zeros(capacity)
+        self.published = np.zeros(capacity)
+        self.frames = 0
+        self.fixes = 0
+        self.by_tick = 0
+        self.publishes = 0
+        self.cpu_s = 0.0
+        pipeline, publisher = daemon.pipeline, daemon.publisher
+        feed, advance, feed_gnss = pipeline.feed, pipeline.advance, pipeline.feed_gnss
+        publish = publisher.publish
+
+        def probed_feed(msg: can.Message) -> list[Any]:
+            c0 = time.thread_time()
+            k = self.frames
+            self.frames += 1
+            fixes = feed(msg)
+            probe_bus = bus()
+            if fixes and probe_bus is not None and k < len(generator.sent_at):
+                n0, n1 = self.fixes, min(self.fixes + len(fixes), capacity)
+                self.arrival[n0:n1] = probe_bus.received_at[k]
+                self.bus_sent[n0:n1] = generator.sent_at[k]
+            self.fixes += len(fixes)
+            self.cpu_s += time.thread_time() - c0
+            return fixes
+
+        def unclosed(step: Callable[[Any], list[Any]]) -> Callable[[Any], list[Any]]:
+            def probed(arg: Any) -> list[Any]:
+                fixes = step(arg)
+                self.fixes += len(fixes)
+                self.by_tick += len(fixes)
+                return fixes
+
+            return probed
+
+        def probed_publish(fixes: list[Any]) -> None:
+            c0 = time.thread_time()
+            publish(fixes)
+            if fixes:
+                n0, n1 = self.publishes, min(self.publishes + len(fixes), capacity)
+                self.published[n0:n1] = now()
+                self.publishes += len(fixes)
+            self.cpu_s += time.thread_time() - c0
+
+        pipeline.feed = probed_feed
+        pipeline.advance = unclosed(advance)
+        pipeline.feed_gnss = unclosed(feed_gnss)
+        publisher.publish = probed_publish
 
 
 class _WriteProbe:
@@ -595,9 +659,9 @@ class _WriteProbe:
     no writer is found, ``ok`` is False and the bench falls back to the client's receive time.
     """
 
-    def __init__(self, server: Any, rate_hz: float, capacity: int) -> None:
-        self.rate_hz = rate_hz
+    def __init__(self, server: Any, capacity: int) -> None:
         self.written_at = np.zeros(capacity)
+        self.written = 0
         self.ok = False
         for client in list(getattr(server, "_clients", ())):
             writer = getattr(client, "writer", None)
@@ -609,14 +673,12 @@ class _WriteProbe:
         def probed(data: bytes) -> None:
             stamp = now()
             write(data)
-            pos = data.find(b'"t":')
-            while pos >= 0:
-                end = data.find(b",", pos)
-                with contextlib.suppress(ValueError):
-                    index = round(float(data[pos + 4 : end]) * self.rate_hz)
-                    if 0 <= index < len(self.written_at) and not self.written_at[index]:
-                        self.written_at[index] = stamp
-                pos = data.find(b'"t":', end)
+            lines = data.count(b'"class":"TPV"')
+            if lines:
+                n0 = min(self.written, len(self.written_at))
+                n1 = min(self.written + lines, len(self.written_at))
+                self.written_at[n0:n1] = stamp
+                self.written += lines
 
         return probed
 
@@ -663,67 +725,56 @@ def _cpu_percent(a: _Sample, b: _Sample) -> float:
 
 
 async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
-    """Serve one live run: bus -> Notifier -> pipeline -> FixServer, measured."""
-    from whonetd.app import status_of
-    from whonetd.server import FixServer
+    """Run whonetd's live Daemon on a virtual bus fed by the load thread, measured."""
+    from whonetd.daemon import Daemon, DaemonOptions
+    from whonetd.live import bus_filters
 
-    config, _note = resolve_config(
-        Path(spec["config"]) if spec["config"] else None, spec["model"]
-    )
+    config, _note = resolve_config(Path(spec["config"]) if spec["config"] else None, spec["model"])
+    config = config.with_changes(state=None)  # never touch a state file
     speed, max_log_s = float(spec["speed"]), float(spec["max_log_s"])
-    pipeline = make_pipeline(config, load_databases(config.can.dbc), build_corrector(config))
-    rate = config.output.rate_hz
-    fix_slots = math.ceil(max_log_s * rate) + 4 * math.ceil(rate)
-    started = time.monotonic()
-    server = FixServer(
-        unix_path=spec["socket"],
-        tcp=None,
-        status=lambda: status_of(
-            pipeline, started=started, now=time.monotonic(), bus="up", damaged=0
-        ),
-        release=__version__,
-    )
-    await server.start()
     channel = f"whonet-bench-{os.getpid()}"
+    opened: list[_ProbeBus] = []
+    daemon: Any = None
+
+    def open_bus() -> can.BusABC:
+        bus = _ProbeBus(
+            channel, len(generator.sent_at), bus_filters(daemon.pipeline.decoder.frame_ids)
+        )
+        opened.append(bus)
+        return bus
+
+    daemon = Daemon(config, DaemonOptions(socket=Path(spec["socket"])), bus=open_bus, env={})
+    generator = _Generator(
+        Path(spec["log"]), speed, max_log_s, set(daemon.pipeline.decoder.frame_ids)
+    )
+    fix_slots = math.ceil(max_log_s * config.output.rate_hz) + 100
+    fixes = _FixProbe(daemon, lambda: opened[-1] if opened else None, generator, fix_slots)
+    stop = asyncio.Event()
+    task = asyncio.create_task(daemon.run(stop), name="daemon")
+    ready = asyncio.create_task(daemon.ready.wait())
+    await asyncio.wait(
+        {task, ready}, timeout=HANDSHAKE_TIMEOUT_S, return_when=asyncio.FIRST_COMPLETED
+    )
+    if not daemon.ready.is_set():
+        ready.cancel()
+        stop.set()
+        await task  # raises the daemon's setup error, if that was it
+        raise BenchError("daemon side: the daemon did not become ready")
     tx = VirtualBus(channel=channel, preserve_timestamps=True)
-    generator = _Generator(tx, Path(spec["log"]), speed, max_log_s)
-    frame_slots = len(generator.sent_at)
-    rx = _ProbeBus(channel, frame_slots)
-    arrival = np.zeros(fix_slots)
-    bus_sent = np.zeros(fix_slots)
-    published = np.zeros(fix_slots)
-    processed = 0
-    feed_cpu_s = 0.0
-
-    def on_frame(msg: can.Message) -> None:
-        nonlocal processed, feed_cpu_s
-        c0 = time.thread_time()
-        k = processed
-        processed += 1
-        fixes = pipeline.feed(msg)
-        for fix in fixes:
-            server.publish(fix.tpv())
-            index = round(fix.t * rate)
-            if 0 <= index < fix_slots:
-                arrival[index] = rx.received_at[k]
-                bus_sent[index] = generator.sent_at[k]
-                published[index] = now()
-        feed_cpu_s += time.thread_time() - c0
-
+    generator.bus = tx
     print("READY", flush=True)
     deadline = time.monotonic() + HANDSHAKE_TIMEOUT_S
-    while server.watchers < 1:
-        if time.monotonic() > deadline:
+    while daemon.server.watchers < 1:
+        if time.monotonic() > deadline or task.done():
             raise BenchError("daemon side: no ?WATCH client came")
         await asyncio.sleep(0.01)
-    probe = _WriteProbe(server, rate, fix_slots)
+    writes = _WriteProbe(daemon.server, fix_slots)
     loop = asyncio.get_running_loop()
     done = asyncio.Event()
     generator.on_done = lambda: loop.call_soon_threadsafe(done.set)
     gc.collect()
     pauses = _GcPauses()
     gc.callbacks.append(pauses)
-    notifier = can.Notifier(rx, [on_frame], timeout=0.1, loop=loop)
     wall0 = now()
     samples = [_Sample(0.0, 0, *rss_mb(), process_cpu_s(), 0.0)]
     generator.start()
@@ -734,7 +785,7 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
             load_cpu = time.clock_gettime(load_clock)
         except OSError:  # the load thread has ended: its own last reading
             load_cpu = generator.cpu_s
-        return _Sample(now() - wall0, processed, *rss_mb(), process_cpu_s(), load_cpu)
+        return _Sample(now() - wall0, fixes.frames, *rss_mb(), process_cpu_s(), load_cpu)
 
     interval = max(0.1, spec["seconds"] / RSS_SAMPLES)
     next_sample = wall0 + interval
@@ -745,48 +796,52 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
             samples.append(sample())
             next_sample += interval
     tail_deadline = now() + LIVE_GRACE_S
-    while processed < generator.sent and now() < tail_deadline:
+    while fixes.frames < generator.sent and now() < tail_deadline and not task.done():
         await asyncio.sleep(0.005)
     samples.append(sample())
     samples[-1] = replace(samples[-1], load_cpu_s=generator.cpu_s)
     gc.callbacks.remove(pauses)
     await asyncio.sleep(FLUSH_S)
-    notifier.stop()
-    rx.shutdown()
+    server_stats = daemon.server.stats()
+    bus_counters = asdict(daemon.bus.counters)
+    stop.set()
+    await task
     tx.shutdown()
-    clients = server.stats()
-    await server.close()
     if generator.error:
         raise BenchError(f"daemon side: load generator failed: {generator.error}")
     first, last = samples[0], samples[-1]
-    warm = next((s for s in samples[1:-1] if s.t_s >= WARMUP_S / speed), first)
+    warm = next((x for x in samples[1:-1] if x.t_s >= WARMUP_S / speed), first)
     return {
         "speed": speed,
+        "path": "whonetd.daemon.Daemon (LiveBus reader thread, ticker, FixServer) on python-can's "
+        "virtual bus",
         "wall_s": last.t_s,
         "frames_sent": generator.sent,
-        "frames_processed": processed,
-        "frames_per_s": processed / last.t_s if last.t_s > 0 else 0.0,
+        "frames_processed": fixes.frames,
+        "frames_per_s": fixes.frames / last.t_s if last.t_s > 0 else 0.0,
         "cpu_percent_of_core": _cpu_percent(warm, last),
         "cpu_percent_of_core_with_start": _cpu_percent(first, last),
         "cpu_window_s": [warm.t_s, last.t_s],
         "cpu_process_s": last.process_cpu_s - first.process_cpu_s,
         "cpu_load_thread_s": last.load_cpu_s,
-        "cpu_in_feed_percent_of_core": 100.0 * feed_cpu_s / last.t_s if last.t_s > 0 else 0.0,
-        "fixes": pipeline.counters.fixes,
-        "corrections": pipeline.counters.corrections,
-        "corrector": pipeline.corrector.name,
+        "cpu_in_feed_percent_of_core": 100.0 * fixes.cpu_s / last.t_s if last.t_s > 0 else 0.0,
+        "fixes": fixes.fixes,
+        "fixes_by_tick": fixes.by_tick,
+        "corrections": daemon.pipeline.counters.corrections,
+        "corrector": daemon.pipeline.corrector.name,
         "generator_late_max_ms": 1000.0 * generator.late_s_max,
         "gc_pauses": pauses.report(),
         "rss_samples": [
             {"t_s": x.t_s, "frames": x.frames, "rss_mb": x.rss_mb, "hwm_mb": x.hwm_mb}
             for x in samples
         ],
-        "server": clients,
-        "write_probe": probe.ok,
-        "arrival": arrival.tolist(),
-        "bus_sent": bus_sent.tolist(),
-        "published": published.tolist(),
-        "written": probe.written_at.tolist(),
+        "server": server_stats,
+        "bus": bus_counters,
+        "write_probe": writes.ok,
+        "arrival": fixes.arrival[: fixes.fixes].tolist(),
+        "bus_sent": fixes.bus_sent[: fixes.fixes].tolist(),
+        "published": fixes.published[: fixes.fixes].tolist(),
+        "written": writes.written_at[: fixes.fixes].tolist(),
     }
 
 
@@ -835,7 +890,6 @@ def live_run(
     model: str | None,
     speed: float,
     seconds: float,
-    rate_hz: float,
     progress: bool,
 ) -> dict[str, Any]:
     """One live run: spawn the daemon side, watch its socket, join the timestamps."""
@@ -871,7 +925,7 @@ def live_run(
         result = json.loads(Path(spec["out"]).read_text(encoding="utf-8"))
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
-    return _join(result, chunks, rate_hz)
+    return _join(result, chunks)
 
 
 def _receive(
@@ -879,8 +933,13 @@ def _receive(
 ) -> list[tuple[float, bytes]]:
     """Read the TPV stream until the daemon side closes it; (receive time, bytes) chunks."""
     chunks: list[tuple[float, bytes]] = []
-    bar = tqdm(total=round(seconds), desc=f"live {speed:g}x", unit="s", disable=not progress,
-               file=sys.stderr)
+    bar = tqdm(
+        total=round(seconds),
+        desc=f"live {speed:g}x",
+        unit="s",
+        disable=not progress,
+        file=sys.stderr,
+    )
     shown, t0 = 0, now()
     sock.settimeout(seconds + LIVE_GRACE_S)
     with sock:
@@ -901,12 +960,12 @@ def _receive(
     return chunks
 
 
-def _quantiles_ms(values: np.ndarray, mask: np.ndarray, rate_hz: float) -> dict[str, Any]:
+def _quantiles_ms(values: np.ndarray, mask: np.ndarray, t_fix: np.ndarray) -> dict[str, Any]:
     """p50, p99 and max in ms of the masked per-fix latencies (s), and the slowest fixes."""
     ms = values[mask] * 1000.0
     if len(ms) == 0:
         return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None, "slowest": []}
-    t = np.flatnonzero(mask) / rate_hz
+    t = t_fix[mask]
     worst = np.argsort(ms)[::-1][:SLOWEST_SHOWN]
     return {
         "n": len(ms),
@@ -917,46 +976,46 @@ def _quantiles_ms(values: np.ndarray, mask: np.ndarray, rate_hz: float) -> dict[
     }
 
 
-def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]], rate_hz: float
-          ) -> dict[str, Any]:
-    """Latencies per fix from the daemon side's stamps and the client's receive times."""
+def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]]) -> dict[str, Any]:
+    """Latencies per fix from the daemon side's stamps and the client's receive times.
+
+    Fixes are matched by their order: the daemon numbers them as it publishes, the client
+    as it reads them (one client, never dropped: checked through the server's counters).
+    """
     arrival = np.asarray(result.pop("arrival"))
     bus_sent = np.asarray(result.pop("bus_sent"))
     published = np.asarray(result.pop("published"))
     written = np.asarray(result.pop("written"))
     received = np.zeros_like(arrival)
+    t_fix = np.zeros_like(arrival)
     tpvs = 0
     pending = b""
     for stamp, chunk in chunks:
         pending += chunk
         *lines, pending = pending.split(b"\n")
         for line in lines:
-            try:
-                obj = json.loads(line)
-            except ValueError:
+            if b'"class":"TPV"' not in line:
                 continue
-            if obj.get("class") != "TPV":
-                continue
+            if tpvs < len(received):
+                received[tpvs] = stamp
+                t_fix[tpvs] = float(json.loads(line)["t"])
             tpvs += 1
-            index = round(float(obj["t"]) * rate_hz)
-            if 0 <= index < len(received) and not received[index]:
-                received[index] = stamp
+    result["tpv_received"] = tpvs
     have = arrival > 0
-    warm = np.arange(len(arrival)) >= round(WARMUP_S * rate_hz)
+    warm = t_fix >= (t_fix[0] if len(t_fix) else 0.0) + WARMUP_S
     measures = {
         "latency_write": (written - arrival, have & (written > 0)),
         "latency_client": (received - arrival, have & (received > 0)),
         "latency_bus_to_write": (written - bus_sent, have & (written > 0) & (bus_sent > 0)),
         "latency_pipeline": (published - arrival, have & (published > 0)),
     }
-    result["tpv_received"] = tpvs
     for name, (values, mask) in measures.items():
-        result[name] = _quantiles_ms(values, mask & warm, rate_hz)
-        result[name]["all_fixes"] = _quantiles_ms(values, mask, rate_hz)
+        result[name] = _quantiles_ms(values, mask & warm, t_fix)
+        result[name]["all_fixes"] = _quantiles_ms(values, mask, t_fix)
         cold = values[mask & ~warm]
         result[name]["cold_start_max_ms"] = float(cold.max() * 1000.0) if len(cold) else None
     samples = result["rss_samples"]
-    middle = min(samples, key=lambda s: abs(s["t_s"] - samples[-1]["t_s"] / 2))
+    middle = min(samples, key=lambda x: abs(x["t_s"] - samples[-1]["t_s"] / 2))
     result["rss_mb"] = {
         "start": samples[0]["rss_mb"],
         "middle": middle["rss_mb"],
@@ -1008,12 +1067,26 @@ def git_commit() -> dict[str, Any]:
     try:
         head = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True, text=True, timeout=10, check=True,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
-             "whonetd"],
-            capture_output=True, text=True, timeout=10, check=True,
+            [
+                "git",
+                "-C",
+                str(root),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "whonetd",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return {"git_commit": None}
@@ -1021,32 +1094,33 @@ def git_commit() -> dict[str, Any]:
 
 
 LATENCY_METHOD: Final = (
-    "Live path in a separate daemon-side process: a load thread sends the log's frames on "
-    "python-can's virtual bus at recorded pace (1x; 10x for the second run); a can.Notifier "
-    "(its rx thread hands each frame to the asyncio loop) calls Pipeline.feed; each fix's TPV "
-    "goes to FixServer.publish, which writes it to a ?WATCH client on the real Unix socket "
-    "(the bench process). Arrival = CLOCK_MONOTONIC when the bus's recv() returns, in the "
-    "Notifier's rx thread, the frame that closes the fix's interval (the first frame stamped "
-    "after the fix time: feed() emits the fix before decoding that frame). Write = "
-    "CLOCK_MONOTONIC as the server's transport write of the TPV line starts (asyncio's Unix "
-    "transport sends at once when its buffer is empty), noted by a probe wrapping the "
-    "client's stream writer. latency_p50_ms and latency_p99_ms = write - arrival. Also "
-    "reported per run: client receive - arrival (an upper bound: adds the kernel and the "
-    "client's wake-up), write - bus send, and arrival -> publish (the rx-thread hop and the "
-    "pipeline's work); gc_pauses and generator_late_max_ms (how late the load thread sent: a "
-    "busy machine) tell a tail of ours from the machine's. Percentiles cover the steady "
-    "state, the fixes from 1 s of log on; the first second's fixes (the first GNSS fix builds "
-    "the tangent plane's pyproj transformer) give cold_start_max_ms, and all_fixes has every "
-    "fix. On socketcan the Notifier reads in the loop itself (add_reader), without the "
-    "rx-thread hop measured here."
+    "whonetd's live Daemon (whonetd.daemon: LiveBus reader thread handing frames to the "
+    "asyncio loop, Pipeline.feed, Publisher, FixServer, its 10 Hz tick) in a separate "
+    "daemon-side process, its bus factory opening python-can's virtual bus; a load thread "
+    "there sends the log's mapped frames at recorded pace (1x; 10x for the second run); the "
+    "bench process is a ?WATCH client on the daemon's real Unix socket. Arrival = "
+    "CLOCK_MONOTONIC when the bus's recv() returns, in the daemon's reader thread, the frame "
+    "that closes the fix's interval (the first frame stamped after the fix time: feed() "
+    "emits the fix before decoding that frame). Write = CLOCK_MONOTONIC as the server's "
+    "transport write of the TPV line starts (asyncio's Unix transport sends at once when "
+    "its buffer is empty), noted by a probe wrapping the client's stream writer. "
+    "latency_p50_ms and latency_p99_ms = write - arrival. Also reported per run: client "
+    "receive - arrival (an upper bound: adds the kernel and the client's wake-up), write - "
+    "bus send, and arrival -> publish (the reader thread's hand-over and the pipeline's "
+    "work). Fixes the tick emits during a silence have no closing frame (fixes_by_tick) and "
+    "no latency. gc_pauses and generator_late_max_ms (how late the load thread sent: a busy "
+    "machine) tell a tail of ours from the machine's. Percentiles cover the steady state, "
+    "the fixes from 1 s of log on; the first second's fixes (the first GNSS fix builds the "
+    "tangent plane's pyproj transformer) give cold_start_max_ms, and all_fixes has every fix."
 )
 CPU_METHOD: Final = (
     "getrusage(RUSAGE_SELF) user+system time of the daemon-side process, minus the load "
     "thread's own CPU (its pthread CPU clock: building and pacing the frames, the virtual "
     "bus's delivery copy), divided by wall time, from the first reading after 1 s of log "
-    "(past the cold start) to the last frame processed. It includes the Notifier's rx thread, "
-    "the pipeline, the server's socket writes and the probes. cpu_percent_of_core_with_start "
-    "counts from the first frame; cpu_in_feed_percent_of_core is the part spent in "
+    "(past the cold start) to the last frame processed. It includes the daemon's reader "
+    "thread, the pipeline, its tick, the server's socket writes and the probes. "
+    "cpu_percent_of_core_with_start counts from the first frame; cpu_in_feed_percent_of_core "
+    "is the part spent in "
     "Pipeline.feed and FixServer.publish (the rest is python-can's and asyncio's plumbing)."
 )
 
@@ -1065,8 +1139,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             source = {"log": str(log)}
         else:
             log = simulate_log(workdir, profile.log_s, args.seed)
-            source = {"simulated": f"whonet-sim --scenario {SIM_SCENARIO} --duration "
-                      f"{profile.log_s:g} --seed {args.seed}"}
+            source = {
+                "simulated": f"whonet-sim --scenario {SIM_SCENARIO} --duration "
+                f"{profile.log_s:g} --seed {args.seed}"
+            }
         frames = read_frames(log)
         log_s = float(frames[-1].timestamp) - float(frames[0].timestamp)
         corrector = build_corrector(config)
@@ -1085,7 +1161,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 model_arg,
                 speed,
                 seconds,
-                config.output.rate_hz,
                 progress,
             )
         del frames
@@ -1143,36 +1218,64 @@ def summary_table(r: dict[str, Any]) -> str:
     rows = [
         ("pipeline, frames in memory", f"{_fmt(r['pipeline_frames_per_s'])} frames/s"),
         ("peer: cantools decode_message", f"{_fmt(r['peer_frames_per_s'])} frames/s"),
-        ("ratio pipeline / peer", f"{r['ratio_pipeline_to_peer']:.4f} "
-         f"(peer {1 / r['ratio_pipeline_to_peer']:.1f}x faster)"),
+        (
+            "ratio pipeline / peer",
+            f"{r['ratio_pipeline_to_peer']:.4f} "
+            f"(peer {1 / r['ratio_pipeline_to_peer']:.1f}x faster)",
+        ),
         ("whonetd decoder alone", f"{_fmt(tp['decoder']['frames_per_s'])} frames/s"),
     ]
     if "pipeline_physics" in tp:
-        rows.append(("pipeline, physics only", f"{_fmt(tp['pipeline_physics']['frames_per_s'])}"
-                     " frames/s"))
+        rows.append(
+            ("pipeline, physics only", f"{_fmt(tp['pipeline_physics']['frames_per_s'])} frames/s")
+        )
     rows.append(("replay from file (--fast)", f"{_fmt(r['replay_file_frames_per_s'])} frames/s"))
     for name, run_ in live.items():
         lw, lc = run_["latency_write"], run_["latency_client"]
-        rows.append((f"latency {name} p50 / p99 (write)",
-                     f"{_fmt(lw['p50_ms'], '.2f')} / {_fmt(lw['p99_ms'], '.2f')} ms"))
-        rows.append((f"latency {name} p50 / p99 (client)",
-                     f"{_fmt(lc['p50_ms'], '.2f')} / {_fmt(lc['p99_ms'], '.2f')} ms"))
-        rows.append((f"CPU {name} ({_fmt(run_['frames_per_s'])} frames/s)",
-                     f"{run_['cpu_percent_of_core']:.1f} % of a core"))
+        rows.append(
+            (
+                f"latency {name} p50 / p99 (write)",
+                f"{_fmt(lw['p50_ms'], '.2f')} / {_fmt(lw['p99_ms'], '.2f')} ms",
+            )
+        )
+        rows.append(
+            (
+                f"latency {name} p50 / p99 (client)",
+                f"{_fmt(lc['p50_ms'], '.2f')} / {_fmt(lc['p99_ms'], '.2f')} ms",
+            )
+        )
+        rows.append(
+            (
+                f"CPU {name} ({_fmt(run_['frames_per_s'])} frames/s)",
+                f"{run_['cpu_percent_of_core']:.1f} % of a core",
+            )
+        )
     rss = r["rss_mb"]
-    rows.append(("RSS start / middle / end", f"{rss['start']:.1f} / {rss['middle']:.1f} / "
-                 f"{rss['end']:.1f} MB ({r['rss_run']})"))
-    rows.append(("model step (onnxruntime)", f"{_fmt(step.get('onnx_us'), '.1f')} µs "
-                 f"({step.get('source', '-')})"))
+    rows.append(
+        (
+            "RSS start / middle / end",
+            f"{rss['start']:.1f} / {rss['middle']:.1f} / {rss['end']:.1f} MB ({r['rss_run']})",
+        )
+    )
+    rows.append(
+        (
+            "model step (onnxruntime)",
+            f"{_fmt(step.get('onnx_us'), '.1f')} µs ({step.get('source', '-')})",
+        )
+    )
     rows.append(("model step (numpy twin)", f"{_fmt(step.get('numpy_us'), '.1f')} µs"))
     width = max(len(k) for k, _v in rows)
     m = r["machine"]
-    head = (f"whonet-bench {r['profile']['name']}: {r['source']['frames']} frames, "
-            f"{r['source']['log_s']:.0f} s of log, corrector {r['corrector']}"
-            + ("" if r["corrector"] == "whonet" else f" ({r['model'].get('reason')})"))
-    foot = (f"{m['cpu']}, {m['cores_usable']} cores, load {m['load_avg_start'][0]:.1f} -> "
-            f"{m['load_avg_end'][0]:.1f}; python {m['python']}, numpy {m['numpy']}, "
-            f"onnxruntime {m['onnxruntime']}; {r['bench_wall_s']:.0f} s")
+    head = (
+        f"whonet-bench {r['profile']['name']}: {r['source']['frames']} frames, "
+        f"{r['source']['log_s']:.0f} s of log, corrector {r['corrector']}"
+        + ("" if r["corrector"] == "whonet" else f" ({r['model'].get('reason')})")
+    )
+    foot = (
+        f"{m['cpu']}, {m['cores_usable']} cores, load {m['load_avg_start'][0]:.1f} -> "
+        f"{m['load_avg_end'][0]:.1f}; python {m['python']}, numpy {m['numpy']}, "
+        f"onnxruntime {m['onnxruntime']}; {r['bench_wall_s']:.0f} s"
+    )
     return "\n".join([head, *(f"  {k:<{width}}  {v}" for k, v in rows), foot])
 
 
