@@ -1,0 +1,72 @@
+"""Issue 4's accuracy acceptance on simulated drives, end to end through logs and the pipeline.
+
+- tools/outage_study.py's quick plan: one drive with a yaw-rate bias and tyre-pressure class
+  A, replayed by the ``whonetd`` command line with a 120 s ``--outage`` after three minutes of
+  GNSS; the filter's end-of-outage error is at least 10x below uncalibrated odometry's.
+- Calibration convergence: after four minutes of GNSS the filter's wheel scale is within
+  0.2 % of the drive's true distance / physics distance and its yaw-rate bias within
+  0.05 deg/s of the simulated gyro's (set bias plus the earth's rotation it senses).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+from helpers import PACKAGED_CONFIG, REPO
+
+from whonetd.app import build_pipeline
+from whonetd.config import load_config
+from whonetd.replay import LogFrames
+from whonetd.sim import simulate, write_drive
+
+
+def outage_study() -> ModuleType:
+    """tools/outage_study.py as a module (tools/ is not a package)."""
+    path = REPO / "tools" / "outage_study.py"
+    spec = importlib.util.spec_from_file_location("outage_study", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_120_s_outage_end_error_is_10x_below_uncalibrated(tmp_path: Path) -> None:
+    study = outage_study()
+    report = study.run(study.QUICK, tmp_path, PACKAGED_CONFIG, "none")
+    (row,) = report["rows"]
+    assert row["outage_start_s"] == 180.0 and report["outage_s"] == 120.0
+    assert row["ratio"] >= 10.0, row
+    assert row["filter_end_error_m"] < 50.0
+    assert report["passed"] is True
+    by_method = {r["method"]: r for r in report["results"]}
+    assert by_method["filter"]["end_t_s"] == pytest.approx(299.9, abs=0.05)
+    assert by_method["filter"]["end_eph_m"] > 0.0
+
+
+@pytest.mark.parametrize(
+    ("scenario", "seed", "yaw_bias_deg_s", "pressure_class"),
+    [("country", 5, 0.40, "A"), ("mixed", 7, 0.30, "D")],
+)
+def test_calibration_converges_within_0_2_percent_and_0_05_deg_s(
+    tmp_path: Path, scenario: str, seed: int, yaw_bias_deg_s: float, pressure_class: str
+) -> None:
+    drive = simulate(
+        scenario, 240.0, seed, yaw_bias_deg_s=yaw_bias_deg_s, pressure_class=pressure_class
+    )
+    log, _ = write_drive(drive, tmp_path / "drive.asc")
+    pipeline = build_pipeline(load_config(PACKAGED_CONFIG).with_changes(model=None))
+    for msg in LogFrames(log):
+        pipeline.feed(msg)
+    pipeline.finish()
+    assert pipeline.counters.gnss_fused > 2000
+    true_scale = float(drive.truth["distance_m"][-1]) / drive.predicted_physics_distance_m()
+    true_bias = drive.info["yaw_bias_deg_s"] + drive.info["yaw_earth_rate_deg_s"]
+    assert abs(true_scale - 1.0) > 5e-4  # the tyres are off nominal: there is something to learn
+    assert pipeline.filter.wheel_scale == pytest.approx(true_scale, rel=2e-3)
+    assert math.degrees(pipeline.filter.yaw_bias_rad_s) == pytest.approx(true_bias, abs=0.05)

@@ -1,0 +1,243 @@
+"""Issue 4's acceptance: the filter's 2-D error at the end of 120 s GNSS outages vs uncalibrated.
+
+For a few simulated drives with a yaw-rate bias and a tyre-pressure class off the placard,
+each log is replayed through ``whonetd --replay LOG --fast --outage START:120 ...`` (the
+command line, as a user runs it) twice: with the filter calibrating (``--model`` as given,
+physics by default) and as uncalibrated odometry (``--no-calibrate --model none``). The last
+fix inside each window is compared with the simulator's ground truth (rear-axle centre) at
+the same time. Prints a markdown table and writes the figures as JSON.
+
+    python tools/outage_study.py --out /tmp/outage-study
+    python tools/outage_study.py --quick          # one short drive, one outage
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import statistics
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from whonetd.cli import main as whonetd
+from whonetd.config import packaged_config_path
+from whonetd.geodesy import geodesic
+from whonetd.sim import simulate, write_drive
+
+OUTAGE_S = 120.0
+REQUIRED_RATIO = 10.0
+
+
+@dataclass(frozen=True)
+class DrivePlan:
+    """One simulated drive and where its outages start (s from the first frame)."""
+
+    scenario: str
+    seed: int
+    yaw_bias_deg_s: float
+    pressure_class: str
+    duration_s: float
+    outage_starts_s: tuple[float, ...]
+
+    @property
+    def name(self) -> str:
+        """File stem of the drive's log."""
+        return f"{self.scenario}-{self.seed}"
+
+
+#: Five minutes of GNSS before the first outage, three before the second.
+DRIVES = (
+    DrivePlan("country", 1, 0.40, "A", 730.0, (300.0, 600.0)),
+    DrivePlan("mixed", 2, -0.30, "E", 730.0, (300.0, 600.0)),
+    DrivePlan("town", 3, 0.25, "D", 730.0, (300.0, 600.0)),
+    DrivePlan("motorway", 4, -0.50, "B", 730.0, (300.0, 600.0)),
+)
+QUICK = (DrivePlan("country", 1, 0.40, "A", 305.0, (180.0,)),)
+
+METHODS = {
+    "filter": [],
+    "uncalibrated": ["--no-calibrate", "--model", "none"],
+}
+
+
+@dataclass(frozen=True)
+class OutageResult:
+    """The end-of-outage error of one method in one window of one drive."""
+
+    drive: str
+    scenario: str
+    seed: int
+    yaw_bias_deg_s: float
+    pressure_class: str
+    outage_start_s: float
+    outage_s: float
+    method: str
+    end_t_s: float
+    end_error_2d_m: float
+    max_error_2d_m: float
+    end_eph_m: float | None
+
+
+def read_truth(csv: Path) -> dict[str, np.ndarray]:
+    """The simulator's ground-truth CSV as columns."""
+    data = np.genfromtxt(csv, delimiter=",", names=True)
+    return {name: np.asarray(data[name]) for name in data.dtype.names or ()}
+
+
+def error_m(truth: dict[str, np.ndarray], fix: dict[str, Any]) -> float:
+    """2-D distance (m) of a TPV from the true rear-axle centre at the TPV's ``t``."""
+    lat = float(np.interp(fix["t"], truth["t"], truth["lat"]))
+    lon = float(np.interp(fix["t"], truth["t"], truth["lon"]))
+    return geodesic(lat, lon, fix["lat"], fix["lon"])[0]
+
+
+def replay(log: Path, jsonl: Path, config: Path, outages: Sequence[str], extra: list[str]) -> None:
+    """``whonetd --replay LOG --fast`` in this process; raises if it does not exit 0."""
+    argv = ["--config", str(config), "--replay", str(log), "--fast", "--output-jsonl", str(jsonl)]
+    for window in outages:
+        argv += ["--outage", window]
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        status = whonetd([*argv, *extra])
+    if status != 0:
+        raise RuntimeError(f"whonetd {' '.join(argv + extra)} exited {status}: {stderr.getvalue()}")
+
+
+def study_drive(plan: DrivePlan, out: Path, config: Path, model: str | None) -> list[OutageResult]:
+    """Simulate one drive, replay it per method, score the end of every outage."""
+    drive = simulate(
+        plan.scenario,
+        plan.duration_s,
+        plan.seed,
+        yaw_bias_deg_s=plan.yaw_bias_deg_s,
+        pressure_class=plan.pressure_class,
+    )
+    log, csv = write_drive(drive, out / f"{plan.name}.asc")
+    truth = read_truth(csv)
+    windows = [f"{start:g}:{OUTAGE_S:g}" for start in plan.outage_starts_s]
+    results = []
+    for method, flags in METHODS.items():
+        extra = list(flags)
+        if method == "filter" and model is not None:
+            extra += ["--model", model]
+        jsonl = out / f"{plan.name}.{method}.jsonl"
+        replay(log, jsonl, config, windows, extra)
+        fixes = [json.loads(line) for line in jsonl.read_text().splitlines()]
+        for start in plan.outage_starts_s:
+            inside = [
+                f for f in fixes if start <= f["t"] < start + OUTAGE_S and f.get("mode", 1) >= 2
+            ]
+            if not inside:
+                raise RuntimeError(f"{log}: no fix inside the outage at {start} s ({method})")
+            errors = [error_m(truth, f) for f in inside]
+            end = inside[-1]
+            results.append(
+                OutageResult(
+                    drive=plan.name,
+                    scenario=plan.scenario,
+                    seed=plan.seed,
+                    yaw_bias_deg_s=plan.yaw_bias_deg_s,
+                    pressure_class=plan.pressure_class,
+                    outage_start_s=start,
+                    outage_s=OUTAGE_S,
+                    method=method,
+                    end_t_s=float(end["t"]),
+                    end_error_2d_m=round(errors[-1], 3),
+                    max_error_2d_m=round(max(errors), 3),
+                    end_eph_m=end.get("eph"),
+                )
+            )
+    return results
+
+
+def ratios(results: list[OutageResult]) -> list[dict[str, Any]]:
+    """One row per outage: filter vs uncalibrated end error and their ratio."""
+    rows = []
+    keyed = {(r.drive, r.outage_start_s, r.method): r for r in results}
+    for (drive, start, method), res in keyed.items():
+        if method != "filter":
+            continue
+        unc = keyed[(drive, start, "uncalibrated")]
+        rows.append(
+            {
+                "drive": drive,
+                "yaw_bias_deg_s": res.yaw_bias_deg_s,
+                "pressure_class": res.pressure_class,
+                "outage_start_s": start,
+                "filter_end_error_m": res.end_error_2d_m,
+                "uncalibrated_end_error_m": unc.end_error_2d_m,
+                "ratio": round(unc.end_error_2d_m / max(res.end_error_2d_m, 1e-3), 2),
+                "filter_end_eph_m": res.end_eph_m,
+            }
+        )
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The table for the README."""
+    lines = [
+        "| drive | yaw bias (deg/s) | tyres | outage | filter end error (m) "
+        "| uncalibrated end error (m) | ratio |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        start = row["outage_start_s"]
+        lines.append(
+            f"| {row['drive']} | {row['yaw_bias_deg_s']:+.2f} | {row['pressure_class']} "
+            f"| {start:g}-{start + OUTAGE_S:g} s | {row['filter_end_error_m']:.1f} "
+            f"| {row['uncalibrated_end_error_m']:.1f} | {row['ratio']:.1f}x |"
+        )
+    return "\n".join(lines)
+
+
+def run(plans: Sequence[DrivePlan], out: Path, config: Path, model: str | None) -> dict[str, Any]:
+    """The whole study: every drive, every method; the JSON-able report."""
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[OutageResult] = []
+    for plan in plans:
+        results += study_drive(plan, out, config, model)
+    rows = ratios(results)
+    values = [row["ratio"] for row in rows]
+    return {
+        "outage_s": OUTAGE_S,
+        "required_ratio": REQUIRED_RATIO,
+        "min_ratio": min(values),
+        "median_ratio": statistics.median(values),
+        "passed": all(v >= REQUIRED_RATIO for v in values),
+        "rows": rows,
+        "results": [asdict(r) for r in results],
+        "drives": [asdict(p) for p in plans],
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: run the study, print the table, write the JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("outage-study"), help="work directory")
+    parser.add_argument("--json", type=Path, help="report path (default OUT/outage_study.json)")
+    parser.add_argument("--config", type=Path, default=packaged_config_path())
+    parser.add_argument("--model", help="model for the filter run (default: none, physics)")
+    parser.add_argument("--quick", action="store_true", help="one short drive, one outage")
+    args = parser.parse_args(argv)
+    model = args.model or "none"
+    report = run(QUICK if args.quick else DRIVES, args.out, args.config, model)
+    path = args.json or args.out / "outage_study.json"
+    path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    print(markdown(report["rows"]))
+    print(
+        f"\nmin ratio {report['min_ratio']:.1f}x, median {report['median_ratio']:.1f}x "
+        f"(required {REQUIRED_RATIO:g}x): {'PASS' if report['passed'] else 'FAIL'}; "
+        f"figures in {path}"
+    )
+    return 0 if report["passed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
