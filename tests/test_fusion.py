@@ -519,3 +519,28 @@ def test_a_creeping_turn_after_calibration_is_not_taken_for_a_bias():
         flt.predict(0.0, (bias + math.radians(0.5)) * DT_S, DT_S, gyro=True)
     assert flt.yaw_bias_rad_s == pytest.approx(learned, abs=math.radians(0.005))
     assert (track - flt.track_deg) % 360.0 == pytest.approx(5.0, abs=0.1)  # 10 s at 0.5 deg/s
+
+
+@pytest.mark.slow
+def test_simulated_drive_outage_through_the_daemon(tmp_path):
+    """whonet-sim's car (drifting MEMS gyro, tyre radii, slip, 2 m Gauss-Markov GNSS) replayed
+    through the command line: a 120 s outage after 300 s of GNSS ends at least 10x closer to
+    the truth than with --no-calibrate (measured: 4.5 m against 545 m)."""
+    sim = pytest.importorskip("whonetd.sim")
+    from whonetd.cli import main
+    from whonetd.geodesy import geodesic
+
+    drive = sim.simulate("country", 420.0, seed=5, yaw_bias_deg_s=BIAS_DEG_S, pressure_class="A")
+    log, csv = sim.write_drive(drive, tmp_path / "country.asc")
+    truth = np.genfromtxt(csv, delimiter=",", names=True)
+    ends = []
+    for flags in ([], ["--no-calibrate"]):
+        out = tmp_path / "fixes.jsonl"
+        args = ["--replay", str(log), "--fast", "--model", "none", "--outage", "300:120"]
+        assert main([*args, "--output-jsonl", str(out), *flags]) == 0
+        fixes = [json.loads(line) for line in out.read_text().splitlines()]
+        end = [f for f in fixes if 300.0 <= f["t"] < 420.0][-1]
+        i = round(end["t"] * 10)
+        ends.append(geodesic(end["lat"], end["lon"], truth["lat"][i], truth["lon"][i])[0])
+    calibrated, uncalibrated = ends
+    assert calibrated * 10.0 < uncalibrated, ends
