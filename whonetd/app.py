@@ -63,7 +63,7 @@ def build_pipeline(
     origin_unix: float | None = None,
 ) -> Pipeline:
     """Wire decoder, model and filter from the config (loading DBCs and model as needed)."""
-    return Pipeline(
+    pipeline = Pipeline(
         decoder or Decoder.from_config(config),
         corrector=corrector if corrector is not None else build_corrector(config),
         wheel_radius_m=config.vehicle.wheel_radius_m,
@@ -74,6 +74,8 @@ def build_pipeline(
         outages=outages,
         origin_unix=origin_unix,
     )
+    pipeline.model_name = config.model.name if config.model is not None else "none"
+    return pipeline
 
 
 class JsonlSink:
@@ -145,7 +147,6 @@ def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damag
     def age(t: float | None) -> float | None:
         return None if t is None or last is None else round(max(0.0, last - t), 3)
 
-    model = getattr(getattr(pipeline.corrector, "sidecar", None), "source", None)
     return {
         "uptime_s": round(now - started, 1),
         "frames": dec.frames,
@@ -155,7 +156,7 @@ def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damag
         "last_wheel_age_s": age(pipeline.last_wheel_t),
         "last_gnss_fix_age_s": age(pipeline.last_gnss_fix_t),
         "bus": bus,
-        "model": Path(model).name if model else pipeline.corrector.name,
+        "model": pipeline.model_name,
         "calibration": {
             "wheel_scale": round(flt.wheel_scale, 5),
             "yaw_bias_deg_s": round(flt.yaw_bias_rad_s * 57.29577951308232, 4),

@@ -98,6 +98,7 @@ class Pipeline:
     ) -> None:
         self.decoder = decoder
         self.observer = observer
+        self.model_name = "none"  # the model file's name, for ?STATUS;
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
         self.odometry = Odometry(radius, track_width_m)
