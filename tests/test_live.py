@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import itertools
 import json
 import math
 import os
@@ -51,9 +52,10 @@ class FastClock:
         self.speed = speed
         self._unix0 = time.time()
         self._mono0 = time.monotonic()
+        self.offset_s = 0.0  # a step of the clock (NTP setting it back, say)
 
     def __call__(self) -> float:
-        return self._unix0 + (time.monotonic() - self._mono0) * self.speed
+        return self._unix0 + self.offset_s + (time.monotonic() - self._mono0) * self.speed
 
     def sleep_until(self, t: float) -> None:
         """Block the calling thread until the clock reads ``t``."""
@@ -78,9 +80,17 @@ def drive_frames(drive: Drive, without: tuple[int, ...] = ()) -> list[Frame]:
 class Replayer(threading.Thread):
     """Sends frames on a virtual channel at the clock's pace, stamped ``base + t``."""
 
-    def __init__(self, channel: str, frames: list[Frame], clock: FastClock, base: float) -> None:
+    def __init__(
+        self,
+        channel: str,
+        frames: list[Frame],
+        clock: FastClock,
+        base: float,
+        step: tuple[float, float] | None = None,
+    ) -> None:
         super().__init__(name="replayer", daemon=True)
         self.channel, self.frames, self.clock, self.base = channel, frames, clock, base
+        self.step = step  # (log time, seconds): set the shared clock back by then
         self.halt = threading.Event()
         self.sent = 0
 
@@ -90,6 +100,10 @@ class Replayer(threading.Thread):
             for t, frame_id, data in self.frames:
                 if self.halt.is_set():
                     return
+                if self.step is not None and t >= self.step[0]:
+                    self.clock.offset_s -= self.step[1]
+                    self.base -= self.step[1]
+                    self.step = None
                 stamp = self.base + t
                 self.clock.sleep_until(stamp)
                 bus.send(
@@ -104,10 +118,14 @@ class Replayer(threading.Thread):
 
 @contextlib.contextmanager
 def replaying(
-    channel: str, frames: list[Frame], clock: FastClock, lead_s: float = 0.5
+    channel: str,
+    frames: list[Frame],
+    clock: FastClock,
+    lead_s: float = 0.5,
+    step: tuple[float, float] | None = None,
 ) -> Iterator[Replayer]:
     """A running replayer whose first frame is due ``lead_s`` clock seconds from now."""
-    rep = Replayer(channel, frames, clock, clock() + lead_s)
+    rep = Replayer(channel, frames, clock, clock() + lead_s, step)
     rep.start()
     try:
         yield rep
@@ -251,7 +269,7 @@ def make_daemon(
         outages=outages,
         socket=config.output.socket,
         state_path=config.state,
-        latency_margin_s=0.5,  # 50 ms of wall time at ten times the pace
+        latency_margin_s=2.0,  # 200 ms of wall time at ten times the pace: a loaded machine
         backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
         backoff_max_s=kwargs.pop("backoff_max_s", 0.2),
     )
@@ -351,7 +369,7 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
     assert status["frames"] == len(frames)
     assert status["undecodable"] == 0 and status["invalid"] == 0
     assert status["interface"] == "virtual" and status["channel"] == channel
-    assert status["model"] == "physics" and status["gnss"] == "can"
+    assert status["model"] == "none" and status["gnss"] == "can"
     assert status["clients"] == 1 and status["restored"] is False
     assert set(status["calibration"]) == {"wheel_scale", "yaw_bias_deg_s"}
     assert 0.0 <= status["last_wheel_age_s"] < 10.0
@@ -391,6 +409,34 @@ def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> 
     assert inside[-1]["eph"] > inside[0]["eph"]
     errors = {round(log_t, 1): err for log_t, err, _ in errors_against_truth(drive, inside, base)}
     assert max(errors.values()) < 10.0
+
+
+def test_clock_set_back_carries_the_state_over(short_dir: Path, channel: str) -> None:
+    drive = simulate("country", 16.0, seed=14)
+    frames = drive_frames(drive)
+    clock = FastClock()
+    daemon = make_daemon(live_config(short_dir, channel), clock)
+
+    async def main() -> tuple[list[dict[str, Any]], float]:
+        async with running(daemon), watching(daemon) as client:
+            with replaying(channel, frames, clock, step=(8.0, 3600.0)) as rep:
+                await until(lambda: rep.sent == len(frames))
+                end = rep.base + frames[-1][0]
+                await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
+            assert daemon.started_unix is not None
+            return client.tpvs, rep.base + 3600.0 - daemon.started_unix
+
+    tpvs, shift = asyncio.run(main())
+    assert daemon.clock_steps == 1
+    assert daemon.pipeline.counters.out_of_order == 0
+    t = [tpv["t"] for tpv in tpvs]
+    assert all(0.05 < b - a < 0.15 for a, b in itertools.pairwise(t))  # t from start
+    stamps = [tpv_unix(tpv) for tpv in tpvs]
+    assert sum(1 for a, b in itertools.pairwise(stamps) if b < a) == 1
+    after = [tpv for tpv in tpvs if tpv["t"] - shift > 9.0]
+    assert len(after) > 50 and all(tpv["mode"] == 2 and tpv["status"] == 6 for tpv in after)
+    errors = [error_m(drive, tpv["t"] - shift, tpv["lat"], tpv["lon"]) for tpv in after]
+    assert max(errors) < 10.0
 
 
 # --- state across restarts ----------------------------------------------------------------

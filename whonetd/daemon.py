@@ -45,13 +45,17 @@ from whonetd.signals import Decoder
 
 LOG = logging.getLogger(__name__)
 
-#: Fixes are emitted up to this long before the clock's now while the bus is silent, so a
-#: frame still on its way (kernel, reader thread, loop) lands before its fix (s).
-LATENCY_MARGIN_S: Final = 0.05
+#: While the bus is silent, fixes are emitted up to this long before the clock's now, so a
+#: frame still on its way (kernel, reader thread, a loop that fell behind) lands before its
+#: fix. While frames flow they drive the fixes and this costs nothing; it only delays the
+#: fixes of a silent bus (s).
+LATENCY_MARGIN_S: Final = 0.25
 SAVE_INTERVAL_S: Final = 5.0  # s between state saves (monotonic)
 STATUS_INTERVAL_S: Final = 10.0  # s between sd_notify STATUS= lines (monotonic)
 PENDING_GNSS: Final = 100  # external fixes waiting for the frames to catch up
 STATE_KEY: Final = "pipeline"
+#: A frame stamped this much before the previous one means the clock was set back (s).
+CLOCK_STEP_S: Final = 1.0
 DEG_PER_RAD: Final = 180.0 / math.pi
 
 Clock = Callable[[], float]
@@ -143,6 +147,9 @@ class Daemon:
         self.state_errors = 0
         self.gnss_before_bus = 0
         self.gnss_dropped = 0
+        self.late_frames = 0  # frames stamped at or before a fix already published
+        self.clock_steps = 0  # times the frames' clock was set back
+        self._save_task: asyncio.Task[bool] | None = None
         self._pending_gnss: deque[GnssFix] = deque()
         self._frames_at_save = 0
         self._rlog = RateLimitedLogger(LOG)
@@ -152,9 +159,46 @@ class Daemon:
 
     def _on_frame(self, msg: Message) -> None:
         """A frame from the bus: earlier external GNSS first, then the frame; publish fixes."""
+        t = float(msg.timestamp)
+        pipeline = self.pipeline
+        last = pipeline.last_frame_t
+        if last is not None and t < last - CLOCK_STEP_S:
+            self._clock_stepped_back(t, last)
         if self._pending_gnss:
-            self._flush_gnss(float(msg.timestamp))
+            self._flush_gnss(t)
+        latest = self.pipeline.latest
+        if latest is not None and t <= latest.time_unix:
+            self.late_frames += 1
         self.publisher.publish(self.pipeline.feed(msg))
+
+    def _clock_stepped_back(self, t: float, last: float) -> None:
+        """The frames' clock was set back (NTP, GNSS time at boot): carry the state over.
+
+        A pipeline only moves forward in time, so every later frame would be counted out of
+        order. A fresh one continues from the old one's snapshot with the origin moved by
+        the step, so ``t`` keeps counting from start and outage windows stay where they were.
+        """
+        step = t - last
+        self.clock_steps += 1
+        self._rlog.warning(
+            "clock_step", "frame clock stepped back by %.1f s: continuing from the state", -step
+        )
+        old = self.pipeline
+        snap = old.snapshot()
+        origin = None if old.origin_unix is None else old.origin_unix + step
+        fresh = build_pipeline(
+            self.config,
+            decoder=old.decoder,
+            corrector=old.corrector,
+            outages=self.options.outages,
+            origin_unix=origin,
+        )
+        if snap is not None:
+            fresh.restore(snap, 0.0)
+        fresh.counters = old.counters
+        self.pipeline = fresh
+        self.gnss_dropped += len(self._pending_gnss)
+        self._pending_gnss.clear()
 
     def _on_gnss(self, fix: GnssFix) -> None:
         """A gpsd/NMEA fix: held until the frames (or the tick) pass its time."""
@@ -174,7 +218,12 @@ class Daemon:
             self.publisher.publish(self.pipeline.feed_gnss(fix))
 
     def tick(self) -> list[Fix]:
-        """Advance to the clock's now minus the latency margin; publish and return the fixes."""
+        """Advance to the clock's now minus the latency margin; publish and return the fixes.
+
+        Frames the reader thread already holds are fed first, so a loop that fell behind
+        does not publish fixes ahead of frames it has not looked at yet.
+        """
+        self.bus.deliver()
         until = self.clock() - self.options.latency_margin_s
         self._flush_gnss(until)
         fixes = self.pipeline.advance(until)
@@ -208,6 +257,8 @@ class Daemon:
         if self.gnss is not None:
             body["gnss_state"] = self.gnss.state
         body["fixes"] = self.pipeline.counters.fixes
+        body["late_frames"] = self.late_frames
+        body["clock_steps"] = self.clock_steps
         body["restored"] = self.restored
         return body
 
@@ -251,14 +302,13 @@ class Daemon:
         LOG.info("state restored from %s (saved %.0f s ago)", path, data["age_s"])
         return True
 
-    def save_state(self, path: Path) -> bool:
-        """Save the pipeline's snapshot atomically if there is one and frames came since."""
-        frames = self.pipeline.decoder.counters.frames
+    def _state_data(self) -> dict[str, Any] | None:
+        """What to save: the pipeline's snapshot and calibration; None if nothing new."""
         snap = self.pipeline.snapshot()
-        if snap is None or frames == self._frames_at_save:
-            return False
+        if snap is None or self.pipeline.decoder.counters.frames == self._frames_at_save:
+            return None
         flt = self.pipeline.filter
-        data = {
+        return {
             STATE_KEY: snap,
             "calibration": {
                 "wheel_scale": flt.wheel_scale,
@@ -266,8 +316,15 @@ class Daemon:
             },
             "release": __version__,
         }
+
+    async def save_state(self, path: Path) -> bool:
+        """Save the state atomically, in a thread (the loop never waits on fsync), if it is new."""
+        data = self._state_data()
+        if data is None:
+            return False
+        frames = self.pipeline.decoder.counters.frames
         try:
-            state.save_state(path, data, now_unix=self.clock())
+            await asyncio.to_thread(state.save_state, path, data, now_unix=self.clock())
         except StateError as err:
             self.state_errors += 1
             self._rlog.error("state", "%s", err)
@@ -275,6 +332,11 @@ class Daemon:
         self._frames_at_save = frames
         self.state_saves += 1
         return True
+
+    def _save_in_background(self, path: Path) -> None:
+        """Start a save unless one is still running."""
+        if self._save_task is None or self._save_task.done():
+            self._save_task = asyncio.create_task(self.save_state(path), name="save")
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -311,8 +373,10 @@ class Daemon:
                 if task.get_name() == "tick":
                     task.cancel()
             results = await asyncio.gather(*tasks, return_exceptions=True)
+            if self._save_task is not None:
+                await asyncio.gather(self._save_task, return_exceptions=True)
             if state_path is not None:
-                self.save_state(state_path)
+                await self.save_state(state_path)
             await self._close_outputs()
         for result in results:
             if isinstance(result, BaseException) and not isinstance(result, asyncio.CancelledError):
@@ -339,7 +403,7 @@ class Daemon:
             watchdog.tick(now)
             if state_path is not None and now - last_save >= self.options.save_interval_s:
                 last_save = now
-                self.save_state(state_path)
+                self._save_in_background(state_path)
             if now - last_status >= self.options.status_interval_s:
                 last_status = now
                 notify.status(self.status_line(), self.env)

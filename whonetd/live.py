@@ -249,10 +249,10 @@ class LiveBus:
         loop = self._loop
         if loop is not None:
             with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._drain)
+                loop.call_soon_threadsafe(self.deliver)
 
-    def _drain(self) -> None:
-        """Event loop: hand every queued frame to ``on_frame``."""
+    def deliver(self) -> None:
+        """Event loop: hand every frame read so far to ``on_frame`` (before advancing time)."""
         with self._wake_lock:
             self._wake_pending = False
         queue = self._queue
@@ -348,7 +348,7 @@ class LiveBus:
             await asyncio.to_thread(session.thread.join)
         with contextlib.suppress(Exception):
             session.bus.shutdown()
-        self._drain()
+        self.deliver()
 
 
 async def _wait(stopped: asyncio.Future[Any], delay_s: float) -> None:
