@@ -88,6 +88,8 @@ def test_rss_has_start_middle_end(tiny_run):
     assert {"start", "middle", "end"} <= set(rss)
     assert all(isinstance(rss[k], float) and rss[k] > 0 for k in ("start", "middle", "end"))
     assert rss["peak"] >= max(rss["start"], rss["middle"], rss["end"])
+    start, middle, end = rss["frames"]
+    assert 0 < start <= middle <= end == result["live"]["10x"]["frames_processed"]
 
 
 def test_live_runs_account_for_every_frame_and_fix(tiny_run):
@@ -108,6 +110,9 @@ def test_live_runs_account_for_every_frame_and_fix(tiny_run):
             >= run["latency_pipeline"]["all_fixes"]["p50_ms"]
         )
         assert run["cpu_in_feed_percent_of_core"] > 0
+        assert run["cpu_idle_percent_of_core"] >= 0
+        assert run["fixes"] == run["fixes_by_tick"] + run["latency_write"]["all_fixes"]["n"]
+        assert run["bus"]["dropped"] == 0
     assert result["live"]["10x"]["speed"] == 10.0
 
 

@@ -85,6 +85,8 @@ FLUSH_S: Final = 0.2
 WARMUP_S: Final = 1.0
 #: Slowest fixes listed with each latency (fix time and ms), to tell one-offs from a tail.
 SLOWEST_SHOWN: Final = 5
+#: Before the load starts, the daemon runs this long without frames: its idle CPU (s).
+IDLE_S: Final = 2.0
 #: Stand-in network when no model is shipped: the shipped recipe's architecture.
 STANDIN_ARCH: Final = ("rnn", 72, 2)
 #: ONNX gate blocks back to torch order (inverse of whonetd.train's torch -> ONNX order).
@@ -484,6 +486,14 @@ def model_step(
 # ---- the daemon side (a separate process) ---------------------------------------------------
 
 
+def stamps(n: int) -> np.ndarray:
+    """A zeroed float64 array whose pages are touched now, so filling it in does not show as
+    growth of the resident set (np.zeros maps untouched pages in lazily)."""
+    out = np.empty(n)
+    out.fill(0.0)
+    return out
+
+
 def rss_mb() -> tuple[float, float]:
     """(VmRSS, VmHWM) of this process in MB, from /proc/self/status (resource as fallback)."""
     values: dict[str, float] = {}
@@ -507,7 +517,7 @@ class _ProbeBus(VirtualBus):
 
     def __init__(self, channel: str, capacity: int, can_filters: list[dict[str, Any]]) -> None:
         super().__init__(channel=channel, can_filters=can_filters)  # type: ignore[arg-type]
-        self.received_at = np.zeros(capacity)
+        self.received_at = stamps(capacity)
         self.received = 0
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
@@ -548,7 +558,7 @@ class _Generator(threading.Thread):
             rel.append(float(msg.timestamp) - t_log0)
             self.frames.append((msg.arbitration_id, msg.is_extended_id, msg.is_fd, bytes(msg.data)))
         self.rel_s = rel
-        self.sent_at = np.zeros(len(rel))
+        self.sent_at = stamps(len(rel))
         self.sent = 0
         self.cpu_s = 0.0
         self.late_s_max = 0.0
@@ -599,9 +609,9 @@ class _FixProbe:
     def __init__(
         self, daemon: Any, bus: Callable[[], _ProbeBus | None], generator: _Generator, capacity: int
     ) -> None:
-        self.arrival = np.zeros(capacity)
-        self.bus_sent = np.zeros(capacity)
-        self.published = np.zeros(capacity)
+        self.arrival = stamps(capacity)
+        self.bus_sent = stamps(capacity)
+        self.published = stamps(capacity)
         self.frames = 0
         self.fixes = 0
         self.by_tick = 0
@@ -660,7 +670,7 @@ class _WriteProbe:
     """
 
     def __init__(self, server: Any, capacity: int) -> None:
-        self.written_at = np.zeros(capacity)
+        self.written_at = stamps(capacity)
         self.written = 0
         self.ok = False
         for client in list(getattr(server, "_clients", ())):
@@ -772,6 +782,10 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     loop = asyncio.get_running_loop()
     done = asyncio.Event()
     generator.on_done = lambda: loop.call_soon_threadsafe(done.set)
+    idle_s = min(IDLE_S, spec["seconds"] / 10)
+    idle_cpu0, idle_wall0 = process_cpu_s(), now()
+    await asyncio.sleep(idle_s)
+    idle_percent = 100.0 * (process_cpu_s() - idle_cpu0) / (now() - idle_wall0)
     gc.collect()
     pauses = _GcPauses()
     gc.callbacks.append(pauses)
@@ -821,6 +835,8 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         "frames_per_s": fixes.frames / last.t_s if last.t_s > 0 else 0.0,
         "cpu_percent_of_core": _cpu_percent(warm, last),
         "cpu_percent_of_core_with_start": _cpu_percent(first, last),
+        "cpu_idle_percent_of_core": idle_percent,
+        "cpu_idle_s": idle_s,
         "cpu_window_s": [warm.t_s, last.t_s],
         "cpu_process_s": last.process_cpu_s - first.process_cpu_s,
         "cpu_load_thread_s": last.load_cpu_s,
@@ -1015,12 +1031,16 @@ def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]]) -> dict[str
         cold = values[mask & ~warm]
         result[name]["cold_start_max_ms"] = float(cold.max() * 1000.0) if len(cold) else None
     samples = result["rss_samples"]
-    middle = min(samples, key=lambda x: abs(x["t_s"] - samples[-1]["t_s"] / 2))
+    warm_t = result["cpu_window_s"][0]
+    start = next(x for x in samples if x["t_s"] >= warm_t)
+    middle = min(samples, key=lambda x: abs(x["t_s"] - (warm_t + samples[-1]["t_s"]) / 2))
     result["rss_mb"] = {
-        "start": samples[0]["rss_mb"],
+        "start": start["rss_mb"],
         "middle": middle["rss_mb"],
         "end": samples[-1]["rss_mb"],
+        "before_frames": samples[0]["rss_mb"],
         "peak": samples[-1]["hwm_mb"],
+        "frames": [start["frames"], middle["frames"], samples[-1]["frames"]],
     }
     return result
 
@@ -1120,8 +1140,17 @@ CPU_METHOD: Final = (
     "(past the cold start) to the last frame processed. It includes the daemon's reader "
     "thread, the pipeline, its tick, the server's socket writes and the probes. "
     "cpu_percent_of_core_with_start counts from the first frame; cpu_in_feed_percent_of_core "
-    "is the part spent in "
-    "Pipeline.feed and FixServer.publish (the rest is python-can's and asyncio's plumbing)."
+    "is the part spent in Pipeline.feed and FixServer.publish (the rest is python-can's and "
+    "asyncio's plumbing); cpu_idle_percent_of_core is the daemon with no frames (its tick, "
+    "the reader's recv timeouts), measured just before the load starts."
+)
+RSS_METHOD: Final = (
+    "VmRSS of the daemon-side process (/proc/self/status) during the live run with the most "
+    "frames: start = the first reading after 1 s of log (past the cold start: the pyproj "
+    "transformer, first numpy and onnxruntime allocations; before_frames is the reading "
+    "before the first frame), middle = the reading nearest the middle, end = after the last "
+    "frame; peak = VmHWM. The load's frames and the probes' arrays are allocated and touched "
+    "before the run, so they add nothing to growth."
 )
 
 
@@ -1181,6 +1210,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "latency_cold_start_ms": latency["cold_start_max_ms"],
         "cpu_percent_of_core": real["cpu_percent_of_core"],
         "cpu_percent_of_core_10x": live["10x"]["cpu_percent_of_core"] if "10x" in live else None,
+        "cpu_idle_percent_of_core": real["cpu_idle_percent_of_core"],
         "rss_mb": longest["rss_mb"],
         "rss_run": f"live {longest['speed']:g}x, {longest['frames_processed']} frames, "
         f"{longest['wall_s']:.0f} s",
@@ -1195,6 +1225,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "live": live,
         "latency_method": LATENCY_METHOD,
         "cpu_method": CPU_METHOD,
+        "rss_method": RSS_METHOD,
         "throughput_method": (
             "frames pre-read into memory; each round runs every contender once over all "
             "frames (order as listed), after gc.collect(), timed with perf_counter (wall) and "
@@ -1247,7 +1278,9 @@ def summary_table(r: dict[str, Any]) -> str:
         rows.append(
             (
                 f"CPU {name} ({_fmt(run_['frames_per_s'])} frames/s)",
-                f"{run_['cpu_percent_of_core']:.1f} % of a core",
+                f"{run_['cpu_percent_of_core']:.1f} % of a core "
+                f"({run_['cpu_in_feed_percent_of_core']:.1f} in feed+publish, "
+                f"{run_['cpu_idle_percent_of_core']:.1f} idle)",
             )
         )
     rss = r["rss_mb"]
