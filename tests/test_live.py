@@ -268,6 +268,7 @@ def make_daemon(
     options = DaemonOptions(
         outages=outages,
         socket=config.output.socket,
+        tcp=config.output.tcp,
         state_path=config.state,
         latency_margin_s=2.0,  # 200 ms of wall time at ten times the pace: a loaded machine
         backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
@@ -723,3 +724,82 @@ def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -
     assert daemon.pipeline.counters.gnss_fused >= 1
     # With gpsd as the source the bus filters do not even pass CAN GNSS frames.
     assert {frame_id for frame_id, _ in daemon.pipeline.decoder.frame_ids} == {0xB0, 0xB1}
+
+
+class FifoReceiver(threading.Thread):
+    """A GNSS receiver on a FIFO: writes an NMEA log's lines, one epoch (3 lines) per 0.1 s."""
+
+    def __init__(self, fifo: Path, log: Path) -> None:
+        super().__init__(name="receiver", daemon=True)
+        self.fifo, self.lines = fifo, log.read_bytes().splitlines(keepends=True)
+        self.halt = threading.Event()
+
+    def run(self) -> None:
+        fd = None
+        while fd is None and not self.halt.is_set():
+            try:
+                fd = os.open(self.fifo, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:  # ENXIO: the daemon has not opened its end yet
+                self.halt.wait(0.02)
+        if fd is None:
+            return
+        try:
+            for i in range(0, len(self.lines), 3):
+                if self.halt.wait(0.1):
+                    return
+                with contextlib.suppress(BlockingIOError):
+                    os.write(fd, b"".join(self.lines[i : i + 3]))
+        except BrokenPipeError:
+            return
+        finally:
+            os.close(fd)
+
+
+def test_nmea_gnss_fused_and_gpspipe_reads_the_tcp_endpoint(short_dir: Path, channel: str) -> None:
+    if shutil.which("gpspipe") is None:
+        pytest.skip("gpspipe not installed (apt: gpsd-clients)")
+    lat, lon = 52.40680, -1.51970
+    fifo = short_dir / "receiver"
+    os.mkfifo(fifo)
+    log = parked_nmea(short_dir / "parked.nmea", lat, lon, epochs=200)
+    extra = f'\n[gnss]\nsource = "nmea"\nnmea = "{fifo}"\n'
+    config = live_config(short_dir, channel, extra=extra).read_text(encoding="utf-8")
+    config = config.replace("rate_hz = 10\n", 'rate_hz = 10\ntcp = "127.0.0.1:0"\n')
+    (short_dir / "whonetd.toml").write_text(config, encoding="utf-8")
+    daemon = make_daemon(short_dir / "whonetd.toml", time.time)
+    sender, receiver = Sender(channel), FifoReceiver(fifo, log)
+
+    async def main() -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        async with running(daemon):
+            assert daemon.server is not None and daemon.server.tcp_address is not None
+            host, port = daemon.server.tcp_address
+            sender.start()
+            receiver.start()
+            pipe = await asyncio.create_subprocess_exec(
+                "gpspipe", "-w", f"{host}:{port}", stdout=subprocess.PIPE
+            )
+            assert pipe.stdout is not None
+            objects: list[dict[str, Any]] = []
+            try:
+                async with asyncio.timeout(TIMEOUT_S):
+                    while not any(o["class"] == "TPV" and o["status"] == 6 for o in objects):
+                        line = await pipe.stdout.readline()
+                        assert line, "gpspipe ended"
+                        objects.append(json.loads(line))
+            finally:
+                pipe.terminate()
+                await pipe.wait()
+            return objects, daemon.status()
+
+    try:
+        objects, status = asyncio.run(main())
+    finally:
+        for thread in (sender, receiver):
+            thread.halt.set()
+            if thread.ident is not None:
+                thread.join(TIMEOUT_S)
+    assert [o["class"] for o in objects[:2]] == ["VERSION", "WATCH"]
+    fused = [o for o in objects if o["class"] == "TPV" and o["status"] == 6]
+    assert abs(fused[0]["lat"] - lat) < 2e-5 and abs(fused[0]["lon"] - lon) < 3e-5
+    assert status["gnss"] == "nmea" and status["gnss_state"] == "up"
+    assert daemon.gnss is not None and daemon.gnss.counters["bad_checksum"] == 0
