@@ -209,6 +209,15 @@ def test_missing_socket_directory_is_one_line_exit_2(
     assert err == f"whonetd: socket {sock}: directory {sock.parent} does not exist\n"
 
 
+def test_replay_pacing_without_replay_is_one_line_exit_2(
+    short_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = write_config(short_dir)
+    assert main(["--config", str(config), "--speed", "10"]) == 2
+    err = capsys.readouterr().err
+    assert err == "whonetd: command line: --fast and --speed pace a --replay, not the live bus\n"
+
+
 # --- a run under systemd's protocol --------------------------------------------------------
 
 

@@ -33,9 +33,10 @@ import pytest
 from helpers import REFERENCE_DBC, REFERENCE_SIGNALS
 
 from whonetd.app import build_pipeline
-from whonetd.config import load_config
+from whonetd.config import CanConfig, load_config
 from whonetd.daemon import Daemon, DaemonOptions
 from whonetd.gnss import Backoff
+from whonetd.live import LiveBus, bus_factory, bus_filters
 from whonetd.pipeline import Outage
 from whonetd.sim import Drive, simulate
 
@@ -270,7 +271,8 @@ def make_daemon(
         socket=config.output.socket,
         tcp=config.output.tcp,
         state_path=config.state,
-        latency_margin_s=2.0,  # 200 ms of wall time at ten times the pace: a loaded machine
+        latency_margin_s=2.0,
+        save_interval_s=0.3,  # 200 ms of wall time at ten times the pace: a loaded machine
         backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
         backoff_max_s=kwargs.pop("backoff_max_s", 0.2),
     )
@@ -458,7 +460,7 @@ def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: 
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
             last = [tpv for tpv in client.tpvs if tpv["status"] == 6][-1]
-        assert daemon.state_saves >= 1
+        assert daemon.state_saves >= 3  # every 0.3 s of wall time here, and at stop
         return last
 
     async def second_run() -> tuple[Daemon, list[dict[str, Any]]]:
@@ -627,6 +629,63 @@ def test_bad_recv_errors_are_counted_and_survived(short_dir: Path, channel: str)
     assert status["bus"] == "up" and status["bus_errors"] == 3
     assert daemon.bus.counters.recv_errors == 2 and daemon.bus.counters.error_frames == 1
     assert daemon.bus.counters.losses == 0
+
+
+def test_bus_filters_deliver_only_the_mapped_ids(channel: str) -> None:
+    filters = bus_filters([(0xB0, False), (0x18FEF100, True), (0xB0, False)])
+    assert filters == [
+        {"can_id": 0xB0, "can_mask": 0x7FF, "extended": False},
+        {"can_id": 0x18FEF100, "can_mask": 0x1FFFFFFF, "extended": True},
+    ]
+    config = CanConfig(interface="virtual", channel=channel, bitrate=500000)
+    got: list[can.Message] = []
+
+    async def main() -> None:
+        live = LiveBus(bus_factory(config, [(0xB0, False), (0x18FEF100, True)]), got.append)
+        stop = asyncio.Event()
+        task = asyncio.create_task(live.run(stop))
+        await until(lambda: live.state == "up")
+        with can.Bus(interface="virtual", channel=channel) as sender:
+            for frame_id, extended in [(0xB0, False), (0x123, False), (0xB0, True)] * 3 + [
+                (0x18FEF100, True),
+                (0x18FEF100 & 0x7FF, False),
+            ]:
+                sender.send(can.Message(arbitration_id=frame_id, is_extended_id=extended))
+            await until(lambda: len(got) == 4)
+            await asyncio.sleep(0.05)
+        stop.set()
+        await task
+
+    asyncio.run(main())
+    assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(0xB0, False)] * 3 + [
+        (0x18FEF100, True)
+    ]
+    assert all(m.timestamp > 0 for m in got)  # the bus's own stamps
+
+
+def test_a_loop_that_falls_behind_drops_frames_counted(channel: str) -> None:
+    got: list[can.Message] = []
+
+    async def main() -> LiveBus:
+        factory = lambda: can.Bus(interface="virtual", channel=channel)  # noqa: E731
+        live = LiveBus(factory, got.append, queue_frames=5)
+        stop = asyncio.Event()
+        task = asyncio.create_task(live.run(stop))
+        await until(lambda: live.state == "up")
+        with can.Bus(interface="virtual", channel=channel) as sender:
+            for i in range(20):
+                sender.send(can.Message(arbitration_id=0xB0, data=[i]))
+            deadline = time.monotonic() + TIMEOUT_S  # the loop is stuck: the reader is not
+            while live.counters.dropped < 15 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        await until(lambda: len(got) == 5)
+        stop.set()
+        await task
+        return live
+
+    live = asyncio.run(main())
+    assert live.counters.dropped == 15 and live.counters.frames == 5
+    assert [m.data[0] for m in got] == [0, 1, 2, 3, 4]  # the oldest kept, in order
 
 
 # --- GNSS from gpsd -----------------------------------------------------------------------

@@ -159,6 +159,8 @@ def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) 
     from whonetd.app import RunOptions, replay
 
     if args.replay is None:
+        if args.fast or args.speed is not None:
+            raise ConfigError("command line: --fast and --speed pace a --replay, not the live bus")
         from whonetd.daemon import run_live
 
         return run_live(config, args, outages)
