@@ -82,8 +82,33 @@ def test_gnss_displacement_is_signed_along_the_heading():
     assert disp[0] == pytest.approx(10.0, abs=1e-6)  # forwards
     assert disp[1] == pytest.approx(-10.0, abs=1e-6)  # backwards: reversing is negative
     assert np.isnan(disp[2])  # no fix at the end of the second
-    sideways = gnss_displacement(lat[:2], lon[:2], np.array([0.0]))
-    assert abs(sideways[0]) < 1e-6
+    skewed = gnss_displacement(lat[:2], lon[:2], np.array([60.0]))
+    assert skewed[0] == pytest.approx(10.0, abs=1e-6)  # a heading error costs no distance
+
+
+def test_gnss_displacement_on_an_arc_is_the_rear_axle_path_length():
+    """A left turn of 0.6 rad on a 10 m circle, the antenna 1.2 m ahead: 6 m exactly."""
+    radius, theta, ahead = 10.0, 0.6, 1.2
+
+    def antenna(phi: float) -> tuple[float, float]:
+        east = -radius + radius * np.cos(phi)  # centre 10 m to the left (west) of the start
+        north = radius * np.sin(phi)
+        heading = -phi  # clockwise from north: a left turn decreases it
+        east, north = east + ahead * np.sin(heading), north + ahead * np.cos(heading)
+        lon, lat, _ = WGS84.fwd(
+            -1.5, 52.4, np.degrees(np.arctan2(east, north)), np.hypot(east, north)
+        )
+        return lat, lon
+
+    (lat0, lon0), (lat1, lon1) = antenna(0.0), antenna(theta)
+    lat, lon = np.array([lat0, lat1]), np.array([lon0, lon1])
+    mid = np.array([np.degrees(-theta / 2) % 360.0])
+    exact = gnss_displacement(lat, lon, mid, np.array([theta]), antenna_forward_m=ahead)
+    assert exact[0] == pytest.approx(radius * theta, abs=1e-4)
+    chord = gnss_displacement(lat, lon, mid)  # without the heading change: the antenna's chord
+    assert chord[0] == pytest.approx(2 * np.hypot(radius, ahead) * np.sin(theta / 2), abs=1e-4)
+    backwards = gnss_displacement(lat, lon, (mid + 180.0) % 360.0, np.array([theta]), ahead)
+    assert backwards[0] == pytest.approx(-radius * theta, abs=1e-4)
 
 
 def test_fit_radius_least_squares_ignores_gnss_jumps():
