@@ -506,6 +506,32 @@ def rss_mb() -> tuple[float, float]:
     return values.get("VmRSS", peak), values.get("VmHWM", peak)
 
 
+def machine_ticks() -> list[int]:
+    """The machine's aggregate CPU ticks from /proc/stat (user nice system idle iowait irq
+    softirq steal); empty where there is no /proc."""
+    try:
+        with open("/proc/stat", encoding="ascii") as stat_file:
+            fields = stat_file.readline().split()
+    except OSError:
+        return []
+    return [int(v) for v in fields[1:9]]
+
+
+def machine_load(before: list[int], after: list[int]) -> dict[str, float] | None:
+    """How busy the whole machine was between two readings: busy and steal, % of all cores."""
+    if len(before) < 8 or len(after) < 8:
+        return None
+    delta = [b - a for a, b in zip(before, after, strict=True)]
+    total = sum(delta)
+    if total <= 0:
+        return None
+    idle = delta[3] + delta[4]
+    return {
+        "busy_percent": 100.0 * (total - idle - delta[7]) / total,
+        "steal_percent": 100.0 * delta[7] / total,
+    }
+
+
 def process_cpu_s() -> float:
     """User + system CPU time of this whole process, all threads (s)."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
@@ -612,6 +638,8 @@ class _FixProbe:
         self.arrival = stamps(capacity)
         self.bus_sent = stamps(capacity)
         self.published = stamps(capacity)
+        self.fed = stamps(capacity)
+        self.feed_cpu = stamps(capacity)
         self.frames = 0
         self.fixes = 0
         self.by_tick = 0
@@ -622,15 +650,18 @@ class _FixProbe:
         publish = publisher.publish
 
         def probed_feed(msg: can.Message) -> list[Any]:
-            c0 = time.thread_time()
+            c0, entered = time.thread_time(), now()
             k = self.frames
             self.frames += 1
             fixes = feed(msg)
+            feed_cpu = time.thread_time() - c0
             probe_bus = bus()
             if fixes and probe_bus is not None and k < len(generator.sent_at):
                 n0, n1 = self.fixes, min(self.fixes + len(fixes), capacity)
                 self.arrival[n0:n1] = probe_bus.received_at[k]
                 self.bus_sent[n0:n1] = generator.sent_at[k]
+                self.fed[n0:n1] = entered
+                self.feed_cpu[n0:n1] = feed_cpu
             self.fixes += len(fixes)
             self.cpu_s += time.thread_time() - c0
             return fixes
@@ -789,7 +820,7 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     gc.collect()
     pauses = _GcPauses()
     gc.callbacks.append(pauses)
-    wall0 = now()
+    wall0, ticks0 = now(), machine_ticks()
     samples = [_Sample(0.0, 0, *rss_mb(), process_cpu_s(), 0.0)]
     generator.start()
     load_clock = time.pthread_getcpuclockid(generator.ident or threading.get_ident())
@@ -814,6 +845,7 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         await asyncio.sleep(0.005)
     samples.append(sample())
     samples[-1] = replace(samples[-1], load_cpu_s=generator.cpu_s)
+    machine_during = machine_load(ticks0, machine_ticks())
     gc.callbacks.remove(pauses)
     await asyncio.sleep(FLUSH_S)
     server_stats = daemon.server.stats()
@@ -846,6 +878,7 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         "corrections": daemon.pipeline.counters.corrections,
         "corrector": daemon.pipeline.corrector.name,
         "generator_late_max_ms": 1000.0 * generator.late_s_max,
+        "machine_during_run": machine_during,
         "gc_pauses": pauses.report(),
         "rss_samples": [
             {"t_s": x.t_s, "frames": x.frames, "rss_mb": x.rss_mb, "hwm_mb": x.hwm_mb}
@@ -857,6 +890,8 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         "arrival": fixes.arrival[: fixes.fixes].tolist(),
         "bus_sent": fixes.bus_sent[: fixes.fixes].tolist(),
         "published": fixes.published[: fixes.fixes].tolist(),
+        "fed": fixes.fed[: fixes.fixes].tolist(),
+        "feed_cpu": fixes.feed_cpu[: fixes.fixes].tolist(),
         "written": writes.written_at[: fixes.fixes].tolist(),
     }
 
@@ -1002,6 +1037,8 @@ def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]]) -> dict[str
     bus_sent = np.asarray(result.pop("bus_sent"))
     published = np.asarray(result.pop("published"))
     written = np.asarray(result.pop("written"))
+    fed = np.asarray(result.pop("fed"))
+    feed_cpu = np.asarray(result.pop("feed_cpu"))
     received = np.zeros_like(arrival)
     t_fix = np.zeros_like(arrival)
     tpvs = 0
@@ -1024,6 +1061,9 @@ def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]]) -> dict[str
         "latency_client": (received - arrival, have & (received > 0)),
         "latency_bus_to_write": (written - bus_sent, have & (written > 0) & (bus_sent > 0)),
         "latency_pipeline": (published - arrival, have & (published > 0)),
+        "latency_handover": (fed - arrival, have & (fed > 0)),
+        "latency_feed_publish": (published - fed, have & (fed > 0) & (published > 0)),
+        "feed_cpu": (feed_cpu, have & (fed > 0)),
     }
     for name, (values, mask) in measures.items():
         result[name] = _quantiles_ms(values, mask & warm, t_fix)
@@ -1120,18 +1160,22 @@ LATENCY_METHOD: Final = (
     "there sends the log's mapped frames at recorded pace (1x; 10x for the second run); the "
     "bench process is a ?WATCH client on the daemon's real Unix socket. Arrival = "
     "CLOCK_MONOTONIC when the bus's recv() returns, in the daemon's reader thread, the frame "
-    "that closes the fix's interval (the first frame stamped after the fix time: feed() "
-    "emits the fix before decoding that frame). Write = CLOCK_MONOTONIC as the server's "
-    "transport write of the TPV line starts (asyncio's Unix transport sends at once when "
-    "its buffer is empty), noted by a probe wrapping the client's stream writer. "
-    "latency_p50_ms and latency_p99_ms = write - arrival. Also reported per run: client "
-    "receive - arrival (an upper bound: adds the kernel and the client's wake-up), write - "
-    "bus send, and arrival -> publish (the reader thread's hand-over and the pipeline's "
-    "work). Fixes the tick emits during a silence have no closing frame (fixes_by_tick) and "
-    "no latency. gc_pauses and generator_late_max_ms (how late the load thread sent: a busy "
-    "machine) tell a tail of ours from the machine's. Percentiles cover the steady state, "
-    "the fixes from 1 s of log on; the first second's fixes (the first GNSS fix builds the "
-    "tangent plane's pyproj transformer) give cold_start_max_ms, and all_fixes has every fix."
+    "that closes the fix's interval (the first frame stamped after the fix time: feed() emits "
+    "the fix before decoding that frame). Write = CLOCK_MONOTONIC as the server's transport "
+    "write of the TPV line starts (asyncio's Unix transport sends at once when its buffer is "
+    "empty), noted by a probe wrapping the client's stream writer. latency_p50_ms and "
+    "latency_p99_ms = write - arrival. Also reported per run: client receive - arrival (an "
+    "upper bound: adds the kernel and the client's wake-up), write - bus send, arrival -> "
+    "publish (latency_pipeline), split into the reader thread's hand-over to the loop "
+    "(latency_handover: python-can and asyncio) and feed() of the closing frame plus publish "
+    "(latency_feed_publish: our work; feed_cpu is the thread CPU time of that feed() call). "
+    "Fixes the tick emits during a silence have no closing frame (fixes_by_tick) and no "
+    "latency. gc_pauses, generator_late_max_ms (how late the load thread sent) and "
+    "machine_during_run (/proc/stat: how busy all cores were, this run included, and the "
+    "hypervisor's steal) tell a tail of ours from the machine's. Percentiles cover the steady "
+    "state, the fixes from 1 s of log on; the first second's fixes (the first GNSS fix builds "
+    "the tangent plane's pyproj transformer) give cold_start_max_ms, and all_fixes has every "
+    "fix."
 )
 CPU_METHOD: Final = (
     "getrusage(RUSAGE_SELF) user+system time of the daemon-side process, minus the load "
