@@ -221,7 +221,10 @@ def test_replay_pacing_without_replay_is_one_line_exit_2(
 # --- a run under systemd's protocol --------------------------------------------------------
 
 
-def test_sigterm_saves_state_and_exits_0_with_ready_and_watchdog(short_dir: Path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_stop_signal_saves_state_and_exits_0_with_ready_and_watchdog(
+    short_dir: Path, signum: signal.Signals
+) -> None:
     config = write_config(short_dir)
     sock = short_dir / "whonetd.sock"
     notify = NotifySocket(short_dir / "notify")
@@ -237,7 +240,7 @@ def test_sigterm_saves_state_and_exits_0_with_ready_and_watchdog(short_dir: Path
             status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
             assert status["bus"] == "up" and status["frames"] > 0
             notify.wait_for("WATCHDOG=1")
-            proc.send_signal(signal.SIGTERM)
+            proc.send_signal(signum)
             assert proc.wait(TIMEOUT_S) == 0
             assert proc.stderr is not None
             stderr = proc.stderr.read()

@@ -138,34 +138,35 @@ path = "none"
     )
     sock = short_dir / "whonetd.sock"
     command = ["--config", str(config), "--interface", "socketcan", "--channel", "vcan0"]
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "whonetd.cli", *command, "--socket", str(sock)],
-        stderr=subprocess.PIPE,
-        text=True,
-    )
     tpvs: list[dict[str, Any]] = []
     done = threading.Event()
-    try:
-        deadline = threading.Event()
-        while not sock.exists() and daemon.poll() is None and not deadline.wait(0.05):
-            pass
-        assert daemon.poll() is None, "whonetd exited before listening"
-        client = threading.Thread(target=collect_tpvs, args=(sock, done, tpvs), daemon=True)
-        client.start()
-        player = subprocess.run(player_command(log), timeout=TIMEOUT_S, check=False)
-        assert player.returncode == 0
-        deadline.wait(1.0)  # the last fixes of the drive
-        done.set()
-        client.join(TIMEOUT_S)
-        daemon.send_signal(signal.SIGTERM)
-        assert daemon.wait(TIMEOUT_S) == 0
-    finally:
-        done.set()
-        if daemon.poll() is None:
-            os.kill(daemon.pid, signal.SIGKILL)
-            daemon.wait(TIMEOUT_S)
-        if daemon.stderr is not None:
-            daemon.stderr.close()
+    with (
+        socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as notify,
+        (short_dir / "whonetd.err").open("w") as stderr,
+    ):
+        notify.bind(str(short_dir / "notify"))
+        notify.settimeout(TIMEOUT_S)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "whonetd.cli", *command, "--socket", str(sock)],
+            stderr=stderr,
+            env={**os.environ, "NOTIFY_SOCKET": str(short_dir / "notify")},
+        )
+        try:
+            assert b"READY=1" in notify.recv(4096)  # listening, bus open
+            client = threading.Thread(target=collect_tpvs, args=(sock, done, tpvs), daemon=True)
+            client.start()
+            player = subprocess.run(player_command(log), timeout=TIMEOUT_S, check=False)
+            assert player.returncode == 0
+            threading.Event().wait(1.0)  # the last fixes of the drive
+            done.set()
+            client.join(TIMEOUT_S)
+            daemon.send_signal(signal.SIGTERM)
+            assert daemon.wait(TIMEOUT_S) == 0
+        finally:
+            done.set()
+            if daemon.poll() is None:
+                os.kill(daemon.pid, signal.SIGKILL)
+                daemon.wait(TIMEOUT_S)
     assert len(tpvs) >= 10 * DRIVE_S * 0.8
     assert tpvs[0]["mode"] == 1
     fused = [tpv for tpv in tpvs if tpv["mode"] == 2 and tpv["status"] == 6]

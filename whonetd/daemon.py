@@ -160,8 +160,7 @@ class Daemon:
     def _on_frame(self, msg: Message) -> None:
         """A frame from the bus: earlier external GNSS first, then the frame; publish fixes."""
         t = float(msg.timestamp)
-        pipeline = self.pipeline
-        last = pipeline.last_frame_t
+        last = self.pipeline.last_frame_t
         if last is not None and t < last - CLOCK_STEP_S:
             self._clock_stepped_back(t, last)
         if self._pending_gnss:
