@@ -217,11 +217,11 @@ def run_decoder(decoder: Decoder, frames: Sequence[can.Message]) -> int:
     return samples
 
 
-def timed(work: Callable[[], Any]) -> tuple[float, float, Any]:
-    """(wall s, this thread's CPU s, result) of one call, after a full garbage collection."""
+def timed(work: Callable[[Any], Any], arg: Any = None) -> tuple[float, float, Any]:
+    """(wall s, this thread's CPU s, result) of ``work(arg)``, after a full garbage collection."""
     gc.collect()
     c0, w0 = time.thread_time(), time.perf_counter()
-    result = work()
+    result = work(arg)
     w1, c1 = time.perf_counter(), time.thread_time()
     return w1 - w0, c1 - c0, result
 
@@ -246,14 +246,22 @@ def throughput(
     """Interleaved rounds of pipeline, peer, our decoder (and physics-only pipeline)."""
     databases = load_databases(config.can.dbc)
     peer_db = peer_database(config)
-    contenders: dict[str, Callable[[], Any]] = {
-        "pipeline": lambda: run_pipeline(make_pipeline(config, databases, corrector), frames),
-        "peer": lambda: run_peer(peer_db, frames),
-        "decoder": lambda: run_decoder(Decoder(config, databases), frames),
+    # name -> (set-up, not timed: a fresh consumer; the timed run over every frame)
+    contenders: dict[str, tuple[Callable[[], Any], Callable[[Any], Any]]] = {
+        "pipeline": (
+            lambda: make_pipeline(config, databases, corrector),
+            lambda pipeline: run_pipeline(pipeline, frames),
+        ),
+        "peer": (lambda: peer_db, lambda database: run_peer(database, frames)),
+        "decoder": (
+            lambda: Decoder(config, databases),
+            lambda decoder: run_decoder(decoder, frames),
+        ),
     }
     if not isinstance(corrector, PhysicsOnly):
-        contenders["pipeline_physics"] = lambda: run_pipeline(
-            make_pipeline(config, databases, PhysicsOnly()), frames
+        contenders["pipeline_physics"] = (
+            lambda: make_pipeline(config, databases, PhysicsOnly()),
+            lambda pipeline: run_pipeline(pipeline, frames),
         )
     wall: dict[str, list[float]] = {name: [] for name in contenders}
     cpu: dict[str, list[float]] = {name: [] for name in contenders}
@@ -266,8 +274,8 @@ def throughput(
         file=sys.stderr,
     )
     for _ in range(rounds):
-        for name, work in contenders.items():
-            w, c, results[name] = timed(work)
+        for name, (prepare, work) in contenders.items():
+            w, c, results[name] = timed(work, prepare())
             wall[name].append(w)
             cpu[name].append(c)
             bar.update()
@@ -302,11 +310,11 @@ def replay_file(path: Path, config: Config, reps: int, progress: bool) -> dict[s
         total=2 * reps, desc="replay from file", unit="run", disable=not progress, file=sys.stderr
     )
     for _ in range(reps):
-        w, _c, summary = timed(lambda: asyncio.run(replay(config, options)))
+        w, _c, summary = timed(lambda _: asyncio.run(replay(config, options)))
         walls.append(w)
         frames = summary.frames
         bar.update()
-        w, _c, _n = timed(lambda: sum(1 for _ in LogFrames(path)))
+        w, _c, _n = timed(lambda _: sum(1 for _msg in LogFrames(path)))
         parse_walls.append(w)
         bar.update()
     bar.close()
@@ -487,8 +495,8 @@ def model_step(
 
 
 def stamps(n: int) -> np.ndarray:
-    """A zeroed float64 array whose pages are touched now, so filling it in does not show as
-    growth of the resident set (np.zeros maps untouched pages in lazily)."""
+    """Zeroed float64 array with its pages touched now (np.zeros maps them in lazily), so
+    that filling it during a run does not show as growth of the resident set."""
     out = np.empty(n)
     out.fill(0.0)
     return out
