@@ -688,6 +688,35 @@ def test_a_loop_that_falls_behind_drops_frames_counted(channel: str) -> None:
     assert [m.data[0] for m in got] == [0, 1, 2, 3, 4]  # the oldest kept, in order
 
 
+def test_a_failing_frame_handler_is_counted_and_survived(
+    channel: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    got: list[int] = []
+
+    def handler(msg: can.Message) -> None:
+        if msg.data[0] == 1:
+            raise ZeroDivisionError("a bug")
+        got.append(msg.data[0])
+
+    async def main() -> LiveBus:
+        factory = lambda: can.Bus(interface="virtual", channel=channel)  # noqa: E731
+        live = LiveBus(factory, handler)
+        stop = asyncio.Event()
+        task = asyncio.create_task(live.run(stop))
+        await until(lambda: live.state == "up")
+        with can.Bus(interface="virtual", channel=channel) as sender:
+            for i in range(4):
+                sender.send(can.Message(arbitration_id=0xB0, data=[i]))
+            await until(lambda: len(got) == 3)
+        stop.set()
+        await task
+        return live
+
+    live = asyncio.run(main())
+    assert got == [0, 2, 3] and live.counters.handler_errors == 1
+    assert "ZeroDivisionError: a bug" in caplog.text
+
+
 # --- GNSS from gpsd -----------------------------------------------------------------------
 
 

@@ -250,6 +250,7 @@ class Daemon:
         body["bus_errors"] = counters.error_frames + counters.recv_errors
         body["bus_dropped"] = counters.dropped
         body["bus_losses"] = counters.losses
+        body["internal_errors"] = counters.handler_errors
         body["interface"] = self.config.can.interface
         body["channel"] = self.config.can.channel
         body["gnss"] = self.config.gnss.source

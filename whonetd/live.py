@@ -26,6 +26,7 @@ import contextlib
 import errno
 import logging
 import threading
+import traceback
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -123,6 +124,7 @@ class BusCounters:
     opens: int = 0  # successful opens
     open_failures: int = 0  # attempts to open that failed (absent interface, driver error)
     losses: int = 0  # sessions ended by the interface going away
+    handler_errors: int = 0  # frames whose handler raised (a bug): logged, counted, survived
 
 
 class _Session:
@@ -188,7 +190,8 @@ class LiveBus:
 
     :param factory: opens the bus (see :func:`bus_factory`); called again for each reconnect.
     :param on_frame: called in the event loop's thread for every frame, oldest first; it
-        must not block. An exception from it is a bug of the caller and ends :meth:`run`.
+        must not block. An exception from it is a bug: logged (rate-limited), counted in
+        ``counters.handler_errors``, and the next frame is delivered as usual.
     :param label: how logs name the bus (e.g. ``"socketcan can0"``).
     :param setup_label: how a setup error names its source (config file and key).
     :param queue_frames: frames that may wait for the loop before new ones are dropped.
@@ -262,7 +265,17 @@ class LiveBus:
         while queue:
             msg = queue.popleft()
             self.counters.frames += 1
-            self.on_frame(msg)
+            try:
+                self.on_frame(msg)
+            except Exception:  # noqa: BLE001 - one bad frame must not stop the car's positions
+                self.counters.handler_errors += 1
+                self.rlog.error(
+                    "handler",
+                    "CAN %s: frame handler failed (%d so far): %s",
+                    self.label,
+                    self.counters.handler_errors,
+                    traceback.format_exc(),
+                )
 
     # --- lifecycle ---------------------------------------------------------------------
 
