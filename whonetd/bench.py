@@ -907,7 +907,11 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
 def daemon_side(spec_path: Path) -> int:
     """Entry of the daemon-side process: run, write the measurements to ``spec["out"]``."""
     spec = json.loads(spec_path.read_text(encoding="utf-8"))
-    result = asyncio.run(_daemon_async(spec))
+    try:
+        result = asyncio.run(_daemon_async(spec))
+    except WhonetError as err:
+        print(f"whonet-bench: daemon side: {err}", file=sys.stderr)
+        return EXIT_SETUP
     Path(spec["out"]).write_text(json.dumps(result), encoding="utf-8")
     return 0
 
@@ -975,6 +979,8 @@ def live_run(
             _wait_ready(proc, HANDSHAKE_TIMEOUT_S)
             chunks = _receive(_watch(spec["socket"]), seconds, speed, progress)
             proc.wait(LIVE_GRACE_S)
+        except (OSError, subprocess.TimeoutExpired) as err:
+            raise BenchError(f"live run at {speed:g}x failed: {err}") from err
         finally:
             if proc.poll() is None:
                 proc.kill()
