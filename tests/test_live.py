@@ -271,8 +271,9 @@ def make_daemon(
         socket=config.output.socket,
         tcp=config.output.tcp,
         state_path=config.state,
-        latency_margin_s=2.0,
-        save_interval_s=0.3,  # 200 ms of wall time at ten times the pace: a loaded machine
+        output_jsonl=kwargs.pop("output_jsonl", None),
+        latency_margin_s=2.0,  # 200 ms of wall time at ten times the pace: a loaded machine
+        save_interval_s=0.3,
         backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
         backoff_max_s=kwargs.pop("backoff_max_s", 0.2),
     )
@@ -385,7 +386,10 @@ def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> 
     frames = drive_frames(drive)
     clock = FastClock()
     outage = Outage(8.0, 10.0)  # seconds from the daemon's start
-    daemon = make_daemon(live_config(short_dir, channel), clock, outages=(outage,))
+    jsonl = short_dir / "fixes.jsonl"
+    daemon = make_daemon(
+        live_config(short_dir, channel), clock, outages=(outage,), output_jsonl=str(jsonl)
+    )
 
     async def main() -> tuple[list[dict[str, Any]], float]:
         async with running(daemon), watching(daemon) as client:
@@ -396,6 +400,8 @@ def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> 
             return client.tpvs, rep.base
 
     tpvs, base = asyncio.run(main())
+    written = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    assert written[: len(tpvs)] == tpvs  # --output-jsonl holds every published fix
     inside = [tpv for tpv in tpvs if outage.covers(tpv["t"])]
     after = [tpv for tpv in tpvs if tpv["t"] >= outage.start_s + outage.duration_s + 1.0]
     before = [tpv for tpv in tpvs if 5.0 <= tpv["t"] < outage.start_s]
