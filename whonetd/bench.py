@@ -1301,60 +1301,60 @@ def _fmt(value: float | None, spec: str = ",.0f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _ms(lat: dict[str, Any]) -> str:
+    """``p50 / p99 ms`` of one latency entry."""
+    return f"{_fmt(lat['p50_ms'], '.2f')} / {_fmt(lat['p99_ms'], '.2f')} ms"
+
+
 def summary_table(r: dict[str, Any]) -> str:
     """The human summary printed at the end."""
     tp, live, step = r["throughput"], r["live"], r["model"]["step"]
+    ratio = r["ratio_pipeline_to_peer"]
     rows = [
         ("pipeline, frames in memory", f"{_fmt(r['pipeline_frames_per_s'])} frames/s"),
         ("peer: cantools decode_message", f"{_fmt(r['peer_frames_per_s'])} frames/s"),
-        (
-            "ratio pipeline / peer",
-            f"{r['ratio_pipeline_to_peer']:.4f} "
-            f"(peer {1 / r['ratio_pipeline_to_peer']:.1f}x faster)",
-        ),
+        ("ratio pipeline / peer", f"{ratio:.4f} (the peer is {1 / ratio:.1f}x faster)"),
         ("whonetd decoder alone", f"{_fmt(tp['decoder']['frames_per_s'])} frames/s"),
     ]
     if "pipeline_physics" in tp:
-        rows.append(
-            ("pipeline, physics only", f"{_fmt(tp['pipeline_physics']['frames_per_s'])} frames/s")
-        )
+        physics = tp["pipeline_physics"]["frames_per_s"]
+        rows.append(("pipeline, physics only", f"{_fmt(physics)} frames/s"))
     rows.append(("replay from file (--fast)", f"{_fmt(r['replay_file_frames_per_s'])} frames/s"))
     for name, run_ in live.items():
-        lw, lc = run_["latency_write"], run_["latency_client"]
-        rows.append(
+        busy = run_.get("machine_during_run") or {}
+        rows += [
+            (f"live {name}: frames/s, fixes", f"{_fmt(run_['frames_per_s'])}, {run_['fixes']}"),
+            ("  latency p50 / p99 to write", _ms(run_["latency_write"])),
+            ("  latency p50 / p99 to client", _ms(run_["latency_client"])),
+            ("  feed+publish p50 / p99", _ms(run_["latency_feed_publish"])),
             (
-                f"latency {name} p50 / p99 (write)",
-                f"{_fmt(lw['p50_ms'], '.2f')} / {_fmt(lw['p99_ms'], '.2f')} ms",
-            )
-        )
-        rows.append(
+                "  cold start (first second)",
+                f"{_fmt(run_['latency_write']['cold_start_max_ms'], '.1f')} ms",
+            ),
             (
-                f"latency {name} p50 / p99 (client)",
-                f"{_fmt(lc['p50_ms'], '.2f')} / {_fmt(lc['p99_ms'], '.2f')} ms",
-            )
-        )
-        rows.append(
+                "  CPU, % of one core",
+                f"{run_['cpu_percent_of_core']:.1f} (feed+publish "
+                f"{run_['cpu_in_feed_percent_of_core']:.1f}, idle daemon "
+                f"{run_['cpu_idle_percent_of_core']:.1f})",
+            ),
             (
-                f"CPU {name} ({_fmt(run_['frames_per_s'])} frames/s)",
-                f"{run_['cpu_percent_of_core']:.1f} % of a core "
-                f"({run_['cpu_in_feed_percent_of_core']:.1f} in feed+publish, "
-                f"{run_['cpu_idle_percent_of_core']:.1f} idle)",
-            )
-        )
+                "  machine during the run",
+                f"{_fmt(busy.get('busy_percent'), '.0f')} % busy, "
+                f"{_fmt(busy.get('steal_percent'), '.1f')} % steal",
+            ),
+        ]
     rss = r["rss_mb"]
-    rows.append(
+    rows += [
         (
             "RSS start / middle / end",
-            f"{rss['start']:.1f} / {rss['middle']:.1f} / {rss['end']:.1f} MB ({r['rss_run']})",
-        )
-    )
-    rows.append(
+            f"{rss['start']:.1f} / {rss['middle']:.1f} / {rss['end']:.1f} MiB ({r['rss_run']})",
+        ),
         (
             "model step (onnxruntime)",
             f"{_fmt(step.get('onnx_us'), '.1f')} µs ({step.get('source', '-')})",
-        )
-    )
-    rows.append(("model step (numpy twin)", f"{_fmt(step.get('numpy_us'), '.1f')} µs"))
+        ),
+        ("model step (numpy twin)", f"{_fmt(step.get('numpy_us'), '.1f')} µs"),
+    ]
     width = max(len(k) for k, _v in rows)
     m = r["machine"]
     head = (
@@ -1365,7 +1365,8 @@ def summary_table(r: dict[str, Any]) -> str:
     foot = (
         f"{m['cpu']}, {m['cores_usable']} cores, load {m['load_avg_start'][0]:.1f} -> "
         f"{m['load_avg_end'][0]:.1f}; python {m['python']}, numpy {m['numpy']}, "
-        f"onnxruntime {m['onnxruntime']}; {r['bench_wall_s']:.0f} s"
+        f"onnxruntime {m['onnxruntime']}; git {str(m.get('git_commit'))[:10]}; "
+        f"{r['bench_wall_s']:.0f} s"
     )
     return "\n".join([head, *(f"  {k:<{width}}  {v}" for k, v in rows), foot])
 
