@@ -149,7 +149,7 @@ class _Session:
         while not self.stopping.is_set():
             try:
                 msg = self.bus.recv(owner.recv_timeout_s)
-            except (can.CanError, OSError, ValueError) as err:
+            except Exception as err:  # noqa: BLE001 - a driver fault is counted, never fatal
                 consecutive += 1
                 if interface_gone(err) or consecutive >= MAX_CONSECUTIVE_ERRORS:
                     self._lose(f"{err}")
