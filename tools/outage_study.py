@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from whonetd.cli import main as whonetd
 from whonetd.config import packaged_config_path
@@ -110,7 +111,9 @@ def replay(log: Path, jsonl: Path, config: Path, outages: Sequence[str], extra: 
         raise RuntimeError(f"whonetd {' '.join(argv + extra)} exited {status}: {stderr.getvalue()}")
 
 
-def study_drive(plan: DrivePlan, out: Path, config: Path, model: str | None) -> list[OutageResult]:
+def study_drive(
+    plan: DrivePlan, out: Path, config: Path, model: str | None, progress: tqdm | None = None
+) -> list[OutageResult]:
     """Simulate one drive, replay it per method, score the end of every outage."""
     drive = simulate(
         plan.scenario,
@@ -129,6 +132,8 @@ def study_drive(plan: DrivePlan, out: Path, config: Path, model: str | None) -> 
             extra += ["--model", model]
         jsonl = out / f"{plan.name}.{method}.jsonl"
         replay(log, jsonl, config, windows, extra)
+        if progress is not None:
+            progress.update()
         fixes = [json.loads(line) for line in jsonl.read_text().splitlines()]
         for start in plan.outage_starts_s:
             inside = [
@@ -197,12 +202,20 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def run(plans: Sequence[DrivePlan], out: Path, config: Path, model: str | None) -> dict[str, Any]:
+def run(
+    plans: Sequence[DrivePlan],
+    out: Path,
+    config: Path,
+    model: str | None,
+    show_progress: bool = False,
+) -> dict[str, Any]:
     """The whole study: every drive, every method; the JSON-able report."""
     out.mkdir(parents=True, exist_ok=True)
     results: list[OutageResult] = []
-    for plan in plans:
-        results += study_drive(plan, out, config, model)
+    total = len(plans) * len(METHODS)
+    with tqdm(total=total, desc="replays", unit="run", disable=not show_progress) as progress:
+        for plan in plans:
+            results += study_drive(plan, out, config, model, progress)
     rows = ratios(results)
     values = [row["ratio"] for row in rows]
     return {
@@ -227,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="one short drive, one outage")
     args = parser.parse_args(argv)
     model = args.model or "none"
-    report = run(QUICK if args.quick else DRIVES, args.out, args.config, model)
+    report = run(QUICK if args.quick else DRIVES, args.out, args.config, model, True)
     path = args.json or args.out / "outage_study.json"
     path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     print(markdown(report["rows"]))
