@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import straight_drive
 
 from whonetd import bench
 from whonetd.model import FEATURES, Sidecar, load_model
@@ -186,6 +187,33 @@ def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
     twin = bench.numpy_twin(path, onnx_corrector.sidecar)
     steps = rng.uniform(0, 100, (seq_len, FEATURES)).astype(np.float32)
     assert twin.correct(steps) == pytest.approx(onnx_corrector.correct(steps), abs=1e-4)
+
+
+def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
+    pytest.importorskip("onnx")
+    from whonetd.train import onnx_model_bytes, write_sidecar
+
+    standin, _note = bench.standin_corrector(0.30)
+    path = tmp_path / "whonet.onnx"
+    rng = np.random.default_rng(5)
+    weights = {
+        "rnn.weight_ih_l0": rng.normal(0, 0.1, (72, FEATURES)),
+        "rnn.weight_hh_l0": rng.normal(0, 0.1, (72, 72)),
+        "rnn.bias_ih_l0": rng.normal(0, 0.1, 72),
+        "rnn.bias_hh_l0": rng.normal(0, 0.1, 72),
+        "head.weight": rng.normal(0, 0.1, (1, 72)),
+        "head.bias": rng.normal(0, 0.1, 1),
+    }
+    path.write_bytes(onnx_model_bytes(weights, "rnn", 2))
+    write_sidecar(path, standin.sidecar)
+    config, note = bench.resolve_config(None, str(path))
+    assert note["corrector"] == "whonet" and config.model == path
+    step = bench.model_step(straight_drive(4.0), config, bench.build_corrector(config), 30)
+    assert step["source"] == "model" and step["calls"] == 30
+    assert step["windows_from_drive"] > 0
+    assert 0 < step["onnx_us"] <= step["onnx_p99_us"]
+    assert 0 < step["numpy_us"] <= step["numpy_p99_us"]
+    assert step["numpy_max_abs_diff_m"] < 1e-4
 
 
 def test_rss_reads_this_process():
