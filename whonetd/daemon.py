@@ -145,8 +145,8 @@ class Daemon:
         self.started_mono = monotonic()
         self.state_saves = 0
         self.state_errors = 0
-        self.gnss_before_bus = 0
-        self.gnss_dropped = 0
+        self.gnss_before_bus = 0  # gpsd/NMEA fixes before the first frame (no grid yet)
+        self.gnss_dropped = 0  # gpsd/NMEA fixes dropped: pending overflow or a clock step
         self.late_frames = 0  # frames stamped at or before a fix already published
         self.clock_steps = 0  # times the frames' clock was set back
         self._save_task: asyncio.Task[bool] | None = None
@@ -256,6 +256,7 @@ class Daemon:
         body["gnss"] = self.config.gnss.source
         if self.gnss is not None:
             body["gnss_state"] = self.gnss.state
+            body["gnss_unused"] = self.gnss_before_bus + self.gnss_dropped
         body["fixes"] = self.pipeline.counters.fixes
         body["late_frames"] = self.late_frames
         body["clock_steps"] = self.clock_steps
