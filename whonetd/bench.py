@@ -270,7 +270,7 @@ def throughput(
         total=rounds * len(contenders),
         desc="throughput (interleaved)",
         unit="run",
-        disable=not progress,
+        disable=None if progress else True,
         file=sys.stderr,
     )
     for _ in range(rounds):
@@ -307,7 +307,11 @@ def replay_file(path: Path, config: Config, reps: int, progress: bool) -> dict[s
     parse_walls: list[float] = []
     frames = 0
     bar = tqdm(
-        total=2 * reps, desc="replay from file", unit="run", disable=not progress, file=sys.stderr
+        total=2 * reps,
+        desc="replay from file",
+        unit="run",
+        disable=None if progress else True,
+        file=sys.stderr,
     )
     for _ in range(reps):
         w, _c, summary = timed(lambda _: asyncio.run(replay(config, options)))
@@ -1002,7 +1006,7 @@ def _receive(
         total=round(seconds),
         desc=f"live {speed:g}x",
         unit="s",
-        disable=not progress,
+        disable=None if progress else True,
         file=sys.stderr,
     )
     shown, t0 = 0, now()
@@ -1384,7 +1388,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="ONNX model, or 'none' (default: the config's, if present)")
     p.add_argument("--log", type=Path, help="a CAN log to use instead of a simulated drive")
     p.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--no-progress", action="store_true", help="no progress bars (off anyway without a tty)"
+    )
     p.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--daemon-side", type=Path, help=argparse.SUPPRESS)
     return p
