@@ -193,7 +193,7 @@ def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
     pytest.importorskip("onnx")
     from whonetd.train import onnx_model_bytes, write_sidecar
 
-    standin, _note = bench.standin_corrector(0.30)
+    standin, _twin, _note = bench.standin_corrector(0.30)
     path = tmp_path / "whonet.onnx"
     rng = np.random.default_rng(5)
     weights = {

@@ -376,8 +376,11 @@ def drive_windows(
     return seen.steps
 
 
-def standin_corrector(wheel_radius_m: float) -> tuple[OnnxCorrector, dict[str, Any]]:
-    """A random-weight network of the shipped recipe's shape, for the step cost only."""
+def standin_corrector(
+    wheel_radius_m: float,
+) -> tuple[OnnxCorrector, NumpyCorrector, dict[str, Any]]:
+    """A random-weight network of the shipped recipe's shape and its numpy twin (step cost)."""
+    from whonetd.model import NUMPY_NETS
     from whonetd.train import onnx_model_bytes  # needs the onnx package
 
     arch, hidden, seq_len = STANDIN_ARCH
@@ -400,7 +403,8 @@ def standin_corrector(wheel_radius_m: float) -> tuple[OnnxCorrector, dict[str, A
     )
     onnx_bytes = onnx_model_bytes(weights, arch, seq_len)
     note = {"source": "stand-in", "architecture": arch, "hidden_units": hidden, "seq_len": seq_len}
-    return OnnxCorrector(onnx_bytes, sidecar, "stand-in"), note
+    twin = NumpyCorrector(NUMPY_NETS[arch](weights), sidecar)
+    return OnnxCorrector(onnx_bytes, sidecar, "stand-in"), twin, note
 
 
 def numpy_twin(model_path: Path, sidecar: Sidecar) -> NumpyCorrector:
@@ -452,12 +456,18 @@ def model_step(
 ) -> dict[str, Any]:
     """Median µs of one WhONet step through onnxruntime, and of its numpy twin."""
     note: dict[str, Any]
+    twin: NumpyCorrector | None = None
+    twin_reason: str | None = None
     if isinstance(corrector, OnnxCorrector):
         onnx_corrector = corrector
         note = {"source": "model", "path": str(config.model)}
+        try:
+            twin = numpy_twin(Path(str(config.model)), corrector.sidecar)
+        except (ImportError, KeyError, ValueError) as err:
+            twin_reason = f"numpy twin unavailable: {err}"
     else:
         try:
-            onnx_corrector, note = standin_corrector(config.vehicle.wheel_radius_m)
+            onnx_corrector, twin, note = standin_corrector(config.vehicle.wheel_radius_m)
         except ImportError as err:
             return {"onnx_us": None, "reason": f"no model, and no onnx for a stand-in: {err}"}
         note["reason"] = (
@@ -480,18 +490,15 @@ def model_step(
         "onnx_p99_us": float(np.percentile(onnx_us, 99)),
         "numpy_us": None,
     }
-    if note["source"] == "model" and config.model is not None:
-        try:
-            twin = numpy_twin(config.model, sidecar)
-        except (ImportError, KeyError, ValueError) as err:
-            out["numpy_reason"] = f"numpy twin unavailable: {err}"
-        else:
-            numpy_us = step_times_us(twin, windows, calls)
-            out["numpy_us"] = float(np.median(numpy_us))
-            out["numpy_p99_us"] = float(np.percentile(numpy_us, 99))
-            out["numpy_max_abs_diff_m"] = max(
-                abs(onnx_corrector.correct(w) - twin.correct(w)) for w in windows
-            )
+    if twin is None:
+        out["numpy_reason"] = twin_reason
+    else:
+        numpy_us = step_times_us(twin, windows, calls)
+        out["numpy_us"] = float(np.median(numpy_us))
+        out["numpy_p99_us"] = float(np.percentile(numpy_us, 99))
+        out["numpy_max_abs_diff_m"] = max(
+            abs(onnx_corrector.correct(w) - twin.correct(w)) for w in windows
+        )
     return out
 
 
