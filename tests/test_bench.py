@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -42,11 +43,11 @@ def _strict_json(text: str) -> dict:
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
+    script = shutil.which("whonet-bench")  # the console script, where the package is installed
+    command = [script] if script else [sys.executable, "-m", "whonetd.bench"]
     proc = subprocess.run(
         [
-            sys.executable,
-            "-m",
-            "whonetd.bench",
+            *command,
             "--quick",
             "--tiny",
             "--no-progress",
