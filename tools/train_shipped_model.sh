@@ -3,6 +3,9 @@
 #
 #   tools/train_shipped_model.sh [SCRATCH_DIR]
 #
+# Environment: WHONET_CORPUS_SEED (1), WHONET_TRAIN_SEED (0), WHONET_MODELS_DIR (where the
+# pair goes; default whonetd/data/models).
+#
 # 1. whonet-sim writes its corpus (fixed seed) into SCRATCH_DIR/corpus (a fresh temporary
 #    directory by default, removed afterwards);
 # 2. whonet-train fits the RNN on the corpus's train split only (its own validation split
@@ -17,7 +20,7 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 corpus_seed=${WHONET_CORPUS_SEED:-1}
 train_seed=${WHONET_TRAIN_SEED:-0}
 config="$repo/whonetd/data/whonetd.toml"
-models="$repo/whonetd/data/models"
+models=${WHONET_MODELS_DIR:-$repo/whonetd/data/models}
 
 if [[ $# -ge 1 ]]; then
     scratch=$1
@@ -45,7 +48,7 @@ if [[ ${#logs[@]} -eq 0 ]]; then
 fi
 
 whonet-train --config "$config" -o "$scratch/whonet.onnx" \
-    --arch rnn --hidden 72 --seq-len 2 --seed "$train_seed" \
+    --arch rnn --hidden 72 --seq-len 2 --seed "$train_seed" --workers 2 \
     --manifest "$scratch/corpus/manifest.json" \
     --what "simulated drives of the reference car (whonet-sim --corpus, seed $corpus_seed, train split)" \
     "${logs[@]}"

@@ -16,9 +16,11 @@ heading, exactly for a second driven on a circular arc of heading change ``theta
 heading source's increment): the antenna and the rear axle turn about the same centre, so
 the rear axle's chord is ``sqrt(c_a**2 - (2 a sin(theta/2))**2)`` for the antenna's chord
 ``c_a``, and the path the wheels rolled is that chord times ``(theta/2) / sin(theta/2)``.
-On the simulated corpus this takes the label's mean error in sharp turns from -5.2 cm to
--1.2 cm per second (against the true path length). Seconds without a fix at both ends,
-without a heading, or with incomplete wheel data are skipped.
+On the simulated corpus this takes the label's mean error in sharp turns from -6.2 cm to
+-0.3 cm per second (against the true path length). Below 1 m, where the antenna's noise is
+most of the displacement, the plain projection on the heading is used instead: a random
+sign on the noise's full length would double the label's noise at standstill. Seconds
+without a fix at both ends, without a heading, or with incomplete wheel data are skipped.
 
 The ONNX graph is built directly from the trained weights with the ``onnx`` helper API
 (``RNN``/``GRU``/``LSTM`` or ``Gemm`` operators), not through torch's exporter: it needs no
@@ -65,6 +67,7 @@ SEQ_LEN: Final = 2  # Figure 2: X1 = the second corrected, X2 = the second befor
 OPSET: Final = 17
 IR_VERSION: Final = 8  # readable by every onnxruntime since 1.10
 RADIUS_TRIM_M: Final = 1.0  # least-squares radius refit without residuals beyond this (GNSS jumps)
+PROJECT_BELOW_M: Final = 1.0  # shorter GNSS displacements (mostly noise) are projected instead
 BLOCK_S: Final = 60  # validation blocks of a single log, seconds
 
 
@@ -139,7 +142,8 @@ def gnss_displacement(
     chord = np.sqrt(np.maximum(dist**2 - lever**2, 0.0))
     small = np.abs(half) < 1e-6
     arc = np.where(small, 1.0, half / np.where(small, 1.0, np.sin(half)))
-    out[ok] = sign * chord * arc
+    projected = dist * np.cos(np.radians(np.asarray(az) - heading_deg[ok]))
+    out[ok] = np.where(dist < PROJECT_BELOW_M, projected, sign * chord * arc)
     return out
 
 
