@@ -12,6 +12,7 @@ from whonetd.model import FEATURES, NUMPY_NETS, load_model, parameter_count
 from whonetd.train import (
     build_training_set,
     drive_from_arrays,
+    drive_scales,
     feature_range,
     fit_radius,
     gnss_displacement,
@@ -137,6 +138,24 @@ def test_labels_are_gnss_minus_physics_and_windows_need_valid_history():
     np.testing.assert_allclose(data.physics_m, 0.3 * seconds.rear_rad[expected_ends], rtol=1e-6)
     np.testing.assert_array_equal(data.x[:, -1], seconds.features[expected_ends])
     np.testing.assert_array_equal(data.x[:, 0], seconds.features[np.array(expected_ends) - 1])
+
+
+def test_drive_scales_take_each_drives_tyres_out_of_the_label():
+    from dataclasses import replace
+
+    base = drive_from_arrays("a", synthetic_drive(200, seed=4))
+    bigger = replace(base, name="b", gnss_m=base.gnss_m * 1.01)  # 1 % larger tyres
+    short = replace(base, name="c", usable=base.usable & (np.arange(200) < 30))
+    radius = fit_radius(base.gnss_m[base.usable], base.rear_rad[base.usable])
+    scales = drive_scales([base, bigger, short], radius)
+    assert scales[0] == pytest.approx(1.0, abs=1e-6)
+    assert scales[1] == pytest.approx(1.01, abs=1e-6)
+    assert scales[2] == 1.0  # too few labelled seconds for a scale of its own
+    data = build_training_set([base, bigger], 2, radius, scales)
+    first, second = data.y[data.drive == 0], data.y[data.drive == 1]
+    np.testing.assert_allclose(first, second, atol=1e-5)
+    plain = build_training_set([base, bigger], 2, radius)
+    assert np.mean(plain.y[plain.drive == 1]) > np.mean(first) + 0.05  # 1 % of ~13 m
 
 
 def test_split_holds_out_whole_drives_or_blocks():

@@ -4,6 +4,13 @@ The label of each whole second is the paper's equation 11 with the sign of contr
 section 6: the GNSS displacement of the second minus the physics displacement
 ``radius_m x`` the integral of the mean rear wheel angular speed over the second,
 ``radius_m`` being a rolling radius fitted by least squares on the training seconds.
+By default (``--drive-scale``) the GNSS displacement is first divided by the drive's own
+wheel scale (its least-squares radius over ``radius_m``): the filter calibrates that scale
+online and multiplies physics + correction by it, so the network is left with what a
+scale cannot explain (slip, speed and load effects, sensor drop-out) rather than each
+drive's tyre pressure and wear, which one window of wheel speeds does not show. On the
+simulated corpus this halved the held-out error the network added in town driving and
+improved every other group (see :func:`drive_scales`).
 
 The GNSS displacement starts from the geodesic between the antenna's positions at the two
 ends of the second (WGS84 through pyproj, the paper's Vincenty distance). Its sign is that
@@ -69,6 +76,7 @@ IR_VERSION: Final = 8  # readable by every onnxruntime since 1.10
 RADIUS_TRIM_M: Final = 1.0  # least-squares radius refit without residuals beyond this (GNSS jumps)
 PROJECT_BELOW_M: Final = 1.0  # shorter GNSS displacements (mostly noise) are projected instead
 BLOCK_S: Final = 60  # validation blocks of a single log, seconds
+MIN_SCALE_SECONDS: Final = 60  # a drive's own wheel scale needs this many labelled seconds
 
 
 class LogArrays(Protocol):
@@ -104,7 +112,7 @@ class TrainingSet:
     x: np.ndarray  # (M, seq_len, 40) float32 raw rad/s
     y: np.ndarray  # (M,) float32 label, m: GNSS minus physics displacement
     physics_m: np.ndarray  # (M,) physics displacement, m
-    gnss_m: np.ndarray  # (M,) GNSS displacement, m
+    gnss_m: np.ndarray  # (M,) GNSS displacement (divided by the drive's scale), m
     drive: np.ndarray  # (M,) index of the drive each window came from
     seconds: int = 0  # usable seconds (labels) in these drives
     drives: int = 0
@@ -193,8 +201,36 @@ def sliding_all(flags: np.ndarray, width: int) -> np.ndarray:
     return np.lib.stride_tricks.sliding_window_view(flags, width).all(axis=1)
 
 
-def build_training_set(drives: Sequence[Drive], seq_len: int, radius_m: float) -> TrainingSet:
-    """Windows of ``seq_len`` consecutive valid seconds ending on a usable one, with labels."""
+def drive_scales(drives: Sequence[Drive], radius_m: float) -> np.ndarray:
+    """Each drive's wheel scale ``k = r_drive / radius_m`` (1 for drives too short to fit).
+
+    The filter calibrates this scale online from GNSS and multiplies physics + correction
+    by it (contract section 6), so labels taken after dividing the GNSS displacement by it
+    leave the network only what the scale cannot explain (slip, speed and load effects,
+    sensor drop-out) instead of each drive's tyre pressure and wear, which the wheel
+    speeds of one window do not show.
+    """
+    out = np.ones(len(drives))
+    for i, d in enumerate(drives):
+        if int(d.usable.sum()) < MIN_SCALE_SECONDS:
+            continue
+        theta = d.rear_rad[d.usable]
+        if float(theta @ theta) <= 0:
+            continue
+        out[i] = fit_radius(d.gnss_m[d.usable], theta) / radius_m
+    return out
+
+
+def build_training_set(
+    drives: Sequence[Drive],
+    seq_len: int,
+    radius_m: float,
+    scales: np.ndarray | None = None,
+) -> TrainingSet:
+    """Windows of ``seq_len`` consecutive valid seconds ending on a usable one, with labels.
+
+    The label is ``gnss / scale - radius_m * theta``, ``scale`` per drive (1 without).
+    """
     xs, ys, phys, gnss, idx = [], [], [], [], []
     seconds = 0
     for d, drive in enumerate(drives):
@@ -213,7 +249,7 @@ def build_training_set(drives: Sequence[Drive], seq_len: int, radius_m: float) -
         offsets = np.arange(-seq_len + 1, 1)
         xs.append(drive.features[ends[:, None] + offsets[None, :]])
         p = radius_m * drive.rear_rad[ends]
-        g = drive.gnss_m[ends]
+        g = drive.gnss_m[ends] / (1.0 if scales is None else float(scales[d]))
         phys.append(p)
         gnss.append(g)
         ys.append(g - p)
@@ -571,6 +607,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--val-fraction", type=float, default=0.2, help="held-out share (0.2)")
     p.add_argument("--manifest", type=Path, help="whonet-sim manifest.json describing the logs")
     p.add_argument("--what", help="what the logs are, for the sidecar's trained_on")
+    p.add_argument(
+        "--drive-scale",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="label after each drive's own wheel scale, as the filter calibrates it (on)",
+    )
     p.add_argument("--workers", type=int, default=1, help="processes reading logs (1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -646,8 +688,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         np.concatenate([d.gnss_m[d.usable] for d in usable]),
         np.concatenate([d.rear_rad[d.usable] for d in usable]),
     )
-    train_set = build_training_set(train_drives, args.seq_len, radius)
-    val_set = build_training_set(val_drives, args.seq_len, radius)
+    train_scales = drive_scales(train_drives, radius) if args.drive_scale else None
+    val_scales = drive_scales(val_drives, radius) if args.drive_scale else None
+    train_set = build_training_set(train_drives, args.seq_len, radius, train_scales)
+    val_set = build_training_set(val_drives, args.seq_len, radius, val_scales)
     if len(train_set.y) == 0:
         raise WhonetError(f"no training window of {args.seq_len} valid seconds in the logs")
     lo, hi = feature_range(train_drives)
@@ -671,7 +715,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         **_summary(train_drives),
         "validation": _summary(val_drives),
         "seed": args.seed,
+        "label": (
+            "GNSS path length of the second / the drive's wheel scale - radius_m x rear angle"
+            if args.drive_scale
+            else "GNSS path length of the second - radius_m x rear angle"
+        ),
     }
+    if train_scales is not None:
+        trained_on["drive_scale_range"] = [
+            round(float(train_scales.min()), 5),
+            round(float(train_scales.max()), 5),
+        ]
     if args.manifest:
         trained_on.update(_describe_manifest(args.manifest, args.logs))
     sidecar = Sidecar(
