@@ -9,7 +9,7 @@ wheel scale (its least-squares radius over ``radius_m``): the filter calibrates 
 online and multiplies physics + correction by it, so the network is left with what a
 scale cannot explain (slip, speed and load effects, sensor drop-out) rather than each
 drive's tyre pressure and wear, which one window of wheel speeds does not show. On the
-simulated corpus this halved the held-out error the network added in town driving and
+simulated corpus this cut the held-out error the network added in town and sharp turns and
 improved every other group (see :func:`drive_scales`).
 
 The GNSS displacement starts from the geodesic between the antenna's positions at the two
