@@ -290,14 +290,14 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert main([*argv, "--epochs", "2", "--no-progress", "--what", "two straight drives"]) == 0
     assert "whonet-train: wrote" in capsys.readouterr().err
     side = json.loads(out.with_suffix(".json").read_text())
-    assert side["parameters"] == 8281 and side["seq_len"] == 2 and side["architecture"] == "rnn"
+    assert side["parameters"] == 8281 and side["seq_len"] == 5 and side["architecture"] == "rnn"
     assert side["radius_m"] == pytest.approx(0.31, rel=2e-3)  # wheels say v/0.31, GNSS says v
     assert side["trained_on"]["what"] == "two straight drives"
     assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == 2
     assert side["metrics"]["split"] == "validation" and side["metrics"]["seconds"] > 20
     assert side["created"].endswith("Z")
     corr = load_model(out, wheel_radius_m=0.30)
-    assert np.isfinite(corr.correct(np.full((2, FEATURES), 48.0, np.float32)))
+    assert np.isfinite(corr.correct(np.full((5, FEATURES), 48.0, np.float32)))
 
 
 def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):

@@ -48,7 +48,7 @@ if [[ ${#logs[@]} -eq 0 ]]; then
 fi
 
 whonet-train --config "$config" -o "$scratch/whonet.onnx" \
-    --arch rnn --hidden 72 --seq-len 2 --seed "$train_seed" --workers 2 \
+    --arch rnn --hidden 72 --seq-len 5 --seed "$train_seed" --workers 2 \
     --manifest "$scratch/corpus/manifest.json" \
     --what "simulated drives of the reference car (whonet-sim --corpus, seed $corpus_seed, train split)" \
     "${logs[@]}"
