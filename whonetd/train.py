@@ -74,7 +74,7 @@ HIDDEN_UNITS: Final = 72  # Table 3
 # simulated corpus (20 h, whole-drive validation split, GNSS labels) the validation MAE was
 # 0.0632 m (1 step), 0.0627 (2), 0.0611 (5), 0.0611 (8), 0.0617 (12): five seconds let the
 # network tell a stop from a crawl below the wheel sensors' drop-out speed and see the
-# braking or acceleration that slip follows. 5 steps cost 5x one RNN step (~15 us).
+# braking or acceleration that slip follows. A 5-step correct() takes 12 us (2 steps: 9).
 SEQ_LEN: Final = 5
 OPSET: Final = 17
 IR_VERSION: Final = 8  # readable by every onnxruntime since 1.10
