@@ -125,6 +125,24 @@ def test_normalisation_is_min_max_not_clipped(tmp_path):
     np.testing.assert_allclose(corr.correct_batch(x), expected, atol=1e-5)
 
 
+@pytest.mark.parametrize("arch", ["rnn", "idnn"])
+def test_standing_still_gets_no_correction(tmp_path, arch):
+    path, weights = write_pair(tmp_path, arch)
+    onnx_corr = load_model(path, wheel_radius_m=0.30)
+    side = Sidecar.from_dict(sidecar_dict(2, arch), "test")
+    numpy_corr = NumpyCorrector(NUMPY_NETS[arch](weights), side)
+    still = np.zeros((2, FEATURES), np.float32)
+    assert abs(NUMPY_NETS[arch](weights).forward(still[None])[0]) > 1e-3  # the net alone
+    assert onnx_corr.correct(still) == 0.0 and numpy_corr.correct(still) == 0.0
+    batch = np.stack([still, raw_windows(1, 2)[0], still])
+    for corr in (onnx_corr, numpy_corr):
+        out = corr.correct_batch(batch)
+        assert out[0] == 0.0 and out[2] == 0.0 and out[1] != 0.0
+    creeping = still.copy()
+    creeping[0, 20] = 0.5  # one rear bin moved: the network decides
+    assert onnx_corr.correct(creeping) != 0.0
+
+
 def test_physics_only_corrects_nothing():
     corr = PhysicsOnly()
     assert corr.name == "physics" and corr.radius_m is None

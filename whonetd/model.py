@@ -6,6 +6,13 @@ bin; the last step is the second being corrected) into the metres to add to the 
 displacement of that second (contract section 6). "No model" is :class:`PhysicsOnly`, whose
 correction is 0, so the pipeline has no branch for it.
 
+A window in which every wheel speed is exactly zero (parked, or crawling below the wheel
+sensors' drop-out speed for all of it) gets no correction, whatever the network says. On
+such windows the GNSS labels are noise about a median of +6 mm with a +-5 cm spread, so
+the training loss is flat there and the network's output drifts (+25 mm on the shipped
+model); 0 is as good on the training labels (MAE 0.0687 m vs 0.0705 for the network's
+output) and exact when parked, so a car waiting at a light through an outage does not creep.
+
 Only :func:`load_model` touches files (path -> bytes); everything below it parses bytes and
 computes. Run time needs numpy and onnxruntime only, never torch or the onnx package.
 """
@@ -231,7 +238,7 @@ class Corrector(Protocol):
     radius_m: float | None  # rolling radius the model's labels used; None without a model
 
     def correct(self, steps: np.ndarray) -> float:
-        """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (signed)."""
+        """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (0 if all zero)."""
         ...
 
     def correct_batch(self, x: np.ndarray) -> np.ndarray:
@@ -304,6 +311,8 @@ class OnnxCorrector:
     def correct(self, steps: np.ndarray) -> float:
         """Normalise into the bound input buffer, run once, return metres to add."""
         _check_steps(steps, self.seq_len)
+        if not steps.any():
+            return 0.0  # standing still: no correction (module docstring)
         self._normalise(steps, out=self._input[0])
         self._session.run_with_iobinding(self._binding)
         return float(self._output[0, 0])
@@ -315,7 +324,13 @@ class OnnxCorrector:
         if len(x) == 0:
             return np.zeros(0, dtype=np.float32)
         y = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._normalise(x)})[0]
-        return np.asarray(y, dtype=np.float32).reshape(-1)
+        return _still_is_zero(x, np.asarray(y, dtype=np.float32).reshape(-1))
+
+
+def _still_is_zero(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Zero the corrections of windows whose wheel speeds are all exactly zero."""
+    y[~x.reshape(len(x), -1).any(axis=1)] = 0.0
+    return y
 
 
 def _check_signature(session: Any, seq_len: int, source: str) -> None:
@@ -631,11 +646,13 @@ class NumpyCorrector:
     def correct(self, steps: np.ndarray) -> float:
         """Metres to add for one ``[seq_len, 40]`` raw window."""
         _check_steps(steps, self.seq_len)
+        if not steps.any():
+            return 0.0
         return float(self.net.forward(self._normalise(steps)[None])[0])
 
     def correct_batch(self, x: np.ndarray) -> np.ndarray:
         """``[B, seq_len, 40]`` raw -> ``[B]`` metres."""
-        return self.net.forward(self._normalise(x)).astype(np.float32)
+        return _still_is_zero(x, self.net.forward(self._normalise(x)).astype(np.float32))
 
 
 def parameter_count(architecture: str, hidden_units: int, seq_len: int = 1) -> int:
