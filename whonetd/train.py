@@ -71,10 +71,11 @@ BATCH_SIZE: Final = 128  # Table 3
 DROPOUT: Final = 0.05  # Table 3
 HIDDEN_UNITS: Final = 72  # Table 3
 # Figure 2 unrolls 2 steps (X1 = the second corrected, X2 = the second before). On the
-# simulated corpus (20 h, whole-drive validation split, GNSS labels) the validation MAE was
-# 0.0632 m (1 step), 0.0627 (2), 0.0611 (5), 0.0611 (8), 0.0617 (12): five seconds let the
-# network tell a stop from a crawl below the wheel sensors' drop-out speed and see the
-# braking or acceleration that slip follows. A 5-step correct() takes 12 us (2 steps: 9).
+# simulated corpus (20 h, whole-drive validation split, drive-scaled GNSS labels, seed 0)
+# the validation MAE was 0.0632 m (1 step), 0.0627 (2), 0.0611 (5), 0.0611 (8), 0.0617 (12):
+# five seconds let the network tell a stop from a crawl below the wheel sensors' drop-out
+# speed and see the braking or acceleration that slip follows. A 5-step correct() takes
+# 12 us (2 steps: 9).
 SEQ_LEN: Final = 5
 OPSET: Final = 17
 IR_VERSION: Final = 8  # readable by every onnxruntime since 1.10
@@ -104,7 +105,7 @@ class Drive:
     name: str
     features: np.ndarray  # (N, 40) float32 rad/s
     rear_rad: np.ndarray  # (N,) rad
-    gnss_m: np.ndarray  # (N,) signed GNSS displacement along the heading, m; NaN unusable
+    gnss_m: np.ndarray  # (N,) signed GNSS path length of the rear axle, m; NaN unusable
     valid: np.ndarray  # (N,) bool wheel data complete
     usable: np.ndarray  # (N,) bool: valid, a fix at both ends and a heading
     contiguous: np.ndarray  # (N,) bool: second i directly follows second i-1
