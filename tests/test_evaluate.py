@@ -177,6 +177,9 @@ def test_with_a_tiny_model(corpus, tiny_model, tmp_path):
     assert (
         table[("town", 30, "whonet")]["distance_m"] == table[("town", 30, "physics")]["distance_m"]
     )
+    # beyond the contract, under its own key: WhONet with the refitted wheel scale
+    check_rows(doc["extra_results"], {"whonet_calibrated"})
+    assert len(doc["extra_results"]) == len(rows) // 3
     assert set(doc["acceptance"]) == {"mean_crse_180s_ratio", "challenging_max_crse"}
     assert "town" in doc["acceptance"]["mean_crse_180s_ratio"]
     assert "hard_brake" in doc["acceptance"]["challenging_max_crse"]

@@ -127,7 +127,7 @@ def test_sequence_metrics_by_hand():
     assert result.crse["physics"] == pytest.approx(0.8)
     assert result.cte["physics"] == pytest.approx(0.4)
     assert result.distance_m == pytest.approx(300.4)
-    assert set(result.crse) == {"physics", "calibrated", "whonet"}
+    assert set(result.crse) == {"physics", "calibrated", "whonet", "whonet_calibrated"}
 
 
 # --- calibrated radius -------------------------------------------------------------------------

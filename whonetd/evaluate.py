@@ -47,7 +47,16 @@ LOG = logging.getLogger(__name__)
 
 EXIT_SETUP: Final = 2
 METHODS: Final = ("physics", "calibrated", "whonet")
-METHOD_TITLES: Final = {"physics": "Physics", "calibrated": "Calibrated", "whonet": "WhONet"}
+#: Beyond the contract's three (reported under ``extra_results``): WhONet as the daemon runs
+#: it, the corrected displacement times a wheel scale refitted like ``calibrated``'s radius.
+EXTRA_METHODS: Final = ("whonet_calibrated",)
+METHOD_TITLES: Final = {
+    "physics": "Physics",
+    "calibrated": "Calibrated",
+    "whonet": "WhONet",
+    "whonet_calibrated": "WhONet+cal",
+}
+MIN_FIT_TRAVEL_M: Final = 30.0  # corrected travel needed to refit WhONet's wheel scale
 CALIBRATION_WINDOW_S: Final = 300  # reference seconds before a sequence the radius is fitted on
 MIN_FIT_ROTATION_RAD: Final = 100.0  # rear-wheel rotation (about 30 m) needed to refit a radius
 MIN_BIAS_SECONDS: Final = 30  # reference seconds needed to estimate the gyro bias for DR
@@ -403,8 +412,12 @@ def _score(
     }
     radii = {"physics": physics_radius_m, "calibrated": radius or physics_radius_m}
     if corrections is not None:
-        predicted["whonet"] = physics_radius_m * rear + corrections[span]
+        corrected = physics_radius_m * log.rear_rad + corrections
+        predicted["whonet"] = corrected[span]
         radii["whonet"] = physics_radius_m
+        scale = metrics.fit_radius(log.ref_m[before][fit], corrected[before][fit], MIN_FIT_TRAVEL_M)
+        predicted["whonet_calibrated"] = (scale or 1.0) * corrected[span]
+        radii["whonet_calibrated"] = (scale or 1.0) * physics_radius_m
     dpsi = log.dpsi_rad[span].copy()
     if heading == "debiased":
         known = fit & np.isfinite(ref_dpsi[before])
@@ -487,6 +500,11 @@ def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 "ratio": ratio,
                 "pass": ratio is not None and ratio <= 0.3,
             }
+            cal = table.get((group, outage, "whonet_calibrated"))
+            if cal is not None and phys["crse"]["mean"]:
+                long_groups[group]["whonet_calibrated_ratio"] = (
+                    cal["crse"]["mean"] / phys["crse"]["mean"]
+                )
         if group in CHALLENGING_GROUPS:
             challenging[group] = {
                 "outage_s": outage,
@@ -495,6 +513,9 @@ def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 "physics_max_crse": phys["crse"]["max"],
                 "pass": row["crse"]["max"] < phys["crse"]["max"],
             }
+            cal = table.get((group, outage, "whonet_calibrated"))
+            if cal is not None:
+                challenging[group]["whonet_calibrated_max_crse"] = cal["crse"]["max"]
     return {"mean_crse_180s_ratio": long_groups, "challenging_max_crse": challenging}
 
 
@@ -514,7 +535,8 @@ def markdown(
     figures: Sequence[str],
 ) -> str:
     """The report in the layout of the paper's Tables 4-9 and A8-A15."""
-    methods = [m for m in METHODS if any(r["method"] == m for r in rows)] or list(METHODS[:2])
+    methods = [m for m in (*METHODS, *EXTRA_METHODS) if any(r["method"] == m for r in rows)]
+    methods = methods or list(METHODS[:2])
     table = {(r["group"], r["outage_s"], r["method"]): r for r in rows}
     keys = sorted({(r["group"], r["outage_s"]) for r in rows}, key=lambda k: (0, k))
     order = {g: i for i, g in enumerate(group_order(g for g, _ in keys))}
@@ -573,8 +595,9 @@ def markdown(
         lines += [
             "## WhONet's error reduction against the physics model (%)",
             "",
-            "| Group | Outage (s) | μ CRSE | Max CRSE | μ CTE | Max CTE | μ end error |",
-            "|---|---|---|---|---|---|---|",
+            "| Group | Outage (s) | μ CRSE | Max CRSE | μ CTE | Max CTE | μ end error "
+            "| WhONet+cal: μ CRSE | Max CRSE |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for group, outage in keys:
             w, p = table[(group, outage, "whonet")], table[(group, outage, "physics")]
@@ -587,6 +610,11 @@ def markdown(
                     ("cte", "max"),
                     ("end_error_2d_m", "mean"),
                 )
+            ]
+            cal = table.get((group, outage, "whonet_calibrated"))
+            cells += [
+                metrics.reduction_percent(cal["crse"][s], p["crse"][s]) if cal else None
+                for s in ("mean", "max")
             ]
             lines.append(f"| {group} | {outage} | " + " | ".join(_f(c, 0) for c in cells) + " |")
         lines += ["", "## Acceptance (issue 3)", ""]
@@ -603,33 +631,41 @@ def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
     lines = [
         "WhONet's mean CRSE at 180 s over the physics model's (target <= 0.30):",
         "",
-        "| Group | Sequences | μ CRSE WhONet | μ CRSE Physics | Ratio | Pass |",
-        "|---|---|---|---|---|---|",
+        "| Group | Sequences | μ CRSE WhONet | μ CRSE Physics | Ratio | Pass | Ratio WhONet+cal |",
+        "|---|---|---|---|---|---|---|",
     ]
     for group, a in accept["mean_crse_180s_ratio"].items():
         lines.append(
             f"| {group} | {a['sequences']} | {_f(a['whonet_mean_crse'])} | "
-            f"{_f(a['physics_mean_crse'])} | {_f(a['ratio'])} | {'yes' if a['pass'] else 'no'} |"
+            f"{_f(a['physics_mean_crse'])} | {_f(a['ratio'])} | {'yes' if a['pass'] else 'no'} "
+            f"| {_f(a.get('whonet_calibrated_ratio'))} |"
         )
     lines += [
         "",
         "WhONet's max CRSE in each challenging scenario against the physics model's "
         "(target: lower):",
         "",
-        "| Group | Outage (s) | Sequences | Max CRSE WhONet | Max CRSE Physics | Pass |",
-        "|---|---|---|---|---|---|",
+        "| Group | Outage (s) | Sequences | Max CRSE WhONet | Max CRSE Physics | Pass "
+        "| Max CRSE WhONet+cal |",
+        "|---|---|---|---|---|---|---|",
     ]
     for group, a in accept["challenging_max_crse"].items():
         lines.append(
             f"| {group} | {a['outage_s']} | {a['sequences']} | {_f(a['whonet_max_crse'])} | "
-            f"{_f(a['physics_max_crse'])} | {'yes' if a['pass'] else 'no'} |"
+            f"{_f(a['physics_max_crse'])} | {'yes' if a['pass'] else 'no'} "
+            f"| {_f(a.get('whonet_calibrated_max_crse'))} |"
         )
     lines.append("")
     return lines
 
 
-_COLOURS: Final = {"physics": "tab:red", "calibrated": "tab:orange", "whonet": "tab:blue"}
-_STYLES: Final = {"physics": "--", "calibrated": "-.", "whonet": "-"}
+_COLOURS: Final = {
+    "physics": "tab:red",
+    "calibrated": "tab:orange",
+    "whonet": "tab:blue",
+    "whonet_calibrated": "tab:green",
+}
+_STYLES: Final = {"physics": "--", "calibrated": "-.", "whonet": "-", "whonet_calibrated": ":"}
 
 
 def write_figures(
@@ -857,7 +893,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         results += seqs
         summaries.append(summary)
     rows = aggregate(results, methods)
-    accept = acceptance(rows) if corrector is not None else {}
+    extra_rows = aggregate(results, EXTRA_METHODS) if corrector is not None else []
+    accept = acceptance([*rows, *extra_rows]) if corrector is not None else {}
     references = sorted({s.reference for s in summaries})
     meta: dict[str, Any] = {
         "command": " ".join(["whonet-eval", *argv]),
@@ -886,6 +923,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
             f"{MIN_FIT_ROTATION_RAD:g} rad of wheel rotation there)",
             "whonet": "physics plus the model's correction; no correction for a second "
             "without seq_len closed valid seconds ending at it",
+            "whonet_calibrated": "extra_results only: the whonet displacement times a wheel "
+            f"scale least-squares fitted on the reference of the {CALIBRATION_WINDOW_S} s "
+            "before each sequence (1 for the first sequence), as the daemon's filter applies "
+            "its wheel scale to the corrected displacement",
             "skipped": "sequences with a missing or invalid second or one without reference",
         },
         "logs": [
@@ -902,14 +943,19 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     }
     if corrector is not None:
         meta["model_seq_len"] = int(corrector.seq_len)
-    figures = [] if args.no_figures or not results else write_figures(out, results, methods)
+    shown = [*methods, *EXTRA_METHODS] if corrector is not None else methods
+    figures = [] if args.no_figures or not results else write_figures(out, results, shown)
     meta["figures"] = figures
-    document = {"results": rows, "meta": meta}
+    document: dict[str, Any] = {"results": rows, "meta": meta}
+    if extra_rows:
+        document["extra_results"] = extra_rows
     if accept:
         document["acceptance"] = accept
     document = _json_ready(document)
     (out / "report.json").write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")
-    (out / "report.md").write_text(markdown(rows, meta, accept, figures), encoding="utf-8")
+    (out / "report.md").write_text(
+        markdown([*rows, *extra_rows], meta, accept, figures), encoding="utf-8"
+    )
     return document
 
 
