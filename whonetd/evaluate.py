@@ -544,7 +544,7 @@ def markdown(
     lines = [
         "# whonet-eval report",
         "",
-        f"Command: `{meta['command']}`",
+        f"Command: `{_short_command(meta['command'], [g['log'] for g in meta['logs']])}`",
         "",
         f"- config: `{meta['config']}`; model: `{meta['model']}`"
         f" (physics radius {meta['physics_radius_m']:.4f} m, from {meta['physics_radius_from']})",
@@ -624,6 +624,20 @@ def markdown(
         lines += [f"![{name}]({name})" for name in figures]
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _short_command(command: str, logs: Sequence[str], keep: int = 4) -> str:
+    """The command line with a long list of logs cut down (report.json keeps it whole)."""
+    if len(logs) <= keep + 1:
+        return command
+    names, seen, words = set(logs), 0, []
+    for word in command.split(" "):
+        if word in names:
+            seen += 1
+            if seen > keep:
+                continue
+        words.append(word)
+    return " ".join([*words, f"... ({len(logs)} logs)"])
 
 
 def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
