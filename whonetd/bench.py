@@ -775,6 +775,7 @@ class _Sample:
     hwm_mb: float  # peak RSS so far
     process_cpu_s: float  # whole process, all threads
     load_cpu_s: float  # the load thread alone
+    corrections: int = 0  # WhONet steps applied so far
 
 
 def _cpu_percent(a: _Sample, b: _Sample) -> float:
@@ -849,7 +850,14 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
             load_cpu = time.clock_gettime(load_clock)
         except OSError:  # the load thread has ended: its own last reading
             load_cpu = generator.cpu_s
-        return _Sample(now() - wall0, fixes.frames, *rss_mb(), process_cpu_s(), load_cpu)
+        return _Sample(
+            now() - wall0,
+            fixes.frames,
+            *rss_mb(),
+            process_cpu_s(),
+            load_cpu,
+            daemon.pipeline.counters.corrections,
+        )
 
     interval = max(0.1, spec["seconds"] / RSS_SAMPLES)
     next_sample = wall0 + interval
@@ -900,7 +908,13 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         "machine_during_run": machine_during,
         "gc_pauses": pauses.report(),
         "rss_samples": [
-            {"t_s": x.t_s, "frames": x.frames, "rss_mb": x.rss_mb, "hwm_mb": x.hwm_mb}
+            {
+                "t_s": x.t_s,
+                "frames": x.frames,
+                "corrections": x.corrections,
+                "rss_mb": x.rss_mb,
+                "hwm_mb": x.hwm_mb,
+            }
             for x in samples
         ],
         "server": server_stats,
@@ -1096,15 +1110,25 @@ def _join(result: dict[str, Any], chunks: list[tuple[float, bytes]]) -> dict[str
         cold = values[mask & ~warm]
         result[name]["cold_start_max_ms"] = float(cold.max() * 1000.0) if len(cold) else None
     samples = result["rss_samples"]
-    warm_t = result["cpu_window_s"][0]
-    start = next(x for x in samples if x["t_s"] >= warm_t)
-    middle = min(samples, key=lambda x: abs(x["t_s"] - (warm_t + samples[-1]["t_s"]) / 2))
+    # start: past the cold start and, with a model, once it has run (its first step sizes
+    # onnxruntime's buffers)
+    model_ran = result["corrector"] != "whonet" or result["corrections"] == 0
+    start = next(
+        (
+            x
+            for x in samples
+            if x["t_s"] >= result["cpu_window_s"][0] and (model_ran or x["corrections"] > 0)
+        ),
+        samples[-1],
+    )
+    middle = min(samples, key=lambda x: abs(x["t_s"] - (start["t_s"] + samples[-1]["t_s"]) / 2))
     result["rss_mb"] = {
         "start": start["rss_mb"],
         "middle": middle["rss_mb"],
         "end": samples[-1]["rss_mb"],
         "before_frames": samples[0]["rss_mb"],
-        "peak": samples[-1]["hwm_mb"],
+        # VmHWM from the kernel's lazily synced counters can trail a VmRSS read by a page
+        "peak": max(max(x["hwm_mb"], x["rss_mb"]) for x in samples),
         "frames": [start["frames"], middle["frames"], samples[-1]["frames"]],
     }
     return result
