@@ -1239,11 +1239,12 @@ CPU_METHOD: Final = (
 )
 RSS_METHOD: Final = (
     "VmRSS of the daemon-side process (/proc/self/status) during the live run with the most "
-    "frames: start = the first reading after 1 s of log (past the cold start: the pyproj "
-    "transformer, first numpy and onnxruntime allocations; before_frames is the reading "
-    "before the first frame), middle = the reading nearest the middle, end = after the last "
-    "frame; peak = VmHWM. The load's frames and the probes' arrays are allocated and touched "
-    "before the run, so they add nothing to growth."
+    "frames: start = the first reading past the cold start (1 s of log: the pyproj "
+    "transformer, first numpy allocations) and, with a model, after its first step (which "
+    "sizes onnxruntime's buffers); before_frames is the reading before the first frame; "
+    "middle = the reading nearest the middle between start and end; end = after the last "
+    "frame; peak = VmHWM. The load's frames and the probes' arrays are allocated and "
+    "touched before the run, so they add nothing to growth."
 )
 
 
