@@ -42,8 +42,9 @@ def _read(path: Path, db, relative: bool = True):
     rows: dict[str, list] = {}
     for msg in can.LogReader(str(path), relative_timestamp=relative):
         name = db.get_message_by_frame_id(msg.arbitration_id).name
-        rows.setdefault(name, []).append((msg.timestamp, db.decode_message(
-            msg.arbitration_id, msg.data, decode_choices=False)))
+        rows.setdefault(name, []).append(
+            (msg.timestamp, db.decode_message(msg.arbitration_id, msg.data, decode_choices=False))
+        )
     out = {}
     for name, items in rows.items():
         t = np.array([i[0] for i in items])
@@ -69,8 +70,17 @@ def test_list_prints_one_scenario_a_line(capsys):
     assert main(["--list"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines == list(SCENARIOS)
-    for name in ("motorway", "roundabout", "acceleration_changes", "hard_brake", "sharp_turns",
-                 "wet_road", "town", "country", "mixed"):
+    for name in (
+        "motorway",
+        "roundabout",
+        "acceleration_changes",
+        "hard_brake",
+        "sharp_turns",
+        "wet_road",
+        "town",
+        "country",
+        "mixed",
+    ):
         assert name in lines
 
 
@@ -93,7 +103,8 @@ def test_logreader_reads_every_frame_with_absolute_utc_timestamps(tmp_path, db, 
     start = drive.params.start_epoch_s
     header = log.read_text().splitlines()[0]
     assert header == "date " + datetime.fromtimestamp(start, tz=UTC).strftime(
-        "%a %b %d %H:%M:%S.000 %Y")
+        "%a %b %d %H:%M:%S.000 %Y"
+    )
     t_abs = np.array([m.timestamp for m in msgs])
     assert t_abs[0] == pytest.approx(start, abs=1e-6)
     assert np.allclose(t_abs - start, drive.frames.t_s, atol=2e-6)
@@ -131,9 +142,13 @@ def test_vectorised_encoder_matches_cantools(db):
     ours = sim_asc.encode(db, "WHEEL_SPEEDS", vals)
     gnss = {"LATITUDE": rng.uniform(52, 53, 50), "LONGITUDE": rng.uniform(-2, -1, 50)}
     ours_g = sim_asc.encode(db, "GNSS_POSITION", gnss)
-    st = {"FIX_TYPE": np.full(50, 3.0), "NUM_SATS": rng.integers(5, 15, 50).astype(float),
-          "HDOP": rng.uniform(0.5, 2, 50), "SPEED": rng.uniform(0, 40, 50),
-          "COURSE": rng.uniform(0, 359.99, 50)}
+    st = {
+        "FIX_TYPE": np.full(50, 3.0),
+        "NUM_SATS": rng.integers(5, 15, 50).astype(float),
+        "HDOP": rng.uniform(0.5, 2, 50),
+        "SPEED": rng.uniform(0, 40, 50),
+        "COURSE": rng.uniform(0, 359.99, 50),
+    }
     ours_s = sim_asc.encode(db, "GNSS_STATUS", st)
     for i in range(50):
         ref = db.encode_message("WHEEL_SPEEDS", {k: round(v[i], 2) for k, v in vals.items()})
@@ -164,8 +179,15 @@ def test_pressure_class_and_slip_error_has_predicted_sign_and_size(tmp_path, db)
     """
     errs = {}
     for pc in ("A", "E"):
-        drive = simulate("motorway", 90.0, seed=8, pressure_class=pc,
-                         tread_mm=(6.0, 6.0), pressure_spread_bar=0.0, slip=True)
+        drive = simulate(
+            "motorway",
+            90.0,
+            seed=8,
+            pressure_class=pc,
+            tread_mm=(6.0, 6.0),
+            pressure_spread_bar=0.0,
+            slip=True,
+        )
         log, csv_path = write_drive(drive, tmp_path / f"{pc}.asc")
         t, sig = _read(log, db)["WHEEL_SPEEDS"]
         true_d = _truth(csv_path)["distance_m"][-1]
@@ -196,8 +218,9 @@ def test_braking_slip_makes_rear_wheels_read_slow(db):
 
 
 def test_reversing_gives_negative_speeds_and_decreasing_distance(tmp_path, db):
-    drive = next(d for s in range(20) if (d := simulate("town", 120.0, seed=s)).info[
-        "reversing_s"] > 3)
+    drive = next(
+        d for s in range(20) if (d := simulate("town", 120.0, seed=s)).info["reversing_s"] > 3
+    )
     log, csv_path = write_drive(drive, tmp_path / "rev.asc")
     truth = _truth(csv_path)
     back = truth["speed_mps"] < -0.8
@@ -219,8 +242,7 @@ def test_hard_brake_reaches_minus_0_45_g(tmp_path, db):
 
 
 def test_turn_wheel_speeds_differ_inner_outer_and_front_rear():
-    drive = simulate("sharp_turns", 60.0, seed=2, sensor_noise=False, slip=False,
-                     ideal_tyres=True)
+    drive = simulate("sharp_turns", 60.0, seed=2, sensor_noise=False, slip=False, ideal_tyres=True)
     m = drive.motion
     left = (m.yaw_rate_rad_s > 0.3) & (m.v_mps > 3)
     right = (m.yaw_rate_rad_s < -0.3) & (m.v_mps > 3)
@@ -288,8 +310,9 @@ def test_noise_free_gnss_is_the_antenna_ahead_of_the_rear_axle(db, tmp_path):
     assert np.abs(along[moving] - 1.2).max() < 0.05
     assert np.abs(dist * np.sin(rel))[moving].max() < 0.05
     # truth track is the heading the positions move along
-    az_step, _, _ = geod.inv(truth["lon"][:-1], truth["lat"][:-1], truth["lon"][1:],
-                             truth["lat"][1:])
+    az_step, _, _ = geod.inv(
+        truth["lon"][:-1], truth["lat"][:-1], truth["lon"][1:], truth["lat"][1:]
+    )
     fwd = truth["speed_mps"][:-1] > 3
     diff = ((az_step - truth["track_deg"][:-1]) + 180) % 360 - 180
     assert abs(diff[fwd].mean()) < 0.2 and np.abs(diff[fwd]).max() < 3
@@ -319,9 +342,31 @@ def test_cli_bad_output_is_one_line_exit_2(tmp_path, capsys):
 
 def test_corpus_manifest_structure(tmp_path):
     root = tmp_path / "corpus"
-    assert main(["--corpus", str(root), "--seed", "3", "--hours", "0.01", "--test-hours", "0",
-                 "--short-per-scenario", "1", "--short-seconds", "12", "15",
-                 "--long-seconds", "20", "25", "--workers", "2"]) == 0
+    assert (
+        main(
+            [
+                "--corpus",
+                str(root),
+                "--seed",
+                "3",
+                "--hours",
+                "0.01",
+                "--test-hours",
+                "0",
+                "--short-per-scenario",
+                "1",
+                "--short-seconds",
+                "12",
+                "15",
+                "--long-seconds",
+                "20",
+                "25",
+                "--workers",
+                "2",
+            ]
+        )
+        == 0
+    )
     doc = json.loads((root / "manifest.json").read_text())
     files = doc["files"]
     assert {f["split"] for f in files} == {"train", "test"}
@@ -331,13 +376,42 @@ def test_corpus_manifest_structure(tmp_path):
         assert (root / f["log"]).is_file() and (root / f["truth"]).is_file()
         assert not Path(f["log"]).is_absolute()
         assert Path(f["log"]).parts[0] == f["split"]
-        for key in ("tyre_pressure_class", "rear_radius_m", "friction", "yaw_bias_deg_s",
-                    "duration_s", "distance_m", "seed"):
+        for key in (
+            "tyre_pressure_class",
+            "rear_radius_m",
+            "friction",
+            "yaw_bias_deg_s",
+            "duration_s",
+            "distance_m",
+            "seed",
+        ):
             assert key in f
     again = tmp_path / "again"
-    assert main(["--corpus", str(again), "--seed", "3", "--hours", "0.01", "--test-hours", "0",
-                 "--short-per-scenario", "1", "--short-seconds", "12", "15",
-                 "--long-seconds", "20", "25", "--workers", "1"]) == 0
+    assert (
+        main(
+            [
+                "--corpus",
+                str(again),
+                "--seed",
+                "3",
+                "--hours",
+                "0.01",
+                "--test-hours",
+                "0",
+                "--short-per-scenario",
+                "1",
+                "--short-seconds",
+                "12",
+                "15",
+                "--long-seconds",
+                "20",
+                "25",
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
     assert (again / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
 
 

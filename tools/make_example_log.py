@@ -20,8 +20,9 @@ OUT = Path(__file__).resolve().parents[1] / "examples" / "drive.asc"
 
 if __name__ == "__main__":
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    status = main(["--scenario", "mixed", "--duration", str(DURATION_S), "--seed", str(SEED),
-                   "-o", str(OUT)])
+    status = main(
+        ["--scenario", "mixed", "--duration", str(DURATION_S), "--seed", str(SEED), "-o", str(OUT)]
+    )
     if status == 0:
         print(f"wrote {OUT} and {OUT.with_suffix('.csv')}")
     sys.exit(status)

@@ -20,8 +20,20 @@ import cantools
 import numpy as np
 
 _DAYS: Final = ("Mon", "Tue", "Wed", "Thu", "Fri", "Sat", "Sun")
-_MONTHS: Final = ("Jan", "Feb", "Mar", "Apr", "May", "Jun",
-                  "Jul", "Aug", "Sep", "Oct", "Nov", "Dec")
+_MONTHS: Final = (
+    "Jan",
+    "Feb",
+    "Mar",
+    "Apr",
+    "May",
+    "Jun",
+    "Jul",
+    "Aug",
+    "Sep",
+    "Oct",
+    "Nov",
+    "Dec",
+)
 _HEX: Final = np.frombuffer(b"0123456789ABCDEF", dtype=np.uint8)
 
 DBC_PATH: Final = Path(__file__).resolve().parents[1] / "data" / "dbc" / "whonet.dbc"
@@ -86,8 +98,10 @@ def merge(parts: list[tuple[np.ndarray, int, np.ndarray]]) -> Frames:
 def _asc_date(start: datetime) -> str:
     """``Sat Dec 12 10:00:00.000 2026``: python-can's header date, locale-free."""
     ms = start.microsecond // 1000
-    return (f"{_DAYS[start.weekday()]} {_MONTHS[start.month - 1]} {start.day:02d} "
-            f"{start.hour:02d}:{start.minute:02d}:{start.second:02d}.{ms:03d} {start.year}")
+    return (
+        f"{_DAYS[start.weekday()]} {_MONTHS[start.month - 1]} {start.day:02d} "
+        f"{start.hour:02d}:{start.minute:02d}:{start.second:02d}.{ms:03d} {start.year}"
+    )
 
 
 def asc_text(frames: Frames, start_utc: datetime, channel: int = 1) -> str:
@@ -105,8 +119,10 @@ def asc_text(frames: Frames, start_utc: datetime, channel: int = 1) -> str:
         f"{t: 9.6f} {prefix[i]}{d.decode()}\n"
         for t, i, d in zip(t_round.tolist(), frames.ids.tolist(), data_str.tolist(), strict=True)
     ]
-    head = (f"date {date}\nbase hex  timestamps absolute\ninternal events logged\n"
-            f"Begin Triggerblock {date}\n{0.0: 9.6f} Start of measurement\n")
+    head = (
+        f"date {date}\nbase hex  timestamps absolute\ninternal events logged\n"
+        f"Begin Triggerblock {date}\n{0.0: 9.6f} Start of measurement\n"
+    )
     return head + "".join(lines) + "End TriggerBlock\n"
 
 

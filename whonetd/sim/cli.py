@@ -27,34 +27,75 @@ def _parser() -> argparse.ArgumentParser:
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--list", action="store_true", help="print the scenario names, one a line")
     mode.add_argument("--scenario", choices=SCENARIOS, help="simulate one drive of this scenario")
-    mode.add_argument("--corpus", metavar="DIR", type=Path,
-                      help="write DIR/train, DIR/test and DIR/manifest.json")
-    p.add_argument("--duration", type=float, default=180.0, metavar="SECONDS",
-                   help="drive length (default 180)")
+    mode.add_argument(
+        "--corpus", metavar="DIR", type=Path, help="write DIR/train, DIR/test and DIR/manifest.json"
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=180.0,
+        metavar="SECONDS",
+        help="drive length (default 180)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("-o", "--output", type=Path, metavar="OUT.asc",
-                   help="log to write; the truth goes to OUT.csv")
-    p.add_argument("--hours", type=float, default=corpus.DEFAULT_TRAIN_HOURS,
-                   help=f"training-set hours (default {corpus.DEFAULT_TRAIN_HOURS:g})")
-    p.add_argument("--test-hours", type=float, default=corpus.DEFAULT_TEST_HOURS,
-                   help=f"test-set hours (default {corpus.DEFAULT_TEST_HOURS:g})")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="OUT.asc",
+        help="log to write; the truth goes to OUT.csv",
+    )
+    p.add_argument(
+        "--hours",
+        type=float,
+        default=corpus.DEFAULT_TRAIN_HOURS,
+        help=f"training-set hours (default {corpus.DEFAULT_TRAIN_HOURS:g})",
+    )
+    p.add_argument(
+        "--test-hours",
+        type=float,
+        default=corpus.DEFAULT_TEST_HOURS,
+        help=f"test-set hours (default {corpus.DEFAULT_TEST_HOURS:g})",
+    )
     p.add_argument("--workers", type=int, default=2, help="corpus worker processes (default 2)")
-    p.add_argument("--short-per-scenario", type=int, default=corpus.SHORT_PER_SCENARIO,
-                   metavar="N", help="short test drives per challenging scenario (default 5)")
-    p.add_argument("--short-seconds", type=float, nargs=2, default=(60.0, 180.0),
-                   metavar=("MIN", "MAX"), help="length of short drives (default 60 180)")
-    p.add_argument("--long-seconds", type=float, nargs=2, default=(900.0, 1800.0),
-                   metavar=("MIN", "MAX"), help="length of long test drives (default 900 1800)")
+    p.add_argument(
+        "--short-per-scenario",
+        type=int,
+        default=corpus.SHORT_PER_SCENARIO,
+        metavar="N",
+        help="short test drives per challenging scenario (default 5)",
+    )
+    p.add_argument(
+        "--short-seconds",
+        type=float,
+        nargs=2,
+        default=(60.0, 180.0),
+        metavar=("MIN", "MAX"),
+        help="length of short drives (default 60 180)",
+    )
+    p.add_argument(
+        "--long-seconds",
+        type=float,
+        nargs=2,
+        default=(900.0, 1800.0),
+        metavar=("MIN", "MAX"),
+        help="length of long test drives (default 900 1800)",
+    )
     tune = p.add_argument_group("one drive's knobs (default: drawn from the seed)")
     tune.add_argument("--pressure-class", choices=sorted(PRESSURE_CLASSES))
     tune.add_argument("--surface", choices=SURFACES, help="one surface for the whole drive")
-    tune.add_argument("--ideal-tyres", action="store_true",
-                      help="every rolling radius exactly nominal (0.300 m)")
+    tune.add_argument(
+        "--ideal-tyres", action="store_true", help="every rolling radius exactly nominal (0.300 m)"
+    )
     tune.add_argument("--no-slip", action="store_true", help="no longitudinal slip at all")
     tune.add_argument("--no-sensor-noise", action="store_true", help="no random sensor errors")
     tune.add_argument("--yaw-bias", type=float, metavar="DEG_S", help="gyro bias, deg/s")
-    tune.add_argument("--antenna-forward", type=float, metavar="M",
-                      help="GNSS antenna ahead of the rear axle, m (default 1.2)")
+    tune.add_argument(
+        "--antenna-forward",
+        type=float,
+        metavar="M",
+        help="GNSS antenna ahead of the rear axle, m (default 1.2)",
+    )
     tune.add_argument("--info", action="store_true", help="print the drive's parameters as JSON")
     return p
 
@@ -105,13 +146,24 @@ def _corpus(args: argparse.Namespace) -> int:
     if min(*args.short_seconds, *args.long_seconds) <= 0 or args.short_per_scenario < 0:
         print("whonet-sim: drive lengths must be positive", file=sys.stderr)
         return 2
-    jobs = corpus.plan_corpus(args.seed, args.hours, args.test_hours, args.short_per_scenario,
-                              tuple(args.short_seconds), tuple(args.long_seconds))
+    jobs = corpus.plan_corpus(
+        args.seed,
+        args.hours,
+        args.test_hours,
+        args.short_per_scenario,
+        tuple(args.short_seconds),
+        tuple(args.long_seconds),
+    )
     corpus.prepare_dirs(root)
     entries = []
     total = int(sum(j.duration_s for j in jobs))
-    bar = tqdm(total=total, unit="s", unit_scale=True, desc="whonet-sim corpus (s of driving)",
-               file=sys.stderr)
+    bar = tqdm(
+        total=total,
+        unit="s",
+        unit_scale=True,
+        desc="whonet-sim corpus (s of driving)",
+        file=sys.stderr,
+    )
     work = partial(corpus.run_job, root=root)
     # biggest first, so the two workers finish together
     ordered = sorted(jobs, key=lambda j: -j.duration_s)
@@ -131,10 +183,13 @@ def _corpus(args: argparse.Namespace) -> int:
     (root / "manifest.json").write_text(text, encoding="utf-8")
     doc = json.loads(text)["summary"]
     size = sum(e["bytes"] for e in entries) / 1e6
-    print(f"whonet-sim: wrote {root}: train {doc['train']['files']} files "
-          f"{doc['train']['hours']:.2f} h {doc['train']['km']:.1f} km, test "
-          f"{doc['test']['files']} files {doc['test']['hours']:.2f} h {doc['test']['km']:.1f} km, "
-          f"{size:.0f} MB", file=sys.stderr)
+    print(
+        f"whonet-sim: wrote {root}: train {doc['train']['files']} files "
+        f"{doc['train']['hours']:.2f} h {doc['train']['km']:.1f} km, test "
+        f"{doc['test']['files']} files {doc['test']['hours']:.2f} h {doc['test']['km']:.1f} km, "
+        f"{size:.0f} MB",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -125,8 +125,13 @@ def manifest_text(entries: list[dict[str, Any]], seed: int, jobs: list[Job]) -> 
             "km": round(sum(e["path_length_m"] for e in sel) / 1000.0, 3),
             "scenarios": sorted({e["scenario"] for e in sel}),
         }
-    doc = {"format": 1, "generator": "whonet-sim", "seed": int(seed), "summary": summary,
-           "files": files}
+    doc = {
+        "format": 1,
+        "generator": "whonet-sim",
+        "seed": int(seed),
+        "summary": summary,
+        "files": files,
+    }
     return json.dumps(doc, indent=1, sort_keys=False) + "\n"
 
 

@@ -142,8 +142,14 @@ def _to_lonlat(p: DriveParams, east: np.ndarray, north: np.ndarray) -> tuple[np.
     return np.asarray(lon), np.asarray(lat)
 
 
-def _true_track_deg(p: DriveParams, east: np.ndarray, north: np.ndarray, h: np.ndarray,
-                    lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+def _true_track_deg(
+    p: DriveParams,
+    east: np.ndarray,
+    north: np.ndarray,
+    h: np.ndarray,
+    lon: np.ndarray,
+    lat: np.ndarray,
+) -> np.ndarray:
     """Heading (deg clockwise from true north) on the ellipsoid, via a 1 m step ahead."""
     lon2, lat2 = _to_lonlat(p, east + np.cos(h), north + np.sin(h))
     az, _, _ = _GEOD.inv(lon, lat, lon2, lat2)
@@ -160,16 +166,18 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     """
     if duration_s <= 0:
         raise ValueError("duration_s must be positive")
-    streams = np.random.SeedSequence([int(seed), routes.SCENARIOS.index(scenario)
-                                      if scenario in routes.SCENARIOS else 99]).spawn(8)
+    streams = np.random.SeedSequence(
+        [int(seed), routes.SCENARIOS.index(scenario) if scenario in routes.SCENARIOS else 99]
+    ).spawn(8)
     rng = [np.random.default_rng(s) for s in streams]
     params = draw_params(rng[0], scenario)
     unknown = set(overrides) - {f.name for f in dataclasses.fields(DriveParams)}
     if unknown:
         raise TypeError(f"unknown simulate() overrides: {', '.join(sorted(unknown))}")
     params = dataclasses.replace(params, **overrides)
-    friction = {i: params.friction.get(s, float(np.mean(FRICTION_RANGE[i])))
-                for i, s in enumerate(SURFACES)}
+    friction = {
+        i: params.friction.get(s, float(np.mean(FRICTION_RANGE[i]))) for i, s in enumerate(SURFACES)
+    }
     if params.surface is not None and params.surface not in SURFACES:
         raise ValueError(f"surface must be one of {', '.join(SURFACES)}, got {params.surface!r}")
     forced = None if params.surface is None else SURFACES.index(params.surface)
@@ -177,8 +185,13 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     prof, style = routes.build_profile(scenario, duration_s, rng[1], base, friction, forced)
     tyres = _tyres(params, rng[2])
     motion = vehicle.simulate_motion(
-        prof, tyres, friction, rng[3], np.radians(90.0 - params.heading0_deg),
-        slip=params.slip, radius_effects=params.radius_effects,
+        prof,
+        tyres,
+        friction,
+        rng[3],
+        np.radians(90.0 - params.heading0_deg),
+        slip=params.slip,
+        radius_effects=params.radius_effects,
     )
     sp = sensors.SensorParams(
         dropout_speed_mps=params.dropout_speed_mps,
@@ -195,9 +208,13 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     return Drive(scenario, int(seed), float(duration_s), params, frames, truth, motion, info)
 
 
-def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
-            params: DriveParams, rng: list[np.random.Generator]
-            ) -> tuple[asc.Frames, np.ndarray, np.ndarray]:
+def _frames(
+    motion: vehicle.Motion,
+    duration_s: float,
+    sp: sensors.SensorParams,
+    params: DriveParams,
+    rng: list[np.random.Generator],
+) -> tuple[asc.Frames, np.ndarray, np.ndarray]:
     """Encode all frames of the drive; also returns the GNSS error (m) for the record."""
     db = asc.load_reference_dbc()
     # The ABS module's 50 Hz schedule has its own phase and its own clock (+-50 ppm against
@@ -208,8 +225,11 @@ def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
     tw = np.maximum.accumulate(phase + (tw - phase) * (1.0 + ppm))
     tw = tw[tw <= duration_s]
     wheels = sensors.wheel_readings(motion, tw, sp, rng[5])
-    ws = asc.encode(db, "WHEEL_SPEEDS", {f"WHEEL_SPEED_{k}": wheels[i]
-                                          for i, k in enumerate(("FL", "FR", "RL", "RR"))})
+    ws = asc.encode(
+        db,
+        "WHEEL_SPEEDS",
+        {f"WHEEL_SPEED_{k}": wheels[i] for i, k in enumerate(("FL", "FR", "RL", "RR"))},
+    )
     ty = tw + YAW_OFFSET_S + np.abs(rng[4].normal(0.0, sp.jitter_s / 3, len(tw)))
     yaw = sensors.yaw_readings(motion, ty, sp, params.lat0, rng[6])
     ax, ay = sensors.accel_readings(motion, ty, sp, rng[6])
@@ -224,25 +244,32 @@ def _frames(motion: vehicle.Motion, duration_s: float, sp: sensors.SensorParams,
     g = sensors.gnss_track(motion, epochs, sp, rng[7])
     lon, lat = _to_lonlat(params, g.east_m, g.north_m)
     pos = asc.encode(db, "GNSS_POSITION", {"LATITUDE": lat, "LONGITUDE": lon})
-    status = asc.encode(db, "GNSS_STATUS", {
-        "FIX_TYPE": np.full(len(epochs), 3), "NUM_SATS": g.num_sats, "HDOP": g.hdop,
-        "SPEED": g.speed_mps, "COURSE": np.where(np.round(g.course_deg, 2) >= 360.0, 0.0,
-                                                 g.course_deg),
-    })
-    frames = asc.merge([
-        (tw, db.get_message_by_name("WHEEL_SPEEDS").frame_id, ws),
-        (ty, db.get_message_by_name("YAW_RATE").frame_id, yr),
-        (tg, db.get_message_by_name("GNSS_STATUS").frame_id, status),
-        (tg + POSITION_AFTER_S, db.get_message_by_name("GNSS_POSITION").frame_id, pos),
-    ])
+    status = asc.encode(
+        db,
+        "GNSS_STATUS",
+        {
+            "FIX_TYPE": np.full(len(epochs), 3),
+            "NUM_SATS": g.num_sats,
+            "HDOP": g.hdop,
+            "SPEED": g.speed_mps,
+            "COURSE": np.where(np.round(g.course_deg, 2) >= 360.0, 0.0, g.course_deg),
+        },
+    )
+    frames = asc.merge(
+        [
+            (tw, db.get_message_by_name("WHEEL_SPEEDS").frame_id, ws),
+            (ty, db.get_message_by_name("YAW_RATE").frame_id, yr),
+            (tg, db.get_message_by_name("GNSS_STATUS").frame_id, status),
+            (tg + POSITION_AFTER_S, db.get_message_by_name("GNSS_POSITION").frame_id, pos),
+        ]
+    )
     h = np.interp(epochs, motion.t_s, motion.heading_rad)
     ant_e = np.interp(epochs, motion.t_s, motion.east_m) + sp.antenna_forward_m * np.cos(h)
     ant_n = np.interp(epochs, motion.t_s, motion.north_m) + sp.antenna_forward_m * np.sin(h)
     return frames, g.east_m - ant_e, g.north_m - ant_n
 
 
-def _truth(motion: vehicle.Motion, duration_s: float, params: DriveParams
-           ) -> dict[str, np.ndarray]:
+def _truth(motion: vehicle.Motion, duration_s: float, params: DriveParams) -> dict[str, np.ndarray]:
     """Ground truth of the rear-axle centre at 10 Hz from the first frame."""
     t = np.round(np.arange(0.0, duration_s + 1e-9, TRUTH_PERIOD_S), 1)
     east = np.interp(t, motion.t_s, motion.east_m)
@@ -259,9 +286,17 @@ def _truth(motion: vehicle.Motion, duration_s: float, params: DriveParams
     }
 
 
-def _info(scenario: str, seed: int, duration_s: float, p: DriveParams, tyres: vehicle.Tyres,
-          motion: vehicle.Motion, style: routes.DriverStyle, friction: dict[int, float],
-          truth: dict[str, np.ndarray]) -> dict[str, Any]:
+def _info(
+    scenario: str,
+    seed: int,
+    duration_s: float,
+    p: DriveParams,
+    tyres: vehicle.Tyres,
+    motion: vehicle.Motion,
+    style: routes.DriverStyle,
+    friction: dict[int, float],
+    truth: dict[str, np.ndarray],
+) -> dict[str, Any]:
     """The numbers a manifest records about a drive."""
     sel = (motion.t_s >= 0) & (motion.t_s <= duration_s)
     static = vehicle.rolling_radius(tyres, vehicle.static_loads_n()[:, None], np.zeros(1))[:, 0]
@@ -292,8 +327,9 @@ def _info(scenario: str, seed: int, duration_s: float, p: DriveParams, tyres: ve
         "surface_share": shares,
         "friction": {s: round(friction[i], 3) for i, s in enumerate(SURFACES)},
         "yaw_bias_deg_s": round(p.yaw_bias_deg_s, 4),
-        "yaw_earth_rate_deg_s": round(float(np.degrees(sensors.EARTH_RATE_RAD_S
-                                                       * np.sin(np.radians(p.lat0)))), 5),
+        "yaw_earth_rate_deg_s": round(
+            float(np.degrees(sensors.EARTH_RATE_RAD_S * np.sin(np.radians(p.lat0)))), 5
+        ),
         "yaw_scale_error": round(p.yaw_scale_error, 5),
         "wheel_dropout_speed_mps": round(p.dropout_speed_mps, 3),
         "antenna_forward_m": p.antenna_forward_m,

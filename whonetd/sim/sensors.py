@@ -123,8 +123,9 @@ def yaw_readings(
     out = (1 + p.yaw_scale_error) * r + np.radians(p.yaw_bias_deg_s) + earth
     if p.noise:
         dt = WHEEL_PERIOD_S
-        out = out + np.radians(gauss_markov(rng, (len(times_s),), p.yaw_drift_sd_deg_s,
-                                            p.yaw_drift_tau_s, dt))
+        out = out + np.radians(
+            gauss_markov(rng, (len(times_s),), p.yaw_drift_sd_deg_s, p.yaw_drift_tau_s, dt)
+        )
         out = out + np.radians(rng.normal(0.0, p.yaw_noise_deg_s, len(times_s)))
     return out
 
@@ -214,4 +215,3 @@ def gnss_track(
 def heading_to_track_deg(heading_rad: np.ndarray) -> np.ndarray:
     """Plane heading (CCW from east, rad) to grid track (deg clockwise from north)."""
     return (90.0 - np.degrees(heading_rad)) % 360.0
-
