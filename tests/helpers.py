@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Iterable
+import os
+import shutil
+import signal
+import socket
+import subprocess
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import can
@@ -16,6 +22,8 @@ REFERENCE_DBC = REPO / "whonetd" / "data" / "dbc" / "whonet.dbc"
 SHARED = REPO.parent / "shared"
 FORD_DBC = SHARED / "dbc" / "ford_lincoln_base_pt.dbc"
 T0 = 1765533600.0  # 2025-12-12 10:00:00 UTC
+#: gpsd lives in /usr/sbin, which a non-root PATH may lack.
+SBIN_PATH = os.environ.get("PATH", "") + ":/usr/sbin:/sbin"
 
 _DB = cantools.database.load_file(REFERENCE_DBC)
 
@@ -140,3 +148,51 @@ dbc = ["@DBC@"]
 path = "none"
 """
 )
+
+
+def free_port() -> int:
+    """A loopback TCP port nobody listens on right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def gpsfake_available() -> str | None:
+    """Why the gpsfake tests cannot run here, or None when they can."""
+    if shutil.which("gpsfake") is None:
+        return "gpsfake not installed (apt: gpsd-clients)"
+    if shutil.which("gpsd", path=SBIN_PATH) is None:
+        return "gpsd not installed (apt: gpsd)"
+    return None
+
+
+@contextlib.contextmanager
+def gpsfake(log: Path, port: int, pace_s: float = 0.02) -> Iterator[subprocess.Popen[bytes]]:
+    """Debian's gpsd on 127.0.0.1:``port`` replaying ``log`` once, ``pace_s`` between sentences;
+    the calling test skips where gpsd or gpsfake is not installed.
+
+    ``-n`` makes gpsd read the fake device without waiting for a client, so the test's
+    client joins a running stream (as in a car) and may miss the first epochs.
+    """
+    import pytest
+
+    reason = gpsfake_available()
+    if reason:
+        pytest.skip(reason)
+    proc = subprocess.Popen(
+        ["gpsfake", "-1", "-q", "-n", "-c", str(pace_s), "-P", str(port), str(log)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PATH": SBIN_PATH},
+        start_new_session=True,
+    )
+    try:
+        yield proc
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)

@@ -8,20 +8,16 @@ bounded; nothing leaves loopback.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import itertools
 import json
 import os
-import shutil
-import signal
-import socket
-import subprocess
 import tty
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers import free_port, gpsfake
 
 from whonetd.config import GnssConfig
 from whonetd.errors import ConfigError
@@ -43,7 +39,6 @@ DRIVE_SPEED_MPS = 13.9
 DRIVE_COURSE_DEG = 60.0
 DRIVE_HDOP = 0.92
 TIMEOUT_S = 20.0
-SBIN_PATH = os.environ.get("PATH", "") + ":/usr/sbin:/sbin"
 
 
 def drive_fixes() -> list[GnssFix]:
@@ -58,13 +53,6 @@ def counting_clock() -> Callable[[], float]:
     """An injected clock: 1.0, 2.0, 3.0, ... one tick per reading."""
     ticks = itertools.count(1)
     return lambda: float(next(ticks))
-
-
-def free_port() -> int:
-    """A loopback TCP port nobody listens on right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 async def until(condition: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> None:
@@ -93,44 +81,6 @@ async def with_source(
 
 
 # --- gpsd ----------------------------------------------------------------------------------
-
-
-def gpsfake_available() -> str | None:
-    """Why the gpsfake tests cannot run here, or None when they can."""
-    if shutil.which("gpsfake") is None:
-        return "gpsfake not installed (apt: gpsd-clients)"
-    if shutil.which("gpsd", path=SBIN_PATH) is None:
-        return "gpsd not installed (apt: gpsd)"
-    return None
-
-
-@contextlib.contextmanager
-def gpsfake(log: Path, port: int) -> Iterator[subprocess.Popen[bytes]]:
-    """Debian's gpsd on 127.0.0.1:``port`` replaying ``log`` once, 20 ms between sentences.
-
-    ``-n`` makes gpsd read the fake device without waiting for a client, so the test's
-    client joins a running stream (as in a car) and may miss the first epochs.
-    """
-    reason = gpsfake_available()
-    if reason:
-        pytest.skip(reason)
-    proc = subprocess.Popen(
-        ["gpsfake", "-1", "-q", "-n", "-c", "0.02", "-P", str(port), str(log)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "PATH": SBIN_PATH},
-        start_new_session=True,
-    )
-    try:
-        yield proc
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
 
 
 def check_against_drive(fixes: list[GnssFix], expected: list[GnssFix]) -> list[int]:

@@ -17,7 +17,6 @@ import json
 import math
 import os
 import shutil
-import signal
 import subprocess
 import tempfile
 import threading
@@ -30,7 +29,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from helpers import REFERENCE_DBC, REFERENCE_SIGNALS
+from helpers import REFERENCE_DBC, REFERENCE_SIGNALS, free_port, gpsfake
 
 from whonetd.app import build_pipeline
 from whonetd.config import CanConfig, load_config
@@ -43,7 +42,6 @@ from whonetd.sim import Drive, simulate
 SPEED = 10.0  # the test clock runs this many times faster than the wall clock
 TIMEOUT_S = 30.0  # bound on every wait (wall-clock seconds)
 GNSS_IDS = (0x3C0, 0x3C1)
-SBIN_PATH = os.environ.get("PATH", "") + ":/usr/sbin:/sbin"
 
 
 class FastClock:
@@ -750,41 +748,6 @@ def parked_nmea(path: Path, lat: float, lon: float, epochs: int) -> Path:
     return path
 
 
-def free_port() -> int:
-    """A loopback TCP port nobody listens on right now."""
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-@contextlib.contextmanager
-def gpsfake(log: Path, port: int) -> Iterator[subprocess.Popen[bytes]]:
-    """Debian's gpsd on 127.0.0.1:``port`` replaying ``log`` once, 30 ms between sentences."""
-    if shutil.which("gpsfake") is None:
-        pytest.skip("gpsfake not installed (apt: gpsd-clients)")
-    if shutil.which("gpsd", path=SBIN_PATH) is None:
-        pytest.skip("gpsd not installed (apt: gpsd)")
-    proc = subprocess.Popen(
-        ["gpsfake", "-1", "-q", "-n", "-c", "0.03", "-P", str(port), str(log)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "PATH": SBIN_PATH},
-        start_new_session=True,
-    )
-    try:
-        yield proc
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
-
-
 def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -> None:
     lat, lon = 52.40680, -1.51970
     port = free_port()
@@ -800,7 +763,7 @@ def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -
     async def main() -> tuple[list[dict[str, Any]], dict[str, Any]]:
         async with running(daemon), watching(daemon) as client:
             sender.start()
-            with gpsfake(log, port):
+            with gpsfake(log, port, pace_s=0.03):
                 await until(lambda: any(tpv["status"] == 6 for tpv in client.tpvs))
                 status = await client.status()
             return client.tpvs, status
