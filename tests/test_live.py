@@ -31,9 +31,10 @@ import numpy as np
 import pytest
 from helpers import REFERENCE_DBC, REFERENCE_SIGNALS, free_port, gpsfake
 
+from whonetd import state
 from whonetd.app import build_pipeline
 from whonetd.config import CanConfig, load_config
-from whonetd.daemon import Daemon, DaemonOptions
+from whonetd.daemon import STATE_KEY, Daemon, DaemonOptions
 from whonetd.gnss import Backoff
 from whonetd.live import LiveBus, bus_factory, bus_filters
 from whonetd.pipeline import Outage
@@ -509,6 +510,22 @@ def test_corrupt_state_file_is_set_aside(short_dir: Path, channel: str) -> None:
 
     asyncio.run(main())
     assert not daemon.restored
+    names = sorted(p.name for p in state_dir.iterdir())
+    assert len(names) == 1 and names[0].startswith("state.json.corrupt-"), names
+
+
+def test_state_with_an_unrestorable_snapshot_is_set_aside(short_dir: Path, channel: str) -> None:
+    config = live_config(short_dir, channel)
+    state_dir = short_dir / "state"
+    state_dir.mkdir()
+    state.save_state(state_dir / "state.json", {STATE_KEY: {"origin": "nowhere"}})
+    daemon = make_daemon(config, FastClock())
+
+    async def main() -> None:
+        async with running(daemon), watching(daemon) as client:
+            assert (await client.status())["restored"] is False
+
+    asyncio.run(main())
     names = sorted(p.name for p in state_dir.iterdir())
     assert len(names) == 1 and names[0].startswith("state.json.corrupt-"), names
 

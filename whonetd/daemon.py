@@ -287,7 +287,7 @@ class Daemon:
         return state.default_state_path(self.config.state, self.env)
 
     def restore_state(self, path: Path) -> bool:
-        """Resume from the state file; a malformed snapshot is a warning (next save replaces it)."""
+        """Resume from the state file; one whose snapshot cannot be restored is set aside."""
         now = self.clock()
         data = state.load_state(path, now, required=(STATE_KEY,))
         if data is None:
@@ -298,7 +298,7 @@ class Daemon:
                 raise ValueError("pipeline snapshot is not an object")
             self.pipeline.restore(snap, float(data["age_s"]))
         except (ValueError, TypeError) as err:
-            LOG.warning("state file %s: cannot restore (%s); starting without state", path, err)
+            state.set_aside(path, f"cannot restore: {err}", now)
             return False
         LOG.info("state restored from %s (saved %.0f s ago)", path, data["age_s"])
         return True

@@ -152,8 +152,9 @@ def _check(envelope: object, required: Iterable[str]) -> str | None:
     return None
 
 
-def _set_aside(target: Path, reason: str, now_unix: float) -> None:
-    """Rename a corrupt state file to ``<name>.corrupt-<UTC>`` and warn once."""
+def set_aside(target: Path, reason: str, now_unix: float) -> None:
+    """Rename a corrupt state file to ``<name>.corrupt-<UTC>`` and warn once (kept for a
+    post-mortem; the next save starts afresh)."""
     stamp = datetime.fromtimestamp(now_unix, UTC).strftime("%Y%m%dT%H%M%SZ")
     aside = target.with_name(f"{target.name}.corrupt-{stamp}")
     try:
@@ -196,11 +197,11 @@ def load_state(
     try:
         envelope = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as err:
-        _set_aside(target, f"not JSON: {err}", now_unix)
+        set_aside(target, f"not JSON: {err}", now_unix)
         return None
     reason = _check(envelope, tuple(required))
     if reason is not None:
-        _set_aside(target, reason, now_unix)
+        set_aside(target, reason, now_unix)
         return None
     data: dict[str, Any] = dict(envelope["data"])
     data["saved_unix"] = float(envelope["saved_unix"])
