@@ -141,3 +141,6 @@ def test_out_of_order_frames_are_counted_not_fatal(tmp_path: Path) -> None:
     frames.insert(50, encode("WHEEL_SPEEDS", T0 - 5.0))
     fixes = _run(pipeline, frames)
     assert pipeline.counters.out_of_order == 1 and len(fixes) == 20
+    counts = pipeline.counts()
+    assert counts["out_of_order"] == 1 and counts["fixes"] == 20
+    assert {"wheel_gaps", "empty_bins", "gnss_fused", "filter_ignored"} <= counts.keys()

@@ -157,6 +157,7 @@ def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damag
         "last_gnss_fix_age_s": age(pipeline.last_gnss_fix_t),
         "bus": bus,
         "model": pipeline.model_name,
+        "pipeline": pipeline.counts(),
         "calibration": {
             "wheel_scale": round(flt.wheel_scale, 5),
             "yaw_bias_deg_s": round(flt.yaw_bias_rad_s * 57.29577951308232, 4),

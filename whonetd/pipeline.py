@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Final, Protocol
 
 from can import Message
@@ -76,7 +76,6 @@ class PipelineCounters:
     corrections: int = 0
     corrections_skipped: int = 0
     skipped_gaps: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 class Pipeline:
@@ -168,6 +167,16 @@ class Pipeline:
         """Seconds from the origin (first frame, or start for the live bus)."""
         origin = self.origin_unix if self.origin_unix is not None else self.grid_t0
         return t - (origin or 0.0)
+
+    def counts(self) -> dict[str, int]:
+        """Every run-time count of the pipeline and its parts, for ``?STATUS;``."""
+        return {
+            **asdict(self.counters),
+            "wheel_gaps": self.odometry.gaps,
+            "empty_bins": self.window.empty_bins if self.window is not None else 0,
+            "filter_ignored": self.filter.ignored_inputs,
+            "filter_resets": self.filter.finite_resets,
+        }
 
     def in_outage(self, t_rel: float) -> bool:
         """Whether ``t_rel`` falls in an assumed outage window."""
