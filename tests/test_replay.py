@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import can
@@ -144,3 +145,22 @@ def test_pacer_holds_frames_to_recorded_pace() -> None:
     assert pacer.delay(T0 + 5.0) == pytest.approx(0.5)
     now[0] = 101.0
     assert pacer.delay(T0 + 5.0) == 0.0
+
+
+def test_bad_frames_are_logged_rate_limited_not_per_frame(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    lines: list[can.Message | str] = list(_frames(3.0))
+    short = asc_line(encode("WHEEL_SPEEDS", T0)).replace("d 8 ", "d 4 ").rsplit(" ", 4)[0]
+    for i in range(200):
+        lines.insert(10 + i, short.replace("0.000000", f"{0.01 + i * 0.01:.6f}", 1))
+    log = write_asc(
+        tmp_path / "drive.asc",
+        sorted(
+            lines, key=lambda x: float(x.split()[0]) if isinstance(x, str) else x.timestamp - T0
+        ),
+    )
+    with caplog.at_level(logging.WARNING, logger="whonetd.app"):
+        assert main(["--replay", str(log), "--fast", "--model", "none"]) == 0
+    warnings = [r.getMessage() for r in caplog.records if "did not decode" in r.getMessage()]
+    assert len(warnings) == 1 and warnings[0].startswith("200 new frames that did not decode")

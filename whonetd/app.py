@@ -23,6 +23,7 @@ from whonetd.errors import ConfigError, LogError
 from whonetd.fix import Fix
 from whonetd.model import Corrector, PhysicsOnly, load_model
 from whonetd.pipeline import Outage, Pipeline
+from whonetd.ratelimit import RateLimitedLogger
 from whonetd.replay import LogFrames, Pacer
 from whonetd.signals import Decoder
 
@@ -138,6 +139,46 @@ class ReplaySummary:
         )
 
 
+#: Counts that mean bad input, reported when they grow (decoder and pipeline names).
+BAD_DATA: dict[str, str] = {
+    "undecodable": "frames that did not decode (wrong DLC, bad payload)",
+    "invalid": "decoded values outside their DBC range",
+    "gnss_no_fix": "GNSS positions without a valid fix type",
+    "out_of_order": "frames older than the last one",
+    "gnss_rejected": "GNSS fixes rejected by the innovation gate",
+    "gnss_ignored": "GNSS fixes ignored as invalid",
+    "wheel_gaps": "gaps of more than 2 s between wheel frames",
+    "damaged": "damaged log records",
+}
+
+
+class BadDataLog:
+    """Logs growth of the bad-input counts, rate-limited per count, so a stream of broken
+    frames shows in the log without flooding it (the counts themselves are in STATUS)."""
+
+    def __init__(self, logger: logging.Logger = LOG, interval_s: float = 10.0) -> None:
+        self._rlog = RateLimitedLogger(logger, interval_s=interval_s)
+        self._seen: dict[str, int] = {}
+
+    def check(self, pipeline: Pipeline, damaged: int = 0) -> None:
+        """Compare the current counts with the last reported ones."""
+        dec = pipeline.decoder.counters
+        counts = {
+            **pipeline.counts(),
+            "undecodable": dec.undecodable,
+            "invalid": dec.invalid,
+            "gnss_no_fix": dec.gnss_no_fix,
+            "damaged": damaged,
+        }
+        for key, text in BAD_DATA.items():
+            total = counts.get(key, 0)
+            if total < self._seen.get(key, 0):  # a fresh pipeline (the clock was set back)
+                self._seen[key] = total
+            new = total - self._seen.get(key, 0)
+            if new > 0 and self._rlog.warning(key, "%d new %s (%d in all)", new, text, total):
+                self._seen[key] = total
+
+
 def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damaged: int) -> dict:
     """The ``?STATUS;`` object's fields (the server adds ``clients``)."""
     dec = pipeline.decoder.counters
@@ -196,6 +237,7 @@ async def replay(
         await server.start()
         publisher.sinks.append(server)
     pacer = None if options.fast else Pacer(options.speed, clock)
+    bad = BadDataLog()
     first_t: float | None = None
     last_t = 0.0
     try:
@@ -210,8 +252,11 @@ async def replay(
                     await asyncio.sleep(wait)
             elif count % YIELD_EVERY_FRAMES == 0:
                 await asyncio.sleep(0)
+            if count % YIELD_EVERY_FRAMES == 0:
+                bad.check(pipeline, frames.damaged)
             publisher.publish(pipeline.feed(msg))
         publisher.publish(pipeline.finish())
+        bad.check(pipeline, frames.damaged)
     finally:
         if jsonl:
             jsonl.close()

@@ -32,7 +32,7 @@ from typing import Any, Final
 from can import Message
 
 from whonetd import __version__, notify, state
-from whonetd.app import JsonlSink, Publisher, build_pipeline, status_of
+from whonetd.app import BadDataLog, JsonlSink, Publisher, build_pipeline, status_of
 from whonetd.config import GNSS_ROLES, Config
 from whonetd.errors import StateError
 from whonetd.fix import Fix
@@ -153,6 +153,7 @@ class Daemon:
         self._pending_gnss: deque[GnssFix] = deque()
         self._frames_at_save = 0
         self._rlog = RateLimitedLogger(LOG)
+        self._bad_data = BadDataLog()
         self.ready = asyncio.Event()  # set once the server listens and the bus was tried
 
     # --- the event loop's work ---------------------------------------------------------
@@ -227,6 +228,7 @@ class Daemon:
         self._flush_gnss(until)
         fixes = self.pipeline.advance(until)
         self.publisher.publish(fixes)
+        self._bad_data.check(self.pipeline)
         return fixes
 
     # --- status ------------------------------------------------------------------------
