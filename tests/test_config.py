@@ -137,3 +137,10 @@ def test_cli_reports_config_errors_in_one_line_with_status_2(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and fragment in err and str(path) in err
     assert "Traceback" not in err
+
+
+def test_unknown_table(tmp_path: Path) -> None:
+    assert _error(tmp_path, REFERENCE_CONFIG + "\n[fusoin]\ncalibrate = false\n") == (
+        f"{tmp_path / 'bad.toml'}: [fusoin]: unknown table (expected one of: can, signals, units, "
+        "vehicle, fusion, gnss, model, output, state)"
+    )

@@ -159,12 +159,13 @@ class _Table:
         if not isinstance(data, dict):
             self.fail("", "expected a table")
         self.data: dict[str, Any] = data
+        kind = "key" if name else "table"
         for key in data:
             if key not in known:
-                self.fail(key, f"unknown key (expected one of: {', '.join(known)})")
+                self.fail(key, f"unknown {kind} (expected one of: {', '.join(known)})")
 
     def fail(self, key: str, message: str) -> None:
-        where = f"[{self.name}] {key}".rstrip()
+        where = f"[{self.name}] {key}".rstrip() if self.name else f"[{key}]"
         raise ConfigError(f"{self.path}: {where}: {message}")
 
     def get(self, key: str, kind: type | tuple[type, ...], default: Any) -> Any:
@@ -217,8 +218,7 @@ def parse_config(text: str, path: Path) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
-    top = _Table(path, "", data, _SECTIONS)
-    del top
+    _Table(path, "", data, _SECTIONS)  # the top level: only known tables
 
     can_t = _Table(path, "can", data.get("can", {}), ("interface", "channel", "bitrate", "dbc"))
     dbc_value = can_t.get("dbc", (list, str), [])
