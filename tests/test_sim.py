@@ -340,33 +340,28 @@ def test_cli_bad_output_is_one_line_exit_2(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("whonet-sim: ")
 
 
+def _tiny_corpus(root: Path, workers: int) -> int:
+    """A corpus of a few seconds per drive: every scenario once in the test split."""
+    tiny = "--hours 0.01 --test-hours 0 --short-per-scenario 1 --short-seconds 12 15"
+    return main(
+        [
+            "--corpus",
+            str(root),
+            "--seed",
+            "3",
+            *tiny.split(),
+            "--long-seconds",
+            "20",
+            "25",
+            "--workers",
+            str(workers),
+        ]
+    )
+
+
 def test_corpus_manifest_structure(tmp_path):
     root = tmp_path / "corpus"
-    assert (
-        main(
-            [
-                "--corpus",
-                str(root),
-                "--seed",
-                "3",
-                "--hours",
-                "0.01",
-                "--test-hours",
-                "0",
-                "--short-per-scenario",
-                "1",
-                "--short-seconds",
-                "12",
-                "15",
-                "--long-seconds",
-                "20",
-                "25",
-                "--workers",
-                "2",
-            ]
-        )
-        == 0
-    )
+    assert _tiny_corpus(root, workers=2) == 0
     doc = json.loads((root / "manifest.json").read_text())
     files = doc["files"]
     assert {f["split"] for f in files} == {"train", "test"}
@@ -387,31 +382,7 @@ def test_corpus_manifest_structure(tmp_path):
         ):
             assert key in f
     again = tmp_path / "again"
-    assert (
-        main(
-            [
-                "--corpus",
-                str(again),
-                "--seed",
-                "3",
-                "--hours",
-                "0.01",
-                "--test-hours",
-                "0",
-                "--short-per-scenario",
-                "1",
-                "--short-seconds",
-                "12",
-                "15",
-                "--long-seconds",
-                "20",
-                "25",
-                "--workers",
-                "1",
-            ]
-        )
-        == 0
-    )
+    assert _tiny_corpus(again, workers=1) == 0
     assert (again / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
 
 
