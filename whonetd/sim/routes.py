@@ -25,6 +25,8 @@ from typing import Final
 
 import numpy as np
 
+from whonetd.metrics import CHALLENGING_GROUPS
+
 DS_M: Final = 0.5  # distance grid step, m
 DT_S: Final = 0.01  # physics time step, s (100 Hz)
 G: Final = 9.80665  # standard gravity, m/s^2
@@ -32,21 +34,12 @@ G: Final = 9.80665  # standard gravity, m/s^2
 SURFACES: Final = ("dry", "wet", "gravel", "dirt")
 """Surface codes used in the route arrays (index into this tuple)."""
 
-SCENARIOS: Final = (
-    "motorway",
-    "roundabout",
-    "acceleration_changes",
-    "hard_brake",
-    "sharp_turns",
-    "wet_road",
-    "town",
-    "country",
-    "mixed",
-)
-"""Scenario names; the first six are the paper's challenging scenarios (section 2.1)."""
-
-CHALLENGING: Final = SCENARIOS[:6]
-LONG: Final = SCENARIOS[6:]
+CHALLENGING: Final = CHALLENGING_GROUPS
+"""The paper's challenging scenarios (section 2.1), the groups whonet-eval scores on 10 s."""
+LONG: Final = ("town", "country", "mixed")
+"""The longer mixed drives, scored on 30-180 s outages."""
+SCENARIOS: Final = (*CHALLENGING, *LONG)
+"""Scenario names, challenging ones first."""
 
 
 @dataclass(frozen=True)
