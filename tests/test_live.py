@@ -333,6 +333,8 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
                 await until(lambda: rep.sent == len(frames))
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
+                # The last frames may still sit in the reader's queue: wait for their delivery.
+                await until(lambda: daemon.pipeline.decoder.counters.frames == len(frames))
             status = await client.status()
             return client.tpvs, status, rep.base
 
