@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from helpers import PACKAGED_CONFIG
 
-from whonetd.cli import main
 from whonetd.config import load_config
-from whonetd.dataset import log_seconds
-from whonetd.geodesy import geodesic
+from whonetd.core.geodesy import geodesic
+from whonetd.learn.dataset import log_seconds
+from whonetd.run.cli import main
 from whonetd.sim import simulate, write_drive
 
 

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from helpers import straight_drive
 
-from whonetd import bench
-from whonetd.model import FEATURES, Sidecar, load_model
+from whonetd.bench import bench
+from whonetd.core.model import FEATURES, Sidecar, load_model
 
 CONTRACT_KEYS = (
     "pipeline_frames_per_s",
@@ -44,7 +44,7 @@ def _strict_json(text: str) -> dict:
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     script = shutil.which("whonet-bench")  # the console script, where the package is installed
-    command = [script] if script else [sys.executable, "-m", "whonetd.bench"]
+    command = [script] if script else [sys.executable, "-m", "whonetd.bench.bench"]
     proc = subprocess.run(
         [
             *command,
@@ -153,7 +153,7 @@ def test_missing_model_is_one_line_and_status_2(tmp_path):
 @pytest.mark.parametrize("arch", ["rnn", "gru", "lstm", "idnn"])
 def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
     pytest.importorskip("onnx")
-    from whonetd.train import onnx_model_bytes, write_sidecar
+    from whonetd.learn.train import onnx_model_bytes, write_sidecar
 
     rng = np.random.default_rng(3)
     hidden, seq_len = 8, 2
@@ -192,7 +192,7 @@ def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
 
 def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
     pytest.importorskip("onnx")
-    from whonetd.train import onnx_model_bytes, write_sidecar
+    from whonetd.learn.train import onnx_model_bytes, write_sidecar
 
     standin, _twin, _note = bench.standin_corrector(0.30)
     path = tmp_path / "whonet.onnx"
@@ -224,7 +224,7 @@ def test_rss_reads_this_process():
 
 def test_cli_help_lists_the_contract_options():
     proc = subprocess.run(
-        [sys.executable, "-m", "whonetd.bench", "--help"],
+        [sys.executable, "-m", "whonetd.bench.bench", "--help"],
         capture_output=True,
         text=True,
         timeout=60,

@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 from helpers import PACKAGED_CONFIG, REFERENCE_CONFIG, REFERENCE_DBC, write_config
 
-from whonetd.cli import main
 from whonetd.config import default_config_path, load_config
+from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError
-from whonetd.signals import Decoder
+from whonetd.run.cli import main
 
 
 def _error(tmp_path: Path, text: str) -> str:

@@ -14,8 +14,8 @@ from typing import Any
 
 import pytest
 
-from whonetd.ctl import main
-from whonetd.server import FixServer, ServerThread
+from whonetd.run.ctl import main
+from whonetd.shell.server import FixServer, ServerThread
 
 TPV = {"class": "TPV", "device": "whonetd", "mode": 2, "status": 5, "lat": 52.4, "lon": -1.5}
 

@@ -1,6 +1,6 @@
 """``whonetd`` live as a user and systemd run it: exit codes, SIGTERM, sd_notify, state file.
 
-The subprocess tests start the real command line (``whonetd.cli.main``) in a child Python
+The subprocess tests start the real command line (``whonetd.run.cli.main``) in a child Python
 whose feeder thread puts a parked car's frames (wheels at rest, GNSS on CAN) on a python-can
 virtual channel of that same process; systemd's side is a real AF_UNIX datagram socket passed
 as NOTIFY_SOCKET. Every wait is bounded; nothing asserts on wall-clock time.
@@ -25,7 +25,7 @@ from typing import Any
 import pytest
 from helpers import REFERENCE_DBC, REFERENCE_SIGNALS
 
-from whonetd.cli import main
+from whonetd.run.cli import main
 
 TIMEOUT_S = 30.0
 LAT, LON = 52.4068, -1.5197
@@ -34,7 +34,7 @@ FEEDER = textwrap.dedent(
     """
     import sys, threading
     import can, cantools
-    from whonetd.cli import main
+    from whonetd.run.cli import main
 
     dbc, channel, lat, lon = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
     db = cantools.database.load_file(dbc)

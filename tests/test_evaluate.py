@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import PACKAGED_CONFIG
 
-from whonetd.evaluate import EvalLog, Manifests, main, read_truth, whonet_corrections
+from whonetd.evaluation.evaluate import EvalLog, Manifests, main, read_truth, whonet_corrections
 from whonetd.sim import simulate, write_drive
 
 ROW_KEYS = {
@@ -54,7 +54,7 @@ def tiny_model(corpus, tmp_path_factory) -> Path:
     """A tiny WhONet trained in seconds with whonet-train on the hard-brake drive."""
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
-    from whonetd.train import main as train_main
+    from whonetd.learn.train import main as train_main
 
     out = tmp_path_factory.mktemp("model") / "tiny.onnx"
     argv = [

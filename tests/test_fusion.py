@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from whonetd.fusion import (
+from whonetd.core.fusion import (
     N_STATES,
     Filter,
     FilterConfig,
@@ -527,8 +527,8 @@ def test_simulated_drive_outage_through_the_daemon(tmp_path):
     through the command line: a 120 s outage after 300 s of GNSS ends at least 10x closer to
     the truth than with --no-calibrate (measured: 4.5 m against 545 m)."""
     sim = pytest.importorskip("whonetd.sim")
-    from whonetd.cli import main
-    from whonetd.geodesy import geodesic
+    from whonetd.core.geodesy import geodesic
+    from whonetd.run.cli import main
 
     drive = sim.simulate("country", 420.0, seed=5, yaw_bias_deg_s=BIAS_DEG_S, pressure_class="A")
     log, csv = sim.write_drive(drive, tmp_path / "country.asc")

@@ -20,8 +20,10 @@ import pytest
 from helpers import free_port, gpsfake
 
 from whonetd.config import GnssConfig
+from whonetd.core.nmea import NmeaParser
+from whonetd.core.samples import GnssFix
 from whonetd.errors import ConfigError
-from whonetd.gnss import (
+from whonetd.shell.gnss import (
     GPSD_WATCH,
     GpsdClient,
     LineSplitter,
@@ -30,8 +32,6 @@ from whonetd.gnss import (
     parse_address,
     source_from_config,
 )
-from whonetd.nmea import NmeaParser
-from whonetd.samples import GnssFix
 
 DATA = Path(__file__).parent / "data"
 DRIVE = DATA / "coventry_drive.nmea"

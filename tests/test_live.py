@@ -31,13 +31,13 @@ import numpy as np
 import pytest
 from helpers import REFERENCE_DBC, REFERENCE_SIGNALS, free_port, gpsfake
 
-from whonetd import state
-from whonetd.app import build_pipeline
 from whonetd.config import CanConfig, load_config
-from whonetd.daemon import STATE_KEY, Daemon, DaemonOptions
-from whonetd.gnss import Backoff
-from whonetd.live import LiveBus, bus_factory, bus_filters
-from whonetd.pipeline import Outage
+from whonetd.core.pipeline import Outage
+from whonetd.run.app import build_pipeline
+from whonetd.run.daemon import STATE_KEY, Daemon, DaemonOptions
+from whonetd.shell import state
+from whonetd.shell.gnss import Backoff
+from whonetd.shell.live import LiveBus, bus_factory, bus_filters
 from whonetd.sim import Drive, simulate
 
 SPEED = 10.0  # the test clock runs this many times faster than the wall clock

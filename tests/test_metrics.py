@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from whonetd import metrics
-from whonetd.evaluate import EvalLog, evaluate_log
+from whonetd.evaluation import metrics
+from whonetd.evaluation.evaluate import EvalLog, evaluate_log
 
 GEOD = Geod(ellps="WGS84")
 

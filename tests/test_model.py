@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from whonetd.errors import ModelError
-from whonetd.model import (
+from whonetd.core.model import (
     FEATURES,
     NUMPY_NETS,
     NumpyCorrector,
@@ -19,10 +18,11 @@ from whonetd.model import (
     load_model,
     parameter_count,
 )
+from whonetd.errors import ModelError
 
 onnx = pytest.importorskip("onnx")
 
-from whonetd.train import onnx_model_bytes  # noqa: E402  (needs the onnx package)
+from whonetd.learn.train import onnx_model_bytes  # noqa: E402  (needs the onnx package)
 
 ARCHS = ("rnn", "gru", "lstm", "idnn")
 HIDDEN = 8
@@ -273,7 +273,7 @@ def test_refuses_a_file_that_is_not_onnx(tmp_path):
 
 def test_warns_when_trained_on_another_car(tmp_path, caplog):
     path, _ = write_pair(tmp_path, side=sidecar_dict(radius_m=0.33))
-    with caplog.at_level(logging.WARNING, logger="whonetd.model"):
+    with caplog.at_level(logging.WARNING, logger="whonetd.core.model"):
         load_model(path, wheel_radius_m=0.30)
     assert [r.getMessage() for r in caplog.records] == [
         f"{path}: model was trained on another car: its radius_m 0.3300 m is 10.0 % from "
@@ -283,7 +283,7 @@ def test_warns_when_trained_on_another_car(tmp_path, caplog):
 
 def test_no_warning_within_five_percent(tmp_path, caplog):
     path, _ = write_pair(tmp_path, side=sidecar_dict(radius_m=0.31))
-    with caplog.at_level(logging.WARNING, logger="whonetd.model"):
+    with caplog.at_level(logging.WARNING, logger="whonetd.core.model"):
         load_model(path, wheel_radius_m=0.30)
     assert caplog.records == []
 

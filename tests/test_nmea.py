@@ -1,7 +1,7 @@
 """NMEA 0183 parser: epochs merged into fixes, units, hemispheres, and bad input counted.
 
 The fixtures in tests/data/*.nmea are written by the generators below (checksums computed
-here, independently of whonetd.nmea); ``python tests/test_nmea.py`` rewrites them and
+here, independently of whonetd.core.nmea); ``python tests/test_nmea.py`` rewrites them and
 ``test_fixtures_match_their_generators`` keeps them in step.
 """
 
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from whonetd.nmea import COUNTERS, KNOT_MPS, NmeaParser
-from whonetd.samples import GnssFix
+from whonetd.core.nmea import COUNTERS, KNOT_MPS, NmeaParser
+from whonetd.core.samples import GnssFix
 
 DATA = Path(__file__).parent / "data"
 DRIVE = DATA / "coventry_drive.nmea"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from whonetd import notify
+from whonetd.shell import notify
 
 
 @pytest.fixture

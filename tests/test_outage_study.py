@@ -19,9 +19,9 @@ from types import ModuleType
 import pytest
 from helpers import PACKAGED_CONFIG, REPO
 
-from whonetd.app import build_pipeline
 from whonetd.config import load_config
-from whonetd.replay import LogFrames
+from whonetd.run.app import build_pipeline
+from whonetd.shell.replay import LogFrames
 from whonetd.sim import simulate, write_drive
 
 

@@ -8,11 +8,11 @@ import can
 import pytest
 from helpers import REFERENCE_CONFIG, T0, encode, straight_drive, write_config
 
-from whonetd.app import build_pipeline
 from whonetd.config import load_config
-from whonetd.fix import Fix
-from whonetd.geodesy import geodesic
-from whonetd.pipeline import Outage, Pipeline
+from whonetd.core.fix import Fix
+from whonetd.core.geodesy import geodesic
+from whonetd.core.pipeline import Outage, Pipeline
+from whonetd.run.app import build_pipeline
 
 
 def _pipeline(tmp_path: Path, **kwargs: object) -> Pipeline:

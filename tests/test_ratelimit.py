@@ -6,7 +6,7 @@ import logging
 
 import pytest
 
-from whonetd.ratelimit import RateLimitedLogger
+from whonetd.shell.ratelimit import RateLimitedLogger
 
 
 class Clock:

@@ -10,8 +10,8 @@ import can
 import pytest
 from helpers import T0, asc_line, encode, straight_drive, write_asc
 
-from whonetd.cli import main
-from whonetd.replay import LogFrames, Pacer
+from whonetd.run.cli import main
+from whonetd.shell.replay import LogFrames, Pacer
 
 
 def _frames(seconds: float = 3.0) -> list[can.Message]:
@@ -160,7 +160,7 @@ def test_bad_frames_are_logged_rate_limited_not_per_frame(
             lines, key=lambda x: float(x.split()[0]) if isinstance(x, str) else x.timestamp - T0
         ),
     )
-    with caplog.at_level(logging.WARNING, logger="whonetd.app"):
+    with caplog.at_level(logging.WARNING, logger="whonetd.run.app"):
         assert main(["--replay", str(log), "--fast", "--model", "none"]) == 0
     warnings = [r.getMessage() for r in caplog.records if "did not decode" in r.getMessage()]
     assert len(warnings) == 1 and warnings[0].startswith("200 new frames that did not decode")

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from whonetd.errors import ConfigError
-from whonetd.server import FixServer, ServerThread, encode, parse_tcp_address
+from whonetd.shell.server import FixServer, ServerThread, encode, parse_tcp_address
 
 STATUS = {
     "uptime_s": 812.4,

@@ -13,8 +13,8 @@ from cantools.database.can import Database, Message, Signal
 from helpers import FORD_DBC, REFERENCE_CONFIG, REFERENCE_DBC, T0, encode, write_config
 
 from whonetd.config import load_config
-from whonetd.samples import GnssFix, WheelSpeeds, YawRate
-from whonetd.signals import Decoder
+from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
+from whonetd.core.signals import Decoder
 
 # The contract's table (section 3), typed in independently of dbc/whonet.dbc:
 # (message, id, [(signal, start, length, signed, scale, unit, min, max)]).

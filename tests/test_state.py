@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from whonetd.errors import StateError
-from whonetd.state import (
+from whonetd.shell.state import (
     STATE_CLASS,
     STATE_FORMAT,
     default_state_path,
@@ -95,7 +95,7 @@ def test_corrupt_file_is_set_aside_with_one_warning(
 ) -> None:
     path = tmp_path / "state.json"
     path.write_bytes(content)
-    with caplog.at_level(logging.WARNING, logger="whonetd.state"):
+    with caplog.at_level(logging.WARNING, logger="whonetd.shell.state"):
         assert load_state(path, SAVED_UNIX + 0.5, required=("lat", "lon")) is None
     aside = tmp_path / "state.json.corrupt-20261212T100000Z"
     assert not path.exists()

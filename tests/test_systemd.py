@@ -128,7 +128,7 @@ model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 14)])
 model.ir_version = 8
 session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
 print(session.run(None, {"x": np.ones((5, 2, 40), np.float32)})[0].shape)
-import can, pyproj, whonetd.server
+import can, pyproj, whonetd.shell.server
 """
 
 

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from whonetd.geodesy import WGS84
-from whonetd.model import FEATURES, NUMPY_NETS, load_model, parameter_count
-from whonetd.train import (
+from whonetd.core.geodesy import WGS84
+from whonetd.core.model import FEATURES, NUMPY_NETS, load_model, parameter_count
+from whonetd.learn.train import (
     build_training_set,
     drive_from_arrays,
     drive_scales,
@@ -25,7 +25,7 @@ TRUE_RADIUS_M = 0.305
 
 @dataclass
 class Seconds:
-    """Stand-in for whonetd.dataset.LogSeconds."""
+    """Stand-in for whonetd.learn.dataset.LogSeconds."""
 
     features: np.ndarray
     rear_rad: np.ndarray
@@ -181,7 +181,7 @@ def test_feature_range_covers_valid_seconds_only():
 
 def test_torch_parameter_counts_match_table2_plus_torch_bias():
     pytest.importorskip("torch")
-    from whonetd.nets import WhoNet
+    from whonetd.learn.nets import WhoNet
 
     keras_table2 = {"rnn": 8209, "gru": 24481, "lstm": 32617, "idnn": 3025}  # 72 units
     extra = {"rnn": 72, "gru": 3 * 72, "lstm": 4 * 72, "idnn": 0}  # torch's second bias
@@ -194,7 +194,7 @@ def test_torch_parameter_counts_match_table2_plus_torch_bias():
 @pytest.mark.parametrize("arch", ["rnn", "gru", "lstm", "idnn"])
 def test_torch_matches_numpy(arch):
     torch = pytest.importorskip("torch")
-    from whonetd.nets import WhoNet
+    from whonetd.learn.nets import WhoNet
 
     torch.manual_seed(0)
     net = WhoNet(arch, 16, seq_len=3).eval()
@@ -207,7 +207,7 @@ def test_torch_matches_numpy(arch):
 
 def tiny_run(seed: int, epochs: int = 15) -> tuple:
     """Train a small RNN on synthetic drives; return the result and the validation set."""
-    from whonetd.train import train_model
+    from whonetd.learn.train import train_model
 
     drives = [drive_from_arrays(f"d{i}", synthetic_drive(300, seed=i)) for i in range(4)]
     train, val = split_drives(drives, 0.25, seed=seed)
@@ -244,8 +244,8 @@ def test_training_is_deterministic():
 def test_tiny_training_exports_a_model_the_pipeline_loads(tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
-    from whonetd.model import Sidecar
-    from whonetd.train import export_onnx, write_sidecar
+    from whonetd.core.model import Sidecar
+    from whonetd.learn.train import export_onnx, write_sidecar
 
     result, va, radius, lo, hi = tiny_run(seed=0)
     assert result.parameters == parameter_count("rnn", 16)
@@ -278,7 +278,7 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
 
     from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
 
-    from whonetd.train import main
+    from whonetd.learn.train import main
 
     config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
     logs = [
@@ -304,7 +304,7 @@ def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):
     pytest.importorskip("torch")
     from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
 
-    from whonetd.train import main
+    from whonetd.learn.train import main
 
     config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
     log = write_asc(tmp_path / "a.asc", straight_drive(10, gnss=False))

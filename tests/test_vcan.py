@@ -147,7 +147,7 @@ path = "none"
         notify.bind(str(short_dir / "notify"))
         notify.settimeout(TIMEOUT_S)
         daemon = subprocess.Popen(
-            [sys.executable, "-m", "whonetd.cli", *command, "--socket", str(sock)],
+            [sys.executable, "-m", "whonetd.run.cli", *command, "--socket", str(sock)],
             stderr=stderr,
             env={**os.environ, "NOTIFY_SOCKET": str(short_dir / "notify")},
         )

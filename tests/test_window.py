@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from whonetd.samples import WheelSpeeds
-from whonetd.window import BIN_S, Window, grid_index
+from whonetd.core.samples import WheelSpeeds
+from whonetd.core.window import BIN_S, Window, grid_index
 
 T0 = 1765533600.0
 

@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from whonetd.cli import main as whonetd
 from whonetd.config import packaged_config_path
-from whonetd.geodesy import geodesic
+from whonetd.core.geodesy import geodesic
+from whonetd.run.cli import main as whonetd
 from whonetd.sim import simulate, write_drive
 
 OUTAGE_S = 120.0

@@ -4,7 +4,7 @@ Every path in the file is relative to the file itself. Validation errors raise
 :class:`~whonetd.errors.ConfigError` with a message that names the file and the key,
 e.g. ``whonetd.toml: [signals] wheel_fl: expected "MESSAGE.SIGNAL", got "speed"``.
 Whether a mapped signal exists in the DBC is checked where the DBC is loaded
-(:mod:`whonetd.signals`).
+(:mod:`whonetd.core.signals`).
 """
 
 from __future__ import annotations

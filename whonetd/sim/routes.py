@@ -25,7 +25,7 @@ from typing import Final
 
 import numpy as np
 
-from whonetd.metrics import CHALLENGING_GROUPS
+from whonetd.evaluation.metrics import CHALLENGING_GROUPS
 
 DS_M: Final = 0.5  # distance grid step, m
 DT_S: Final = 0.01  # physics time step, s (100 Hz)

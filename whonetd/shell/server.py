@@ -31,7 +31,7 @@ from datetime import UTC, datetime
 from typing import Any, Final
 
 from whonetd.errors import ConfigError
-from whonetd.ratelimit import RateLimitedLogger
+from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
 

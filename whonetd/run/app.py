@@ -1,6 +1,6 @@
 """The shell around the pipeline: builds it from the config, feeds it, publishes its fixes.
 
-Everything here moves data in and out; the estimation itself is in :mod:`whonetd.pipeline`.
+Everything here moves data in and out; the estimation itself is in :mod:`whonetd.core.pipeline`.
 Setup problems raise :class:`~whonetd.errors.WhonetError` subclasses, which the command
 line turns into one line and exit status 2.
 """
@@ -19,13 +19,13 @@ from typing import IO, Any
 
 from whonetd import __version__
 from whonetd.config import Config
+from whonetd.core.fix import Fix
+from whonetd.core.model import Corrector, PhysicsOnly, load_model
+from whonetd.core.pipeline import Outage, Pipeline
+from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError, LogError
-from whonetd.fix import Fix
-from whonetd.model import Corrector, PhysicsOnly, load_model
-from whonetd.pipeline import Outage, Pipeline
-from whonetd.ratelimit import RateLimitedLogger
-from whonetd.replay import LogFrames, Pacer
-from whonetd.signals import Decoder
+from whonetd.shell.ratelimit import RateLimitedLogger
+from whonetd.shell.replay import LogFrames, Pacer
 
 LOG = logging.getLogger(__name__)
 
@@ -224,7 +224,7 @@ async def replay(
     started = clock()
     socket_path = options.socket
     if socket_path is not None or options.tcp:
-        from whonetd.server import FixServer
+        from whonetd.shell.server import FixServer
 
         server = FixServer(
             unix_path=str(socket_path) if socket_path else None,

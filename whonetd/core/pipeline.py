@@ -19,14 +19,14 @@ from typing import Any, Final, Protocol
 
 from can import Message
 
-from whonetd.fix import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS, Fix
-from whonetd.fusion import Filter, FilterConfig, UpdateResult
-from whonetd.geodesy import LocalFrame
-from whonetd.model import Corrector, PhysicsOnly
-from whonetd.odometry import Odometry, OdometryStep
-from whonetd.samples import GnssFix, WheelSpeeds, YawRate
-from whonetd.signals import Decoder
-from whonetd.window import GRID_EPS_S, ClosedSecond, Window
+from whonetd.core.fix import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS, Fix
+from whonetd.core.fusion import Filter, FilterConfig, UpdateResult
+from whonetd.core.geodesy import LocalFrame
+from whonetd.core.model import Corrector, PhysicsOnly
+from whonetd.core.odometry import Odometry, OdometryStep
+from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
+from whonetd.core.signals import Decoder
+from whonetd.core.window import GRID_EPS_S, ClosedSecond, Window
 
 #: A silence longer than this between frames is not filled with fixes: the log was paused
 #: or the car was off; fixes resume on the grid after it (s).

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
-from whonetd.samples import WheelSpeeds, YawRate
+from whonetd.core.samples import WheelSpeeds, YawRate
 
 #: A yaw-rate sample older than this no longer stands for the current turn (s).
 YAW_STALE_S: Final = 0.2

@@ -529,7 +529,7 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 class NumpyNet:
     """A WhONet network in float64 numpy from torch-named weights; ``forward`` takes normalised x.
 
-    Weight names are those of :mod:`whonetd.nets` (``rnn.weight_ih_l0``, ..., ``head.weight``,
+    Weight names are those of :mod:`whonetd.learn.nets` (``rnn.weight_ih_l0``, ..., ``head.weight``,
     ``head.bias``); subclasses implement the hidden state of the last step.
     """
 

@@ -50,8 +50,7 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
-from whonetd.errors import WhonetError
-from whonetd.model import (
+from whonetd.core.model import (
     ARCHITECTURES,
     FEATURES,
     INPUT_NAME,
@@ -63,6 +62,7 @@ from whonetd.model import (
     load_model,
     sidecar_path,
 )
+from whonetd.errors import WhonetError
 
 LOG = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ MIN_SCALE_SECONDS: Final = 60  # a drive's own wheel scale needs this many label
 
 
 class LogArrays(Protocol):
-    """Per whole second of one log (what :func:`whonetd.dataset.log_seconds` returns)."""
+    """Per whole second of one log (what :func:`whonetd.learn.dataset.log_seconds` returns)."""
 
     features: np.ndarray  # (N, 40) float32 raw rad/s, wheel-major, oldest bin first
     rear_rad: np.ndarray  # (N,) integral of the mean rear wheel angular speed, rad
@@ -137,7 +137,7 @@ def gnss_displacement(
     heading change over the second, turns chords into arcs and removes the antenna's
     lever arm (module docstring). Without it the result is the plain signed chord.
     """
-    from whonetd.geodesy import WGS84
+    from whonetd.core.geodesy import WGS84
 
     lat1, lon1, lat2, lon2 = lat[:-1], lon[:-1], lat[1:], lon[1:]
     ok = np.isfinite(lat1) & np.isfinite(lon1) & np.isfinite(lat2) & np.isfinite(lon2)
@@ -332,8 +332,8 @@ def feature_range(drives: Sequence[Drive]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def normalise(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The run-time normalisation, for training (same guard: see whonetd.model.Normaliser)."""
-    from whonetd.model import Normaliser
+    """The run-time normalisation, for training (same guard: see whonetd.core.model.Normaliser)."""
+    from whonetd.core.model import Normaliser
 
     return Normaliser(lo, hi)(x)
 
@@ -375,7 +375,7 @@ def train_model(
     import torch
     from tqdm import tqdm
 
-    from whonetd.nets import WhoNet
+    from whonetd.learn.nets import WhoNet
 
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
@@ -676,8 +676,8 @@ def _describe_manifest(manifest: Path, logs: Sequence[Path]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Train and write the model pair; return the sidecar as written."""
-    from whonetd import dataset
     from whonetd.config import default_config_path, load_config
+    from whonetd.learn import dataset
 
     if args.seq_len < 1:
         raise WhonetError(f"--seq-len must be >= 1, got {args.seq_len}")

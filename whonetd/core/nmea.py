@@ -14,7 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Final
 
-from whonetd.samples import GnssFix
+from whonetd.core.samples import GnssFix
 
 KNOT_MPS: Final = 1852.0 / 3600.0
 """One knot in m/s."""

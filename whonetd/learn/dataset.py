@@ -17,14 +17,14 @@ from typing import Final
 import numpy as np
 
 from whonetd.config import Config
+from whonetd.core.model import PhysicsOnly
+from whonetd.core.odometry import OdometryStep
+from whonetd.core.pipeline import Pipeline
+from whonetd.core.samples import GnssFix
+from whonetd.core.signals import Decoder
+from whonetd.core.window import N_FEATURES, ClosedSecond
 from whonetd.errors import LogError
-from whonetd.model import PhysicsOnly
-from whonetd.odometry import OdometryStep
-from whonetd.pipeline import Pipeline
-from whonetd.replay import LogFrames
-from whonetd.samples import GnssFix
-from whonetd.signals import Decoder
-from whonetd.window import N_FEATURES, ClosedSecond
+from whonetd.shell.replay import LogFrames
 
 #: A boundary's GNSS position is interpolated only between fixes at most this far apart (s).
 MAX_GNSS_BRACKET_S: Final = 0.25

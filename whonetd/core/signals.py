@@ -26,8 +26,8 @@ from whonetd.config import (
     Config,
     normalise_unit,
 )
+from whonetd.core.samples import GnssFix, Sample, WheelSpeeds, YawRate
 from whonetd.errors import ConfigError, DbcError
-from whonetd.samples import GnssFix, Sample, WheelSpeeds, YawRate
 
 LOG = logging.getLogger(__name__)
 

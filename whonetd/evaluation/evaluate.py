@@ -1,14 +1,14 @@
 """whonet-eval: the paper's evaluation protocol (section 3.5) on held-out logs.
 
 Each log is cut into whole seconds through the daemon's own pipeline
-(:func:`whonetd.dataset.log_seconds`). The reference is the ground-truth CSV beside the log
+(:func:`whonetd.learn.dataset.log_seconds`). The reference is the ground-truth CSV beside the log
 (``LOG`` with ``.csv``, from whonet-sim) where there is one, else the log's own GNSS:
 
 - truth: the reference displacement of a second is the difference of ``distance_m``
   (linearly interpolated) at its two boundaries; positions and headings at the boundaries
   are the CSV's ``lat``/``lon``/``track_deg``, interpolated the same way (the CSV's ``t``
   and the seconds' ``t_end`` both count from the log's first frame);
-- GNSS: the signed displacement of equation 11 (:func:`whonetd.train.gnss_displacement`, the
+- GNSS: the signed displacement of equation 11 (:func:`whonetd.learn.train.gnss_displacement`, the
   trainer's label definition: geodesic between the boundary fixes projected on the filter's
   mid-second heading); boundary headings are the filter's, and the antenna positions are
   moved back to the rear axle by ``antenna_forward_m`` along them.
@@ -18,7 +18,7 @@ for the challenging groups, else 30, 60, 120 and 180 s); a sequence with a missi
 or reference-less second is skipped and counted. Per sequence and method, ``e`` = predicted
 minus reference displacement of each second; CRSE, CTE, the distance travelled (sum of
 |reference displacement|) and the 2-D error of the dead-reckoned end position follow
-(:mod:`whonetd.metrics`). Methods: ``physics`` (radius x rear rotation), ``calibrated``
+(:mod:`whonetd.evaluation.metrics`). Methods: ``physics`` (radius x rear rotation), ``calibrated``
 (radius refitted on the 300 s of reference before the sequence) and ``whonet`` (physics plus
 the model's correction, none while the model lacks ``seq_len`` seconds of history).
 """
@@ -38,10 +38,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from whonetd import metrics
 from whonetd.config import Config, default_config_path, load_config
 from whonetd.errors import ConfigError, LogError, WhonetError
-from whonetd.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
+from whonetd.evaluation import metrics
+from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
 
 LOG = logging.getLogger(__name__)
 
@@ -160,9 +160,9 @@ def dense_log(
     group: str,
     antenna_forward_m: float,
 ) -> EvalLog:
-    """Put a :class:`~whonetd.dataset.LogSeconds` and its reference on a dense second grid."""
-    from whonetd.geodesy import WGS84
-    from whonetd.train import gnss_displacement
+    """Put a :class:`~whonetd.learn.dataset.LogSeconds` and its reference on a dense second grid."""
+    from whonetd.core.geodesy import WGS84
+    from whonetd.learn.train import gnss_displacement
 
     idx = np.asarray(seconds.t_end, dtype=np.float64).round().astype(np.int64)
     n = int(idx[-1] - idx[0] + 1) if len(idx) else 0
@@ -334,7 +334,7 @@ class SequenceResult:
 
 def _local_path(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     """East/north metres of every point from the first one, along WGS84 geodesics."""
-    from whonetd.geodesy import WGS84
+    from whonetd.core.geodesy import WGS84
 
     az, _, dist = WGS84.inv(np.full(len(lat), lon[0]), np.full(len(lat), lat[0]), lon, lat)
     az = np.radians(np.asarray(az))
@@ -819,7 +819,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _read_one(job: tuple[Path, Config, str]) -> EvalLog:
     """Cut one log into seconds and attach its reference (runs in worker processes too)."""
-    from whonetd.dataset import log_seconds
+    from whonetd.learn.dataset import log_seconds
 
     path, config, group = job
     seconds = log_seconds(path, config)
@@ -870,7 +870,7 @@ def _json_ready(value: Any) -> Any:
 
 def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     """Evaluate the logs, write the report; return the report's JSON document."""
-    from whonetd.model import load_model
+    from whonetd.core.model import load_model
 
     config_path: Path = args.config or default_config_path()
     config = load_config(config_path)

@@ -3,7 +3,7 @@
 One recurrent layer (``nn.RNN`` tanh, ``nn.GRU`` or ``nn.LSTM``) or, for the IDNN, one tanh
 layer on the flattened ``seq_len*40`` window; dropout 0.05 on the hidden output; a linear
 head to one output (metres, linear as in contract section 6, not the paper's sigmoid).
-Parameter names match :class:`whonetd.model.NumpyNet` (``rnn.*``, ``hidden.*``, ``head.*``).
+Parameter names match :class:`whonetd.core.model.NumpyNet` (``rnn.*``, ``hidden.*``, ``head.*``).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from whonetd.model import ARCHITECTURES, FEATURES
+from whonetd.core.model import ARCHITECTURES, FEATURES
 
 DEFAULT_HIDDEN: Final = 72
 DEFAULT_DROPOUT: Final = 0.05

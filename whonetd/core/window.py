@@ -16,7 +16,7 @@ from typing import Final
 
 import numpy as np
 
-from whonetd.samples import WheelSpeeds
+from whonetd.core.samples import WheelSpeeds
 
 BIN_S: Final = 0.1
 BINS_PER_SECOND: Final = 10

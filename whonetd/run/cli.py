@@ -16,8 +16,8 @@ from pathlib import Path
 
 from whonetd import __version__
 from whonetd.config import Config, default_config_path, load_config
+from whonetd.core.pipeline import Outage
 from whonetd.errors import ConfigError, WhonetError
-from whonetd.pipeline import Outage
 
 EXIT_SETUP = 2
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
@@ -156,12 +156,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) -> int:
-    from whonetd.app import RunOptions, replay
+    from whonetd.run.app import RunOptions, replay
 
     if args.replay is None:
         if args.fast or args.speed is not None:
             raise ConfigError("command line: --fast and --speed pace a --replay, not the live bus")
-        from whonetd.daemon import run_live
+        from whonetd.run.daemon import run_live
 
         return run_live(config, args, outages)
     socket = args.socket or config.output.socket

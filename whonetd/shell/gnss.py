@@ -1,12 +1,12 @@
 """GNSS sources outside CAN for the live daemon: a gpsd client and an NMEA 0183 serial reader.
 
 Both are thin asyncio shells: ``await source.run(on_fix, stop)`` connects (or opens), turns what
-arrives into :class:`~whonetd.samples.GnssFix` records stamped with the receive time from an
+arrives into :class:`~whonetd.core.samples.GnssFix` records stamped with the receive time from an
 injectable clock (default :func:`time.time`, the host realtime clock that also stamps live CAN
 frames), calls ``on_fix`` for each one in the event loop's thread, and returns once ``stop``
 is set. A source that is absent or goes away is retried with capped exponential backoff; its
 ``state`` ("up"/"down") and ``counters`` can be read at any time. Bad input is counted, never
-raised. The parsing itself lives in pure code (:mod:`whonetd.nmea`, :func:`fix_from_tpv`).
+raised. The parsing itself lives in pure code (:mod:`whonetd.core.nmea`, :func:`fix_from_tpv`).
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ from collections.abc import Callable
 from typing import Any, Final
 
 from whonetd.config import GnssConfig
+from whonetd.core.nmea import NmeaParser
+from whonetd.core.samples import GnssFix
 from whonetd.errors import ConfigError
-from whonetd.nmea import NmeaParser
-from whonetd.ratelimit import RateLimitedLogger
-from whonetd.samples import GnssFix
+from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
 
@@ -357,7 +357,7 @@ class NmeaSerialReader:
     driven by the event loop (``loop.add_reader`` on the descriptor, no thread), so the parser
     and ``on_fix`` run in the loop's thread. Bytes are split into lines (a runaway line
     beyond ``max_line_bytes`` is dropped and counted), stamped with ``clock()`` when read and
-    fed to an :class:`~whonetd.nmea.NmeaParser`. A device that disappears (read error, hangup)
+    fed to an :class:`~whonetd.core.nmea.NmeaParser`. A device that disappears (read error, hangup)
     is reopened with capped exponential backoff. A plain file is read once to its end.
     """
 
@@ -394,7 +394,7 @@ class NmeaSerialReader:
 
     @property
     def counters(self) -> dict[str, int]:
-        """The reader's counters and the parser's (:data:`whonetd.nmea.COUNTERS`) in one dict."""
+        """The reader's counters and the parser's (:data:`~whonetd.core.nmea.COUNTERS`)."""
         return {**self.own_counters, **self.parser.counters}
 
     async def run(self, on_fix: OnFix, stop: asyncio.Event) -> None:

@@ -12,7 +12,7 @@ Phases, on one simulated drive (``whonet-sim --scenario mixed``) or a given log:
    cantools ``Database.decode_message`` of every frame, the least any DBC consumer does;
 2. replay from the file, as ``whonetd --replay LOG --fast`` does it (parsing included);
 3. the cost of one WhONet step (onnxruntime, and its numpy twin when ``onnx`` is there);
-4. the live path: whonetd's own :class:`~whonetd.daemon.Daemon` in a separate "daemon
+4. the live path: whonetd's own :class:`~whonetd.run.daemon.Daemon` in a separate "daemon
    side" process, reading python-can's virtual bus on which a load thread puts the frames
    at recorded pace (1x, then 10x), serving its real Unix socket to this process as the
    ``?WATCH`` client. It gives latency, CPU per core and resident memory.
@@ -51,8 +51,7 @@ from tqdm import tqdm
 
 from whonetd import __version__
 from whonetd.config import Config, load_config, packaged_config_path
-from whonetd.errors import ConfigError, WhonetError
-from whonetd.model import (
+from whonetd.core.model import (
     FEATURES,
     Corrector,
     NumpyCorrector,
@@ -61,10 +60,11 @@ from whonetd.model import (
     Sidecar,
     load_model,
 )
-from whonetd.pipeline import Pipeline
-from whonetd.replay import LogFrames
-from whonetd.signals import Decoder, load_databases
-from whonetd.window import ClosedSecond
+from whonetd.core.pipeline import Pipeline
+from whonetd.core.signals import Decoder, load_databases
+from whonetd.core.window import ClosedSecond
+from whonetd.errors import ConfigError, WhonetError
+from whonetd.shell.replay import LogFrames
 
 EXIT_SETUP: Final = 2
 SIM_SCENARIO: Final = "mixed"
@@ -89,7 +89,7 @@ SLOWEST_SHOWN: Final = 5
 IDLE_S: Final = 2.0
 #: Stand-in network when no model is shipped: the shipped recipe's architecture.
 STANDIN_ARCH: Final = ("rnn", 72, 2)
-#: ONNX gate blocks back to torch order (inverse of whonetd.train's torch -> ONNX order).
+#: ONNX gate blocks back to torch order (inverse of whonetd.learn.train's torch -> ONNX order).
 _ONNX_TO_TORCH: Final = {"rnn": (0,), "gru": (1, 0, 2), "lstm": (0, 2, 3, 1)}
 
 
@@ -157,7 +157,7 @@ def make_pipeline(
     config: Config, databases: list[tuple[Path, Any]], corrector: Corrector
 ) -> Pipeline:
     """A fresh pipeline on already-parsed DBCs and an already-loaded model (setup not timed)."""
-    from whonetd.app import build_pipeline
+    from whonetd.run.app import build_pipeline
 
     return build_pipeline(config, decoder=Decoder(config, databases), corrector=corrector)
 
@@ -300,7 +300,7 @@ def throughput(
 
 def replay_file(path: Path, config: Config, reps: int, progress: bool) -> dict[str, Any]:
     """``whonetd --replay LOG --fast`` (app.replay: parsing, setup, pipeline) against parsing."""
-    from whonetd.app import RunOptions, replay
+    from whonetd.run.app import RunOptions, replay
 
     options = RunOptions(replay=path, fast=True)
     walls: list[float] = []
@@ -328,7 +328,7 @@ def replay_file(path: Path, config: Config, reps: int, progress: bool) -> dict[s
         "parse_frames_per_s": frames / statistics.median(parse_walls),
         "replay_wall_s": walls,
         "parse_wall_s": parse_walls,
-        "method": "asyncio.run(whonetd.app.replay(config, --fast)) per repetition, setup "
+        "method": "asyncio.run(whonetd.run.app.replay(config, --fast)) per repetition, setup "
         "(DBC, model) included; parse = LogFrames alone",
     }
 
@@ -380,8 +380,8 @@ def standin_corrector(
     wheel_radius_m: float,
 ) -> tuple[OnnxCorrector, NumpyCorrector, dict[str, Any]]:
     """A random-weight network of the shipped recipe's shape and its numpy twin (step cost)."""
-    from whonetd.model import NUMPY_NETS
-    from whonetd.train import onnx_model_bytes  # needs the onnx package
+    from whonetd.core.model import NUMPY_NETS
+    from whonetd.learn.train import onnx_model_bytes  # needs the onnx package
 
     arch, hidden, seq_len = STANDIN_ARCH
     rng = np.random.default_rng(0)
@@ -412,7 +412,7 @@ def numpy_twin(model_path: Path, sidecar: Sidecar) -> NumpyCorrector:
     import onnx
     from onnx import numpy_helper
 
-    from whonetd.model import NUMPY_NETS
+    from whonetd.core.model import NUMPY_NETS
 
     graph = onnx.load_from_string(model_path.read_bytes()).graph
     init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
@@ -787,8 +787,8 @@ def _cpu_percent(a: _Sample, b: _Sample) -> float:
 
 async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     """Run whonetd's live Daemon on a virtual bus fed by the load thread, measured."""
-    from whonetd.daemon import Daemon, DaemonOptions
-    from whonetd.live import bus_filters
+    from whonetd.run.daemon import Daemon, DaemonOptions
+    from whonetd.shell.live import bus_filters
 
     config, _note = resolve_config(Path(spec["config"]) if spec["config"] else None, spec["model"])
     config = config.with_changes(state=None)  # never touch a state file
@@ -886,7 +886,8 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
     warm = next((x for x in samples[1:-1] if x.t_s >= WARMUP_S / speed), first)
     return {
         "speed": speed,
-        "path": "whonetd.daemon.Daemon (LiveBus reader thread, ticker, FixServer) on python-can's "
+        "path": "whonetd.run.daemon.Daemon (LiveBus reader thread, ticker, FixServer) on "
+        "python-can's "
         "virtual bus",
         "wall_s": last.t_s,
         "frames_sent": generator.sent,
@@ -996,7 +997,7 @@ def live_run(
         spec_path = workdir / "spec.json"
         spec_path.write_text(json.dumps(spec), encoding="utf-8")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "whonetd.bench", "--daemon-side", str(spec_path)],
+            [sys.executable, "-m", "whonetd.bench.bench", "--daemon-side", str(spec_path)],
             stdout=subprocess.PIPE,
             text=True,
         )
@@ -1203,7 +1204,7 @@ def git_commit() -> dict[str, Any]:
 
 
 LATENCY_METHOD: Final = (
-    "whonetd's live Daemon (whonetd.daemon: LiveBus reader thread handing frames to the "
+    "whonetd's live Daemon (whonetd.run.daemon: LiveBus reader thread handing frames to the "
     "asyncio loop, Pipeline.feed, Publisher, FixServer, its 10 Hz tick) in a separate "
     "daemon-side process, its bus factory opening python-can's virtual bus; a load thread "
     "there sends the log's mapped frames at recorded pace (1x; 10x for the second run); the "

@@ -37,8 +37,8 @@ from can import Message
 
 from whonetd.config import CanConfig
 from whonetd.errors import ConfigError
-from whonetd.gnss import Backoff
-from whonetd.ratelimit import RateLimitedLogger
+from whonetd.shell.gnss import Backoff
+from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """The live daemon: bus and GNSS in, fixes out on the socket, state kept across restarts.
 
-:class:`Daemon` is the asyncio shell around one :class:`~whonetd.pipeline.Pipeline`. Frames
-from :class:`~whonetd.live.LiveBus` and fixes from a gpsd or NMEA source are fed in time
+:class:`Daemon` is the asyncio shell around one :class:`~whonetd.core.pipeline.Pipeline`. Frames
+from :class:`~whonetd.shell.live.LiveBus` and fixes from a gpsd or NMEA source are fed in time
 order on the event loop's thread; a tick every ``1/rate_hz`` s of the clock advances the
 pipeline to ``now - latency margin`` so fixes keep coming while the bus is silent (the
 pipeline emits each grid time once, whoever triggers it). The clock is the frames' clock,
@@ -31,17 +31,18 @@ from typing import Any, Final
 
 from can import Message
 
-from whonetd import __version__, notify, state
-from whonetd.app import BadDataLog, JsonlSink, Publisher, build_pipeline, status_of
+from whonetd import __version__
 from whonetd.config import GNSS_ROLES, Config
+from whonetd.core.fix import Fix
+from whonetd.core.pipeline import Outage, Pipeline
+from whonetd.core.samples import GnssFix
+from whonetd.core.signals import Decoder
 from whonetd.errors import StateError
-from whonetd.fix import Fix
-from whonetd.gnss import GpsdClient, NmeaSerialReader, source_from_config
-from whonetd.live import BusFactory, LiveBus, bus_factory
-from whonetd.pipeline import Outage, Pipeline
-from whonetd.ratelimit import RateLimitedLogger
-from whonetd.samples import GnssFix
-from whonetd.signals import Decoder
+from whonetd.run.app import BadDataLog, JsonlSink, Publisher, build_pipeline, status_of
+from whonetd.shell import notify, state
+from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
+from whonetd.shell.live import BusFactory, LiveBus, bus_factory
+from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
 
@@ -420,7 +421,7 @@ class Daemon:
         if self.options.socket is None and self.options.tcp is None:
             LOG.warning("no [output] socket or tcp configured: fixes go nowhere but JSONL")
             return
-        from whonetd.server import FixServer
+        from whonetd.shell.server import FixServer
 
         self.server = FixServer(
             unix_path=self.options.socket,

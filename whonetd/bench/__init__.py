@@ -1,0 +1,1 @@
+"""whonet-bench: throughput, latency, CPU, memory and model-step figures."""

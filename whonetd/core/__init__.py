@@ -1,0 +1,1 @@
+"""The pure core: decode, window, odometry, model, filter and fix. No I/O, no clock."""

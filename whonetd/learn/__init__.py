@@ -1,0 +1,1 @@
+"""Learning: datasets, labels, networks, training and ONNX export."""

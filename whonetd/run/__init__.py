@@ -1,0 +1,1 @@
+"""Entry points: replay and the daemon, the command lines."""

@@ -1,0 +1,1 @@
+"""The shell: moves data in and out (logs, live bus, GNSS sources, socket, state)."""
