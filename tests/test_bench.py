@@ -18,7 +18,8 @@ import pytest
 from helpers import straight_drive
 
 from whonetd.bench import bench
-from whonetd.core.model import FEATURES, Sidecar, load_model
+from whonetd.core.layout import FEATURES
+from whonetd.core.model import Sidecar, load_model
 
 CONTRACT_KEYS = (
     "pipeline_frames_per_s",

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from whonetd.core.layout import FEATURES
 from whonetd.core.model import (
-    FEATURES,
     NUMPY_NETS,
     NumpyCorrector,
     PhysicsOnly,

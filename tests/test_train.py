@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from whonetd.core.geodesy import WGS84
-from whonetd.core.model import FEATURES, NUMPY_NETS, load_model, parameter_count
+from whonetd.core.layout import FEATURES
+from whonetd.core.model import NUMPY_NETS, load_model, parameter_count
 from whonetd.learn.train import (
     build_training_set,
     drive_from_arrays,

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from whonetd.core.layout import BIN_S
 from whonetd.core.samples import WheelSpeeds
-from whonetd.core.window import BIN_S, Window, grid_index
+from whonetd.core.window import Window, grid_index
 
 T0 = 1765533600.0
 

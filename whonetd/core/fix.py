@@ -11,11 +11,9 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Final
 
+from whonetd.core.layout import MODE_2D
+
 DEVICE: Final = "whonetd"
-MODE_NO_FIX: Final = 1
-MODE_2D: Final = 2
-STATUS_GNSS: Final = 6
-STATUS_DR: Final = 5
 
 
 @dataclass(frozen=True, slots=True)

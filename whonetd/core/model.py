@@ -29,14 +29,18 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
+from whonetd.core.layout import (
+    BINS_PER_SECOND,
+    CORRECTOR_PHYSICS,
+    CORRECTOR_WHONET,
+    FEATURES,
+    WHEEL_ORDER,
+    WINDOW_S,
+)
 from whonetd.errors import ModelError
 
 LOG = logging.getLogger(__name__)
 
-FEATURES: Final = 40  # 4 wheels x 10 bins of 0.1 s
-SAMPLE_RATE_HZ: Final = 10
-WINDOW_S: Final = 1
-WHEEL_ORDER: Final = ("fl", "fr", "rl", "rr")
 ARCHITECTURES: Final = ("rnn", "gru", "lstm", "idnn")
 RADIUS_WARN_FRACTION: Final = 0.05  # sidecar radius this far from the config's: another car
 INPUT_NAME: Final = "wheels"
@@ -110,7 +114,7 @@ class Sidecar:
     architecture: str = "rnn"
     hidden_units: int | None = None
     format: int = 1
-    sample_rate_hz: int = SAMPLE_RATE_HZ
+    sample_rate_hz: int = BINS_PER_SECOND
     window_s: int = WINDOW_S
     wheel_order: tuple[str, ...] = WHEEL_ORDER
     parameters: int | None = None
@@ -133,9 +137,9 @@ class Sidecar:
         if not _is_int(seq_len) or seq_len < 1:
             raise ModelError(f"{source}: seq_len must be an integer >= 1, got {_describe(seq_len)}")
         rate = data["sample_rate_hz"]
-        if not _is_number(rate) or rate != SAMPLE_RATE_HZ:
+        if not _is_number(rate) or rate != BINS_PER_SECOND:
             raise ModelError(
-                f"{source}: sample_rate_hz must be {SAMPLE_RATE_HZ}, got {_describe(rate)}"
+                f"{source}: sample_rate_hz must be {BINS_PER_SECOND}, got {_describe(rate)}"
             )
         window = data["window_s"]
         if not _is_number(window) or window != WINDOW_S:
@@ -249,7 +253,7 @@ class Corrector(Protocol):
 class PhysicsOnly:
     """No neural correction: the physics displacement stands (``--model none``)."""
 
-    name: str = "physics"
+    name: str = CORRECTOR_PHYSICS
     seq_len: int = 1
     radius_m: float | None = None
 
@@ -271,7 +275,7 @@ def _check_steps(steps: np.ndarray, seq_len: int) -> None:
 class OnnxCorrector:
     """WhONet through onnxruntime: CPU provider, one thread, input and output bound once."""
 
-    name: str = "whonet"
+    name: str = CORRECTOR_WHONET
 
     def __init__(self, onnx_bytes: bytes, sidecar: Sidecar, source: str) -> None:
         """Open the session from bytes (so external data cannot resolve) and check its shape."""
@@ -633,7 +637,7 @@ NUMPY_NETS: Final[dict[str, type[NumpyNet]]] = {
 class NumpyCorrector:
     """The same corrector as :class:`OnnxCorrector` computed by a :class:`NumpyNet`."""
 
-    name: str = "whonet"
+    name: str = CORRECTOR_WHONET
 
     def __init__(self, net: NumpyNet, sidecar: Sidecar) -> None:
         """Wrap ``net`` with the sidecar's normalisation."""

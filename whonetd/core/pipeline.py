@@ -19,9 +19,10 @@ from typing import Any, Final, Protocol
 
 from can import Message
 
-from whonetd.core.fix import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS, Fix
+from whonetd.core.fix import Fix
 from whonetd.core.fusion import Filter, FilterConfig, UpdateResult
 from whonetd.core.geodesy import LocalFrame
+from whonetd.core.layout import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS
 from whonetd.core.model import Corrector, PhysicsOnly
 from whonetd.core.odometry import Odometry, OdometryStep
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate

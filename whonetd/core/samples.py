@@ -9,9 +9,6 @@ counter-clockwise positive seen from above (a left turn is positive).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
-
-WHEELS: Final = ("fl", "fr", "rl", "rr")
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,16 +16,16 @@ from typing import Final
 
 import numpy as np
 
+from whonetd.core.layout import BIN_S, BINS_PER_SECOND, FEATURES, WHEEL_ORDER, wheel_features
 from whonetd.core.samples import WheelSpeeds
 
-BIN_S: Final = 0.1
-BINS_PER_SECOND: Final = 10
-N_FEATURES: Final = 4 * BINS_PER_SECOND
 #: A second with more empty bins than this is not fit for the model.
 MAX_EMPTY_BINS: Final = 3
 #: A frame this close to a grid point counts as stamped at it (s): above float64's
 #: resolution of POSIX timestamps (0.24 us), below any CAN frame spacing.
 GRID_EPS_S: Final = 1e-5
+_RL: Final = wheel_features("rl")
+_RR: Final = wheel_features("rr")
 
 
 def grid_index(t: float, t0: float, step_s: float) -> int:
@@ -55,7 +55,7 @@ class Window:
         self._sums = [0.0, 0.0, 0.0, 0.0]
         self._count = 0
         self._last = (0.0, 0.0, 0.0, 0.0)
-        self._second = np.zeros((4, BINS_PER_SECOND), dtype=np.float32)
+        self._second = np.zeros((len(WHEEL_ORDER), BINS_PER_SECOND), dtype=np.float32)
         self._empty = 0
         self._seen_any = False
         self._seconds: deque[np.ndarray] = deque(maxlen=max(1, seq_len))
@@ -112,10 +112,11 @@ class Window:
         self._second[:, k] = self._last
         if k != BINS_PER_SECOND - 1:
             return None
-        features = self._second.reshape(N_FEATURES).copy()
+        features = self._second.reshape(FEATURES).copy()
         valid = self._seen_any and self._empty <= MAX_EMPTY_BINS
         self._empty = 0
         self._seconds.append(features)
-        rear = float((features[20:30].sum() + features[30:40].sum()) * 0.5 * BIN_S)
+        rear_sum = features[_RL].sum() + features[_RR].sum()
+        rear = float(rear_sum * 0.5 * BIN_S)
         steps = np.stack(self._seconds) if len(self._seconds) == self.seq_len else None
         return ClosedSecond(b // BINS_PER_SECOND, features, rear, valid, steps)

@@ -39,6 +39,7 @@ from typing import Any, Final
 import numpy as np
 
 from whonetd.config import Config, default_config_path, load_config
+from whonetd.core.layout import FEATURES
 from whonetd.errors import ConfigError, LogError, WhonetError
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
@@ -176,7 +177,7 @@ def dense_log(
         out[pos] = values
         return out
 
-    features = np.zeros((n, np.shape(seconds.features)[1] if len(idx) else 40), np.float32)
+    features = np.zeros((n, np.shape(seconds.features)[1] if len(idx) else FEATURES), np.float32)
     features[pos] = seconds.features
     valid = np.zeros(n, dtype=bool)
     valid[pos] = np.asarray(seconds.valid, dtype=bool)

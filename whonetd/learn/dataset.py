@@ -17,12 +17,13 @@ from typing import Final
 import numpy as np
 
 from whonetd.config import Config
+from whonetd.core.layout import FEATURES
 from whonetd.core.model import PhysicsOnly
 from whonetd.core.odometry import OdometryStep
 from whonetd.core.pipeline import Pipeline
 from whonetd.core.samples import GnssFix
 from whonetd.core.signals import Decoder
-from whonetd.core.window import N_FEATURES, ClosedSecond
+from whonetd.core.window import ClosedSecond
 from whonetd.errors import LogError
 from whonetd.shell.replay import LogFrames
 
@@ -132,7 +133,7 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
     features = (
         np.stack([s.features for s in seconds]).astype(np.float32)
         if n
-        else np.zeros((0, N_FEATURES), dtype=np.float32)
+        else np.zeros((0, FEATURES), dtype=np.float32)
     )
     boundaries = np.concatenate([t_end[:1] - 1.0, t_end]) + t0 if n else np.zeros(0)
     lat, lon = _interpolate_gnss(

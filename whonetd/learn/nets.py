@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from whonetd.core.model import ARCHITECTURES, FEATURES
+from whonetd.core.layout import FEATURES
+from whonetd.core.model import ARCHITECTURES
 
 DEFAULT_HIDDEN: Final = 72
 DEFAULT_DROPOUT: Final = 0.05

@@ -50,14 +50,11 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
+from whonetd.core.layout import BINS_PER_SECOND, FEATURES, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
-    FEATURES,
     INPUT_NAME,
     OUTPUT_NAME,
-    SAMPLE_RATE_HZ,
-    WHEEL_ORDER,
-    WINDOW_S,
     Sidecar,
     load_model,
     sidecar_path,
@@ -744,7 +741,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         architecture=args.arch,
         hidden_units=args.hidden,
         format=1,
-        sample_rate_hz=SAMPLE_RATE_HZ,
+        sample_rate_hz=BINS_PER_SECOND,
         window_s=WINDOW_S,
         wheel_order=WHEEL_ORDER,
         parameters=result.parameters,
