@@ -683,6 +683,21 @@ _COLOURS: Final = {
 _STYLES: Final = {"physics": "--", "calibrated": "-.", "whonet": "-", "whonet_calibrated": ":"}
 
 
+#: The one line whonet-eval says when it writes the report without figures.
+FIGURES_SKIPPED: Final = (
+    "figures skipped: matplotlib is not installed (pip install 'whonetd[plots]')"
+)
+
+
+def plots_available() -> bool:
+    """Whether matplotlib (the ``plots`` extra) can be imported."""
+    try:
+        import matplotlib  # noqa: F401 - only probing that the extra is installed
+    except ImportError:
+        return False
+    return True
+
+
 def write_figures(
     out: Path, results: Sequence[SequenceResult], methods: Sequence[str]
 ) -> list[str]:
@@ -959,7 +974,13 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     if corrector is not None:
         meta["model_seq_len"] = int(corrector.seq_len)
     shown = [*methods, *EXTRA_METHODS] if corrector is not None else methods
-    figures = [] if args.no_figures or not results else write_figures(out, results, shown)
+    figures: list[str] = []
+    if not args.no_figures and results:
+        if plots_available():
+            figures = write_figures(out, results, shown)
+        else:
+            meta["figures_skipped"] = FIGURES_SKIPPED
+            print(f"whonet-eval: {FIGURES_SKIPPED}", file=sys.stderr)
     meta["figures"] = figures
     document: dict[str, Any] = {"results": rows, "meta": meta}
     if extra_rows:

@@ -37,6 +37,7 @@ onnxscript, works offline, and the same weights always give the same bytes.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import math
@@ -671,6 +672,18 @@ def _describe_manifest(manifest: Path, logs: Sequence[Path]) -> dict[str, Any]:
     return out
 
 
+def require_train_extra() -> None:
+    """Fail in one line, before any work, when torch or onnx (the ``train`` extra) is absent."""
+    for name in ("torch", "onnx"):
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            raise WhonetError(
+                f"training needs the train extra ({name} is not installed): "
+                "pip install 'whonetd[train]'"
+            ) from None
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Train and write the model pair; return the sidecar as written."""
     from whonetd.config import default_config_path, load_config
@@ -680,6 +693,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise WhonetError(f"--seq-len must be >= 1, got {args.seq_len}")
     if not 0 <= args.val_fraction < 1:
         raise WhonetError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    require_train_extra()
     config_path = args.config or default_config_path()
     config = load_config(config_path)
     progress = not args.no_progress
