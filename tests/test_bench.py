@@ -154,7 +154,7 @@ def test_missing_model_is_one_line_and_status_2(tmp_path):
 @pytest.mark.parametrize("arch", ["rnn", "gru", "lstm", "idnn"])
 def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
     pytest.importorskip("onnx")
-    from whonetd.learn.train import onnx_model_bytes, write_sidecar
+    from whonetd.learn.export import onnx_model_bytes, write_sidecar
 
     rng = np.random.default_rng(3)
     hidden, seq_len = 8, 2
@@ -193,7 +193,7 @@ def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
 
 def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
     pytest.importorskip("onnx")
-    from whonetd.learn.train import onnx_model_bytes, write_sidecar
+    from whonetd.learn.export import onnx_model_bytes, write_sidecar
 
     standin, _twin, _note = bench.standin_corrector(0.30)
     path = tmp_path / "whonet.onnx"

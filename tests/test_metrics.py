@@ -11,6 +11,7 @@ from pyproj import Geod
 
 from whonetd.evaluation import metrics
 from whonetd.evaluation.evaluate import EvalLog, evaluate_log
+from whonetd.learn.labels import fit_radius
 
 GEOD = Geod(ellps="WGS84")
 
@@ -137,11 +138,11 @@ def test_fit_radius_recovers_a_known_radius():
     rng = np.random.default_rng(3)
     theta = rng.uniform(0.0, 90.0, 300)
     d = 0.3123 * theta + rng.normal(0.0, 0.05, 300)
-    assert metrics.fit_radius(d, theta) == pytest.approx(0.3123, abs=2e-4)
+    assert fit_radius(d, theta) == pytest.approx(0.3123, abs=2e-4)
     d[5] = np.nan  # ignored
-    assert metrics.fit_radius(d, theta) == pytest.approx(0.3123, abs=2e-4)
-    assert metrics.fit_radius(d[:3], theta[:3], min_rotation_rad=1e6) is None
-    assert metrics.fit_radius(np.zeros(4), np.zeros(4)) is None
+    assert fit_radius(d, theta) == pytest.approx(0.3123, abs=2e-4)
+    assert fit_radius(d[:3], theta[:3], min_rotation_rad=1e6) is None
+    assert fit_radius(np.zeros(4), np.zeros(4)) is None
 
 
 def test_calibrated_method_refits_on_the_300_s_before_each_sequence():

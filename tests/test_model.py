@@ -22,7 +22,7 @@ from whonetd.errors import ModelError
 
 onnx = pytest.importorskip("onnx")
 
-from whonetd.learn.train import onnx_model_bytes  # noqa: E402  (needs the onnx package)
+from whonetd.learn.export import onnx_model_bytes  # noqa: E402  (needs the onnx package)
 
 ARCHS = ("rnn", "gru", "lstm", "idnn")
 HIDDEN = 8

@@ -10,16 +10,14 @@ import pytest
 from whonetd.core.geodesy import WGS84
 from whonetd.core.layout import FEATURES
 from whonetd.core.model import NUMPY_NETS, load_model, parameter_count
-from whonetd.learn.train import (
-    build_training_set,
+from whonetd.learn.labels import (
+    RADIUS_TRIM_M,
     drive_from_arrays,
     drive_scales,
-    feature_range,
     fit_radius,
     gnss_displacement,
-    normalise,
-    split_drives,
 )
+from whonetd.learn.windows import build_training_set, feature_range, normalise, split_drives
 
 TRUE_RADIUS_M = 0.305
 
@@ -117,7 +115,9 @@ def test_fit_radius_least_squares_ignores_gnss_jumps():
     theta = np.linspace(1.0, 100.0, 500)
     gnss = 0.31 * theta
     gnss[::50] += 25.0  # ten jumps
-    assert fit_radius(gnss, theta) == pytest.approx(0.31, rel=1e-9)
+    assert fit_radius(gnss, theta, trim_m=RADIUS_TRIM_M) == pytest.approx(0.31, rel=1e-9)
+    assert fit_radius(gnss, theta) == pytest.approx(0.3168, abs=1e-4), "untrimmed: the jumps pull"
+    assert fit_radius(np.zeros(4), np.zeros(4)) is None
 
 
 def test_labels_are_gnss_minus_physics_and_windows_need_valid_history():
@@ -148,6 +148,7 @@ def test_drive_scales_take_each_drives_tyres_out_of_the_label():
     bigger = replace(base, name="b", gnss_m=base.gnss_m * 1.01)  # 1 % larger tyres
     short = replace(base, name="c", usable=base.usable & (np.arange(200) < 30))
     radius = fit_radius(base.gnss_m[base.usable], base.rear_rad[base.usable])
+    assert radius is not None
     scales = drive_scales([base, bigger, short], radius)
     assert scales[0] == pytest.approx(1.0, abs=1e-6)
     assert scales[1] == pytest.approx(1.01, abs=1e-6)
@@ -208,7 +209,7 @@ def test_torch_matches_numpy(arch):
 
 def tiny_run(seed: int, epochs: int = 15) -> tuple:
     """Train a small RNN on synthetic drives; return the result and the validation set."""
-    from whonetd.learn.train import train_model
+    from whonetd.learn.loop import train_model
 
     drives = [drive_from_arrays(f"d{i}", synthetic_drive(300, seed=i)) for i in range(4)]
     train, val = split_drives(drives, 0.25, seed=seed)
@@ -216,6 +217,7 @@ def tiny_run(seed: int, epochs: int = 15) -> tuple:
         np.concatenate([d.gnss_m[d.usable] for d in train]),
         np.concatenate([d.rear_rad[d.usable] for d in train]),
     )
+    assert radius is not None
     tr, va = build_training_set(train, 2, radius), build_training_set(val, 2, radius)
     lo, hi = feature_range(train)
     result = train_model(
@@ -246,7 +248,7 @@ def test_tiny_training_exports_a_model_the_pipeline_loads(tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
     from whonetd.core.model import Sidecar
-    from whonetd.learn.train import export_onnx, write_sidecar
+    from whonetd.learn.export import export_onnx, write_sidecar
 
     result, va, radius, lo, hi = tiny_run(seed=0)
     assert result.parameters == parameter_count("rnn", 16)

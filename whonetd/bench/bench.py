@@ -89,7 +89,7 @@ SLOWEST_SHOWN: Final = 5
 IDLE_S: Final = 2.0
 #: Stand-in network when no model is shipped: the shipped recipe's architecture.
 STANDIN_ARCH: Final = ("rnn", 72, 2)
-#: ONNX gate blocks back to torch order (inverse of whonetd.learn.train's torch -> ONNX order).
+#: ONNX gate blocks back to torch order (inverse of whonetd.learn.export's torch -> ONNX order).
 _ONNX_TO_TORCH: Final = {"rnn": (0,), "gru": (1, 0, 2), "lstm": (0, 2, 3, 1)}
 
 
@@ -381,7 +381,7 @@ def standin_corrector(
 ) -> tuple[OnnxCorrector, NumpyCorrector, dict[str, Any]]:
     """A random-weight network of the shipped recipe's shape and its numpy twin (step cost)."""
     from whonetd.core.model import NUMPY_NETS
-    from whonetd.learn.train import onnx_model_bytes  # needs the onnx package
+    from whonetd.learn.export import onnx_model_bytes  # needs the onnx package
 
     arch, hidden, seq_len = STANDIN_ARCH
     rng = np.random.default_rng(0)

@@ -8,7 +8,7 @@ Each log is cut into whole seconds through the daemon's own pipeline
   (linearly interpolated) at its two boundaries; positions and headings at the boundaries
   are the CSV's ``lat``/``lon``/``track_deg``, interpolated the same way (the CSV's ``t``
   and the seconds' ``t_end`` both count from the log's first frame);
-- GNSS: the signed displacement of equation 11 (:func:`whonetd.learn.train.gnss_displacement`, the
+- GNSS: the signed displacement of equation 11 (:func:`whonetd.learn.labels.gnss_displacement`, the
   trainer's label definition: geodesic between the boundary fixes projected on the filter's
   mid-second heading); boundary headings are the filter's, and the antenna positions are
   moved back to the rear axle by ``antenna_forward_m`` along them.
@@ -43,6 +43,7 @@ from whonetd.core.layout import FEATURES
 from whonetd.errors import ConfigError, LogError, WhonetError
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
+from whonetd.learn.labels import fit_radius
 
 LOG = logging.getLogger(__name__)
 
@@ -163,7 +164,7 @@ def dense_log(
 ) -> EvalLog:
     """Put a :class:`~whonetd.learn.dataset.LogSeconds` and its reference on a dense second grid."""
     from whonetd.core.geodesy import WGS84
-    from whonetd.learn.train import gnss_displacement
+    from whonetd.learn.labels import gnss_displacement
 
     idx = np.asarray(seconds.t_end, dtype=np.float64).round().astype(np.int64)
     n = int(idx[-1] - idx[0] + 1) if len(idx) else 0
@@ -403,8 +404,8 @@ def _score(
     span = slice(s, s + length)
     before = slice(max(0, s - CALIBRATION_WINDOW_S), s)
     fit = usable[before]
-    radius = metrics.fit_radius(
-        log.ref_m[before][fit], log.rear_rad[before][fit], MIN_FIT_ROTATION_RAD
+    radius = fit_radius(
+        log.ref_m[before][fit], log.rear_rad[before][fit], min_rotation_rad=MIN_FIT_ROTATION_RAD
     )
     rear = log.rear_rad[span]
     predicted = {
@@ -416,7 +417,9 @@ def _score(
         corrected = physics_radius_m * log.rear_rad + corrections
         predicted["whonet"] = corrected[span]
         radii["whonet"] = physics_radius_m
-        scale = metrics.fit_radius(log.ref_m[before][fit], corrected[before][fit], MIN_FIT_TRAVEL_M)
+        scale = fit_radius(
+            log.ref_m[before][fit], corrected[before][fit], min_rotation_rad=MIN_FIT_TRAVEL_M
+        )
         predicted["whonet_calibrated"] = (scale or 1.0) * corrected[span]
         radii["whonet_calibrated"] = (scale or 1.0) * physics_radius_m
     dpsi = log.dpsi_rad[span].copy()

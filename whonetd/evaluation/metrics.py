@@ -81,25 +81,6 @@ def stats(values: Sequence[float] | np.ndarray) -> dict[str, float]:
     }
 
 
-def fit_radius(
-    reference_m: np.ndarray, rear_rad: np.ndarray, min_rotation_rad: float = 0.0
-) -> float | None:
-    """Least-squares rolling radius argmin_r sum (d - r*theta)^2 = sum d*theta / sum theta^2, m.
-
-    ``reference_m`` the reference displacement of each second, ``rear_rad`` the rear wheels'
-    rotation over it. Non-finite pairs are ignored. None when the wheels turned less than
-    ``min_rotation_rad`` in total (too little travel to fit a radius on).
-    """
-    d = np.asarray(reference_m, dtype=np.float64)
-    th = np.asarray(rear_rad, dtype=np.float64)
-    keep = np.isfinite(d) & np.isfinite(th)
-    d, th = d[keep], th[keep]
-    den = float(th @ th)
-    if den <= 0.0 or float(np.sum(np.abs(th))) < max(min_rotation_rad, 0.0):
-        return None
-    return float(d @ th) / den
-
-
 def dead_reckon(
     displacement_m: np.ndarray,
     dpsi_rad: np.ndarray,

@@ -1,0 +1,117 @@
+"""The torch training loop: Adamax on MAE with the paper's Table 3 settings, early stopping."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+LEARNING_RATE: Final = 0.0007  # Adamax, Table 3
+BATCH_SIZE: Final = 128  # Table 3
+DROPOUT: Final = 0.05  # Table 3
+HIDDEN_UNITS: Final = 72  # Table 3
+
+
+@dataclass
+class TrainResult:
+    """Trained weights and what happened on the way."""
+
+    weights: dict[str, np.ndarray]
+    parameters: int
+    best_epoch: int
+    epochs_run: int
+    train_mae_m: float
+    val_mae_m: float | None
+    history: list[tuple[float, float | None]] = field(default_factory=list)
+
+
+def train_model(
+    x_train: np.ndarray,
+    y_train: np.ndarray,
+    x_val: np.ndarray | None = None,
+    y_val: np.ndarray | None = None,
+    *,
+    architecture: str = "rnn",
+    hidden_units: int = HIDDEN_UNITS,
+    epochs: int = 200,
+    patience: int = 25,
+    seed: int = 0,
+    batch_size: int = BATCH_SIZE,
+    learning_rate: float = LEARNING_RATE,
+    dropout: float = DROPOUT,
+    progress: bool = True,
+) -> TrainResult:
+    """Adamax on MAE over normalised windows ``[M, seq_len, 40]``; early stop on val MAE.
+
+    Deterministic for a seed: seeded init and shuffling, deterministic algorithms, one thread.
+    Returns the weights of the epoch with the best validation MAE (training MAE without val).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from whonetd.learn.nets import WhoNet
+
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(1)
+    seq_len = x_train.shape[1]
+    net = WhoNet(architecture, hidden_units, seq_len, dropout)
+    opt = torch.optim.Adamax(net.parameters(), lr=learning_rate)
+    xt = torch.from_numpy(np.ascontiguousarray(x_train, dtype=np.float32))
+    yt = torch.from_numpy(np.ascontiguousarray(y_train, dtype=np.float32)).reshape(-1, 1)
+    has_val = x_val is not None and y_val is not None and len(x_val) > 0
+    xv = torch.from_numpy(np.ascontiguousarray(x_val, dtype=np.float32)) if has_val else None
+    yv = (
+        torch.from_numpy(np.ascontiguousarray(y_val, dtype=np.float32)).reshape(-1, 1)
+        if has_val
+        else None
+    )
+    gen = torch.Generator().manual_seed(seed)
+
+    def mae(x: torch.Tensor, y: torch.Tensor) -> float:
+        net.eval()
+        with torch.no_grad():
+            out = float(torch.mean(torch.abs(net(x) - y)))
+        net.train()
+        return out
+
+    best = math.inf
+    best_state = {k: v.clone() for k, v in net.state_dict().items()}
+    best_epoch = 0
+    history: list[tuple[float, float | None]] = []
+    bar = tqdm(range(1, epochs + 1), desc="whonet-train", unit="epoch", disable=not progress)
+    epoch = 0
+    for epoch in bar:
+        net.train()
+        perm = torch.randperm(len(xt), generator=gen)
+        for start in range(0, len(xt), batch_size):
+            b = perm[start : start + batch_size]
+            opt.zero_grad()
+            loss = torch.mean(torch.abs(net(xt[b]) - yt[b]))
+            loss.backward()
+            opt.step()
+        train_mae = mae(xt, yt)
+        val_mae = mae(xv, yv) if xv is not None and yv is not None else None
+        history.append((train_mae, val_mae))
+        score = val_mae if val_mae is not None else train_mae
+        if score < best - 1e-6:
+            best, best_epoch = score, epoch
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        bar.set_postfix(train=f"{train_mae:.4f}", val="-" if val_mae is None else f"{val_mae:.4f}")
+        if epoch - best_epoch >= patience:
+            break
+    bar.close()
+    net.load_state_dict(best_state)
+    train_mae = mae(xt, yt)
+    val_mae = mae(xv, yv) if xv is not None and yv is not None else None
+    return TrainResult(
+        weights=net.numpy_weights(),
+        parameters=net.parameter_count(),
+        best_epoch=best_epoch,
+        epochs_run=epoch,
+        train_mae_m=train_mae,
+        val_mae_m=val_mae,
+        history=history,
+    )
