@@ -142,5 +142,5 @@ def test_cli_reports_config_errors_in_one_line_with_status_2(
 def test_unknown_table(tmp_path: Path) -> None:
     assert _error(tmp_path, REFERENCE_CONFIG + "\n[fusoin]\ncalibrate = false\n") == (
         f"{tmp_path / 'bad.toml'}: [fusoin]: unknown table (expected one of: can, signals, units, "
-        "vehicle, fusion, gnss, model, output, state)"
+        "vehicle, fusion, gnss, model, output, state, record)"
     )

@@ -106,6 +106,21 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """Recording the drive as training logs: on when ``dir`` is set (``--record`` or the file).
+
+    Files rotate at ``file_mb`` megabytes or ``file_s`` seconds of frame time; the oldest are
+    deleted once the directory holds more than ``budget_mb``.
+    """
+
+    dir: Path | None = None
+    all_frames: bool = False
+    file_mb: float = 64.0
+    file_s: float = 3600.0
+    budget_mb: float = 4096.0
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole validated config. ``path`` is the file it came from (for messages)."""
 
@@ -119,6 +134,7 @@ class Config:
     model: Path | None = None
     output: OutputConfig = field(default_factory=OutputConfig)
     state: Path | None = None
+    record: RecordConfig = field(default_factory=RecordConfig)
 
     @property
     def label(self) -> str:
@@ -209,6 +225,7 @@ _SECTIONS: Final = (
     "model",
     "output",
     "state",
+    "record",
 )
 
 
@@ -294,6 +311,15 @@ def parse_config(text: str, path: Path) -> Config:
     state_value = state_t.get("path", str, None)
     state = state_t.file("path", state_value, must_exist=False) if state_value else None
 
+    record = _parse_record(
+        _Table(
+            path,
+            "record",
+            data.get("record", {}),
+            ("dir", "all_frames", "file_mb", "file_s", "budget_mb"),
+        )
+    )
+
     return Config(
         path=path,
         can=can,
@@ -305,7 +331,25 @@ def parse_config(text: str, path: Path) -> Config:
         model=model,
         output=output,
         state=state,
+        record=record,
     )
+
+
+def _parse_record(table: _Table) -> RecordConfig:
+    """``[record]``: directory (relative to the file), frame choice, rotation and budget."""
+    dir_value = table.get("dir", str, None)
+    record = RecordConfig(
+        dir=(table.path.parent / dir_value).resolve() if dir_value else None,
+        all_frames=table.get("all_frames", bool, False),
+        file_mb=table.positive("file_mb", 64.0),
+        file_s=table.positive("file_s", 3600.0),
+        budget_mb=table.positive("budget_mb", 4096.0),
+    )
+    if record.file_mb > record.budget_mb:
+        table.fail(
+            "file_mb", f"must be at most budget_mb ({record.budget_mb:g}), got {record.file_mb:g}"
+        )
+    return record
 
 
 def _parse_signals(table: _Table) -> dict[str, tuple[str, str]]:

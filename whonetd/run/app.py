@@ -25,6 +25,7 @@ from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError, LogError
 from whonetd.shell.ratelimit import RateLimitedLogger
+from whonetd.shell.record import Recorder, RecordingThread, replay_config
 from whonetd.shell.replay import LogFrames, Pacer
 
 LOG = logging.getLogger(__name__)
@@ -179,7 +180,15 @@ class BadDataLog:
                 self._seen[key] = total
 
 
-def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damaged: int) -> dict:
+def status_of(
+    pipeline: Pipeline,
+    *,
+    started: float,
+    now: float,
+    bus: str,
+    damaged: int,
+    record: Recorder | RecordingThread | None = None,
+) -> dict:
     """The ``?STATUS;`` object's fields (the server adds ``clients``)."""
     dec = pipeline.decoder.counters
     flt = pipeline.filter
@@ -203,6 +212,7 @@ def status_of(pipeline: Pipeline, *, started: float, now: float, bus: str, damag
             "wheel_scale": round(flt.wheel_scale, 5),
             "yaw_bias_deg_s": round(flt.yaw_bias_rad_s * 57.29577951308232, 4),
         },
+        "record": record.status() if record is not None else {"state": "off"},
     }
 
 
@@ -215,7 +225,13 @@ async def replay(
     """Feed a recorded log through the pipeline to the configured outputs."""
     assert options.replay is not None
     frames = LogFrames(options.replay)
-    pipeline = build_pipeline(config, outages=options.outages)
+    pipeline = build_pipeline(replay_config(config), outages=options.outages)
+    # The log's GNSS is in its frames: recorded as mapped frames, nothing to encode.
+    recorder = (
+        Recorder(config.record, pipeline.decoder.frame_ids, gnss=False)
+        if config.record.dir is not None
+        else None
+    )
     publisher = Publisher()
     jsonl = JsonlSink(options.output_jsonl) if options.output_jsonl else None
     if jsonl:
@@ -230,7 +246,12 @@ async def replay(
             unix_path=str(socket_path) if socket_path else None,
             tcp=options.tcp,
             status=lambda: status_of(
-                pipeline, started=started, now=clock(), bus="replay", damaged=frames.damaged
+                pipeline,
+                started=started,
+                now=clock(),
+                bus="replay",
+                damaged=frames.damaged,
+                record=recorder,
             ),
             release=__version__,
         )
@@ -254,10 +275,14 @@ async def replay(
                 await asyncio.sleep(0)
             if count % YIELD_EVERY_FRAMES == 0:
                 bad.check(pipeline, frames.damaged)
+            if recorder is not None:
+                recorder.frame(msg)
             publisher.publish(pipeline.feed(msg))
         publisher.publish(pipeline.finish())
         bad.check(pipeline, frames.damaged)
     finally:
+        if recorder is not None:
+            recorder.close()
         if jsonl:
             jsonl.close()
         if server is not None:

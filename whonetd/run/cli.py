@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,6 +21,7 @@ from whonetd.core.pipeline import Outage
 from whonetd.errors import ConfigError, WhonetError
 
 EXIT_SETUP = 2
+RECORD_DEFAULT = Path("\0default")  # --record without a DIR
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
 
@@ -79,6 +81,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--output-jsonl", metavar="PATH", help="write every fix as JSON lines ('-' = stdout)"
     )
     p.add_argument("--log-level", default="warning", type=str.lower, choices=LOG_LEVELS)
+    p.add_argument(
+        "--record",
+        nargs="?",
+        const=RECORD_DEFAULT,
+        type=Path,
+        metavar="DIR",
+        help="record rotating BLF training logs in DIR (default: [record] dir, "
+        "else $STATE_DIRECTORY/record)",
+    )
+    p.add_argument(
+        "--record-all", action="store_true", help="with --record: every frame, not only mapped"
+    )
     return p
 
 
@@ -133,6 +147,19 @@ def resolve_config(args: argparse.Namespace) -> Config:
             changes["model"] = model.resolve()
     if args.no_calibrate:
         changes["calibrate"] = False
+    if args.record_all and args.record is None and config.record.dir is None:
+        raise ConfigError("command line: --record-all goes with --record DIR")
+    if args.record is not None or args.record_all:
+        from dataclasses import replace
+
+        from whonetd.shell.record import default_record_dir
+
+        record = config.record
+        if args.record == RECORD_DEFAULT:
+            record = replace(record, dir=default_record_dir(record, os.environ))
+        elif args.record is not None:
+            record = replace(record, dir=args.record.resolve())
+        changes["record"] = replace(record, all_frames=record.all_frames or args.record_all)
     return config.with_changes(**changes)
 
 

@@ -43,6 +43,7 @@ from whonetd.shell import notify, state
 from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
 from whonetd.shell.live import BusFactory, LiveBus, bus_factory
 from whonetd.shell.ratelimit import RateLimitedLogger
+from whonetd.shell.record import Recorder, RecordingThread
 
 LOG = logging.getLogger(__name__)
 
@@ -127,8 +128,17 @@ class Daemon:
             self.config, decoder=decoder, outages=options.outages
         )
         can_cfg = self.config.can
+        record = self.config.record
+        self.recorder: RecordingThread | None = None
+        self._recorder = (
+            Recorder(record, decoder.frame_ids, gnss=self.config.gnss.source in ("gpsd", "nmea"))
+            if record.dir is not None
+            else None
+        )
+        # --record-all: the bus passes every frame; the decoder drops the unmapped ones.
+        wanted = [] if record.dir is not None and record.all_frames else decoder.frame_ids
         self.bus = LiveBus(
-            bus if bus is not None else bus_factory(can_cfg, decoder.frame_ids),
+            bus if bus is not None else bus_factory(can_cfg, wanted),
             self._on_frame,
             label=f"{can_cfg.interface} {can_cfg.channel}",
             setup_label=f"{self.config.label}: [can] interface {can_cfg.interface!r}",
@@ -170,6 +180,8 @@ class Daemon:
         latest = self.pipeline.latest
         if latest is not None and t <= latest.time_unix:
             self.late_frames += 1
+        if self.recorder is not None:
+            self.recorder.frame(msg)
         self.publisher.publish(self.pipeline.feed(msg))
 
     def _clock_stepped_back(self, t: float, last: float) -> None:
@@ -216,6 +228,8 @@ class Daemon:
             if self.pipeline.grid_t0 is None:
                 self.gnss_before_bus += 1
                 continue
+            if self.recorder is not None:
+                self.recorder.gnss(fix)
             self.publisher.publish(self.pipeline.feed_gnss(fix))
 
     def tick(self) -> list[Fix]:
@@ -242,6 +256,7 @@ class Daemon:
             now=self.monotonic(),
             bus=self.bus.state,
             damaged=0,
+            record=self.recorder,
         )
         now = self.clock()
         for key, t in (
@@ -358,6 +373,8 @@ class Daemon:
             state.prepare_state_dir(state_path)
             self.restored = self.restore_state(state_path)
         tasks: list[asyncio.Task[None]] = []
+        if self._recorder is not None:
+            self.recorder = RecordingThread(self._recorder)
         try:
             await self._start_outputs()
             await self.bus.open()
@@ -382,6 +399,8 @@ class Daemon:
             if state_path is not None:
                 await self.save_state(state_path)
             await self._close_outputs()
+            if self.recorder is not None:
+                await asyncio.to_thread(self.recorder.close)
         for result in results:
             if isinstance(result, BaseException) and not isinstance(result, asyncio.CancelledError):
                 raise result
