@@ -68,6 +68,7 @@ def tiny_model(corpus, tmp_path_factory) -> Path:
         "3",
         "--val-fraction",
         "0",
+        "--force",  # three epochs need not beat physics; the evaluator is tested, not the model
         "--no-progress",
         str(corpus / "test" / "0001_hard_brake.asc"),
     ]

@@ -308,3 +308,39 @@ def test_shipped_model_loads_and_corrects():
     assert SHIPPED.stat().st_size < 200_000
     steps = np.full((corr.seq_len, FEATURES), 30.0, np.float32)
     assert np.isfinite(corr.correct(steps))
+
+
+@pytest.mark.parametrize(
+    ("holdout", "level", "text"),
+    [
+        (
+            {
+                "drives": 3,
+                "windows": 9,
+                "reference": "truth",
+                "outage_s": 120.0,
+                "mean_end_error_2d_m": {"model": 4.1, "filter": 5.2},
+                "mean_along_track_m": {"model": 2.0, "filter": 3.5},
+                "model_worse": False,
+            },
+            logging.INFO,
+            "m.onnx: held out 3 drives, 9 outages of 120 s (truth reference): mean end error "
+            "4.10 m with the model vs 5.20 m with the filter alone (along-track 2.00 vs 3.50 m)",
+        ),
+        (None, logging.WARNING, "m.onnx: no held-out end-to-end result in its sidecar"),
+    ],
+)
+def test_the_daemon_logs_the_held_out_result_at_start(tmp_path, caplog, holdout, level, text):
+    from helpers import REFERENCE_CONFIG, write_config
+
+    from whonetd.config import load_config
+    from whonetd.run.app import build_corrector
+
+    side = sidecar_dict()
+    side["metrics"] = {"holdout": holdout} if holdout else {}
+    path, _ = write_pair(tmp_path, side=side)
+    text_config = REFERENCE_CONFIG.replace('path = "none"', f'path = "{path}"')
+    config = load_config(write_config(tmp_path / "c.toml", text_config))
+    with caplog.at_level(logging.INFO, logger="whonetd.run.app"):
+        build_corrector(config)
+    assert [(r.levelno, r.getMessage()) for r in caplog.records] == [(level, f"model {text}")]

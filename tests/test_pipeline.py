@@ -144,3 +144,26 @@ def test_out_of_order_frames_are_counted_not_fatal(tmp_path: Path) -> None:
     counts = pipeline.counts()
     assert counts["out_of_order"] == 1 and counts["fixes"] == 20
     assert {"wheel_gaps", "empty_bins", "gnss_fused", "filter_ignored"} <= counts.keys()
+
+
+class _PlusOne:
+    """A stand-in model with a two-second window: +1 cm on every second it is given."""
+
+    name = "whonet"
+    seq_len = 2
+    radius_m = 0.30
+
+    def correct(self, steps: object) -> float:
+        return 0.01
+
+    def correct_batch(self, x: object) -> object:
+        raise NotImplementedError
+
+
+def test_corrector_is_whonet_only_once_a_second_was_corrected(tmp_path: Path) -> None:
+    fixes = _run(_pipeline(tmp_path, corrector=_PlusOne()), straight_drive(4.0))
+    by_t = {round(f.t, 1): f.tpv()["corrector"] for f in fixes}
+    # second 1 closes at t=1.0 with one second of history: not enough for seq_len 2
+    assert {by_t[t] for t in (0.0, 0.5, 1.0, 1.9)} == {"physics"}
+    # second 2 closes at t=2.0 with two: corrected, and so is every second after it
+    assert {by_t[t] for t in (2.0, 2.5, 3.0, 3.9)} == {"whonet"}

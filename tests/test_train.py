@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -290,7 +291,8 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     ]
     out = tmp_path / "out" / "m.onnx"
     argv = ["--config", str(config), "-o", str(out), *map(str, logs)]
-    assert main([*argv, "--epochs", "2", "--no-progress", "--what", "two straight drives"]) == 0
+    flags = ["--epochs", "2", "--no-progress", "--what", "two straight drives", "--force"]
+    assert main([*argv, *flags]) == 0
     assert "whonet-train: wrote" in capsys.readouterr().err
     side = json.loads(out.with_suffix(".json").read_text())
     assert side["parameters"] == 8281 and side["seq_len"] == 5 and side["architecture"] == "rnn"
@@ -299,6 +301,7 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == 2
     assert side["metrics"]["split"] == "validation" and side["metrics"]["seconds"] > 20
     assert side["created"].endswith("Z")
+    assert side["metrics"]["gate"]["by"] == "validation MAE"  # drives too short for an outage
     corr = load_model(out, wheel_radius_m=0.30)
     assert np.isfinite(corr.correct(np.full((5, FEATURES), 48.0, np.float32)))
 
@@ -317,3 +320,47 @@ def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):
         "whonet-train: no second with GNSS at both ends in the training logs\n"
     )
     assert not out.exists()
+
+
+def _gated_run(tmp_path: Path, *flags: str) -> tuple[int, Path]:
+    """whonet-train, untrained (--epochs 0), on two straight 60 s drives, 20 s outages."""
+    from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
+
+    from whonetd.learn.train import main
+
+    config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
+    logs = [
+        write_asc(tmp_path / f"{name}.asc", straight_drive(60, speed_mps=15.0, radius_m=0.31))
+        for name in ("a", "b")
+    ]
+    out = tmp_path / "out" / "m.onnx"
+    argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--epochs", "0"]
+    argv += ["--val-fraction", "0.5", "--holdout-warmup", "20", "--holdout-outage", "20"]
+    status = main([*argv, "--no-progress", *flags])
+    return status, out
+
+
+def test_a_model_worse_than_the_filter_is_not_written(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    status, out = _gated_run(tmp_path)
+    err = capsys.readouterr().err
+    assert status == 1
+    assert "not written: the model is worse than the filter alone: held-out end error" in err
+    assert list(out.parent.iterdir()) == []  # neither the pair nor a temporary left behind
+
+
+def test_force_writes_a_worse_model_and_says_so_in_the_sidecar(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    status, out = _gated_run(tmp_path, "--force")
+    assert status == 0
+    assert "WARNING: written with --force although worse" in capsys.readouterr().err
+    metrics = json.loads(out.with_suffix(".json").read_text())["metrics"]
+    h = metrics["holdout"]
+    assert h["drives"] == 1 and h["windows"] == 1 and h["reference"] == "gnss"
+    assert h["model_worse"] and metrics["gate"] == {**metrics["gate"], "by": "holdout"}
+    e = h["mean_end_error_2d_m"]
+    assert e["filter"] < 2.0 < e["model"]  # the untrained net pushes the car along

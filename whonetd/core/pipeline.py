@@ -118,6 +118,7 @@ class Pipeline:
         self._speed_mps = 0.0
         self._pending_ds = self._pending_dpsi = self._pending_dt = 0.0
         self._pending_gyro = True
+        self._corrected_last = False  # the last closed second got the model's correction
         self.latest: Fix | None = None
 
     # --- input -------------------------------------------------------------------------
@@ -244,6 +245,7 @@ class Pipeline:
         """Apply WhONet's correction of one closed second to the filter."""
         if self.observer is not None:
             self.observer.on_second(second)
+        self._corrected_last = False
         if isinstance(self.corrector, PhysicsOnly):
             return
         steps = second.steps
@@ -257,6 +259,7 @@ class Pipeline:
         self._flush()
         self.filter.displace(metres)
         self.counters.corrections += 1
+        self._corrected_last = True
 
     def _gnss(self, fix: GnssFix) -> None:
         t_rel = self.rel(fix.t)
@@ -348,7 +351,7 @@ class Pipeline:
             speed_mps=self._speed_mps * flt.wheel_scale,
             eph_m=eph,
             outage_s=outage,
-            corrector=self.corrector.name,
+            corrector=self.corrector.name if self._corrected_last else PhysicsOnly.name,
         )
         self.counters.fixes += 1
         self.latest = fix

@@ -11,7 +11,9 @@ import argparse
 import importlib
 import json
 import logging
+import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -28,6 +30,7 @@ from whonetd.core.model import (
     sidecar_path,
 )
 from whonetd.errors import WhonetError
+from whonetd.learn import holdout
 from whonetd.learn.export import export_onnx, utc_now_iso, write_sidecar
 from whonetd.learn.labels import (
     RADIUS_TRIM_M,
@@ -46,6 +49,8 @@ from whonetd.learn.windows import (
 )
 
 LOG = logging.getLogger(__name__)
+
+EXIT_WORSE: Final = 1  # the model was worse than the filter alone and was not written
 
 # Figure 2 unrolls 2 steps (X1 = the second corrected, X2 = the second before). On the
 # simulated corpus (20 h, whole-drive validation split, drive-scaled GNSS labels, seed 0)
@@ -115,6 +120,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int, default=1, help="processes reading logs (1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write the model even when it is worse than the filter alone on held-out drives",
+    )
+    p.add_argument(
+        "--holdout-outage",
+        type=float,
+        default=holdout.OUTAGE_S,
+        metavar="SECONDS",
+        help=f"assumed outages replayed on the held-out drives ({holdout.OUTAGE_S:g})",
+    )
+    p.add_argument(
+        "--holdout-warmup",
+        type=float,
+        default=holdout.WARMUP_S,
+        metavar="SECONDS",
+        help=f"GNSS before the first of them, to calibrate ({holdout.WARMUP_S:g})",
+    )
     return p
 
 
@@ -193,6 +217,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     progress = not args.no_progress
     started = time.monotonic()
     drives = _read_drives(args.logs, config, progress, dataset.log_seconds, args.workers)
+    paths = {id(d): path for d, path in zip(drives, args.logs, strict=True)}
     train_drives, val_drives = split_drives(drives, args.val_fraction, args.seed)
     usable = [d for d in train_drives if d.usable.any()]
     if not usable:
@@ -225,7 +250,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     out: Path = args.output
     out.parent.mkdir(parents=True, exist_ok=True)
-    size = export_onnx(result.weights, out, architecture=args.arch, seq_len=args.seq_len)
     trained_on: dict[str, Any] = {
         "what": args.what or "CAN logs with GNSS",
         **_summary(train_drives),
@@ -260,22 +284,106 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics={},
         created=utc_now_iso(),
     )
-    write_sidecar(out, sidecar)
-    # metrics come from the exported file itself, through the run-time loader
-    corrector = load_model(out, wheel_radius_m=config.vehicle.wheel_radius_m)
-    nominal = config.vehicle.wheel_radius_m
-    held = val_set if len(val_set.y) else train_set
-    metrics = _metrics(
-        corrector, held, nominal, radius, "validation" if held is val_set else "train"
-    )
-    metrics["train_mae_m"] = round(result.train_mae_m, 5)
-    metrics["best_epoch"] = result.best_epoch
-    metrics["epochs_run"] = result.epochs_run
-    metrics["training_s"] = round(time.monotonic() - started, 1)
-    final = replace(sidecar, metrics=metrics)
-    write_sidecar(out, final)
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:
+        candidate = Path(tmp) / out.name
+        size = export_onnx(result.weights, candidate, architecture=args.arch, seq_len=args.seq_len)
+        write_sidecar(candidate, sidecar)
+        # metrics come from the exported file itself, through the run-time loader
+        corrector = load_model(candidate, wheel_radius_m=config.vehicle.wheel_radius_m)
+        nominal = config.vehicle.wheel_radius_m
+        held = val_set if len(val_set.y) else train_set
+        metrics = _metrics(
+            corrector, held, nominal, radius, "validation" if held is val_set else "train"
+        )
+        metrics["train_mae_m"] = round(result.train_mae_m, 5)
+        metrics["best_epoch"] = result.best_epoch
+        metrics["epochs_run"] = result.epochs_run
+        metrics["holdout"] = _holdout(
+            [(paths[id(d)], float(len(d.features))) for d in val_drives if id(d) in paths],
+            config,
+            corrector,
+            (args.holdout_outage, args.holdout_warmup),
+            progress,
+        )
+        metrics["training_s"] = round(time.monotonic() - started, 1)
+        verdict = gate(metrics)
+        metrics["gate"] = verdict
+        final = replace(sidecar, metrics=metrics)
+        if verdict["worse"] and not args.force:
+            raise ModelWorse(final.to_dict())
+        write_sidecar(candidate, final)
+        os.replace(candidate, out)
+        os.replace(sidecar_path(candidate), sidecar_path(out))
     LOG.info("wrote %s (%d bytes) and %s", out, size, sidecar_path(out))
     return final.to_dict()
+
+
+class ModelWorse(WhonetError):
+    """The trained model is worse than the filter alone on held-out data (not written)."""
+
+    def __init__(self, sidecar: dict[str, Any]) -> None:
+        super().__init__(sidecar["metrics"]["gate"]["reason"])
+        self.sidecar = sidecar
+
+
+def _holdout(
+    logs: Sequence[tuple[Path, float]],
+    config: Any,
+    corrector: Any,
+    timing: tuple[float, float],
+    progress: bool,
+) -> dict[str, Any]:
+    """Replay the held-out logs end to end with outages, filter alone vs filter + model.
+
+    ``timing`` is (outage, warm-up) in seconds.
+    """
+    from tqdm import tqdm
+
+    from whonetd.evaluation.evaluate import truth_path
+
+    results: list[holdout.WindowResult] = []
+    kinds: set[str] = set()
+    for log, duration in tqdm(logs, desc="held-out replays", unit="log", disable=not progress):
+        outage_s, warmup_s = timing
+        outages = holdout.windows(duration, outage_s, warmup_s, holdout.GAP_S)
+        if not outages:
+            continue
+        csv = truth_path(log)
+        truth = holdout.truth_reference(csv) if csv is not None else None
+        windows, kind = holdout.replay_windows(log, config, corrector, outages, truth)
+        results += windows
+        kinds.add(kind)
+    summary = holdout.summarise(results, len(logs), "+".join(sorted(kinds)) or "none")
+    summary["outage_s"], summary["warmup_s"] = timing
+    return summary
+
+
+def gate(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Whether the model is worse than the filter alone, and on what evidence.
+
+    End to end on held-out drives when there were outage windows to replay; else the
+    per-second MAE of the held-out (or, without any, the training) labels against
+    physics alone; never "not worse" without a measurement saying so.
+    """
+    h = metrics.get("holdout") or {}
+    if h.get("windows"):
+        e = h["mean_end_error_2d_m"]
+        worse = bool(h["model_worse"])
+        reason = (
+            f"held-out end error after {h['outage_s']:g} s outages {e['model']:.3f} m with the "
+            f"model vs {e['filter']:.3f} m with the filter alone over {h['windows']} outages "
+            f"of {h['drives']} drives"
+        )
+        return {"by": "holdout", "worse": worse, "reason": reason}
+    mae, phys = metrics.get("mae_m"), metrics.get("physics_mae_m")
+    if mae is None or phys is None:
+        return {"by": "none", "worse": True, "reason": "no labelled second to measure the model on"}
+    return {
+        "by": f"{metrics['split']} MAE",
+        "worse": bool(mae > phys),
+        "reason": f"{metrics['split']} MAE {mae:.5f} m with the model vs {phys:.5f} m physics "
+        f"alone over {metrics['seconds']} s (no held-out drive long enough for an outage)",
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -284,10 +392,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="whonet-train: %(message)s")
     try:
         side = run(args)
+    except ModelWorse as err:
+        print(
+            f"whonet-train: not written: the model is worse than the filter alone: {err} "
+            "(--force writes it anyway)",
+            file=sys.stderr,
+        )
+        return EXIT_WORSE
     except WhonetError as err:
         print(f"whonet-train: {err}", file=sys.stderr)
         return 2
     m = side["metrics"]
+    if m["gate"]["worse"]:
+        print(
+            f"whonet-train: WARNING: written with --force although worse: {m['gate']['reason']}",
+            file=sys.stderr,
+        )
+    else:
+        print(
+            f"whonet-train: not worse than the filter alone: {m['gate']['reason']}", file=sys.stderr
+        )
     print(
         f"whonet-train: wrote {args.output}: {side['architecture']} {side['hidden_units']} units, "
         f"seq_len {side['seq_len']}, {side['parameters']} parameters, radius "

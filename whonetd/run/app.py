@@ -53,7 +53,19 @@ def build_corrector(config: Config) -> Corrector:
         return PhysicsOnly()
     if not config.model.is_file():
         raise ConfigError(f"{config.label}: [model] path: no such file: {config.model}")
-    return load_model(config.model, wheel_radius_m=config.vehicle.wheel_radius_m)
+    corrector = load_model(config.model, wheel_radius_m=config.vehicle.wheel_radius_m)
+    log_holdout(config.model, corrector.sidecar.metrics.get("holdout"))
+    return corrector
+
+
+def log_holdout(model: Path, result: dict[str, Any] | None) -> None:
+    """Say at start how the model did on its held-out drives (a warning if worse or unknown)."""
+    from whonetd.learn.holdout import describe
+
+    worse = not result or not result.get("windows") or bool(result.get("model_worse"))
+    level = logging.WARNING if worse else logging.INFO
+    suffix = ": WORSE than the filter alone" if result and result.get("model_worse") else ""
+    LOG.log(level, "model %s: %s%s", model.name, describe(result), suffix)
 
 
 def build_pipeline(
