@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from helpers import REFERENCE_DBC, REFERENCE_SIGNALS, T0, free_port, gpsfake, straight_drive
 from test_live import Sender, make_daemon, parked_nmea, running, watching
@@ -239,3 +240,87 @@ def _unix(text: str) -> float:
     from datetime import datetime
 
     return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
+
+
+# --- training on recordings ----------------------------------------------------------------
+
+
+def record_like_the_daemon(
+    drive_frames: list[can.Message], directory: Path, config, file_s: float = 3600.0
+) -> None:
+    """What the daemon with gpsd records: wheel and yaw frames, GNSS fixes as reference frames.
+
+    The drive's CAN GNSS stands in for the receiver: decoded to fixes, never recorded as is.
+    """
+    from whonetd.run.daemon import live_config
+
+    live = Decoder.from_config(live_config(config))  # gpsd: wheels and yaw only
+    gnss = Decoder.from_config(replay_config(config))
+    rec = Recorder(RecordConfig(dir=directory, file_s=file_s), live.frame_ids, gnss=True)
+    for msg in drive_frames:
+        if msg.arbitration_id in (0x3C0, 0x3C1):
+            for sample in gnss.decode(msg):
+                if isinstance(sample, GnssFix):
+                    rec.gnss(sample)
+        else:
+            rec.frame(msg)
+    rec.close()
+
+
+def sim_messages(scenario: str, seconds: float, seed: int) -> list[can.Message]:
+    from whonetd.sim import simulate
+
+    f = simulate(scenario, seconds, seed=seed).frames
+    return [
+        can.Message(
+            timestamp=T0 + float(t), arbitration_id=int(i), data=bytes(d), is_extended_id=False
+        )
+        for t, i, d in zip(f.t_s, f.ids, f.data, strict=True)
+    ]
+
+
+def test_training_data_from_a_recording_equals_the_logs_own(tmp_path: Path) -> None:
+    from helpers import REFERENCE_CONFIG, write_config
+
+    from whonetd.learn.dataset import log_seconds
+
+    frames = sim_messages("town", 60.0, seed=4)
+    original = tmp_path / "drive.blf"
+    with can.BLFWriter(original) as writer:
+        for msg in frames:
+            writer.on_message_received(msg)
+    config = load_config(gpsd_config(tmp_path))
+    record_like_the_daemon(frames, tmp_path / "rec", config)
+    (blf,) = recordings(tmp_path / "rec")
+    can_config = load_config(write_config(tmp_path / "can.toml", REFERENCE_CONFIG))
+    want = log_seconds(original, can_config)
+    got = log_seconds(blf, config)
+    assert len(got) == len(want) > 50
+    assert np.array_equal(got.features, want.features)
+    assert np.array_equal(got.rear_rad, want.rear_rad)
+    # The log starts with a GNSS_STATUS frame, which the recording holds at its position's
+    # time (0.3 ms later): the grid starts there, so only the first boundary differs.
+    assert got.start_unix - want.start_unix == pytest.approx(0.0003, abs=1e-6)
+    assert np.allclose(got.gnss_lat[1:], want.gnss_lat[1:], atol=2e-7, equal_nan=True)
+    assert np.allclose(got.gnss_lon[1:], want.gnss_lon[1:], atol=2e-7, equal_nan=True)
+    assert np.isfinite(got.gnss_lat).sum() > 50
+
+
+def test_whonet_train_on_recordings_alone(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from whonetd.learn.train import main
+
+    config_path = gpsd_config(tmp_path)
+    config = load_config(config_path)
+    for seed in (1, 2):
+        record_like_the_daemon(sim_messages("country", 50.0, seed), tmp_path / "rec", config, 30.0)
+    blfs = recordings(tmp_path / "rec")
+    assert len(blfs) == 4
+    out = tmp_path / "car.onnx"
+    argv = ["--config", str(config_path), "-o", str(out), *map(str, blfs)]
+    assert main([*argv, "--epochs", "2", "--no-progress"]) == 0
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == len(blfs)
+    assert side["metrics"]["seconds"] > 0
+    assert "whonet-train: wrote" in capsys.readouterr().err

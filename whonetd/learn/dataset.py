@@ -25,6 +25,7 @@ from whonetd.core.samples import GnssFix
 from whonetd.core.signals import Decoder
 from whonetd.core.window import ClosedSecond
 from whonetd.errors import LogError
+from whonetd.shell.record import replay_config
 from whonetd.shell.replay import LogFrames
 
 #: A boundary's GNSS position is interpolated only between fixes at most this far apart (s).
@@ -107,7 +108,12 @@ def _mid_angle_deg(a: float, b: float) -> float:
 
 
 def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> LogSeconds:
-    """Run ``path`` through the physics pipeline and cut it into whole seconds."""
+    """Run ``path`` through the physics pipeline and cut it into whole seconds.
+
+    The log is read as a replay reads it: with GNSS from gpsd or NMEA in the config, its
+    GNSS is the reference frames that ``whonetd --record`` wrote.
+    """
+    config = replay_config(config)
     frames = LogFrames(path)
     pipeline = Pipeline(
         decoder or Decoder.from_config(config),
