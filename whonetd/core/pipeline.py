@@ -37,6 +37,9 @@ GNSS_SIGMA_PER_HDOP_M: Final = 2.5
 GNSS_SIGMA_FLOOR_M: Final = 1.5
 #: Seconds before ``T`` in which a fused fix makes the fix at ``T`` a GNSS fix (status 6).
 FUSED_WINDOW_S: Final = 1.0
+#: Bounds of a tangent-plane origin restored from the state file (deg).
+MAX_LAT_DEG: Final = 90.0
+MAX_LON_DEG: Final = 180.0
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,21 @@ class PipelineCounters:
     corrections: int = 0
     corrections_skipped: int = 0
     skipped_gaps: int = 0
+
+
+def _origin(value: Any) -> tuple[float, float]:
+    """A snapshot's tangent-plane origin as (lat, lon) degrees; ValueError unless it is two
+    finite numbers with lat in [-90, 90] and lon in [-180, 180]."""
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise ValueError(f"pipeline snapshot: origin must be [lat, lon], got {value!r:.60}")
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        raise ValueError(f"pipeline snapshot: origin must be two numbers, got {value!r:.60}")
+    lat, lon = float(value[0]), float(value[1])
+    if not (math.isfinite(lat) and math.isfinite(lon)):
+        raise ValueError(f"pipeline snapshot: origin is not finite: {value!r:.60}")
+    if not (-MAX_LAT_DEG <= lat <= MAX_LAT_DEG and -MAX_LON_DEG <= lon <= MAX_LON_DEG):
+        raise ValueError(f"pipeline snapshot: origin out of range: {value!r:.60}")
+    return lat, lon
 
 
 class Pipeline:
@@ -195,13 +213,18 @@ class Pipeline:
         }
 
     def restore(self, snap: dict[str, Any], off_s: float) -> None:
-        """Resume from :meth:`snapshot` after ``off_s`` seconds off; ValueError if malformed."""
-        try:
-            lat0, lon0 = (float(v) for v in snap["origin"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"pipeline snapshot: bad origin: {err}") from err
-        self.filter.restore(snap["filter"], off_s)
-        self.frame = LocalFrame(lat0, lon0)
+        """Resume from :meth:`snapshot` after ``off_s`` seconds off.
+
+        Every field is checked before anything changes: ValueError names the first fault
+        (origin not two finite numbers in range, filter missing or not an object).
+        """
+        lat0, lon0 = _origin(snap.get("origin"))
+        flt = snap.get("filter")
+        if not isinstance(flt, dict):
+            raise ValueError("pipeline snapshot: filter missing or not an object")
+        frame = LocalFrame(lat0, lon0)
+        self.filter.restore(flt, off_s)
+        self.frame = frame
 
     # --- internals ---------------------------------------------------------------------
 

@@ -37,7 +37,7 @@ from whonetd.core.fix import Fix
 from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.samples import GnssFix
 from whonetd.core.signals import Decoder
-from whonetd.errors import StateError
+from whonetd.errors import StateError, WhonetError
 from whonetd.run.app import BadDataLog, JsonlSink, Publisher, build_pipeline, status_of
 from whonetd.shell import notify, state
 from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
@@ -156,6 +156,7 @@ class Daemon:
         self.started_mono = monotonic()
         self.state_saves = 0
         self.state_errors = 0
+        self.state_set_aside = 0  # state files that could not be trusted at start
         self.gnss_before_bus = 0  # gpsd/NMEA fixes before the first frame (no grid yet)
         self.gnss_dropped = 0  # gpsd/NMEA fixes dropped: pending overflow or a clock step
         self.late_frames = 0  # frames stamped at or before a fix already published
@@ -315,11 +316,26 @@ class Daemon:
             if not isinstance(snap, dict):
                 raise ValueError("pipeline snapshot is not an object")
             self.pipeline.restore(snap, float(data["age_s"]))
-        except (ValueError, TypeError) as err:
-            state.set_aside(path, f"cannot restore: {err}", now)
+        except (ValueError, TypeError, KeyError, WhonetError) as err:
+            self._state_unusable(path, f"cannot restore: {err}", now)
+            return False
+        except Exception as err:  # noqa: BLE001 - no state file may crash-loop the daemon
+            self._state_unusable(path, f"cannot restore: {type(err).__name__}: {err}", now)
             return False
         LOG.info("state restored from %s (saved %.0f s ago)", path, data["age_s"])
         return True
+
+    def _state_unusable(self, path: Path, reason: str, now: float) -> None:
+        """Set a state file aside and start afresh: a pipeline built anew, nothing restored."""
+        state.set_aside(path, reason, now)
+        self.state_set_aside += 1
+        self.pipeline = build_pipeline(
+            self.config,
+            decoder=self.pipeline.decoder,
+            corrector=self.pipeline.corrector,
+            outages=self.options.outages,
+            origin_unix=self.pipeline.origin_unix,
+        )
 
     def _state_data(self) -> dict[str, Any] | None:
         """What to save: the pipeline's snapshot and calibration; None if nothing new."""

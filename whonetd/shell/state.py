@@ -63,6 +63,8 @@ def prepare_state_dir(path: str | os.PathLike[str]) -> Path:
 
     :raises StateError: naming the directory, when it cannot be created or written.
     """
+    if Path(path).is_dir():
+        raise StateError(f"state file {path}: is a directory; name the state file in it")
     directory = Path(path).parent
     try:
         directory.mkdir(mode=0o750, parents=True, exist_ok=True)
