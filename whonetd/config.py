@@ -9,6 +9,7 @@ Whether a mapped signal exists in the DBC is checked where the DBC is loaded
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -50,6 +51,18 @@ YAW_UNITS: Final = {
     ),
 }
 GNSS_SOURCES: Final = ("can", "gpsd", "nmea", "none")
+#: Ranges of the numeric keys: what a road car can have, not what a typo gives.
+WHEEL_RADIUS_RANGE_M: Final = (0.05, 2.0)
+TRACK_WIDTH_RANGE_M: Final = (0.3, 5.0)
+ANTENNA_RANGE_M: Final = (-20.0, 20.0)
+#: The contract's publishing rates: below 1 Hz the tick would starve the watchdog.
+RATE_RANGE_HZ: Final = (1.0, 50.0)
+MAX_BITRATE: Final = 10_000_000
+MAX_BAUD: Final = 4_000_000
+#: Socket clients served at once; more are refused, so idle connections cannot use up
+#: the daemon's file descriptors (the unit's LimitNOFILE leaves room above this).
+DEFAULT_MAX_CLIENTS: Final = 128
+MAX_CLIENTS: Final = 4096
 
 
 def normalise_unit(text: str) -> str:
@@ -103,6 +116,7 @@ class OutputConfig:
     socket: Path | None = None
     rate_hz: float = 10.0
     tcp: str | None = None
+    max_clients: int = DEFAULT_MAX_CLIENTS
 
 
 @dataclass(frozen=True)
@@ -194,12 +208,22 @@ class _Table:
             value = float(value)
         if not isinstance(value, kind):
             self.fail(key, f"expected {_kind_name(kind)}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            self.fail(key, f"must be a finite number, got {value!r}")
         return value
 
-    def positive(self, key: str, default: float) -> float:
+    def number(self, key: str, default: float, low: float, high: float) -> float:
+        """A finite number in ``[low, high]``."""
         value = self.get(key, float, default)
-        if not value > 0:
-            self.fail(key, f"must be > 0, got {value!r}")
+        if not low <= value <= high:
+            self.fail(key, f"must be from {low:g} to {high:g}, got {value!r}")
+        return value
+
+    def integer(self, key: str, default: int, low: int, high: int) -> int:
+        """An integer in ``[low, high]``."""
+        value = self.get(key, int, default)
+        if not low <= value <= high:
+            self.fail(key, f"must be from {low} to {high}, got {value!r}")
         return value
 
     def file(self, key: str, value: str, must_exist: bool = True) -> Path:
@@ -242,9 +266,7 @@ def parse_config(text: str, path: Path) -> Config:
     dbc_list = [dbc_value] if isinstance(dbc_value, str) else dbc_value
     if not all(isinstance(item, str) for item in dbc_list):
         can_t.fail("dbc", "expected a list of file names")
-    bitrate = can_t.get("bitrate", int, None)
-    if bitrate is not None and bitrate <= 0:
-        can_t.fail("bitrate", f"must be > 0, got {bitrate}")
+    bitrate = can_t.integer("bitrate", 0, 1, MAX_BITRATE) if "bitrate" in can_t.data else None
     can = CanConfig(
         interface=can_t.get("interface", str, "socketcan"),
         channel=str(can_t.get("channel", (str, int), "can0")),
@@ -269,9 +291,9 @@ def parse_config(text: str, path: Path) -> Config:
         ("wheel_radius_m", "track_width_m", "antenna_forward_m"),
     )
     vehicle = VehicleConfig(
-        wheel_radius_m=veh_t.positive("wheel_radius_m", 0.30),
-        track_width_m=veh_t.positive("track_width_m", 1.47),
-        antenna_forward_m=veh_t.get("antenna_forward_m", float, 0.0),
+        wheel_radius_m=veh_t.number("wheel_radius_m", 0.30, *WHEEL_RADIUS_RANGE_M),
+        track_width_m=veh_t.number("track_width_m", 1.47, *TRACK_WIDTH_RANGE_M),
+        antenna_forward_m=veh_t.number("antenna_forward_m", 0.0, *ANTENNA_RANGE_M),
     )
 
     fusion_t = _Table(path, "fusion", data.get("fusion", {}), ("calibrate",))
@@ -288,7 +310,7 @@ def parse_config(text: str, path: Path) -> Config:
         source=source,
         gpsd=gnss_t.get("gpsd", str, "127.0.0.1:2947"),
         nmea=nmea,
-        nmea_baud=gnss_t.get("nmea_baud", int, 9600),
+        nmea_baud=gnss_t.integer("nmea_baud", 9600, 1, MAX_BAUD),
     )
     if source == "can" and signals and not {"gnss_lat", "gnss_lon"} <= signals.keys():
         gnss = replace(gnss, source="none")
@@ -297,19 +319,22 @@ def parse_config(text: str, path: Path) -> Config:
     model_value = model_t.get("path", str, "none")
     model = None if model_value == "none" else model_t.file("path", model_value, must_exist=False)
 
-    out_t = _Table(path, "output", data.get("output", {}), ("socket", "rate_hz", "tcp"))
+    out_t = _Table(
+        path, "output", data.get("output", {}), ("socket", "rate_hz", "tcp", "max_clients")
+    )
     socket_value = out_t.get("socket", str, None)
     output = OutputConfig(
         socket=out_t.file("socket", socket_value, must_exist=False) if socket_value else None,
-        rate_hz=out_t.positive("rate_hz", 10.0),
+        rate_hz=out_t.number("rate_hz", 10.0, *RATE_RANGE_HZ),
         tcp=out_t.get("tcp", str, None),
+        max_clients=out_t.integer("max_clients", DEFAULT_MAX_CLIENTS, 1, MAX_CLIENTS),
     )
-    if output.rate_hz > 100:
-        out_t.fail("rate_hz", f"must be at most 100, got {output.rate_hz}")
 
     state_t = _Table(path, "state", data.get("state", {}), ("path",))
     state_value = state_t.get("path", str, None)
     state = state_t.file("path", state_value, must_exist=False) if state_value else None
+    if state is not None and state.is_dir():
+        state_t.fail("path", f"{state} is a directory; name the state file in it")
 
     record = _parse_record(
         _Table(
@@ -387,5 +412,5 @@ def _parse_units(table: _Table) -> UnitsConfig:
     sign = table.get("yaw_rate_sign", int, 1)
     if sign not in (1, -1):
         table.fail("yaw_rate_sign", f"expected 1 or -1, got {sign}")
-    backward = table.get("wheel_dir_backward", float, None)
+    backward = table.get("wheel_dir_backward", float, None)  # finite (checked by get)
     return UnitsConfig(wheel=wheel, yaw_rate=yaw, yaw_rate_sign=sign, wheel_dir_backward=backward)

@@ -58,11 +58,20 @@ def load_databases(paths: Iterable[Path]) -> list[tuple[Path, cantools.database.
     loaded = []
     for path in paths:
         try:
-            text = path.read_text(encoding="cp1252")
+            raw = path.read_bytes()
         except OSError as err:
             raise DbcError(f"{path}: cannot read DBC: {err.strerror or err}") from None
-        loaded.append((path, parse_dbc(text, path)))
+        loaded.append((path, parse_dbc(decode_dbc(raw), path)))
     return loaded
+
+
+def decode_dbc(raw: bytes) -> str:
+    """DBC bytes as text: UTF-8 when they are (newer tools write it), else cp1252, Vector's
+    own encoding, with the few bytes cp1252 leaves undefined replaced."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("cp1252", errors="replace")
 
 
 def parse_dbc(text: str, path: Path) -> cantools.database.can.Database:
