@@ -60,7 +60,9 @@ def test_status_is_pretty_json_with_clients(served: ServerThread) -> None:
     assert path is not None
     code, out = ctl("--socket", path, "status")
     assert code == 0
-    assert json.loads(out) == {
+    status = json.loads(out)
+    assert status.pop("server")["clients"] == 1
+    assert status == {
         "class": "STATUS",
         "uptime_s": 1.5,
         "frames": 10,

@@ -204,7 +204,9 @@ def test_status_adds_clients_and_omits_none(tmp_path: Path) -> None:
         await settle(lambda: server.clients == 2)
         await first.send(b"?STATUS;\n")
         expected = {k: v for k, v in STATUS.items() if v is not None}
-        assert await first.obj() == {"class": "STATUS", **expected, "clients": 2}
+        reply = await first.obj()
+        assert reply.pop("server") == server.stats()
+        assert reply == {"class": "STATUS", **expected, "clients": 2}
         first.close()
         second.close()
 

@@ -36,6 +36,7 @@ def test_service_settings() -> None:
         "Service.WatchdogSec": "10",
         "Service.Restart": "on-failure",
         "Service.RestartPreventExitStatus": "2",
+        "Service.LimitNOFILE": "4096",
         "Service.User": "whonetd",
         "Service.Group": "whonetd",
         "Service.RuntimeDirectory": "whonetd",

@@ -266,6 +266,7 @@ async def replay(
                 record=recorder,
             ),
             release=__version__,
+            max_clients=config.output.max_clients,
         )
         await server.start()
         publisher.sinks.append(server)

@@ -463,6 +463,7 @@ class Daemon:
             tcp=self.options.tcp,
             status=self.status,
             release=__version__,
+            max_clients=self.config.output.max_clients,
         )
         await self.server.start()
         self.publisher.sinks.append(self.server)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import ipaddress
 import json
 import logging
@@ -43,8 +44,25 @@ DEVICE: Final = "whonetd"
 READ_CHUNK_BYTES: Final = 4096
 LOG_INTERVAL_S: Final = 10.0
 CLOSE_TIMEOUT_S: Final = 5.0  # a departing client that will not read its last replies
+DEFAULT_MAX_CLIENTS: Final = 128  # more connections at once are refused (file descriptors)
+LISTEN_BACKLOG: Final = 64
+#: accept() failing for want of resources (out of file descriptors, memory): wait this
+#: long before trying again, doubling up to the max, instead of spinning on it (s).
+ACCEPT_BACKOFF_MIN_S: Final = 0.1
+ACCEPT_BACKOFF_MAX_S: Final = 5.0
+_RESOURCE_ERRNOS: Final = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
 _NAME = re.compile(r"[A-Za-z]*")
 _JSON_DECODER = json.JSONDecoder()
+
+
+class RequestError(Exception):
+    """Raised by a request handler: the client is answered ``{"class":"ERROR","message":…}``."""
+
+
+#: A request added with :meth:`FixServer.add_command`: called with the JSON argument (None
+#: for ``?NAME;``) and the client's transport (``"unix"`` or ``"tcp"``), it returns the
+#: reply object, or raises :class:`RequestError`. Runs on the server's event loop.
+Command = Callable[[Any, str], Mapping[str, Any]]
 
 
 def _clean(value: Any) -> Any:
@@ -107,6 +125,7 @@ class _Client:
     __slots__ = (
         "dropped",
         "event",
+        "kind",
         "name",
         "queue",
         "queue_limit",
@@ -115,10 +134,13 @@ class _Client:
         "writer",
     )
 
-    def __init__(self, writer: asyncio.StreamWriter, name: str, queue_limit: int) -> None:
+    def __init__(
+        self, writer: asyncio.StreamWriter, name: str, queue_limit: int, kind: str
+    ) -> None:
         """Wrap ``writer``; at most ``queue_limit`` lines wait to be written."""
         self.writer = writer
         self.name = name
+        self.kind = kind
         self.queue: deque[bytes] = deque()
         self.queue_limit = queue_limit
         self.event = asyncio.Event()
@@ -156,6 +178,7 @@ class FixServer:
     :param status: returns the daemon's status dict for ``?STATUS;`` (None values omitted).
     :param release: version string for the VERSION object (``rev`` defaults to it).
     :param queue_limit: lines a client may have waiting before it is dropped.
+    :param max_clients: connections served at once; one more is answered ERROR and closed.
     :param wall_clock: UNIX seconds for POLL ``time`` (injectable for tests).
     """
 
@@ -168,6 +191,7 @@ class FixServer:
         release: str,
         rev: str | None = None,
         queue_limit: int = 512,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
         """Validate the addresses; nothing is bound until :meth:`start`."""
@@ -175,6 +199,9 @@ class FixServer:
             raise ConfigError("output: neither a socket path nor a tcp address to serve on")
         if queue_limit < 1:
             raise ConfigError(f"output: queue_limit must be >= 1, got {queue_limit}")
+        if max_clients < 1:
+            raise ConfigError(f"output: max_clients must be >= 1, got {max_clients}")
+        self.max_clients = max_clients
         self.unix_path = None if unix_path is None else os.fspath(unix_path)
         self._tcp_text = tcp
         self._tcp = None if tcp is None else parse_tcp_address(tcp)
@@ -193,7 +220,10 @@ class FixServer:
         )
         self._clients: set[_Client] = set()
         self._tasks: set[asyncio.Task[None]] = set()
-        self._servers: list[asyncio.AbstractServer] = []
+        self._listeners: list[socket.socket] = []
+        self._accepting: list[asyncio.Task[None]] = []
+        self._commands: dict[str, Command] = {}
+        self._connecting = 0  # accepted, not yet in _clients (counts against max_clients)
         self._unix_inode: tuple[int, int] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._latest: dict[str, Any] | None = None
@@ -203,6 +233,9 @@ class FixServer:
         self.bad_requests = 0
         self.oversized_requests = 0
         self.dropped_clients = 0
+        self.refused_clients = 0
+        self.accept_errors = 0
+        self.internal_errors = 0
         self.connections = 0
 
     # ---- lifecycle -------------------------------------------------------------------
@@ -215,17 +248,76 @@ class FixServer:
         self._loop = asyncio.get_running_loop()
         try:
             if self.unix_path is not None:
-                sock = self._bind_unix(self.unix_path)
-                self._servers.append(
-                    await asyncio.start_unix_server(
-                        self._serve, sock=sock, limit=READ_CHUNK_BYTES * 2
-                    )
-                )
+                self._listen(self._bind_unix(self.unix_path), "unix")
             if self._tcp is not None:
-                await self._start_tcp(*self._tcp)
+                self._listen(self._bind_tcp(*self._tcp), "tcp")
         except BaseException:
             await self.close()
             raise
+
+    def _listen(self, sock: socket.socket, kind: str) -> None:
+        """Serve a bound, listening socket with our own accept loop."""
+        self._listeners.append(sock)
+        self._accepting.append(
+            asyncio.create_task(self._accept_forever(sock, kind), name=f"accept-{kind}")
+        )
+
+    async def _accept_forever(self, sock: socket.socket, kind: str) -> None:
+        """Accept connections; refuse those over ``max_clients``; back off when accept()
+        fails for want of resources (one rate-limited line, not a traceback per try)."""
+        loop = asyncio.get_running_loop()
+        backoff = ACCEPT_BACKOFF_MIN_S
+        while True:
+            try:
+                conn, _ = await loop.sock_accept(sock)
+            except OSError as err:
+                if err.errno not in _RESOURCE_ERRNOS:
+                    continue  # ECONNABORTED and the like: that peer is gone, serve the next
+                self.accept_errors += 1
+                self._rlog.warning(
+                    "accept",
+                    "cannot accept connections: %s; retrying in %.1f s",
+                    err.strerror or err,
+                    backoff,
+                )
+                await asyncio.sleep(backoff)
+                backoff = min(2.0 * backoff, ACCEPT_BACKOFF_MAX_S)
+                continue
+            backoff = ACCEPT_BACKOFF_MIN_S
+            if len(self._clients) + self._connecting >= self.max_clients:
+                self._refuse(conn)
+                continue
+            conn.setblocking(False)
+            self._connecting += 1
+            task = asyncio.create_task(self._connect(conn, kind))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+
+    def _refuse(self, conn: socket.socket) -> None:
+        """Answer one ERROR line (best effort, never blocking) and close a connection."""
+        self.refused_clients += 1
+        self._rlog.warning(
+            "refused", "refused a client: %d clients already (max_clients)", self.max_clients
+        )
+        with contextlib.suppress(OSError):
+            conn.setblocking(False)
+            conn.send(encode({"class": "ERROR", "message": "too many clients"}))
+        conn.close()
+
+    async def _connect(self, conn: socket.socket, kind: str) -> None:
+        """Wrap an accepted socket in asyncio streams and serve it."""
+        loop = asyncio.get_running_loop()
+        reader = asyncio.StreamReader(limit=READ_CHUNK_BYTES * 2)
+        protocol = asyncio.StreamReaderProtocol(reader)
+        try:
+            transport, _ = await loop.connect_accepted_socket(lambda: protocol, sock=conn)
+        except OSError:
+            conn.close()
+            return
+        finally:
+            self._connecting -= 1
+        writer = asyncio.StreamWriter(transport, protocol, reader, loop)
+        await self._serve(reader, writer, kind)
 
     def _bind_unix(self, path: str) -> socket.socket:
         """Bind ``path`` with mode 0660 before listening, replacing a stale socket file."""
@@ -252,7 +344,7 @@ class FixServer:
             sock.bind(path)
             # Before listen(): nobody can connect while the mode is still the umask's.
             os.chmod(path, SOCKET_MODE)
-            sock.listen(64)
+            sock.listen(LISTEN_BACKLOG)
             st = os.stat(path)
         except OSError as err:
             sock.close()
@@ -261,34 +353,36 @@ class FixServer:
         self._unix_inode = (st.st_dev, st.st_ino)
         return sock
 
-    async def _start_tcp(self, host: str, port: int) -> None:
+    def _bind_tcp(self, host: str, port: int) -> socket.socket:
         """Listen on the loopback TCP address and record the bound port."""
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
         try:
-            server = await asyncio.start_server(
-                self._serve, host, port, limit=READ_CHUNK_BYTES * 2, reuse_address=True
-            )
+            sock = socket.create_server((host, port), family=family, backlog=LISTEN_BACKLOG)
         except OSError as err:
             raise ConfigError(
                 f"output.tcp {self._tcp_text}: cannot listen: {err.strerror or err}"
             ) from err
-        self._servers.append(server)
-        bound = server.sockets[0].getsockname()
+        sock.setblocking(False)
+        bound = sock.getsockname()
         self.tcp_address = (bound[0], bound[1])
+        return sock
 
     async def close(self) -> None:
         """Stop listening, disconnect every client and remove our socket file."""
-        for server in self._servers:
-            server.close()
+        for accepting in self._accepting:
+            accepting.cancel()
+        if self._accepting:
+            await asyncio.gather(*self._accepting, return_exceptions=True)
+        self._accepting.clear()
+        for sock in self._listeners:
+            sock.close()
+        self._listeners.clear()
         for client in list(self._clients):
             client.writer.transport.abort()
         for task in list(self._tasks):
             task.cancel()
         if self._tasks:
             await asyncio.gather(*self._tasks, return_exceptions=True)
-        for server in self._servers:
-            with contextlib.suppress(Exception):
-                await server.wait_closed()
-        self._servers.clear()
         if self.unix_path is not None and self._unix_inode is not None:
             with contextlib.suppress(OSError):
                 st = os.lstat(self.unix_path)
@@ -314,15 +408,24 @@ class FixServer:
         return self._latest
 
     def stats(self) -> dict[str, int]:
-        """Counters for ?STATUS or logs: clients, published, bad/oversized requests, drops."""
+        """Counters for ?STATUS: what clients did and what was refused, dropped or failed."""
         return {
             "clients": self.clients,
+            "connections": self.connections,
             "published": self.published,
             "bad_requests": self.bad_requests,
             "oversized_requests": self.oversized_requests,
             "dropped_clients": self.dropped_clients,
-            "connections": self.connections,
+            "refused_clients": self.refused_clients,
+            "accept_errors": self.accept_errors,
+            "internal_errors": self.internal_errors,
         }
+
+    def add_command(self, name: str, command: Command) -> None:
+        """Serve ``?NAME;`` / ``?NAME={...};`` with ``command`` (see :data:`Command`)."""
+        if not _NAME.fullmatch(name) or not name:
+            raise ValueError(f"request name {name!r}: letters only")
+        self._commands[name] = command
 
     def publish(self, tpv: Mapping[str, Any]) -> None:
         """Send one TPV to every watcher and keep it for ?POLL; never blocks. Event-loop thread."""
@@ -356,15 +459,14 @@ class FixServer:
 
     # ---- one connection --------------------------------------------------------------
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    async def _serve(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, kind: str
+    ) -> None:
         """Connection handler: greet, then read requests until EOF, error or drop."""
-        task = asyncio.current_task()
-        assert task is not None
-        self._tasks.add(task)
         peer = writer.get_extra_info("peername")
         self.connections += 1
         client = _Client(
-            writer, f"#{self.connections}" + (f" {peer}" if peer else ""), self.queue_limit
+            writer, f"#{self.connections}" + (f" {peer}" if peer else ""), self.queue_limit, kind
         )
         self._clients.add(client)
         drain = asyncio.create_task(client.drain_forever())
@@ -381,7 +483,6 @@ class FixServer:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await drain
             await self._finish(client)
-            self._tasks.discard(task)
 
     async def _finish(self, client: _Client) -> None:
         """Flush what a departing client is owed (replies before its EOF), then close it."""
@@ -437,7 +538,21 @@ class FixServer:
     # ---- request parsing -------------------------------------------------------------
 
     def _handle_text(self, client: _Client, raw: bytes, *, final: bool) -> bytes:
-        """Serve every complete request in ``raw``; return the unconsumed tail (non-final)."""
+        """Serve every complete request in ``raw``; return the unconsumed tail (non-final).
+
+        A request that fails in a way the parser did not foresee is answered ERROR and
+        counted (``internal_errors``), its bytes discarded; the client stays connected.
+        """
+        try:
+            return self._parse(client, raw, final=final)
+        except Exception as err:  # noqa: BLE001 - no request may end the connection unanswered
+            self.internal_errors += 1
+            self._rlog.error("parse", "client %s: request failed: %r", client.name, err)
+            self._reply(client, {"class": "ERROR", "message": "request could not be served"})
+            return b""
+
+    def _parse(self, client: _Client, raw: bytes, *, final: bool) -> bytes:
+        """The request grammar: ``?NAME;``, ``?NAME={json};``, several to a line."""
         text = raw.decode("utf-8", errors="replace")
         pos, end = 0, len(text)
         while pos < end and not client.dropped:
@@ -467,7 +582,7 @@ class FixServer:
                 start = name_end + 1
                 try:
                     arg, stop = _JSON_DECODER.raw_decode(text, start)
-                except ValueError:
+                except (ValueError, RecursionError):  # deep nesting: "[[[[..." is an error too
                     semi = text.find(";", start)
                     if semi < 0 and not final:
                         break
@@ -511,6 +626,8 @@ class FixServer:
                 self._drop(client, "its queue overflowed")
         elif name == "STATUS" and arg is None:
             self._status_reply(client)
+        elif name in self._commands:
+            self._extra(client, name, arg)
         elif name == "DEVICES" and arg is None:
             self._reply(
                 client,
@@ -528,6 +645,20 @@ class FixServer:
             )
         else:
             self._error(client, f"Unrecognized request '{_shorten(shown)}'")
+
+    def _extra(self, client: _Client, name: str, arg: Any) -> None:
+        """Run a command added with :meth:`add_command`; its failure is answered, not raised."""
+        try:
+            reply = self._commands[name](arg, client.kind)
+        except RequestError as err:
+            self._error(client, f"Invalid {name}: {err}")
+            return
+        except Exception as err:  # noqa: BLE001 - a failing handler must not kill the client
+            self.internal_errors += 1
+            self._rlog.error("command", "?%s failed: %r", name, err)
+            self._reply(client, {"class": "ERROR", "message": f"{name} failed: {err}"})
+            return
+        self._reply(client, reply)
 
     def _watch_object(self, client: _Client) -> dict[str, Any]:
         """The WATCH reply: the client's current watch policy."""
@@ -570,7 +701,9 @@ class FixServer:
             self._reply(client, {"class": "ERROR", "message": f"STATUS unavailable: {err}"})
             return
         body.pop("class", None)
-        self._reply(client, {"class": "STATUS", **body, "clients": self.clients})
+        self._reply(
+            client, {"class": "STATUS", **body, "clients": self.clients, "server": self.stats()}
+        )
 
 
 def _shorten(text: str, limit: int = 60) -> str:
