@@ -212,6 +212,13 @@ class _Table:
             self.fail(key, f"must be a finite number, got {value!r}")
         return value
 
+    def positive(self, key: str, default: float) -> float:
+        """A finite number > 0."""
+        value = self.get(key, float, default)
+        if not value > 0:
+            self.fail(key, f"must be > 0, got {value!r}")
+        return value
+
     def number(self, key: str, default: float, low: float, high: float) -> float:
         """A finite number in ``[low, high]``."""
         value = self.get(key, float, default)
