@@ -707,3 +707,17 @@ class Filter:
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
         self._finish()
+
+    def reset_calibration(self) -> None:
+        """Wheel scale back to 1 and yaw-rate bias to 0 with their initial uncertainty (after a
+        tyre change); their correlations with position and heading are dropped."""
+        cal = States.CALIBRATION
+        self._x[cal] = (1.0, 0.0)
+        self._P[cal, :] = 0.0
+        self._P[:, cal] = 0.0
+        if self.config.calibrate:
+            cfg = self.config
+            self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] = cfg.wheel_scale_sigma0**2
+            self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = cfg.yaw_bias_sigma0_rad_s**2
+        self._good_x = self._x.copy()
+        self._good_P = self._P.copy()

@@ -212,6 +212,11 @@ class Pipeline:
             "filter": self.filter.snapshot(),
         }
 
+    def reset_calibration(self) -> None:
+        """Wheel scale and yaw-rate bias back to their priors (``?CALIBRATION={"reset":true};``)."""
+        self._flush()
+        self.filter.reset_calibration()
+
     def restore(self, snap: dict[str, Any], off_s: float) -> None:
         """Resume from :meth:`snapshot` after ``off_s`` seconds off.
 

@@ -12,7 +12,7 @@ import json
 import logging
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -228,6 +228,25 @@ def status_of(
     }
 
 
+def calibration_command(
+    reset: Callable[[], None], server: Any, status: Callable[[], Mapping[str, Any]]
+) -> Callable[[Any, str], dict[str, Any]]:
+    """The ``?CALIBRATION={"reset":true};`` request: Unix socket only (anyone reaching the
+    loopback TCP port could otherwise undo the calibration); answers the STATUS object."""
+    from whonetd.shell.server import RequestError
+
+    def command(arg: Any, kind: str) -> dict[str, Any]:
+        if kind != "unix":
+            raise RequestError("refused on TCP: use the Unix socket")
+        if not (isinstance(arg, dict) and arg.keys() == {"reset"} and arg["reset"] is True):
+            raise RequestError('expected {"reset":true}')
+        reset()
+        LOG.warning("calibration reset to the priors (wheel scale 1, yaw-rate bias 0)")
+        return {"class": "STATUS", **status(), "clients": server.clients}
+
+    return command
+
+
 async def replay(
     config: Config,
     options: RunOptions,
@@ -254,19 +273,25 @@ async def replay(
     if socket_path is not None or options.tcp:
         from whonetd.shell.server import FixServer
 
-        server = FixServer(
-            unix_path=str(socket_path) if socket_path else None,
-            tcp=options.tcp,
-            status=lambda: status_of(
+        def server_status() -> dict:
+            return status_of(
                 pipeline,
                 started=started,
                 now=clock(),
                 bus="replay",
                 damaged=frames.damaged,
                 record=recorder,
-            ),
+            )
+
+        server = FixServer(
+            unix_path=str(socket_path) if socket_path else None,
+            tcp=options.tcp,
+            status=server_status,
             release=__version__,
             max_clients=config.output.max_clients,
+        )
+        server.add_command(
+            "CALIBRATION", calibration_command(pipeline.reset_calibration, server, server_status)
         )
         await server.start()
         publisher.sinks.append(server)

@@ -1,7 +1,7 @@
 """whonetctl: ask a running whonetd for its latest fix, a stream of fixes, or its status.
 
-``whonetctl [--socket PATH] poll|watch|status [--count N]`` speaks the same gpsd-style
-protocol as gpspipe over the daemon's Unix socket. Exit status: 0 success, 1 the
+``whonetctl [--socket PATH] poll|watch|status|reset-calibration [--count N]`` speaks the
+same gpsd-style protocol as gpspipe over the daemon's Unix socket. Exit status: 0 success, 1 the
 daemon answered but not as hoped (no fix yet, ERROR, connection closed mid-stream),
 2 cannot connect (socket missing, refused, permission) or bad arguments.
 """
@@ -22,6 +22,7 @@ DEFAULT_SOCKET: Final = "/run/whonetd/whonetd.sock"
 DEFAULT_TIMEOUT_S: Final = 5.0
 WATCH_REQUEST: Final = b'?WATCH={"enable":true,"json":true};\n'
 MAX_LINE_BYTES: Final = 65536
+RESET_REQUEST: Final = b'?CALIBRATION={"reset":true};\n'
 
 
 class CtlError(Exception):
@@ -109,6 +110,13 @@ def cmd_status(sock: socket.socket, out: TextIO) -> int:
     return 0
 
 
+def cmd_reset_calibration(sock: socket.socket, out: TextIO) -> int:
+    """Reset wheel scale and yaw-rate bias to their priors (after a tyre change); print STATUS."""
+    reply = request(sock, RESET_REQUEST, "STATUS")
+    print(json.dumps(reply, indent=2), file=out)
+    return 0
+
+
 def cmd_watch(sock: socket.socket, out: TextIO, count: int | None) -> int:
     """Print each TPV as it is published, one JSON line each, ``count`` of them or forever."""
     request(sock, WATCH_REQUEST, "WATCH")
@@ -141,11 +149,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_TIMEOUT_S,
         help="seconds to wait for an answer (poll, status, the WATCH reply)",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="poll|watch|status")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="poll|watch|status|reset-calibration"
+    )
     sub.add_parser("poll", help="print the latest fix (TPV) as one JSON line")
     watch = sub.add_parser("watch", help="print every fix as it is published, one per line")
     watch.add_argument("--count", "-n", type=int, default=None, help="stop after N fixes")
     sub.add_parser("status", help="print the daemon's status")
+    sub.add_parser(
+        "reset-calibration",
+        help="reset wheel scale and yaw-rate bias to their priors (after a tyre change)",
+    )
     return parser
 
 
@@ -159,6 +173,8 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
                 return cmd_poll(sock, stream)
             if args.command == "status":
                 return cmd_status(sock, stream)
+            if args.command == "reset-calibration":
+                return cmd_reset_calibration(sock, stream)
             return cmd_watch(sock, stream, args.count)
     except CtlError as err:
         print(f"whonetctl: {err}", file=sys.stderr)

@@ -38,7 +38,14 @@ from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.samples import GnssFix
 from whonetd.core.signals import Decoder
 from whonetd.errors import StateError, WhonetError
-from whonetd.run.app import BadDataLog, JsonlSink, Publisher, build_pipeline, status_of
+from whonetd.run.app import (
+    BadDataLog,
+    JsonlSink,
+    Publisher,
+    build_pipeline,
+    calibration_command,
+    status_of,
+)
 from whonetd.shell import notify, state
 from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
 from whonetd.shell.live import BusFactory, LiveBus, bus_factory
@@ -282,6 +289,11 @@ class Daemon:
         body["restored"] = self.restored
         return body
 
+    def reset_calibration(self) -> None:
+        """Wheel scale and yaw-rate bias back to their priors (a tyre change); saved with the
+        next state save."""
+        self.pipeline.reset_calibration()
+
     def status_line(self) -> str:
         """One line for ``systemctl status`` (sd_notify STATUS=)."""
         latest = self.pipeline.latest
@@ -464,6 +476,9 @@ class Daemon:
             status=self.status,
             release=__version__,
             max_clients=self.config.output.max_clients,
+        )
+        self.server.add_command(
+            "CALIBRATION", calibration_command(self.reset_calibration, self.server, self.status)
         )
         await self.server.start()
         self.publisher.sinks.append(self.server)
