@@ -163,14 +163,12 @@ def test_with_a_tiny_model(corpus, tiny_model, tmp_path):
     brake = corpus / "test" / "0001_hard_brake.asc"
     doc = run_eval(tmp_path / "out", str(tiny_model), town, brake)
     rows = doc["results"]
-    check_rows(rows, {"physics", "calibrated", "whonet"})
+    methods = {"physics", "calibrated", "whonet", "whonet_calibrated"}
+    check_rows(rows, methods)
     table = {(r["group"], r["outage_s"], r["method"]): r for r in rows}
-    assert {m for g, o, m in table if (g, o) == ("town", 180)} == {
-        "physics",
-        "calibrated",
-        "whonet",
-    }
+    assert {m for g, o, m in table if (g, o) == ("town", 180)} == methods
     sidecar = json.loads(tiny_model.with_suffix(".json").read_text())
+    assert sidecar["target"] == doc["meta"]["model_target"] == "calibrated"
     assert doc["meta"]["physics_radius_m"] == sidecar["radius_m"]
     # the correction changes the displacement, so the errors differ from physics
     assert table[("town", 30, "whonet")]["crse"] != table[("town", 30, "physics")]["crse"]
@@ -178,14 +176,19 @@ def test_with_a_tiny_model(corpus, tiny_model, tmp_path):
     assert (
         table[("town", 30, "whonet")]["distance_m"] == table[("town", 30, "physics")]["distance_m"]
     )
-    # beyond the contract, under its own key: WhONet with the refitted wheel scale
-    check_rows(doc["extra_results"], {"whonet_calibrated"})
-    assert len(doc["extra_results"]) == len(rows) // 3
-    assert set(doc["acceptance"]) == {"mean_crse_180s_ratio", "challenging_max_crse"}
+    assert "extra_results" not in doc
     assert "town" in doc["acceptance"]["mean_crse_180s_ratio"]
     assert "hard_brake" in doc["acceptance"]["challenging_max_crse"]
+    learned = doc["acceptance"]["whonet_calibrated_vs_calibrated"]
+    assert set(learned) == {"town", "hard_brake"}
+    town, cal = table[("town", 180, "whonet_calibrated")], table[("town", 180, "calibrated")]
+    assert learned["town"]["ratio"] == pytest.approx(town["crse"]["mean"] / cal["crse"]["mean"])
+    brake = table[("hard_brake", 10, "whonet_calibrated")]["crse"]["max"]
+    cal_brake = table[("hard_brake", 10, "calibrated")]["crse"]["max"]
+    assert learned["hard_brake"]["ratio"] == pytest.approx(brake / cal_brake)
     md = (tmp_path / "out" / "report.md").read_text()
     assert "CRSE WhONet" in md and "error reduction against the physics model" in md
+    assert "WhONet on the calibrated odometry against the calibration alone" in md
     assert (tmp_path / "out" / "trajectory_hard_brake.png").is_file()
 
 
@@ -254,3 +257,39 @@ def test_whonet_correction_needs_seq_len_valid_seconds_of_history():
     log.present[5] = False  # a gap
     out = whonet_corrections(log, OnesModel())
     np.testing.assert_array_equal(out, [0, 0, 1, 1, 1, 0, 0, 0, 1, 1])
+
+
+@pytest.mark.parametrize("target", ["calibrated", "physics"])
+def test_whonet_calibrated_is_the_correction_on_the_calibrated_odometry(target):
+    from pathlib import Path
+
+    from whonetd.evaluation.evaluate import evaluate_log
+
+    n = 700
+    rear = np.full(n, 30.0)  # rad a second: 9 m at the nominal 0.30 m
+    residual = np.where(np.arange(n) % 7 < 3, 0.05, -0.02)  # what only the model knows
+    scale = 1.01  # the tyre, which calibration finds
+    if target == "calibrated":
+        ref = scale * 0.30 * rear + residual
+    else:
+        ref = scale * (0.30 * rear + residual)
+    lat = 52.4 + np.arange(n + 1) * 9.09 / 111_000.0
+    log = EvalLog(
+        path=Path("x.asc"),
+        group="town",
+        reference="truth",
+        first_s=1,
+        features=np.zeros((n, 40), np.float32),
+        rear_rad=rear,
+        dpsi_rad=np.zeros(n),
+        present=np.ones(n, bool),
+        valid=np.ones(n, bool),
+        ref_m=ref,
+        ref_lat=lat,
+        ref_lon=np.full(n + 1, -1.5),
+        ref_heading_deg=np.zeros(n + 1),
+    )
+    results, _ = evaluate_log(log, 0.30, residual, target=target)
+    late = [r for r in results if r.start_s >= 300]
+    assert late and all(abs(r.crse["whonet_calibrated"]) < 1e-6 for r in late)
+    assert all(r.crse["calibrated"] > 0.01 * r.outage_s for r in late)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from helpers import REFERENCE_CONFIG, T0, encode, straight_drive, write_config
 
@@ -12,6 +13,7 @@ from whonetd.config import load_config
 from whonetd.core.fix import Fix
 from whonetd.core.geodesy import geodesic
 from whonetd.core.pipeline import Outage, Pipeline
+from whonetd.core.window import ClosedSecond
 from whonetd.run.app import build_pipeline
 
 
@@ -152,6 +154,7 @@ class _PlusOne:
     name = "whonet"
     seq_len = 2
     radius_m = 0.30
+    target = "physics"
 
     def correct(self, steps: object) -> float:
         return 0.01
@@ -167,3 +170,25 @@ def test_corrector_is_whonet_only_once_a_second_was_corrected(tmp_path: Path) ->
     assert {by_t[t] for t in (0.0, 0.5, 1.0, 1.9)} == {"physics"}
     # second 2 closes at t=2.0 with two: corrected, and so is every second after it
     assert {by_t[t] for t in (2.0, 2.5, 3.0, 3.9)} == {"whonet"}
+
+
+class _PlusOneCalibrated(_PlusOne):
+    """The same correction relative to the calibrated odometry."""
+
+    target = "calibrated"
+
+
+@pytest.mark.parametrize(("model", "expected_m"), [(_PlusOne, 0.0102), (_PlusOneCalibrated, 0.01)])
+def test_target_says_whether_the_wheel_scale_multiplies_the_correction(
+    tmp_path: Path, model: type, expected_m: float
+) -> None:
+    pipeline = _pipeline(tmp_path, corrector=model())
+    _run(pipeline, straight_drive(3.0))
+    pipeline._flush()
+    pipeline.filter._x[3] = 1.02  # a tyre 2 % larger than nominal, as calibration found it
+    before = pipeline.filter.x[:2].copy()
+    pipeline.filter._P[:] = 0.0
+    steps = np.ones((2, 40), dtype=np.float32)
+    pipeline._correct(ClosedSecond(4, steps[1], 1.0, True, steps))
+    moved = float(np.hypot(*(pipeline.filter.x[:2] - before)))
+    assert moved == pytest.approx(expected_m, abs=1e-6)

@@ -364,3 +364,31 @@ def test_force_writes_a_worse_model_and_says_so_in_the_sidecar(tmp_path, capsys)
     assert h["model_worse"] and metrics["gate"] == {**metrics["gate"], "by": "holdout"}
     e = h["mean_end_error_2d_m"]
     assert e["filter"] < 2.0 < e["model"]  # the untrained net pushes the car along
+
+
+def test_arch_paper_is_the_seed_configuration_and_reproducible(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
+
+    from whonetd.learn.train import main
+
+    config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
+    logs = [
+        write_asc(tmp_path / f"{n}.asc", straight_drive(30, speed_mps=v, radius_m=0.31))
+        for n, v in (("a", 15.0), ("b", 16.0))
+    ]
+    outs = []
+    for run in ("1", "2"):
+        out = tmp_path / run / "m.onnx"
+        argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--arch", "paper"]
+        assert main([*argv, "--epochs", "2", "--no-progress", "--force"]) == 0
+        outs.append(out)
+    side = json.loads(outs[0].with_suffix(".json").read_text())
+    assert (side["architecture"], side["hidden_units"], side["seq_len"]) == ("rnn", 72, 2)
+    assert side["target"] == "physics" and side["trained_on"]["labels"] == "gnss"
+    assert side["parameters"] == 8281 and len(side["min"]) == 40
+    assert side["trained_on"]["label"] == "GNSS path length of the second - radius_m x rear angle"
+    assert outs[0].read_bytes() == outs[1].read_bytes()  # same seed, same weights, same bytes

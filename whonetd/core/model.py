@@ -42,6 +42,9 @@ from whonetd.errors import ModelError
 LOG = logging.getLogger(__name__)
 
 ARCHITECTURES: Final = ("rnn", "gru", "lstm", "idnn")
+#: What the output is relative to (contract section 6): ``physics``, corrected = wheel scale x
+#: (physics + output); ``calibrated``, corrected = wheel scale x physics + output.
+TARGETS: Final = ("physics", "calibrated")
 RADIUS_WARN_FRACTION: Final = 0.05  # sidecar radius this far from the config's: another car
 INPUT_NAME: Final = "wheels"
 OUTPUT_NAME: Final = "correction"
@@ -121,6 +124,7 @@ class Sidecar:
     trained_on: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     created: str | None = None
+    target: str = "physics"
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -171,8 +175,14 @@ class Sidecar:
             raise ModelError(
                 f"{source}: parameters must be an integer, got {_describe(parameters)}"
             )
+        target = data.get("target", "physics")
+        if target not in TARGETS:
+            raise ModelError(
+                f"{source}: target must be one of {', '.join(TARGETS)}, got {_describe(target)}"
+            )
         known = {
             *_REQUIRED_KEYS,
+            "target",
             "architecture",
             "hidden_units",
             "parameters",
@@ -191,6 +201,7 @@ class Sidecar:
             trained_on=dict(data.get("trained_on") or {}),
             metrics=dict(data.get("metrics") or {}),
             created=data.get("created"),
+            target=target,
             extra={k: v for k, v in data.items() if k not in known},
         )
 
@@ -211,6 +222,7 @@ class Sidecar:
             "trained_on": self.trained_on,
             "metrics": self.metrics,
             "created": self.created,
+            "target": self.target,
         }
         data.update(self.extra)
         return data
@@ -240,6 +252,7 @@ class Corrector(Protocol):
     name: str  # "whonet" or "physics": the TPV's ``corrector`` field
     seq_len: int  # seconds of history the step needs, the second being corrected included
     radius_m: float | None  # rolling radius the model's labels used; None without a model
+    target: str  # one of TARGETS: what the output adds to
 
     def correct(self, steps: np.ndarray) -> float:
         """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (0 if all zero)."""
@@ -256,6 +269,7 @@ class PhysicsOnly:
     name: str = CORRECTOR_PHYSICS
     seq_len: int = 1
     radius_m: float | None = None
+    target: str = "physics"
 
     def correct(self, steps: np.ndarray) -> float:
         """Always 0 m."""
@@ -303,6 +317,7 @@ class OnnxCorrector:
         self.sidecar = sidecar
         self.seq_len = sidecar.seq_len
         self.radius_m: float | None = sidecar.radius_m
+        self.target = sidecar.target
         self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
         self._input = np.zeros((1, self.seq_len, FEATURES), dtype=np.float32)
         self._output = np.zeros((1, 1), dtype=np.float32)
@@ -645,6 +660,7 @@ class NumpyCorrector:
         self.sidecar = sidecar
         self.seq_len = sidecar.seq_len
         self.radius_m: float | None = sidecar.radius_m
+        self.target = sidecar.target
         self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
 
     def correct(self, steps: np.ndarray) -> float:

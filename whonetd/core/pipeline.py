@@ -285,6 +285,9 @@ class Pipeline:
             self.counters.corrections_skipped += 1
             return
         self._flush()
+        if self.corrector.target == "calibrated":
+            # the output adds to the calibrated distance; displace() applies the scale
+            metres /= self.filter.wheel_scale
         self.filter.displace(metres)
         self.counters.corrections += 1
         self._corrected_last = True

@@ -48,10 +48,7 @@ from whonetd.learn.labels import fit_radius
 LOG = logging.getLogger(__name__)
 
 EXIT_SETUP: Final = 2
-METHODS: Final = ("physics", "calibrated", "whonet")
-#: Beyond the contract's three (reported under ``extra_results``): WhONet as the daemon runs
-#: it, the corrected displacement times a wheel scale refitted like ``calibrated``'s radius.
-EXTRA_METHODS: Final = ("whonet_calibrated",)
+METHODS: Final = ("physics", "calibrated", "whonet", "whonet_calibrated")
 METHOD_TITLES: Final = {
     "physics": "Physics",
     "calibrated": "Calibrated",
@@ -361,6 +358,7 @@ def evaluate_log(
     physics_radius_m: float,
     corrections: np.ndarray | None,
     heading: str = "debiased",
+    target: str = "physics",
 ) -> tuple[list[SequenceResult], LogSummary]:
     """Score every sequence of one log with each method (whonet only with ``corrections``)."""
     usable = log.usable
@@ -376,7 +374,9 @@ def evaluate_log(
                 continue
             evaluated += 1
             results.append(
-                _score(log, s, length, usable, ref_dpsi, physics_radius_m, corrections, heading)
+                _score(
+                    log, s, length, usable, ref_dpsi, physics_radius_m, corrections, heading, target
+                )
             )
         counts[length] = {"evaluated": evaluated, "skipped": skipped}
     summary = LogSummary(
@@ -399,6 +399,7 @@ def _score(
     physics_radius_m: float,
     corrections: np.ndarray | None,
     heading: str,
+    target: str = "physics",
 ) -> SequenceResult:
     """Metrics of the sequence starting at grid position ``s``."""
     span = slice(s, s + length)
@@ -417,10 +418,20 @@ def _score(
         corrected = physics_radius_m * log.rear_rad + corrections
         predicted["whonet"] = corrected[span]
         radii["whonet"] = physics_radius_m
-        scale = fit_radius(
-            log.ref_m[before][fit], corrected[before][fit], min_rotation_rad=MIN_FIT_TRAVEL_M
-        )
-        predicted["whonet_calibrated"] = (scale or 1.0) * corrected[span]
+        if target == "calibrated":
+            # the filter calibrates its scale on what the correction leaves to the wheels
+            physics = physics_radius_m * log.rear_rad
+            scale = fit_radius(
+                log.ref_m[before][fit] - corrections[before][fit],
+                physics[before][fit],
+                min_rotation_rad=MIN_FIT_TRAVEL_M,
+            )
+            predicted["whonet_calibrated"] = (scale or 1.0) * physics[span] + corrections[span]
+        else:
+            scale = fit_radius(
+                log.ref_m[before][fit], corrected[before][fit], min_rotation_rad=MIN_FIT_TRAVEL_M
+            )
+            predicted["whonet_calibrated"] = (scale or 1.0) * corrected[span]
         radii["whonet_calibrated"] = (scale or 1.0) * physics_radius_m
     dpsi = log.dpsi_rad[span].copy()
     if heading == "debiased":
@@ -520,7 +531,42 @@ def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
             cal = table.get((group, outage, "whonet_calibrated"))
             if cal is not None:
                 challenging[group]["whonet_calibrated_max_crse"] = cal["crse"]["max"]
-    return {"mean_crse_180s_ratio": long_groups, "challenging_max_crse": challenging}
+    return {
+        "mean_crse_180s_ratio": long_groups,
+        "challenging_max_crse": challenging,
+        "whonet_calibrated_vs_calibrated": learned_vs_calibrated(table),
+    }
+
+
+#: Issue 9's targets: WhONet on the calibrated odometry against the calibration alone.
+CALIBRATED_TARGET_RATIO: Final = 0.7
+
+
+def learned_vs_calibrated(table: dict[tuple[str, int, str], dict[str, Any]]) -> dict[str, Any]:
+    """``whonet_calibrated`` over ``calibrated``: mean CRSE at 180 s per long group, max CRSE
+    per challenging group (10 s); each passes at <= 0.7."""
+    out: dict[str, Any] = {}
+    for (group, outage, method), row in table.items():
+        if method != "whonet_calibrated":
+            continue
+        cal = table[(group, outage, "calibrated")]
+        if group in CHALLENGING_GROUPS:
+            stat = "max"
+        elif outage == max(LONG_OUTAGES_S):
+            stat = "mean"
+        else:
+            continue
+        ratio = row["crse"][stat] / cal["crse"][stat] if cal["crse"][stat] else None
+        out[group] = {
+            "outage_s": outage,
+            "stat": stat,
+            "sequences": row["sequences"],
+            "whonet_calibrated_crse": row["crse"][stat],
+            "calibrated_crse": cal["crse"][stat],
+            "ratio": ratio,
+            "pass": ratio is not None and ratio <= CALIBRATED_TARGET_RATIO,
+        }
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -539,7 +585,7 @@ def markdown(
     figures: Sequence[str],
 ) -> str:
     """The report in the layout of the paper's Tables 4-9 and A8-A15."""
-    methods = [m for m in (*METHODS, *EXTRA_METHODS) if any(r["method"] == m for r in rows)]
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     methods = methods or list(METHODS[:2])
     table = {(r["group"], r["outage_s"], r["method"]): r for r in rows}
     keys = sorted({(r["group"], r["outage_s"]) for r in rows}, key=lambda k: (0, k))
@@ -645,8 +691,23 @@ def _short_command(command: str, logs: Sequence[str], keep: int = 4) -> str:
 
 
 def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
-    """The acceptance checks as two small tables."""
+    """The acceptance checks as small tables."""
     lines = [
+        "WhONet on the calibrated odometry against the calibration alone (issue 9, target "
+        f"<= {CALIBRATED_TARGET_RATIO:g}: mean CRSE at 180 s, max CRSE at 10 s):",
+        "",
+        "| Group | Outage (s) | Statistic | Sequences | CRSE WhONet+cal | CRSE Calibrated "
+        "| Ratio | Pass |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for group, a in accept.get("whonet_calibrated_vs_calibrated", {}).items():
+        lines.append(
+            f"| {group} | {a['outage_s']} | {a['stat']} | {a['sequences']} "
+            f"| {_f(a['whonet_calibrated_crse'])} | {_f(a['calibrated_crse'])} "
+            f"| {_f(a['ratio'])} | {'yes' if a['pass'] else 'no'} |"
+        )
+    lines += [
+        "",
         "WhONet's mean CRSE at 180 s over the physics model's (target <= 0.30):",
         "",
         "| Group | Sequences | μ CRSE WhONet | μ CRSE Physics | Ratio | Pass | Ratio WhONet+cal |",
@@ -922,12 +983,12 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     summaries: list[LogSummary] = []
     for log in _read_logs(jobs, args.jobs, not args.no_progress):
         corrections = whonet_corrections(log, corrector) if corrector is not None else None
-        seqs, summary = evaluate_log(log, physics_radius, corrections, args.heading)
+        target = corrector.target if corrector is not None else "physics"
+        seqs, summary = evaluate_log(log, physics_radius, corrections, args.heading, target)
         results += seqs
         summaries.append(summary)
     rows = aggregate(results, methods)
-    extra_rows = aggregate(results, EXTRA_METHODS) if corrector is not None else []
-    accept = acceptance([*rows, *extra_rows]) if corrector is not None else {}
+    accept = acceptance(rows) if corrector is not None else {}
     references = sorted({s.reference for s in summaries})
     meta: dict[str, Any] = {
         "command": " ".join(["whonet-eval", *argv]),
@@ -956,10 +1017,12 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
             f"{MIN_FIT_ROTATION_RAD:g} rad of wheel rotation there)",
             "whonet": "physics plus the model's correction; no correction for a second "
             "without seq_len closed valid seconds ending at it",
-            "whonet_calibrated": "extra_results only: the whonet displacement times a wheel "
-            f"scale least-squares fitted on the reference of the {CALIBRATION_WINDOW_S} s "
-            "before each sequence (1 for the first sequence), as the daemon's filter applies "
-            "its wheel scale to the corrected displacement",
+            "whonet_calibrated": "the model's correction on the calibrated odometry, as the "
+            "daemon applies it: with the sidecar's target calibrated, a wheel scale "
+            f"least-squares fitted on the reference less the correction of the "
+            f"{CALIBRATION_WINDOW_S} s before each sequence times physics, plus the "
+            "correction; with target physics, the whonet displacement times a wheel scale "
+            "fitted on it (1 for the first sequence)",
             "skipped": "sequences with a missing or invalid second or one without reference",
         },
         "logs": [
@@ -976,7 +1039,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     }
     if corrector is not None:
         meta["model_seq_len"] = int(corrector.seq_len)
-    shown = [*methods, *EXTRA_METHODS] if corrector is not None else methods
+        meta["model_target"] = corrector.target
+    shown = methods
     figures: list[str] = []
     if not args.no_figures and results:
         if plots_available():
@@ -986,15 +1050,11 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
             print(f"whonet-eval: {FIGURES_SKIPPED}", file=sys.stderr)
     meta["figures"] = figures
     document: dict[str, Any] = {"results": rows, "meta": meta}
-    if extra_rows:
-        document["extra_results"] = extra_rows
     if accept:
         document["acceptance"] = accept
     document = _json_ready(document)
     (out / "report.json").write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")
-    (out / "report.md").write_text(
-        markdown([*rows, *extra_rows], meta, accept, figures), encoding="utf-8"
-    )
+    (out / "report.md").write_text(markdown(rows, meta, accept, figures), encoding="utf-8")
     return document
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from whonetd.core.layout import BINS_PER_SECOND, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
+    TARGETS,
     Sidecar,
     load_model,
     sidecar_path,
@@ -59,6 +60,19 @@ EXIT_WORSE: Final = 1  # the model was worse than the filter alone and was not w
 # speed and see the braking or acceleration that slip follows. A 5-step correct() takes
 # 12 us (2 steps: 9).
 SEQ_LEN: Final = 5
+PAPER_HIDDEN: Final = 72  # Table 3
+PAPER_SEQ_LEN: Final = 2  # Figure 2 and equations 14-15: X1 = X_t|t-0.9, X2 = X_t-1|t-1.9
+LABEL_NAMES: Final = {
+    "gnss": "GNSS path length of the second",
+    "rts": "path length of the second on the RTS-smoothed drive",
+    "truth": "true path length of the second (simulator)",
+}
+LABEL_TEXT: Final = {
+    ("physics", True): "{} / the drive's wheel scale - radius_m x rear angle",
+    ("physics", False): "{} - radius_m x rear angle",
+    ("calibrated", True): "{} - the drive's wheel scale x radius_m x rear angle",
+    ("calibrated", False): "{} - radius_m x rear angle",
+}
 
 
 def _summary(drives: Sequence[Drive]) -> dict[str, Any]:
@@ -101,7 +115,29 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="whonetd config (DBC, signal mapping, vehicle)")
     p.add_argument("-o", "--output", type=Path, required=True, help="MODEL.onnx to write")
     p.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="CAN logs with GNSS")
-    p.add_argument("--arch", choices=ARCHITECTURES, default="rnn")
+    p.add_argument(
+        "--arch",
+        choices=(*ARCHITECTURES, "paper"),
+        default="rnn",
+        help="network (rnn); paper: the seed paper's exact configuration (RNN, 72 tanh units, "
+        "40 inputs, 2 steps, Adamax 0.0007, MAE, batch 128, dropout 0.05, labels from "
+        "per-second GNSS relative to physics, no drive scale)",
+    )
+    p.add_argument(
+        "--target",
+        choices=TARGETS,
+        default="calibrated",
+        help="what the output corrects: the calibrated odometry (calibrated, default) or "
+        "the physics model before the wheel scale (physics, the paper's)",
+    )
+    p.add_argument(
+        "--labels",
+        choices=LABEL_SOURCES,
+        default="rts",
+        help="per-second reference distance: rts (the drive's forward-backward smoothed "
+        "trajectory of GNSS and odometry, default), gnss (per-second GNSS differences, the "
+        "paper's) or truth (the simulator's LOG.csv: the ceiling, for studies)",
+    )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
         "--seq-len", type=int, default=SEQ_LEN, help=f"seconds per input window ({SEQ_LEN})"
@@ -142,29 +178,60 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+LABEL_SOURCES: Final = ("rts", "gnss", "truth")
+
+
+def labelled_drive(path: Path, seconds: Any, config: Any, source: str) -> Drive:
+    """A log's per-second arrays with the reference distance of ``source`` in ``gnss_m``.
+
+    The GNSS label decides which seconds are usable (a fix at both ends and a heading) for
+    every source, so the three see the same seconds.
+    """
+    antenna = float(config.vehicle.antenna_forward_m)
+    drive = drive_from_arrays(path.name, seconds, antenna)
+    if source == "gnss":
+        return drive
+    if source == "rts":
+        from whonetd.learn.smoothing import smoothed_displacement
+
+        ref = smoothed_displacement(seconds, config.vehicle.wheel_radius_m, antenna)
+    else:
+        from whonetd.evaluation.evaluate import read_truth, truth_path
+
+        csv = truth_path(path)
+        if csv is None:
+            raise WhonetError(f"{path}: --labels truth needs the simulator's truth beside it")
+        truth = read_truth(csv)
+        t_end = np.asarray(seconds.t_end, dtype=np.float64)
+        dist = truth["distance_m"]
+        ref = np.interp(t_end, truth["t"], dist) - np.interp(t_end - 1.0, truth["t"], dist)
+    usable = drive.usable & np.isfinite(ref)
+    return replace(drive, gnss_m=np.where(usable, ref, np.nan), usable=usable)
+
+
 def _read_drives(
     logs: Sequence[Path],
     config: Any,
     progress: bool,
     read: Callable[[Path, Any], Any],
     workers: int = 1,
+    labels: str = "gnss",
 ) -> list[Drive]:
     """Extract the per-second arrays of every log (in ``workers`` processes; order kept)."""
     from tqdm import tqdm
 
-    antenna = float(config.vehicle.antenna_forward_m)
     bar = tqdm(total=len(logs), desc="reading logs", unit="log", disable=not progress)
     drives = []
     if workers <= 1 or len(logs) <= 1:
         for path in logs:
-            drives.append(drive_from_arrays(path.name, read(path, config), antenna))
+            drives.append(labelled_drive(path, read(path, config), config, labels))
             bar.update()
     else:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(min(workers, len(logs))) as pool:
             for path, seconds in zip(logs, pool.map(read, logs, [config] * len(logs)), strict=True):
-                drives.append(drive_from_arrays(path.name, seconds, antenna))
+                drives.append(labelled_drive(path, seconds, config, labels))
                 bar.update()
     bar.close()
     return drives
@@ -216,7 +283,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     config = load_config(config_path)
     progress = not args.no_progress
     started = time.monotonic()
-    drives = _read_drives(args.logs, config, progress, dataset.log_seconds, args.workers)
+    if args.arch == "paper":
+        args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
+        args.target, args.labels, args.drive_scale = "physics", "gnss", False
+    drives = _read_drives(
+        args.logs, config, progress, dataset.log_seconds, args.workers, args.labels
+    )
     paths = {id(d): path for d, path in zip(drives, args.logs, strict=True)}
     train_drives, val_drives = split_drives(drives, args.val_fraction, args.seed)
     usable = [d for d in train_drives if d.usable.any()]
@@ -231,8 +303,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise WhonetError("no wheel rotation in the training seconds: cannot fit a radius")
     train_scales = drive_scales(train_drives, radius) if args.drive_scale else None
     val_scales = drive_scales(val_drives, radius) if args.drive_scale else None
-    train_set = build_training_set(train_drives, args.seq_len, radius, train_scales)
-    val_set = build_training_set(val_drives, args.seq_len, radius, val_scales)
+    train_set = build_training_set(train_drives, args.seq_len, radius, train_scales, args.target)
+    val_set = build_training_set(val_drives, args.seq_len, radius, val_scales, args.target)
     if len(train_set.y) == 0:
         raise WhonetError(f"no training window of {args.seq_len} valid seconds in the logs")
     lo, hi = feature_range(train_drives)
@@ -255,11 +327,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         **_summary(train_drives),
         "validation": _summary(val_drives),
         "seed": args.seed,
-        "label": (
-            "GNSS path length of the second / the drive's wheel scale - radius_m x rear angle"
-            if args.drive_scale
-            else "GNSS path length of the second - radius_m x rear angle"
-        ),
+        "label": LABEL_TEXT[(args.target, bool(args.drive_scale))].format(LABEL_NAMES[args.labels]),
+        "labels": args.labels,
     }
     if train_scales is not None:
         trained_on["drive_scale_range"] = [
@@ -283,6 +352,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         trained_on=trained_on,
         metrics={},
         created=utc_now_iso(),
+        target=args.target,
     )
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:
         candidate = Path(tmp) / out.name

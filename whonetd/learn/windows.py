@@ -39,10 +39,15 @@ def build_training_set(
     seq_len: int,
     radius_m: float,
     scales: np.ndarray | None = None,
+    target: str = "physics",
 ) -> TrainingSet:
     """Windows of ``seq_len`` consecutive valid seconds ending on a usable one, with labels.
 
-    The label is ``gnss / scale - radius_m * theta``, ``scale`` per drive (1 without).
+    ``scale`` per drive (1 without): for ``target`` ``physics`` the label is
+    ``gnss / scale - radius_m * theta`` (the daemon multiplies physics + output by the
+    filter's scale), for ``calibrated`` ``gnss - scale * radius_m * theta`` (the residual
+    after the calibration, added to the calibrated distance as it is). ``physics_m`` is
+    the displacement the label is relative to.
     """
     xs, ys, phys, gnss, idx = [], [], [], [], []
     seconds = 0
@@ -61,8 +66,13 @@ def build_training_set(
             continue
         offsets = np.arange(-seq_len + 1, 1)
         xs.append(drive.features[ends[:, None] + offsets[None, :]])
+        k = 1.0 if scales is None else float(scales[d])
         p = radius_m * drive.rear_rad[ends]
-        g = drive.gnss_m[ends] / (1.0 if scales is None else float(scales[d]))
+        g = drive.gnss_m[ends]
+        if target == "calibrated":
+            p = k * p
+        else:
+            g = g / k
         phys.append(p)
         gnss.append(g)
         ys.append(g - p)
