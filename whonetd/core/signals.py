@@ -31,6 +31,8 @@ from whonetd.errors import ConfigError, DbcError
 
 LOG = logging.getLogger(__name__)
 
+#: What a decoded raw value must be to count as a number.
+_NUMBER: Final = (int, float)
 #: Two halves of one GNSS position from different frames must be this close (s).
 GNSS_PAIR_WINDOW_S: Final = 0.1
 #: A fix-type, HDOP, speed or course sample older than this no longer describes a position (s).
@@ -108,21 +110,50 @@ class DecodeCounters:
 
 @dataclass(frozen=True, slots=True)
 class _RoleSignal:
-    """One mapped signal inside a message: role, signal name, factor to SI, valid range."""
+    """One mapped signal inside a message: role, signal name, factor to SI, valid range
+    (``low``/``high`` are the range with infinities for an open end, for one comparison)."""
 
     role: str
     signal: str
     factor: float
     minimum: float | None
     maximum: float | None
+    low: float = -math.inf
+    high: float = math.inf
+
+
+#: GNSS status roles, kept with their time for the next position.
+_STATUS_ROLES: Final = ("gnss_fix", "gnss_hdop", "gnss_speed", "gnss_course")
 
 
 @dataclass(frozen=True, slots=True)
 class _FrameCodec:
-    """A mapped frame ID: the cantools message and its mapped signals."""
+    """A mapped frame ID: the cantools message, its mapped signals, and which kinds of
+    roles they are (worked out once, so that decoding a frame looks only at its own)."""
 
     message: Any
     roles: tuple[_RoleSignal, ...]
+    length: int = 8
+    wheels: tuple[str, ...] = ()
+    dirs: tuple[str, ...] = ()
+    status: tuple[str, ...] = ()
+    yaw: bool = False
+    position: bool = False
+
+    @classmethod
+    def of(cls, message: Any, roles: list[_RoleSignal]) -> _FrameCodec:
+        """The codec of ``message`` carrying ``roles``."""
+        names = {rs.role for rs in roles}
+        return cls(
+            message,
+            tuple(roles),
+            length=message.length,
+            wheels=tuple(rs.role for rs in roles if rs.role in WHEEL_ROLES),
+            dirs=tuple(role for role in DIR_ROLES if role in names),
+            status=tuple(role for role in _STATUS_ROLES if role in names),
+            yaw="yaw_rate" in names,
+            position=bool(names & {"gnss_lat", "gnss_lon"}),
+        )
 
 
 class Decoder:
@@ -172,12 +203,19 @@ class Decoder:
             if role in DIR_ROLES and backward is None:
                 backward = _backward_value(config, role, signal)
             key = (message.frame_id, bool(message.is_extended_frame))
+            low = -math.inf if signal.minimum is None else signal.minimum
+            high = math.inf if signal.maximum is None else signal.maximum
             grouped.setdefault(key, (message, []))[1].append(
-                _RoleSignal(role, signal_name, factor, signal.minimum, signal.maximum)
+                _RoleSignal(role, signal_name, factor, signal.minimum, signal.maximum, low, high)
             )
         for key, (message, roles) in grouped.items():
-            self._codecs[key] = _FrameCodec(_mapped_only(message, roles), tuple(roles))
+            self._codecs[key] = _FrameCodec.of(_mapped_only(message, roles), roles)
         return backward
+
+    def count_unmapped(self, n: int) -> None:
+        """Count ``n`` frames that a reader dropped by ID before decoding (replay's fast path)."""
+        self.counters.frames += n
+        self.counters.unmapped += n
 
     def decode(self, msg: Message) -> list[Sample]:
         """Samples made by one frame (usually zero or one); bad frames are counted."""
@@ -188,7 +226,7 @@ class Decoder:
             counters.unmapped += 1
             return []
         data = msg.data
-        if len(data) != codec.message.length:
+        if len(data) != codec.length:
             counters.undecodable += 1
             counters.count("wrong_dlc")
             return []
@@ -202,42 +240,41 @@ class Decoder:
         physical: dict[str, float] = {}
         for rs in codec.roles:
             raw = values.get(rs.signal)
-            if not isinstance(raw, int | float) or not math.isfinite(raw):
+            if not isinstance(raw, _NUMBER) or not math.isfinite(raw):
                 counters.invalid += 1
                 counters.count("not_a_number")
-                continue
-            if (rs.minimum is not None and raw < rs.minimum) or (
-                rs.maximum is not None and raw > rs.maximum
-            ):
+            elif rs.low <= raw <= rs.high:
+                physical[rs.role] = float(raw) * rs.factor
+            else:
                 counters.invalid += 1
                 counters.count(f"out_of_range:{rs.role}")
-                continue
-            physical[rs.role] = float(raw) * rs.factor
         return self._assemble(t, physical, codec)
 
     def _assemble(self, t: float, physical: dict[str, float], codec: _FrameCodec) -> list[Sample]:
         """Combine the physical values of one frame with the latest of others into samples."""
         out: list[Sample] = []
-        for role in DIR_ROLES:
+        for role in codec.dirs:
             if role in physical:
                 self._dirs[role[-2:]] = physical[role]
-        wheel_roles = [rs.role for rs in codec.roles if rs.role in WHEEL_ROLES]
-        if wheel_roles:
-            if any(role not in physical for role in wheel_roles):
-                self._wheels.clear()
+        if codec.wheels:
+            wheels = self._wheels
+            if any(role not in physical for role in codec.wheels):
+                wheels.clear()
             else:
-                for role in wheel_roles:
-                    self._wheels[role[-2:]] = physical[role]
-                if len(self._wheels) == 4:
+                for role in codec.wheels:
+                    wheels[role[-2:]] = physical[role]
+                if len(wheels) == 4:
                     out.append(self._wheel_sample(t))
-        if "yaw_rate" in physical:
+        if codec.yaw and "yaw_rate" in physical:
             out.append(YawRate(t, physical["yaw_rate"]))
-        for role in ("gnss_fix", "gnss_hdop", "gnss_speed", "gnss_course"):
+        for role in codec.status:
             if role in physical:
                 self._status[role] = (t, physical[role])
-        fix = self._gnss(t, physical)
-        if fix is not None:
-            out.append(fix)
+        if codec.position:
+            # a frame without a position leaves the pairing as it is: nothing to do
+            fix = self._gnss(t, physical)
+            if fix is not None:
+                out.append(fix)
         return out
 
     def _wheel_sample(self, t: float) -> WheelSpeeds:

@@ -115,8 +115,10 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
     """
     config = replay_config(config)
     frames = LogFrames(path)
+    decoder = decoder or Decoder.from_config(config)
+    frames.keep = decoder.frame_ids  # the fast path: unmapped frames never become messages
     pipeline = Pipeline(
-        decoder or Decoder.from_config(config),
+        decoder,
         corrector=PhysicsOnly(),
         wheel_radius_m=config.vehicle.wheel_radius_m,
         track_width_m=config.vehicle.track_width_m,

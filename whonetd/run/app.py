@@ -257,6 +257,7 @@ async def replay(
     assert options.replay is not None
     frames = LogFrames(options.replay)
     pipeline = build_pipeline(replay_config(config), outages=options.outages)
+    frames.keep = pipeline.decoder.frame_ids  # unmapped frames are dropped before parsing
     # The log's GNSS is in its frames: recorded as mapped frames, nothing to encode.
     recorder = (
         Recorder(config.record, pipeline.decoder.frame_ids, gnss=False)
@@ -299,8 +300,12 @@ async def replay(
     bad = BadDataLog()
     first_t: float | None = None
     last_t = 0.0
+    dropped = 0
     try:
         for count, msg in enumerate(frames, 1):
+            if frames.dropped != dropped:
+                pipeline.decoder.count_unmapped(frames.dropped - dropped)
+                dropped = frames.dropped
             t = float(msg.timestamp)
             if first_t is None:
                 first_t = t
@@ -316,6 +321,7 @@ async def replay(
             if recorder is not None:
                 recorder.frame(msg)
             publisher.publish(pipeline.feed(msg))
+        pipeline.decoder.count_unmapped(frames.dropped - dropped)
         publisher.publish(pipeline.finish())
         bad.check(pipeline, frames.damaged)
     finally:

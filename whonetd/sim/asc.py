@@ -41,11 +41,13 @@ DBC_PATH: Final = Path(__file__).resolve().parents[1] / "data" / "dbc" / "whonet
 
 @dataclass
 class Frames:
-    """CAN frames: times (s since the first frame), arbitration IDs and 8 data bytes each."""
+    """CAN frames: times (s since the first frame), arbitration IDs, 8 data bytes each, and
+    each frame's DLC (None: all 8; the first ``dlc`` bytes are the payload)."""
 
     t_s: np.ndarray
     ids: np.ndarray
     data: np.ndarray
+    dlc: np.ndarray | None = None
 
     def __len__(self) -> int:
         """Number of frames."""
@@ -113,12 +115,28 @@ def asc_text(frames: Frames, start_utc: datetime, channel: int = 1) -> str:
     hexed[:, 0::3] = _HEX[frames.data >> 4]
     hexed[:, 1::3] = _HEX[frames.data & 15]
     data_str = hexed.view("S23").ravel()
-    prefix = {i: f"{channel}  {i:X}".ljust(3 + 15) + " Rx   d 8 " for i in np.unique(frames.ids)}
     t_round = np.round(frames.t_s, 6)
-    lines = [
-        f"{t: 9.6f} {prefix[i]}{d.decode()}\n"
-        for t, i, d in zip(t_round.tolist(), frames.ids.tolist(), data_str.tolist(), strict=True)
-    ]
+    if frames.dlc is None:
+        prefix = {
+            i: f"{channel}  {i:X}".ljust(3 + 15) + " Rx   d 8 " for i in np.unique(frames.ids)
+        }
+        lines = [
+            f"{t: 9.6f} {prefix[i]}{d.decode()}\n"
+            for t, i, d in zip(
+                t_round.tolist(), frames.ids.tolist(), data_str.tolist(), strict=True
+            )
+        ]
+    else:
+        lines = [
+            f"{t: 9.6f} {channel}  {f'{i:X}':<15} Rx   d {n} {d[: 3 * n - 1].decode()}\n"
+            for t, i, n, d in zip(
+                t_round.tolist(),
+                frames.ids.tolist(),
+                frames.dlc.tolist(),
+                data_str.tolist(),
+                strict=True,
+            )
+        ]
     head = (
         f"date {date}\nbase hex  timestamps absolute\ninternal events logged\n"
         f"Begin Triggerblock {date}\n{0.0: 9.6f} Start of measurement\n"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import sys
@@ -14,6 +15,7 @@ from tqdm import tqdm
 from whonetd.sim import corpus
 from whonetd.sim.drive import simulate, write_drive
 from whonetd.sim.routes import SCENARIOS, SURFACES
+from whonetd.sim.traffic import with_bus_traffic
 from whonetd.sim.vehicle import PRESSURE_CLASSES
 
 
@@ -97,6 +99,13 @@ def _parser() -> argparse.ArgumentParser:
         help="GNSS antenna ahead of the rear axle, m (default 1.2)",
     )
     tune.add_argument("--info", action="store_true", help="print the drive's parameters as JSON")
+    tune.add_argument(
+        "--bus-traffic",
+        type=float,
+        metavar="FPS",
+        help="merge in other powertrain traffic so the bus carries about FPS frames/s in all "
+        "(e.g. 2000; the drive's own frames are unchanged)",
+    )
     return p
 
 
@@ -130,7 +139,13 @@ def _one(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():
         print(f"whonet-sim: {out.parent}: no such directory", file=sys.stderr)
         return 2
+    if args.bus_traffic is not None and args.bus_traffic <= 0:
+        print("whonet-sim: --bus-traffic must be positive", file=sys.stderr)
+        return 2
     drive = simulate(args.scenario, args.duration, args.seed, **over)
+    if args.bus_traffic:
+        frames = with_bus_traffic(drive.frames, args.bus_traffic, args.seed)
+        drive = dataclasses.replace(drive, frames=frames)
     write_drive(drive, out)
     if args.info:
         print(json.dumps(drive.info, indent=2, sort_keys=True))
