@@ -7,6 +7,7 @@ a raw client on the loopback TCP port (where the request is refused).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import io
 import json
 import math
@@ -101,3 +102,109 @@ def test_reset_calibration_over_the_unix_socket_refused_on_tcp(tmp_path: Path) -
 def _ctl(path: str, command: str) -> tuple[int, str]:
     out = io.StringIO()
     return ctl.main(["--socket", path, command], out=out), out.getvalue()
+
+
+# --- a model belongs to a car ---------------------------------------------------------------
+
+
+def car_config(tmp_path: Path, vehicle: str = "", model: str = '"none"', name: str = "c.toml"):
+    """The reference layout with a [vehicle] table and a model path."""
+    from helpers import REFERENCE_CONFIG, write_config
+
+    text = REFERENCE_CONFIG.replace('path = "none"', f"path = {model}")
+    return load_config(write_config(tmp_path / name, text + f"\n[vehicle]\n{vehicle}\n"))
+
+
+def test_mismatches_name_what_differs_from_the_training_car(tmp_path: Path) -> None:
+    from whonetd.core import car
+
+    config = car_config(tmp_path, "wheel_radius_m = 0.3\ntrack_width_m = 1.47")
+    trained = car.identity(config, [1.02, 1.01, 1.04])
+    assert trained["wheel_scale"] == 1.02 and trained["wheel_scale_range"] == [1.01, 1.04]
+    assert trained["signals"]["wheel_fl"] == "WHEEL_SPEEDS.WHEEL_SPEED_FL"
+    assert car.mismatches(trained, config) == []
+    slightly = car_config(tmp_path, "wheel_radius_m = 0.305\ntrack_width_m = 1.47", name="s.toml")
+    assert car.mismatches(trained, slightly) == []  # a re-measured radius, same car
+    other = car_config(tmp_path, "wheel_radius_m = 0.34\ntrack_width_m = 1.62", name="o.toml")
+    other = other.with_changes(signals={**other.signals, "yaw_rate": ("YAW_RATE", "ACCEL_Y")})
+    assert car.mismatches(trained, other) == [
+        'yaw_rate "YAW_RATE.ACCEL_Y" (trained with "YAW_RATE.YAW_RATE")',
+        "wheel_radius_m 0.34 (trained with 0.3)",
+        "track_width_m 1.62 (trained with 1.47)",
+    ]
+
+
+def shipped_model_for(tmp_path: Path, car_entry: dict) -> Path:
+    """The shipped model pair copied, its sidecar naming the car it was trained for."""
+    import shutil
+
+    models = REPO / "whonetd" / "data" / "models"
+    model = tmp_path / "car.onnx"
+    shutil.copy(models / "whonet.onnx", model)
+    side = json.loads((models / "whonet.json").read_text())
+    side["car"] = car_entry
+    model.with_suffix(".json").write_text(json.dumps(side))
+    return model
+
+
+def test_the_daemon_warns_once_at_start_when_the_model_is_another_cars(
+    tmp_path: Path, caplog
+) -> None:
+    from whonetd.core import car
+    from whonetd.run.daemon import Daemon, DaemonOptions
+
+    trained = car.identity(car_config(tmp_path, "track_width_m = 1.47"))
+    shipped_model_for(tmp_path, trained)
+    same = car_config(tmp_path, "track_width_m = 1.47", model='"car.onnx"')
+    caplog.set_level("WARNING")
+    Daemon(same, DaemonOptions(), env={})
+    assert "trained for another car" not in caplog.text
+    other = car_config(tmp_path, "track_width_m = 1.70", model='"car.onnx"', name="o.toml")
+    Daemon(other, DaemonOptions(), env={})
+    lines = [r.getMessage() for r in caplog.records if "trained for another car" in r.getMessage()]
+    assert lines == [
+        f"car.onnx: model was trained for another car than {other.label} describes: "
+        "track_width_m 1.7 (trained with 1.47)"
+    ]
+
+
+def calibrated_snapshot(config) -> dict:
+    """The pipeline's snapshot after the example drive: wheel scale moved off 1."""
+    from whonetd.run.app import build_pipeline
+    from whonetd.shell.replay import LogFrames
+
+    pipeline = build_pipeline(config)
+    for msg in LogFrames(DRIVE):
+        pipeline.feed(msg)
+    snap = pipeline.snapshot()
+    assert snap is not None and abs(pipeline.filter.wheel_scale - 1.0) > 1e-3
+    return snap
+
+
+def test_state_calibration_dropped_position_kept_when_the_car_changed(tmp_path: Path) -> None:
+    from whonetd.run.daemon import STATE_KEY, Daemon, DaemonOptions
+    from whonetd.shell import state
+
+    config = car_config(tmp_path, "antenna_forward_m = 1.2")
+    path = tmp_path / "state.json"
+    options = DaemonOptions(state_path=path)
+    saver = Daemon(config, options, env={})
+    snap = calibrated_snapshot(config)
+    scale = snap["filter"]["x"][States.WHEEL_SCALE]
+    state.save_state(path, {STATE_KEY: snap, "car": saver.fingerprint}, now_unix=1e9)
+
+    def restored(cfg) -> tuple[bool, float, float]:
+        daemon = Daemon(cfg, options, env={})
+        ok = daemon.restore_state(path)
+        return ok, daemon.pipeline.filter.wheel_scale, daemon.pipeline.filter.east_m
+
+    ok, kept_scale, east = restored(config)
+    assert ok and kept_scale == scale
+    retyred = car_config(tmp_path, "antenna_forward_m = 1.2\nwheel_radius_m = 0.33", name="r.toml")
+    ok, dropped_scale, east_after = restored(retyred)
+    assert ok and dropped_scale == 1.0 and east_after == east  # position kept
+    flipped = config.with_changes(units=dataclasses.replace(config.units, yaw_rate_sign=-1))
+    assert restored(flipped)[1] == 1.0
+    shipped_model_for(tmp_path, {})
+    with_model = car_config(tmp_path, "antenna_forward_m = 1.2", model='"car.onnx"', name="m.toml")
+    assert restored(with_model)[1] == 1.0

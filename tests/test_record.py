@@ -319,8 +319,12 @@ def test_whonet_train_on_recordings_alone(tmp_path: Path, capsys: pytest.Capture
     assert len(blfs) == 4
     out = tmp_path / "car.onnx"
     argv = ["--config", str(config_path), "-o", str(out), *map(str, blfs)]
-    assert main([*argv, "--epochs", "2", "--no-progress"]) == 0
+    assert main([*argv, "--epochs", "2", "--no-progress", "--force"]) == 0
     side = json.loads(out.with_suffix(".json").read_text())
+    car = side["car"]  # the car it was trained for, as the config describes it
+    assert car["signals"]["wheel_rl"] == "WHEEL_SPEEDS.WHEEL_SPEED_RL"
+    assert car["vehicle"]["track_width_m"] == config.vehicle.track_width_m
+    assert 0.9 < car["wheel_scale"] < 1.1 and len(car["wheel_scale_range"]) == 2
     assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == len(blfs)
     assert side["metrics"]["seconds"] > 0
     assert "whonet-train: wrote" in capsys.readouterr().err

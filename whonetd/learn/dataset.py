@@ -58,6 +58,7 @@ class LogSeconds:
     gnss_lon: np.ndarray
     contiguous: np.ndarray
     gyro: bool
+    wheel_scale: float = 1.0  # the filter's calibrated wheel scale at the end of the log
 
     def __len__(self) -> int:
         return len(self.t_end)
@@ -166,6 +167,7 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
         gnss_lon=lon,
         contiguous=contiguous,
         gyro=recorder.gyro,
+        wheel_scale=pipeline.filter.wheel_scale,
     )
 
 

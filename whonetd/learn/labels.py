@@ -67,6 +67,7 @@ class Drive:
     valid: np.ndarray  # (N,) bool wheel data complete
     usable: np.ndarray  # (N,) bool: valid, a fix at both ends and a heading
     contiguous: np.ndarray  # (N,) bool: second i directly follows second i-1
+    wheel_scale: float = 1.0  # the filter's calibrated wheel scale at the end of the drive
 
 
 def gnss_displacement(
@@ -125,7 +126,8 @@ def drive_from_arrays(name: str, seconds: LogArrays, antenna_forward_m: float = 
     if len(starts_ok):
         starts_ok[0] = True
     gnss[~starts_ok] = np.nan
-    return Drive(name, features, rear, gnss, valid, valid & np.isfinite(gnss), contiguous)
+    scale = float(getattr(seconds, "wheel_scale", 1.0))
+    return Drive(name, features, rear, gnss, valid, valid & np.isfinite(gnss), contiguous, scale)
 
 
 def fit_radius(

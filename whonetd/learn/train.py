@@ -22,6 +22,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from whonetd.core import car
 from whonetd.core.layout import BINS_PER_SECOND, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
@@ -353,6 +354,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics={},
         created=utc_now_iso(),
         target=args.target,
+        extra={"car": car.identity(config, [d.wheel_scale for d in train_drives])},
     )
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:
         candidate = Path(tmp) / out.name

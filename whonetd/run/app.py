@@ -19,6 +19,7 @@ from typing import IO, Any
 
 from whonetd import __version__
 from whonetd.config import Config
+from whonetd.core import car
 from whonetd.core.fix import Fix
 from whonetd.core.model import Corrector, PhysicsOnly, load_model
 from whonetd.core.pipeline import Outage, Pipeline
@@ -55,6 +56,16 @@ def build_corrector(config: Config) -> Corrector:
         raise ConfigError(f"{config.label}: [model] path: no such file: {config.model}")
     corrector = load_model(config.model, wheel_radius_m=config.vehicle.wheel_radius_m)
     log_holdout(config.model, corrector.sidecar.metrics.get("holdout"))
+    trained_for = corrector.sidecar.extra.get("car")
+    if isinstance(trained_for, dict):
+        differences = car.mismatches(trained_for, config)
+        if differences:
+            LOG.warning(
+                "%s: model was trained for another car than %s describes: %s",
+                config.model.name,
+                config.label,
+                "; ".join(differences),
+            )
     return corrector
 
 

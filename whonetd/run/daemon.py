@@ -33,6 +33,7 @@ from can import Message
 
 from whonetd import __version__
 from whonetd.config import GNSS_ROLES, Config
+from whonetd.core import car
 from whonetd.core.fix import Fix
 from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.samples import GnssFix
@@ -155,6 +156,9 @@ class Daemon:
         self.gnss: GpsdClient | NmeaSerialReader | None = source_from_config(
             self.config.gnss, clock=clock
         )
+        model_bytes = self.config.model.read_bytes() if self.config.model is not None else None
+        #: What the calibration belongs to: [vehicle], wheel/yaw mapping, model file.
+        self.fingerprint = car.fingerprint(self.config, model_bytes)
         self.publisher = Publisher()
         self.server: Any = None
         self.jsonl: JsonlSink | None = None
@@ -334,6 +338,16 @@ class Daemon:
         except Exception as err:  # noqa: BLE001 - no state file may crash-loop the daemon
             self._state_unusable(path, f"cannot restore: {type(err).__name__}: {err}", now)
             return False
+        gone = car.changed(data.get("car"), self.fingerprint)
+        if gone:
+            self.pipeline.reset_calibration()
+            LOG.warning(
+                "state %s was saved with another %s: its calibration is dropped, its position kept",
+                path,
+                " and ".join(
+                    {"vehicle": "[vehicle]", "mapping": "wheel/yaw mapping"}.get(k, k) for k in gone
+                ),
+            )
         LOG.info("state restored from %s (saved %.0f s ago)", path, data["age_s"])
         return True
 
@@ -362,6 +376,7 @@ class Daemon:
                 "yaw_bias_deg_s": flt.yaw_bias_rad_s * DEG_PER_RAD,
             },
             "release": __version__,
+            "car": self.fingerprint,
         }
 
     async def save_state(self, path: Path) -> bool:
