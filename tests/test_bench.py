@@ -1,7 +1,7 @@
 """whonet-bench: the command runs end to end and its JSON has the contract's keys, sane values.
 
 No wall-clock thresholds: speed is what the benchmark reports, not what a test asserts.
-One tiny run (a 12 s simulated drive, about 10 s of wall time) is shared by the tests.
+One tiny run (an 8 s simulated drive on a whole bus, live for 2.5 s) is shared by the tests.
 """
 
 from __future__ import annotations
@@ -17,9 +17,12 @@ import numpy as np
 import pytest
 from helpers import straight_drive
 
-from whonetd.bench import bench
+from whonetd.bench import bench, modelstep
+from whonetd.bench.context import resolve_config
+from whonetd.bench.procfs import rss_mb
 from whonetd.core.layout import FEATURES
 from whonetd.core.model import Sidecar, load_model
+from whonetd.run.app import build_corrector
 
 CONTRACT_KEYS = (
     "pipeline_frames_per_s",
@@ -73,8 +76,9 @@ def test_json_has_the_contract_keys_with_positive_numbers(tiny_run):
         "latency_p50_ms",
         "latency_p99_ms",
         "cpu_percent_of_core",
+        "peer_cpu_percent_of_core",
+        "peer_latency_p50_ms",
         "model_step_us",
-        "replay_file_frames_per_s",
         "ratio_pipeline_to_peer",
     ):
         value = result[key]
@@ -85,54 +89,55 @@ def test_json_has_the_contract_keys_with_positive_numbers(tiny_run):
     )
 
 
+def test_the_log_is_a_whole_bus_with_the_mapped_frames_a_small_share(tiny_run):
+    _proc, result = tiny_run
+    source = result["source"]
+    assert "--bus-traffic 2000" in source["simulated"]
+    assert 1500 < source["frames"] / source["log_s"] < 2500
+    assert 0.02 < source["mapped_share"] < 0.15
+    replay = result["replay"]
+    assert replay["whonetd_summary"].startswith("whonetd: replayed ")
+    assert f"{source['frames']} frames (0 damaged, 0 undecodable)" in replay["whonetd_summary"]
+    assert "whonetd.bench.bare replay" in replay["commands"]["bare"]
+
+
 def test_rss_has_start_middle_end(tiny_run):
     _proc, result = tiny_run
-    rss = result["rss_mb"]
-    assert {"start", "middle", "end"} <= set(rss)
-    assert all(isinstance(rss[k], float) and rss[k] > 0 for k in ("start", "middle", "end"))
-    assert rss["peak"] >= max(rss["start"], rss["middle"], rss["end"])
-    start, middle, end = rss["frames"]
-    assert 0 < start <= middle <= end == result["live"]["10x"]["frames_processed"]
+    for rss in (result["rss_mb"], result["replay"]["whonetd_rss_mb"]):
+        assert {"start", "middle", "end", "peak"} <= set(rss)
+        assert all(isinstance(rss[k], float) and rss[k] > 0 for k in ("start", "middle", "end"))
+        assert rss["peak"] >= max(rss["start"], rss["middle"], rss["end"])
 
 
 def test_live_runs_account_for_every_frame_and_fix(tiny_run):
     _proc, result = tiny_run
-    assert set(result["live"]) == {"1x", "10x"}
-    for run in result["live"].values():
-        assert run["frames_processed"] == run["frames_sent"] > 0
-        assert run["tpv_received"] == run["fixes"] > 0
-        assert run["server"]["dropped_clients"] == 0
-        assert run["write_probe"] is True
-        for name in ("latency_write", "latency_client", "latency_pipeline"):
-            lat = run[name]
-            assert lat["n"] > 0
-            assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
-        # the client receives a line after the server wrote it, which is after its frame came
-        assert (
-            run["latency_client"]["all_fixes"]["p50_ms"]
-            >= run["latency_pipeline"]["all_fixes"]["p50_ms"]
-        )
-        assert run["cpu_in_feed_percent_of_core"] > 0
-        assert run["cpu_idle_percent_of_core"] >= 0
-        assert run["fixes"] == run["fixes_by_tick"] + run["latency_write"]["all_fixes"]["n"]
-        assert run["bus"]["dropped"] == 0
-    assert result["live"]["10x"]["speed"] == 10.0
+    daemon, bare = result["live"]["daemon"], result["live"]["bare"]
+    assert daemon["frames_fed"] > daemon["mapped_fed"] > 0
+    assert daemon["bus"]["frames"] == daemon["mapped_fed"]  # software filter: mapped only
+    assert daemon["tpv_writes"] == daemon["fixes"] > 0
+    assert daemon["server"]["dropped_clients"] == 0
+    for name in ("latency_write", "latency_client", "latency_publish"):
+        lat = daemon[name]
+        assert lat["n"] > 0
+        assert 0 < lat["p50_ms"] <= lat["p99_ms"] <= lat["max_ms"]
+    # a fix is published, then written to the socket, then read by the client (the write
+    # hook stamps just after the write, so the client may read before that stamp)
+    assert daemon["latency_write"]["p50_ms"] >= daemon["latency_publish"]["p50_ms"]
+    assert daemon["latency_client"]["p50_ms"] >= daemon["latency_publish"]["p50_ms"]
+    assert daemon["cpu_idle_percent_of_core"] >= 0
+    assert bare["frames_received"] == bare["mapped_fed"] == daemon["mapped_fed"]
+    assert bare["receive_latency"]["n"] > 0
 
 
 def test_json_says_what_was_measured_and_where(tiny_run):
     _proc, result = tiny_run
-    assert result["latency_measured_to"] == "server write"
-    assert "virtual bus" in result["latency_method"] and "Unix socket" in result["latency_method"]
-    assert "load thread" in result["cpu_method"]
+    assert "slcan" in result["methods"]["live"] and "write hook" in result["methods"]["live"]
     assert result["corrector"] in ("whonet", "physics")
     if result["corrector"] == "physics":
         assert result["model"]["reason"]
-    throughput = result["throughput"]
-    assert throughput["order"][:3] == ["pipeline", "peer", "decoder"]
-    assert all(
-        len(throughput[name]["wall_s"]) == throughput["rounds"] for name in throughput["order"]
-    )
-    assert throughput["peer"]["unknown_ids"] == 0
+    memory = result["in_memory"]
+    assert memory["order"][:3] == ["pipeline", "peer", "decoder"]
+    assert all(len(memory[name]["wall_s"]) == memory["rounds"] for name in memory["order"])
     machine = result["machine"]
     for key in ("cpu", "python", "numpy", "onnxruntime", "date_utc", "git_commit"):
         assert key in machine
@@ -141,8 +146,8 @@ def test_json_says_what_was_measured_and_where(tiny_run):
 
 def test_summary_table_is_printed(tiny_run):
     proc, _result = tiny_run
-    assert "pipeline, frames in memory" in proc.stdout
-    assert "peer: cantools decode_message" in proc.stdout
+    assert "replay, whole process: whonetd" in proc.stdout
+    assert "live CPU, % of one core: bare loop" in proc.stdout
     assert "RSS start / middle / end" in proc.stdout
 
 
@@ -186,7 +191,7 @@ def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
     )
     write_sidecar(path, sidecar)
     onnx_corrector = load_model(path, wheel_radius_m=0.3)
-    twin = bench.numpy_twin(path, onnx_corrector.sidecar)
+    twin = modelstep.numpy_twin(path, onnx_corrector.sidecar)
     steps = rng.uniform(0, 100, (seq_len, FEATURES)).astype(np.float32)
     assert twin.correct(steps) == pytest.approx(onnx_corrector.correct(steps), abs=1e-4)
 
@@ -195,7 +200,7 @@ def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
     pytest.importorskip("onnx")
     from whonetd.learn.export import onnx_model_bytes, write_sidecar
 
-    standin, _twin, _note = bench.standin_corrector(0.30)
+    standin, _twin, _note = modelstep.standin_corrector(0.30)
     path = tmp_path / "whonet.onnx"
     rng = np.random.default_rng(5)
     weights = {
@@ -208,9 +213,9 @@ def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
     }
     path.write_bytes(onnx_model_bytes(weights, "rnn", 2))
     write_sidecar(path, standin.sidecar)
-    config, note = bench.resolve_config(None, str(path))
+    config, note = resolve_config(None, str(path))
     assert note["corrector"] == "whonet" and config.model == path
-    step = bench.model_step(straight_drive(4.0), config, bench.build_corrector(config), 30)
+    step = modelstep.model_step(straight_drive(4.0), config, build_corrector(config), 30)
     assert step["source"] == "model" and step["calls"] == 30
     assert step["windows_from_drive"] > 0
     assert 0 < step["onnx_us"] <= step["onnx_p99_us"]
@@ -219,7 +224,7 @@ def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
 
 
 def test_rss_reads_this_process():
-    rss, peak = bench.rss_mb()
+    rss, peak = rss_mb()
     assert 0 < rss <= peak
 
 
@@ -232,10 +237,10 @@ def test_cli_help_lists_the_contract_options():
     )
     assert proc.returncode == 0
     assert "--json" in proc.stdout and "--quick" in proc.stdout
-    assert "--daemon-side" not in proc.stdout and "--tiny" not in proc.stdout
+    assert "--tiny" not in proc.stdout
 
 
 def test_packaged_config_is_the_default():
-    config, note = bench.resolve_config(None, "none")
+    config, note = resolve_config(None, "none")
     assert config.model is None and note["corrector"] == "physics"
     assert Path(config.label).name == "whonetd.toml"

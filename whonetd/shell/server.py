@@ -131,14 +131,21 @@ class _Client:
         "queue_limit",
         "watch_json",
         "watching",
+        "write_hooks",
         "writer",
     )
 
     def __init__(
-        self, writer: asyncio.StreamWriter, name: str, queue_limit: int, kind: str
+        self,
+        writer: asyncio.StreamWriter,
+        name: str,
+        queue_limit: int,
+        kind: str,
+        write_hooks: list[Callable[[bytes], None]] | None = None,
     ) -> None:
         """Wrap ``writer``; at most ``queue_limit`` lines wait to be written."""
         self.writer = writer
+        self.write_hooks = write_hooks if write_hooks is not None else []
         self.name = name
         self.kind = kind
         self.queue: deque[bytes] = deque()
@@ -167,6 +174,8 @@ class _Client:
             data = b"".join(self.queue)
             self.queue.clear()
             writer.write(data)
+            for hook in self.write_hooks:
+                hook(data)
             await writer.drain()
 
 
@@ -219,6 +228,8 @@ class FixServer:
             }
         )
         self._clients: set[_Client] = set()
+        #: Called with the bytes of each write to a client's socket, just after it (probes).
+        self.write_hooks: list[Callable[[bytes], None]] = []
         self._tasks: set[asyncio.Task[None]] = set()
         self._listeners: list[socket.socket] = []
         self._accepting: list[asyncio.Task[None]] = []
@@ -466,7 +477,11 @@ class FixServer:
         peer = writer.get_extra_info("peername")
         self.connections += 1
         client = _Client(
-            writer, f"#{self.connections}" + (f" {peer}" if peer else ""), self.queue_limit, kind
+            writer,
+            f"#{self.connections}" + (f" {peer}" if peer else ""),
+            self.queue_limit,
+            kind,
+            self.write_hooks,
         )
         self._clients.add(client)
         drain = asyncio.create_task(client.drain_forever())
