@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from whonetd.sim import SCENARIOS, TRUTH_COLUMNS, simulate, vehicle, write_drive
+from whonetd.sim import SCENARIOS, TRUTH_COLUMNS, sensors, simulate, vehicle, write_drive
 from whonetd.sim import asc as sim_asc
 from whonetd.sim.cli import main
 
@@ -402,3 +402,41 @@ def test_default_corpus_plan_is_paper_scale_and_covers_every_scenario():
     assert {j.scenario for j in train} == set(SCENARIOS)
     assert len({j.seed for j in jobs}) == len(jobs)
     assert plan_corpus(1, 20.0, 5.0) == jobs
+
+
+@pytest.mark.parametrize("name", ["consumer", "consumer_5hz"])
+def test_consumer_receiver_differences_match_the_measured_real_receiver(name):
+    """Issue 8's u-blox: differences off 0.22 m over 1 s, 0.31 m over 5 s, 0.40 m over 20 s."""
+    rx = sensors.RECEIVERS[name]
+    rng = np.random.default_rng(3)
+    err = sensors.receiver_error(rng, round(4 * 3600 / rx.period_s), rx, slow_sigma_m=1.06)
+    for lag_s, measured in ((1.0, 0.22), (5.0, 0.31), (20.0, 0.40)):
+        k = round(lag_s / rx.period_s)
+        diff = err.total_m[:, k:] - err.total_m[:, :-k]
+        rms = float(np.sqrt(np.mean(np.sum(diff**2, axis=0))))
+        assert rms == pytest.approx(measured, rel=0.2), lag_s
+    assert float(np.sqrt(np.mean(np.sum(err.slow_m**2, axis=0)))) == pytest.approx(1.5, rel=0.3)
+
+
+def test_receiver_covariance_is_the_simulated_process():
+    """The covariance the calibration floor is told matches the urban receiver's samples."""
+    rx = sensors.RECEIVERS["urban"]
+    rng = np.random.default_rng(4)
+    lags = (0, 1, 25, 150)
+    runs = np.concatenate(
+        [sensors.receiver_error(rng, max(lags) + 1, rx, 2.5).total_m for _ in range(2000)]
+    )
+    cov = sensors.receiver_covariance(rx, 2.5, np.arange(max(lags) + 1) * rx.period_s)
+    for k in lags:
+        sample = float(np.mean(runs[:, 0] * runs[:, k]))
+        assert sample == pytest.approx(cov[0, k], rel=0.2, abs=0.2), k
+
+
+def test_drive_exposes_the_receivers_slow_error_and_rate():
+    drive = simulate("motorway", 30.0, seed=2, gnss_receiver="urban")
+    assert drive.gnss is not None and drive.gnss.error is not None
+    assert np.allclose(np.diff(drive.gnss.t_s), 0.2, atol=0.01)
+    assert drive.gnss.error.slow_m.shape == (2, len(drive.gnss.t_s))
+    assert 2.0 <= drive.info["gnss_slow_sigma_m"] <= 3.0
+    with pytest.raises(ValueError, match="gnss_receiver"):
+        simulate("motorway", 5.0, seed=2, gnss_receiver="nope")

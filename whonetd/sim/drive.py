@@ -43,9 +43,11 @@ class DriveParams:
     ``slip`` switches all longitudinal slip (traction, braking, ABS, surface texture);
     ``surface`` forces one surface for the whole drive (else the weather decides: ``wet``
     is the base surface of a wet drive, loose patches appear on country roads);
-    ``sensor_noise`` switches the random sensor errors (pitch error, gyro drift and noise,
-    accelerometer and GNSS noise; biases stay as set); ``start_epoch_s`` the UTC time of the
-    first frame, ``lat0``/``lon0`` the start, ``heading0_deg`` the initial track.
+    ``gnss_receiver`` names a receiver of :data:`sensors.RECEIVERS` (``legacy``: the
+    original 10 Hz one of ``gnss_sigma_m``); ``sensor_noise`` switches the random sensor
+    errors (pitch error, gyro drift and noise, accelerometer and GNSS noise; biases stay as
+    set); ``start_epoch_s`` the UTC time of the first frame, ``lat0``/``lon0`` the start,
+    ``heading0_deg`` the initial track.
     """
 
     pressure_class: str = "C"
@@ -63,6 +65,7 @@ class DriveParams:
     dropout_speed_mps: float = 0.7
     antenna_forward_m: float = 1.2
     gnss_sigma_m: float = 2.0
+    gnss_receiver: str = "legacy"
     start_epoch_s: int = _EPOCH_2024
     lat0: float = 52.4068
     lon0: float = -1.5197
@@ -99,7 +102,9 @@ class Drive:
 
     ``truth`` holds :data:`TRUTH_COLUMNS` at 10 Hz (t from the first frame, rear-axle centre);
     ``motion`` the true state at 100 Hz; ``params`` the drive's parameters; ``info`` the
-    derived numbers a manifest records (radii, friction, biases, distance).
+    derived numbers a manifest records (radii, friction, biases, distance); ``gnss`` the
+    fixes with their receiver error (epochs in s from the first frame), so a score can
+    take the receiver's slow error out.
     """
 
     scenario: str
@@ -110,6 +115,7 @@ class Drive:
     truth: dict[str, np.ndarray]
     motion: vehicle.Motion
     info: dict[str, Any]
+    gnss: sensors.GnssTrack | None = None
 
     def predicted_physics_distance_m(self) -> float:
         """Signed distance the physics model would get from the true (unquantised) rear wheels.
@@ -201,11 +207,17 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         gnss_sigma_m=params.gnss_sigma_m,
         noise=params.sensor_noise,
     )
-    frames, gnss_east, gnss_north = _frames(motion, duration_s, sp, params, rng)
+    if params.gnss_receiver != "legacy" and params.gnss_receiver not in sensors.RECEIVERS:
+        names = ", ".join(["legacy", *sensors.RECEIVERS])
+        raise ValueError(f"gnss_receiver must be one of {names}, got {params.gnss_receiver!r}")
+    frames, gnss = _frames(motion, duration_s, sp, params, rng)
     truth = _truth(motion, duration_s, params)
     info = _info(scenario, seed, duration_s, params, tyres, motion, style, friction, truth)
-    info["gnss_error_rms_m"] = float(np.sqrt(np.mean(gnss_east**2 + gnss_north**2)))
-    return Drive(scenario, int(seed), float(duration_s), params, frames, truth, motion, info)
+    assert gnss.error is not None
+    info["gnss_error_rms_m"] = float(np.sqrt(np.mean(np.sum(gnss.error.total_m**2, axis=0))))
+    info["gnss_receiver"] = params.gnss_receiver
+    info["gnss_slow_sigma_m"] = round(gnss.error.slow_sigma_m, 4)
+    return Drive(scenario, int(seed), float(duration_s), params, frames, truth, motion, info, gnss)
 
 
 def _frames(
@@ -214,8 +226,8 @@ def _frames(
     sp: sensors.SensorParams,
     params: DriveParams,
     rng: list[np.random.Generator],
-) -> tuple[asc.Frames, np.ndarray, np.ndarray]:
-    """Encode all frames of the drive; also returns the GNSS error (m) for the record."""
+) -> tuple[asc.Frames, sensors.GnssTrack]:
+    """Encode all frames of the drive; also returns the GNSS fixes with their error."""
     db = asc.load_reference_dbc()
     # The ABS module's 50 Hz schedule has its own phase and its own clock (+-50 ppm against
     # the logger's), so wheel frames drift slowly across any grid the logger defines.
@@ -234,14 +246,16 @@ def _frames(
     yaw = sensors.yaw_readings(motion, ty, sp, params.lat0, rng[6])
     ax, ay = sensors.accel_readings(motion, ty, sp, rng[6])
     yr = asc.encode(db, "YAW_RATE", {"YAW_RATE": yaw, "ACCEL_X": ax, "ACCEL_Y": ay})
-    # The log starts with a GNSS_STATUS frame: fix epochs every 0.1 s, each fix's status
+    # The log starts with a GNSS_STATUS frame: a fix epoch every period, each fix's status
     # sent GNSS_OFFSET_S after its epoch (the first at t = 0) and its position right after,
     # so even the first position has a 3D fix status before it.
-    tg = np.arange(0, int(np.floor(duration_s / sensors.GNSS_PERIOD_S)) + 1) * 0.1
+    rx = sensors.RECEIVERS.get(params.gnss_receiver)
+    period = sensors.GNSS_PERIOD_S if rx is None else rx.period_s
+    tg = np.arange(0, int(np.floor(duration_s / period + 1e-9)) + 1) * period
     tg[1:] += np.abs(rng[4].normal(0.0, 0.001, len(tg) - 1))
     tg = tg[tg + POSITION_AFTER_S <= duration_s]
     epochs = tg - GNSS_OFFSET_S
-    g = sensors.gnss_track(motion, epochs, sp, rng[7])
+    g = sensors.gnss_track(motion, epochs, sp, rng[7], rx)
     lon, lat = _to_lonlat(params, g.east_m, g.north_m)
     pos = asc.encode(db, "GNSS_POSITION", {"LATITUDE": lat, "LONGITUDE": lon})
     status = asc.encode(
@@ -263,10 +277,7 @@ def _frames(
             (tg + POSITION_AFTER_S, db.get_message_by_name("GNSS_POSITION").frame_id, pos),
         ]
     )
-    h = np.interp(epochs, motion.t_s, motion.heading_rad)
-    ant_e = np.interp(epochs, motion.t_s, motion.east_m) + sp.antenna_forward_m * np.cos(h)
-    ant_n = np.interp(epochs, motion.t_s, motion.north_m) + sp.antenna_forward_m * np.sin(h)
-    return frames, g.east_m - ant_e, g.north_m - ant_n
+    return frames, g
 
 
 def _truth(motion: vehicle.Motion, duration_s: float, params: DriveParams) -> dict[str, np.ndarray]:

@@ -142,29 +142,153 @@ def accel_readings(
     return ax, ay
 
 
-def gnss_error_m(rng: np.random.Generator, n: int, p: SensorParams) -> np.ndarray:
-    """Horizontal GNSS position error (m), shape ``(2, n)`` east/north at 10 Hz.
+@dataclass(frozen=True)
+class Receiver:
+    """A GNSS receiver's error model, per axis (east, north), in metres and seconds.
 
-    A second-order Gauss-Markov process per axis (white noise through two first-order lags
-    of time constant ``gnss_tau_s``), scaled to ``gnss_sigma_m`` per axis: about 3 m
-    horizontal RMS, the +-3 m the paper quotes for its receiver, wandering over tens of
-    seconds (atmosphere, multipath, orbit errors) yet smooth from fix to fix as a
-    carrier-smoothed receiver's is; plus ``gnss_white_m`` of white noise.
+    The error is the sum of independent parts: a slow absolute error of per-axis sigma drawn
+    uniformly from ``slow_sigma_m`` for each drive, wandering with time constant
+    ``slow_tau_s`` (``slow_order`` 2: white noise through two first-order lags, smooth from
+    fix to fix as a carrier-smoothed receiver's is; 1: a first-order Gauss-Markov process);
+    a short-term first-order Gauss-Markov part (``short_sigma_m``, ``short_tau_s``); white
+    noise ``white_m``; and multipath jumps: at Poisson times (``multipath_rate_hz``) the
+    multipath offset is drawn anew, zero with probability ``1 - multipath_share`` and
+    otherwise Gaussian of sigma ``multipath_sigma_m``. :func:`receiver_covariance` gives
+    the covariance of exactly this process, for estimators that are told the truth.
     """
-    if not p.noise:
-        return np.zeros((2, n))
-    a = float(np.exp(-GNSS_PERIOD_S / p.gnss_tau_s))
-    warm = int(5 * p.gnss_tau_s / GNSS_PERIOD_S)
+
+    period_s: float
+    slow_sigma_m: tuple[float, float]
+    slow_tau_s: float
+    slow_order: int = 2
+    short_sigma_m: float = 0.0
+    short_tau_s: float = 1.0
+    white_m: float = 0.0
+    multipath_rate_hz: float = 0.0
+    multipath_share: float = 0.0
+    multipath_sigma_m: float = 0.0
+
+
+RECEIVERS: Final = {
+    # A consumer (u-blox class) receiver as measured on a real car: 1-3 m absolute error
+    # (horizontal, i.e. 0.7-2.1 m per axis) wandering over minutes, while position
+    # differences are off by about 0.22 m over 1 s, 0.31 m over 5 s, 0.40 m over 20 s.
+    "consumer": Receiver(0.1, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
+    "consumer_5hz": Receiver(0.2, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
+    # A harsh urban receiver: first-order Gauss-Markov of 2-3 m, tau 60 s, 0.3 m white,
+    # and multipath offsets of 4 m that come and go every 15 s on average, 5 Hz.
+    "urban": Receiver(
+        0.2,
+        (2.0, 3.0),
+        60.0,
+        1,
+        white_m=0.3,
+        multipath_rate_hz=1 / 15.0,
+        multipath_share=0.5,
+        multipath_sigma_m=4.0,
+    ),
+}
+
+
+def receiver_covariance(rx: Receiver, slow_sigma_m: float, t_s: np.ndarray) -> np.ndarray:
+    """Covariance (m^2) of one axis of the receiver's error at the times ``t_s`` (s).
+
+    Slow part ``s^2 (1 + u) e^-u`` (second order, ``u = |dt| / tau``) or ``s^2 e^-u`` (first
+    order); short part ``s_s^2 e^(-|dt| / tau_s)``; multipath ``share s_m^2 e^(-rate |dt|)``
+    (the chance that no new offset was drawn in between); white on the diagonal.
+    """
+    dt = np.abs(np.subtract.outer(t_s, t_s))
+    u = dt / rx.slow_tau_s
+    slow = (1.0 + u) * np.exp(-u) if rx.slow_order == 2 else np.exp(-u)
+    cov = slow_sigma_m**2 * slow
+    if rx.short_sigma_m > 0.0:
+        cov = cov + rx.short_sigma_m**2 * np.exp(-dt / rx.short_tau_s)
+    if rx.multipath_share > 0.0:
+        cov = cov + rx.multipath_share * rx.multipath_sigma_m**2 * np.exp(
+            -rx.multipath_rate_hz * dt
+        )
+    return cov + rx.white_m**2 * np.eye(len(t_s))
+
+
+@dataclass(frozen=True)
+class GnssError:
+    """A drive's receiver error at each fix epoch (m, shape ``(2, n)`` east/north).
+
+    ``slow_m`` is the slow absolute part alone (what a filter cannot see in seconds and a
+    dead-reckoning score takes out); ``total_m`` everything the fixes carry;
+    ``slow_sigma_m`` the per-axis sigma drawn for this drive.
+    """
+
+    total_m: np.ndarray
+    slow_m: np.ndarray
+    slow_sigma_m: float
+
+
+def _cascade(
+    rng: np.random.Generator, n: int, sigma: float, tau_s: float, dt_s: float
+) -> np.ndarray:
+    """Two cascaded first-order lags of white noise, scaled to ``sigma``, shape ``(2, n)``."""
+    a = float(np.exp(-dt_s / tau_s))
+    warm = int(5 * tau_s / dt_s)
     w = rng.normal(0.0, 1.0, (2, n + warm))
     x = ar1(ar1(w, a), a)[:, warm:]
     var = (1 + a * a) / (1 - a * a) ** 3  # stationary variance of two cascaded AR(1) lags
-    x = x * p.gnss_sigma_m / np.sqrt(var)
-    return x + rng.normal(0.0, p.gnss_white_m, (2, n))
+    return x * sigma / np.sqrt(var)
+
+
+def _multipath(rng: np.random.Generator, n: int, rx: Receiver) -> np.ndarray:
+    """Piecewise-constant multipath offsets (m, ``(2, n)``), redrawn at Poisson times."""
+    p_new = 1.0 - float(np.exp(-rx.multipath_rate_hz * rx.period_s))
+    new = rng.random(n) < p_new
+    new[0] = True
+    on = rng.random(n) < rx.multipath_share
+    value = np.where(on, rng.normal(0.0, rx.multipath_sigma_m, (2, n)), 0.0)
+    last = np.maximum.accumulate(np.where(new, np.arange(n), 0))
+    return value[:, last]
+
+
+def receiver_error(
+    rng: np.random.Generator, n: int, rx: Receiver, slow_sigma_m: float | None = None
+) -> GnssError:
+    """The error of ``n`` fixes of receiver ``rx`` (one every ``rx.period_s``).
+
+    ``slow_sigma_m`` fixes the slow part's per-axis sigma (default: drawn from the
+    receiver's range).
+    """
+    if slow_sigma_m is None:
+        lo, hi = rx.slow_sigma_m
+        slow_sigma_m = float(rng.uniform(lo, hi))
+    dt = rx.period_s
+    if rx.slow_order == 2:
+        slow = _cascade(rng, n, slow_sigma_m, rx.slow_tau_s, dt)
+    else:
+        slow = gauss_markov(rng, (2, n), slow_sigma_m, rx.slow_tau_s, dt)
+    total = slow.copy()
+    if rx.short_sigma_m > 0.0:
+        total += gauss_markov(rng, (2, n), rx.short_sigma_m, rx.short_tau_s, dt)
+    if rx.multipath_share > 0.0:
+        total += _multipath(rng, n, rx)
+    total += rng.normal(0.0, rx.white_m, (2, n))
+    return GnssError(total, slow, slow_sigma_m)
+
+
+def legacy_receiver(p: SensorParams) -> Receiver:
+    """The simulator's original receiver, from the drive's ``gnss_sigma_m`` and ``gnss_tau_s``.
+
+    A second-order Gauss-Markov process per axis scaled to ``gnss_sigma_m``: about 3 m
+    horizontal RMS, the +-3 m the paper quotes for its receiver, wandering over tens of
+    seconds yet smooth from fix to fix; plus ``gnss_white_m`` of white noise, 10 Hz.
+    """
+    sigma = (p.gnss_sigma_m, p.gnss_sigma_m)
+    return Receiver(GNSS_PERIOD_S, sigma, p.gnss_tau_s, 2, white_m=p.gnss_white_m)
 
 
 @dataclass
 class GnssTrack:
-    """Antenna positions in the local plane (m) and what the receiver reports at each fix."""
+    """Antenna positions in the local plane (m) and what the receiver reports at each fix.
+
+    ``error`` is the receiver error the positions carry (with its slow part on its own).
+    """
 
     t_s: np.ndarray
     east_m: np.ndarray
@@ -173,23 +297,36 @@ class GnssTrack:
     course_deg: np.ndarray
     hdop: np.ndarray
     num_sats: np.ndarray
+    error: GnssError | None = None
 
 
 def gnss_track(
-    motion: Motion, epochs_s: np.ndarray, p: SensorParams, rng: np.random.Generator
+    motion: Motion,
+    epochs_s: np.ndarray,
+    p: SensorParams,
+    rng: np.random.Generator,
+    receiver: Receiver | None = None,
 ) -> GnssTrack:
     """GNSS fixes of the antenna, ``antenna_forward_m`` ahead of the rear axle on the body axis.
 
-    Speed and course over ground are the antenna's own velocity (rear-axle velocity plus
-    ``r x d``) with 0.05 m/s and 0.3 deg of noise; course is held below 0.5 m/s where
-    receivers stop updating it. HDOP (0.7-1.6) and satellites (7-14) wander slowly.
+    ``receiver`` None is :func:`legacy_receiver`. Speed and course over ground are the
+    antenna's own velocity (rear-axle velocity plus ``r x d``) with 0.05 m/s and 0.3 deg of
+    noise; course is held below 0.5 m/s where receivers stop updating it. HDOP (0.7-1.6) and
+    satellites (7-14) wander slowly.
     """
     t = motion.t_s
     h = np.interp(epochs_s, t, motion.heading_rad)
     v = np.interp(epochs_s, t, motion.v_mps)
     r = np.interp(epochs_s, t, motion.yaw_rate_rad_s)
     d = p.antenna_forward_m
-    err = gnss_error_m(rng, len(epochs_s), p)
+    if p.noise:
+        rx = legacy_receiver(p) if receiver is None else receiver
+        slow_sigma = p.gnss_sigma_m if receiver is None else None
+        error = receiver_error(rng, len(epochs_s), rx, slow_sigma)
+    else:
+        zero = np.zeros((2, len(epochs_s)))
+        error = GnssError(zero, zero, 0.0)
+    err = error.total_m
     east = np.interp(epochs_s, t, motion.east_m) + d * np.cos(h) + err[0]
     north = np.interp(epochs_s, t, motion.north_m) + d * np.sin(h) + err[1]
     # antenna velocity in the plane: v along the body axis, r d across it (to the left)
@@ -209,7 +346,7 @@ def gnss_track(
     slow = gauss_markov(rng, (2, len(epochs_s)), 1.0, 120.0, GNSS_PERIOD_S)
     hdop = np.clip(1.05 + 0.2 * slow[0], 0.7, 1.6)
     sats = np.clip(np.round(10.5 + 1.8 * slow[1]), 7, 14).astype(int)
-    return GnssTrack(epochs_s, east, north, speed, course, hdop, sats)
+    return GnssTrack(epochs_s, east, north, speed, course, hdop, sats, error)
 
 
 def heading_to_track_deg(heading_rad: np.ndarray) -> np.ndarray:
