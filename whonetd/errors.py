@@ -30,3 +30,12 @@ class LogError(WhonetError):
 
 class StateError(WhonetError):
     """The state file location cannot be used."""
+
+
+class SnapshotError(StateError, ValueError):
+    """A saved filter or pipeline snapshot cannot be restored (wrong version, a field
+    missing, non-finite or out of range, a covariance not symmetric positive definite).
+
+    A ValueError too, so the state file's owner sets the file aside like any other
+    snapshot it cannot restore.
+    """

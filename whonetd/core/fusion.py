@@ -5,22 +5,28 @@ A pure model (no I/O, no clock, no globals): time only enters through ``dt_s`` o
 are east/north metres in a local tangent plane (the caller converts to/from lat/lon); the
 track is radians clockwise from true north, the direction the nose points.
 
-Time-correlated GNSS error: a receiver's position error is a slow random walk (Gauss-Markov,
-metres, tau of tens of seconds), not white noise. Fusing 10 Hz fixes as independent 3 m
-measurements would tell the filter it knows the position to centimetres within a minute and
-drag scale and bias after the wander. Each fix is therefore weighted as the share of
-independent information it carries: its variance is multiplied by ``2 tau / interval``
-(``gnss_corr_time_s``, the interval since the last fused fix), so the information rate is
-that of one independent sample per ``2 tau`` whatever the fix rate. The innovation gate
-uses the receiver's own sigma, so a 100 m jump is still far outside it. Course and speed
-over ground (Doppler, nearly white) get the same treatment with a 1 s correlation time.
+Receiver error as states: a receiver's position error is mostly slow (atmosphere, orbits,
+multipath that changes with the geometry: 1-3 m wandering over minutes), with a small fast
+part. The filter carries the slow part as two first-order Gauss-Markov states (east and
+north, sigma = the fix's claimed sigma, ``gnss_tau_s``) and treats the rest as white
+(``gnss_white_m``, at least ``gnss_white_density_m2s`` over the interval since the last
+fix, so 10 Hz fixes are not counted as ten times the information of 1 Hz ones). Absolute
+position then stays as uncertain as the receiver is, while the differences between fixes
+(the track) reach the heading, yaw-rate bias and wheel scale at nearly full weight: they
+calibrate within seconds, not minutes. Course and speed over ground (Doppler, nearly white)
+are fused beside them with a 1 s correlation time.
 
-What observes what: the wheel scale comes from the distance between fixes far apart and,
-much faster, from the GNSS speed; the yaw-rate bias from the heading drifting against the
-GNSS course (or the track of the fixes), and directly at every standstill (zero
-angular-rate update). The heading starts unknown and is set by the first course above
-``course_min_speed_mps`` or by two fixes ``heading_init_distance_m`` apart (rotated by the
-odometry's own turn between them); until then fixes only move the position.
+What observes what: the wheel scale comes from the distance between fixes and, much faster,
+from the GNSS speed; the yaw-rate bias from the track's curvature against the gyro (or the
+GNSS course), and directly at every standstill (zero angular-rate update). The heading
+starts unknown and is set by the first course above ``course_min_speed_mps`` or by two fixes
+``heading_init_distance_m`` apart (rotated by the odometry's own turn between them); until
+then fixes only move the position.
+
+Uncertainty grows with time as well as distance (``position_var_m2_per_s`` while moving).
+Without wheel data the filter coasts (:meth:`Filter.coast`): it moves with a velocity
+learnt from the fixes (or the GNSS course and speed), its position uncertainty growing at
+``coast_var_m2_per_s``, so it neither freezes nor gates out the fixes that come.
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 import numpy as np
+
+from whonetd.errors import SnapshotError
 
 # Sanity bounds on inputs (beyond them the input is ignored and counted).
 MAX_SPEED_MPS: Final = 100.0  # m/s, |ds_m| / dt_s
@@ -47,8 +55,14 @@ CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of
 CHI2_1DOF_999: Final = 10.828  # 99.9 % quantile of chi-square with 1 degree of freedom
 EPH_95_FACTOR: Final = 2.4477  # sqrt(-2 ln 0.05): 95 % radius of a circular 2-D Gaussian / sigma
 
-SNAPSHOT_VERSION: Final = 1
-N_STATES: Final = 5
+SNAPSHOT_VERSION: Final = 2
+N_STATES: Final = 7
+N_STATES_V1: Final = 5  # snapshot version 1: position, track, scale, bias (no receiver error)
+# Ranges a restored state must lie in (beyond them the snapshot is not this filter's).
+MAX_POSITION_M: Final = 1e7
+WHEEL_SCALE_RANGE: Final = (0.5, 1.5)
+MAX_YAW_BIAS_RAD_S: Final = math.radians(10.0)
+MAX_RECEIVER_ERROR_M: Final = 1000.0
 
 
 class States:
@@ -59,8 +73,11 @@ class States:
     TRACK_RAD = 2  # rad, heading clockwise from true north, in [0, 2 pi)
     WHEEL_SCALE = 3  # 1, multiplier on the odometry displacement (~1)
     YAW_BIAS_RAD_S = 4  # rad/s, gyro bias, counter-clockwise positive like the yaw rate
+    RECEIVER_EAST_M = 5  # m, the receiver's slow (Gauss-Markov) error, east
+    RECEIVER_NORTH_M = 6  # m, ... north: a fix = antenna position + this + white noise
     POSITION_M = slice(0, 2)  # m, east and north
     CALIBRATION = slice(3, 5)  # wheel scale and yaw-rate bias
+    RECEIVER_M = slice(5, 7)  # m, the receiver's slow error, east and north
 
 
 class UpdateResult(enum.Enum):
@@ -88,6 +105,7 @@ class FilterConfig:
     # ~1 % errs 0.9 deg over a 90 deg corner; 1.6e-4 rad^2/rad gives that variance per corner.
     turn_var_rad2_per_rad: float = 1.6e-4
     wheel_heading_var_rad2_per_m: float = 1e-5  # rad^2/m: heading from the wheel speed difference
+    position_var_m2_per_s: float = 0.01  # m^2/s while moving: unmodelled error grows with time
     wheel_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): tyre radius drift (warm-up, pressure)
     yaw_bias_rw_rad_s_per_sqrt_s: float = 3e-5  # rad/s/sqrt(s): bias drift, 0.03 deg/s in 5 min
     zaru_after_s: float = 1.0  # s standing still before the gyro reading is taken as its bias
@@ -97,8 +115,11 @@ class FilterConfig:
     wheel_scale_sigma0: float = 0.03  # 1: tyres within 3 % of the nominal radius
     yaw_bias_sigma0_rad_s: float = math.radians(1.0)  # rad/s
     # GNSS.
-    gnss_sigma_m: float = 3.0  # m, 1-sigma per axis when the source gives none
-    gnss_corr_time_s: float = 30.0  # s, correlation time of the GNSS position error
+    gnss_sigma_m: float = 2.0  # m, 1-sigma per axis of the slow error when the source gives none
+    gnss_tau_s: float = 60.0  # s, correlation time of the receiver's slow error
+    gnss_white_m: float = 0.25  # m, 1-sigma per axis of a fix's white (fast) error, at least ...
+    gnss_white_density_m2s: float = 0.05  # ... this m^2 s over the interval since the last fix
+    heading_init_sigma_m: float = 0.5  # m, error of a fix difference for the two-fix heading
     reinit_rejections: int = 5  # consecutive rejected fixes ...
     reinit_after_s: float = 5.0  # ... spanning at least this long re-initialise the position
     reinit_repeat_s: float = 30.0  # s, a second re-initialisation this soon drops the heading too
@@ -113,6 +134,10 @@ class FilterConfig:
     fuse_speed: bool = True  # update_course() also fuses its speed through update_speed()
     speed_sigma_mps: float = 0.2  # m/s: receiver noise plus wheel/fix timing in accelerations
     speed_corr_time_s: float = 1.0  # s, correlation time of the speed error
+    # Coasting without wheel data: position follows the fixes with a learnt velocity.
+    coast_var_m2_per_s: float = 2.0  # m^2/s: random walk of the coasting position
+    coast_track_var_rad2_per_s: float = 0.01  # rad^2/s: heading random walk while coasting
+    coast_velocity_gain: float = 0.3  # share of each fix-difference velocity taken in
     # Restore after the car was off.
     off_position_sigma_m: float = 1.0  # m, always added (parking manoeuvre not logged)
     off_position_rate_mps: float = 0.01  # m/s of being off, up to the cap (towing)
@@ -138,9 +163,10 @@ class Filter:
     def __init__(self, config: FilterConfig) -> None:
         """Start uninitialised at the origin, track 0, scale 1, bias 0."""
         self.config = config
-        self._x = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
+        self._x = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
         self._P = np.zeros((N_STATES, N_STATES))
         self._P[States.TRACK_RAD, States.TRACK_RAD] = math.pi**2
+        self._P[States.RECEIVER_M, States.RECEIVER_M] = config.gnss_sigma_m**2 * np.eye(2)
         if config.calibrate:
             self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] = config.wheel_scale_sigma0**2
             self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = config.yaw_bias_sigma0_rad_s**2
@@ -162,6 +188,10 @@ class Filter:
         self._reject_since_t_s = 0.0
         self._course_reject_since_t_s: float | None = None
         self._last_reinit_t_s: float | None = None
+        self._gnss_sigma_m = config.gnss_sigma_m  # the last fix's claimed slow-error sigma
+        self._coasting = False  # no wheel data: coast() moves the state, not predict()
+        self._coast_v = np.zeros(2)  # m/s east, north: the coasting velocity
+        self._last_fix: tuple[float, np.ndarray] | None = None  # (t, antenna fix) while coasting
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
         self.ignored_inputs = 0  # count of invalid predict/update inputs
@@ -216,8 +246,20 @@ class Filter:
 
     @property
     def speed_mps(self) -> float:
-        """Signed rear-axle speed of the last prediction, m/s (negative while reversing)."""
+        """Signed rear-axle speed of the last prediction (or the coasting speed), m/s."""
+        if self._coasting:
+            return float(np.hypot(*self._coast_v))
         return self._speed_mps
+
+    @property
+    def coasting(self) -> bool:
+        """True while the state moves without wheel data (:meth:`coast`), from GNSS alone."""
+        return self._coasting
+
+    @property
+    def receiver_error_m(self) -> tuple[float, float]:
+        """The receiver's slow error as estimated, m east and north."""
+        return float(self._x[States.RECEIVER_EAST_M]), float(self._x[States.RECEIVER_NORTH_M])
 
     def eph_m(self) -> float:
         """95 % horizontal position error, m: 2.4477 sqrt(largest eigenvalue of P's position block).
@@ -256,6 +298,8 @@ class Filter:
             self.ignored_inputs += 1
             return
         cfg = self.config
+        if self._coasting:
+            self._end_coast()
         still = abs(ds_m) <= STILL_SPEED_MPS * dt_s
         self._still_s = self._still_s + dt_s if still else 0.0
         if (
@@ -270,6 +314,7 @@ class Filter:
             pass
         else:
             self._propagate(ds_m, dpsi_rad, dt_s, gyro=gyro)
+        self._time_update(dt_s, 0.0 if still else cfg.position_var_m2_per_s)
         self._t_s += dt_s
         if abs(ds_m) > MOTION_EPS_M:
             self._motion_sign = math.copysign(1.0, ds_m)
@@ -277,6 +322,73 @@ class Filter:
             self._raw_speed_mps = ds_m / dt_s
             self._speed_mps = self.wheel_scale * self._raw_speed_mps
         self._finish()
+
+    def coast(self, dt_s: float) -> None:
+        """Move ``dt_s`` seconds on without wheel data: at the coasting velocity, learnt from
+        the fixes since (:meth:`update_position`, :meth:`update_course`) and started from the
+        last odometry speed and heading. Uncertainty grows at ``coast_var_m2_per_s``."""
+        if not _finite(dt_s) or dt_s < 0.0 or dt_s > MAX_PREDICT_DT_S:
+            self.ignored_inputs += 1
+            return
+        cfg = self.config
+        if not self._coasting:
+            self._coasting = True
+            track = self._x[States.TRACK_RAD]
+            speed = self._speed_mps if self._heading_known else 0.0
+            self._coast_v = speed * np.array([math.sin(track), math.cos(track)])
+            self._last_fix = None
+            self._track_rate_rad_s = 0.0
+        pos = States.POSITION_M
+        if self._initialised:
+            self._x[pos] += self._coast_v * dt_s
+            self._P[pos, pos] += cfg.coast_var_m2_per_s * dt_s * np.eye(2)
+            self._P[States.TRACK_RAD, States.TRACK_RAD] += cfg.coast_track_var_rad2_per_s * dt_s
+        self._time_update(dt_s, 0.0)
+        self._t_s += dt_s
+        self._finish()
+
+    def _end_coast(self) -> None:
+        """Wheel data is back: dead reckoning takes over from the coasting state."""
+        self._coasting = False
+        self._last_fix = None
+        self._still_s = 0.0
+
+    def _coast_fix(self, z: np.ndarray) -> None:
+        """While coasting, learn the velocity from successive fused fixes (antenna ``z``) and
+        point the heading along it once fast enough."""
+        cfg = self.config
+        if self._last_fix is not None:
+            t0, z0 = self._last_fix
+            dt = self._t_s - t0
+            if dt >= MIN_FUSE_INTERVAL_S:
+                v = (z - z0) / dt
+                if self._coast_v.any() or self._heading_known:
+                    self._coast_v += cfg.coast_velocity_gain * (v - self._coast_v)
+                else:
+                    self._coast_v = v
+        self._last_fix = (self._t_s, z.copy())
+        speed = float(np.hypot(*self._coast_v))
+        if speed >= cfg.course_min_speed_mps:
+            track = math.atan2(self._coast_v[0], self._coast_v[1]) % (2.0 * math.pi)
+            if not self._heading_known:
+                self._set_heading(track, cfg.coast_track_var_rad2_per_s)
+            else:
+                self._x[States.TRACK_RAD] = track
+
+    def _time_update(self, dt_s: float, position_var_m2_per_s: float) -> None:
+        """What time does whatever the wheels say: the receiver's slow error decays towards
+        zero and is driven afresh (first-order Gauss-Markov), the position loosens."""
+        if dt_s <= 0.0:
+            return
+        phi = math.exp(-dt_s / self.config.gnss_tau_s)
+        rx = States.RECEIVER_M
+        self._x[rx] *= phi
+        self._P[rx, :] *= phi
+        self._P[:, rx] *= phi
+        self._P[rx, rx] += self._gnss_sigma_m**2 * (1.0 - phi * phi) * np.eye(2)
+        if self._initialised and position_var_m2_per_s > 0.0:
+            pos = States.POSITION_M
+            self._P[pos, pos] += position_var_m2_per_s * dt_s * np.eye(2)
 
     def displace(self, ds_m: float) -> None:
         """Add a displacement along the current heading, before the wheel scale (WhONet's
@@ -366,10 +478,12 @@ class Filter:
     def update_position(
         self, east_m: float, north_m: float, sigma_m: float | None = None
     ) -> UpdateResult:
-        """Fuse one GNSS antenna position (m, tangent plane) with its 1-sigma per axis (m;
-        None: ``gnss_sigma_m``).
+        """Fuse one GNSS antenna position (m, tangent plane) with the receiver's claimed
+        1-sigma per axis (m; None: ``gnss_sigma_m``), taken as its slow error's sigma.
 
-        The first fix initialises the position; a fix outside the innovation gate is
+        The fix is the antenna position plus the receiver's slow error (a state) plus white
+        noise (:meth:`_white_var`). The first fix initialises the position and the slow
+        error together: only their sum is known. A fix outside the innovation gate is
         REJECTED, unless ``reinit_rejections`` of them in a row span ``reinit_after_s``, in
         which case the position is re-initialised there (INITIALISED). Non-finite input and
         sigmas outside [0, 1000] m are IGNORED (a sigma below 0.1 m is raised to 0.1 m).
@@ -380,10 +494,12 @@ class Filter:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
         sigma = max(sigma_m, MIN_GNSS_SIGMA_M)
+        self._gnss_sigma_m = sigma
         z = np.array([east_m, north_m])
         if not self._initialised:
             self._init_position(z, sigma)
             self._initialised = True
+            self._after_fused_fix(z)
             self._finish()
             return UpdateResult.INITIALISED
         if not self._heading_known:
@@ -393,40 +509,53 @@ class Filter:
         a = cfg.antenna_forward_m
         track = self._x[States.TRACK_RAD]
         sin_t, cos_t = math.sin(track), math.cos(track)
-        h = self._x[States.POSITION_M] + a * np.array([sin_t, cos_t])
-        H = np.zeros((2, N_STATES))
-        H[0, States.EAST_M] = 1.0
-        H[1, States.NORTH_M] = 1.0
+        h = self._x[States.POSITION_M] + a * np.array([sin_t, cos_t]) + self._x[States.RECEIVER_M]
+        H = self._fix_jacobian()
         H[0, States.TRACK_RAD] = a * cos_t
         H[1, States.TRACK_RAD] = -a * sin_t
         y = z - h
-        hph = H @ self._P @ H.T
-        d2 = float(y @ np.linalg.solve(hph + sigma**2 * np.eye(2), y))
+        R = self._white_var() * np.eye(2)
+        d2 = float(y @ np.linalg.solve(H @ self._P @ H.T + R, y))
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma)
-        R = sigma**2 * self._correlation_weight(cfg.gnss_corr_time_s, self._last_fused_fix_t_s)
-        self._kalman(y, H, R * np.eye(2))
-        self._after_fused_fix()
+        self._kalman(y, H, R)
+        self._after_fused_fix(z)
         return UpdateResult.ACCEPTED
+
+    @staticmethod
+    def _fix_jacobian() -> np.ndarray:
+        """d(fix)/d(state) without the lever arm: rear axle plus the receiver's slow error."""
+        H = np.zeros((2, N_STATES))
+        H[0, States.EAST_M] = H[1, States.NORTH_M] = 1.0
+        H[0, States.RECEIVER_EAST_M] = H[1, States.RECEIVER_NORTH_M] = 1.0
+        return H
+
+    def _white_var(self) -> float:
+        """Variance (m^2) of a fix's white error: ``gnss_white_m`` squared, or the white
+        density over the interval since the last fused fix when that is more (fast fixes
+        are correlated over a fraction of a second; they do not add up as independent)."""
+        cfg = self.config
+        last = self._last_fused_fix_t_s
+        interval = 1.0 if last is None else max(self._t_s - last, MIN_FUSE_INTERVAL_S)
+        return max(cfg.gnss_white_m**2, cfg.gnss_white_density_m2s / interval)
 
     def _update_position_headingless(self, z: np.ndarray, sigma: float) -> UpdateResult:
         """Position-only fusion while the heading is unknown; may derive the heading."""
         cfg = self.config
-        var = sigma**2 + cfg.antenna_forward_m**2  # the antenna may be anywhere around the axle
-        y = z - self._x[States.POSITION_M]
-        P_pos = self._P[States.POSITION_M, States.POSITION_M]
-        d2 = float(y @ np.linalg.solve(P_pos + var * np.eye(2), y))
+        var = self._white_var() + cfg.antenna_forward_m**2  # the antenna may be anywhere
+        y = z - self._x[States.POSITION_M] - self._x[States.RECEIVER_M]
+        H = self._fix_jacobian()
+        R = var * np.eye(2)
+        d2 = float(y @ np.linalg.solve(H @ self._P @ H.T + R, y))
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma)
-        H = np.zeros((2, N_STATES))
-        H[0, States.EAST_M] = 1.0
-        H[1, States.NORTH_M] = 1.0
-        self._kalman(y, H, var * np.eye(2))
-        self._after_fused_fix()
-        self._try_heading_from_fixes(z, sigma)
+        self._kalman(y, H, R)
+        self._after_fused_fix(z)
+        if not self._coasting:
+            self._try_heading_from_fixes(z)
         return UpdateResult.ACCEPTED
 
-    def _try_heading_from_fixes(self, z: np.ndarray, sigma: float) -> None:
+    def _try_heading_from_fixes(self, z: np.ndarray) -> None:
         """Heading from the chord between two fixes, corrected by the odometry's own turn."""
         cfg = self.config
         if self._anchor_m is None:
@@ -445,10 +574,12 @@ class Filter:
         # fixes say it points at atan2(chord): rotate the heading by the difference.
         rotation = math.atan2(chord[0], chord[1]) - math.atan2(odo[0], odo[1])
         track = (self._x[States.TRACK_RAD] + rotation) % (2.0 * math.pi)
-        sigma_track = math.hypot(2.0 * sigma, 2.0 * cfg.antenna_forward_m) / dist
-        self._set_heading(track, sigma_track**2)
-        self._x[States.POSITION_M] = z - cfg.antenna_forward_m * np.array(
-            [math.sin(track), math.cos(track)]
+        sigma_track = math.hypot(2.0 * cfg.heading_init_sigma_m, 2.0 * cfg.antenna_forward_m)
+        self._set_heading(track, (sigma_track / dist) ** 2)
+        self._x[States.POSITION_M] = (
+            z
+            - self._x[States.RECEIVER_M]
+            - cfg.antenna_forward_m * np.array([math.sin(track), math.cos(track)])
         )
         self._finish()
 
@@ -470,23 +601,31 @@ class Filter:
             self._heading_known = False  # re-initialised twice in a row: the heading is off too
         self._last_reinit_t_s = self._t_s
         self._init_position(z, sigma)
+        self._after_fused_fix(z)
         self._finish()
         return UpdateResult.INITIALISED
 
     def _init_position(self, z: np.ndarray, sigma: float) -> None:
-        """Put the rear axle under the antenna fix ``z``; clear the position's correlations."""
+        """Put the rear axle under the antenna fix ``z``, the receiver's slow error at zero
+        with its prior sigma: the position is ``z`` minus that error, so the two are exactly
+        anticorrelated. Clears the correlations with heading and calibration."""
         a = self.config.antenna_forward_m
-        pos = States.POSITION_M
-        self._P[pos, :] = 0.0
-        self._P[:, pos] = 0.0
+        pos, rx = States.POSITION_M, States.RECEIVER_M
+        for block in (pos, rx):
+            self._P[block, :] = 0.0
+            self._P[:, block] = 0.0
+        var = sigma**2 + self._white_var()
         if self._heading_known:
             track = self._x[States.TRACK_RAD]
             self._x[pos] = z - a * np.array([math.sin(track), math.cos(track)])
-            self._P[pos, pos] = sigma**2 * np.eye(2)
         else:
             self._x[pos] = z
-            self._P[pos, pos] = (sigma**2 + a**2) * np.eye(2)
+            var += a**2
             self._set_anchor(z)
+        self._x[rx] = 0.0
+        self._P[pos, pos] = var * np.eye(2)
+        self._P[rx, rx] = sigma**2 * np.eye(2)
+        self._P[pos, rx] = self._P[rx, pos] = -(sigma**2) * np.eye(2)
         self._dist_since_fix_m = 0.0
         self._reject_count = 0
         self._last_fused_fix_t_s = self._t_s
@@ -496,11 +635,13 @@ class Filter:
         self._anchor_m = z.copy()
         self._anchor_odo_m = np.zeros(2)
 
-    def _after_fused_fix(self) -> None:
-        """Bookkeeping after a fused fix."""
+    def _after_fused_fix(self, z: np.ndarray) -> None:
+        """Bookkeeping after a fused (or initialising) antenna fix ``z``."""
         self._reject_count = 0
         self._dist_since_fix_m = 0.0
         self._last_fused_fix_t_s = self._t_s
+        if self._coasting:
+            self._coast_fix(z)
 
     # --- GNSS course ---------------------------------------------------------------------
 
@@ -526,6 +667,10 @@ class Filter:
         if speed_mps < cfg.course_min_speed_mps:
             return UpdateResult.IGNORED
         backwards = (self._motion_sign < 0.0) if reversing is None else reversing
+        if self._coasting:  # the receiver's velocity is the best the coasting state has
+            c = math.radians(course_deg)
+            self._coast_v = speed_mps * np.array([math.sin(c), math.cos(c)])
+            backwards = False
         v = -speed_mps if backwards else speed_mps
         # Antenna velocity = v * nose + a * track_rate * right, relative to the nose direction.
         lever = math.atan2(cfg.antenna_forward_m * self._track_rate_rad_s, v)
@@ -568,7 +713,8 @@ class Filter:
 
         The prediction is the antenna's speed from the last odometry step: the scaled axle
         speed and the lever arm's sideways speed in a turn. IGNORED below
-        ``course_min_speed_mps`` (either speed), uncalibrated, or on invalid input;
+        ``course_min_speed_mps`` (either speed), uncalibrated, coasting (no wheel speed to
+        compare with), or on invalid input;
         REJECTED outside ``course_gate_chi2``.
         """
         if not _finite(speed_mps) or speed_mps < 0.0 or speed_mps > MAX_SPEED_MPS:
@@ -578,6 +724,7 @@ class Filter:
         raw = abs(self._raw_speed_mps)
         if (
             not cfg.calibrate
+            or self._coasting
             or speed_mps < cfg.course_min_speed_mps
             or raw < cfg.course_min_speed_mps
         ):
@@ -650,9 +797,11 @@ class Filter:
     # --- persistence ---------------------------------------------------------------------
 
     def snapshot(self) -> dict[str, Any]:
-        """JSON-able state for the state file: x, P, initialised, heading_known."""
+        """JSON-able state for the state file (version :data:`SNAPSHOT_VERSION`): x, P,
+        initialised, heading_known; the state order is that of :class:`States`."""
         return {
             "version": SNAPSHOT_VERSION,
+            "states": N_STATES,
             "x": [float(v) for v in self._x],
             "P": [[float(v) for v in row] for row in self._P],
             "initialised": self._initialised,
@@ -662,32 +811,20 @@ class Filter:
     def restore(self, snap: dict[str, Any], off_s: float) -> None:
         """Resume from :meth:`snapshot` after the car was off ``off_s`` seconds.
 
-        Position and heading uncertainty grow with ``off_s`` (a parked car stays put, a
-        towed one does not: the growth is capped; the re-initialisation after rejected
-        fixes handles the rest). Raises ValueError naming the fault for a malformed
-        snapshot (the state file's owner adds the file name).
+        Version 1 snapshots (five states, no receiver error) are migrated: position, heading
+        and calibration are kept, the receiver error starts at zero with its prior sigma.
+        Every field is checked (:func:`validate_snapshot`); a bad one raises
+        :class:`~whonetd.errors.SnapshotError` naming the fault, and the filter is left as
+        it was. Position and heading uncertainty grow with ``off_s`` (a parked car stays
+        put, a towed one does not: the growth is capped; the re-initialisation after
+        rejected fixes handles the rest).
         """
-        try:
-            x = np.array(snap["x"], dtype=float)
-            P = np.array(snap["P"], dtype=float)
-            initialised = snap["initialised"]
-            heading_known = snap.get("heading_known", initialised)
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"filter snapshot: missing or malformed field: {err}") from err
-        if x.shape != (N_STATES,) or P.shape != (N_STATES, N_STATES):
-            raise ValueError(
-                f"filter snapshot: expected x of {N_STATES} and P of {N_STATES}x{N_STATES}, "
-                f"got {x.shape} and {P.shape}"
-            )
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
-            raise ValueError("filter snapshot: x or P holds a non-finite value")
-        if not isinstance(initialised, bool) or not isinstance(heading_known, bool):
-            raise ValueError("filter snapshot: initialised and heading_known must be booleans")
+        x, P, initialised, heading_known = validate_snapshot(snap, self.config)
         if not _finite(off_s) or off_s < 0.0:
             off_s = 0.0
         cfg = self.config
         self._x = x
-        self._P = 0.5 * (P + P.T)
+        self._P = P
         self._initialised = initialised
         self._heading_known = heading_known
         grow_pos = cfg.off_position_sigma_m + min(
@@ -704,6 +841,8 @@ class Filter:
         self._reject_count = 0
         self._anchor_m = None
         self._dist_since_fix_m = 0.0
+        self._coasting = False
+        self._last_fix = None
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
         self._finish()
@@ -721,3 +860,77 @@ class Filter:
             self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = cfg.yaw_bias_sigma0_rad_s**2
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
+
+
+def _migrate_v1(x: np.ndarray, P: np.ndarray, cfg: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A version 1 state (five states) in this version's order, receiver error at its prior."""
+    x2 = np.zeros(N_STATES)
+    x2[:N_STATES_V1] = x
+    P2 = np.zeros((N_STATES, N_STATES))
+    P2[:N_STATES_V1, :N_STATES_V1] = P
+    P2[States.RECEIVER_M, States.RECEIVER_M] = cfg.gnss_sigma_m**2 * np.eye(2)
+    return x2, P2
+
+
+def validate_snapshot(snap: object, cfg: FilterConfig) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+    """The checked (x, P, initialised, heading_known) of a filter snapshot, migrated to this
+    version; :class:`~whonetd.errors.SnapshotError` naming the first bad field otherwise.
+
+    x: finite, position within 10,000 km, track in [0, 2 pi], wheel scale in [0.5, 1.5],
+    bias within 10 deg/s, receiver error within 1 km. P: finite, symmetric, and positive
+    definite on the states it does not hold exactly (zero row and column: an uncalibrated
+    filter's calibration) - those must be zero.
+    """
+    if not isinstance(snap, dict):
+        raise SnapshotError("filter snapshot: not an object")
+    version = snap.get("version", 1)
+    if isinstance(version, bool) or version not in (1, SNAPSHOT_VERSION):
+        raise SnapshotError(
+            f"filter snapshot: version {version!r} unknown (this filter reads 1 and "
+            f"{SNAPSHOT_VERSION})"
+        )
+    n = N_STATES_V1 if version == 1 else N_STATES
+    try:
+        x = np.array(snap["x"], dtype=float)
+        P = np.array(snap["P"], dtype=float)
+        initialised = snap["initialised"]
+        heading_known = snap.get("heading_known", initialised)
+    except (KeyError, TypeError, ValueError) as err:
+        raise SnapshotError(f"filter snapshot: missing or malformed field: {err}") from err
+    if x.shape != (n,) or P.shape != (n, n):
+        raise SnapshotError(
+            f"filter snapshot: version {version} expects x of {n} and P of {n}x{n}, "
+            f"got {x.shape} and {P.shape}"
+        )
+    if not isinstance(initialised, bool) or not isinstance(heading_known, bool):
+        raise SnapshotError("filter snapshot: initialised and heading_known must be booleans")
+    if not np.all(np.isfinite(x)):
+        raise SnapshotError("filter snapshot: x holds a non-finite value")
+    if not np.all(np.isfinite(P)):
+        raise SnapshotError("filter snapshot: P holds a non-finite value")
+    if version == 1:
+        x, P = _migrate_v1(x, P, cfg)
+    checks = (
+        ("position", bool(np.all(np.abs(x[States.POSITION_M]) <= MAX_POSITION_M))),
+        ("track", 0.0 <= x[States.TRACK_RAD] <= 2.0 * math.pi),
+        ("wheel scale", WHEEL_SCALE_RANGE[0] <= x[States.WHEEL_SCALE] <= WHEEL_SCALE_RANGE[1]),
+        ("yaw-rate bias", abs(x[States.YAW_BIAS_RAD_S]) <= MAX_YAW_BIAS_RAD_S),
+        ("receiver error", bool(np.all(np.abs(x[States.RECEIVER_M]) <= MAX_RECEIVER_ERROR_M))),
+    )
+    for name, ok in checks:
+        if not ok:
+            raise SnapshotError(f"filter snapshot: {name} out of range in x = {x.tolist()}")
+    scale = max(float(np.max(np.abs(P))), 1e-12)
+    if not np.allclose(P, P.T, rtol=0.0, atol=1e-9 * scale):
+        raise SnapshotError("filter snapshot: P is not symmetric")
+    P = 0.5 * (P + P.T)
+    if np.any(np.diag(P) < 0.0):
+        raise SnapshotError("filter snapshot: P is not positive definite (a negative variance)")
+    held = np.diag(P) > 0.0
+    if np.any(P[~held, :]) or np.any(P[:, ~held]):
+        raise SnapshotError("filter snapshot: P has a zero variance with non-zero covariances")
+    try:
+        np.linalg.cholesky(P[np.ix_(held, held)])
+    except np.linalg.LinAlgError as err:
+        raise SnapshotError("filter snapshot: P is not positive definite") from err
+    return x, P, initialised, heading_known

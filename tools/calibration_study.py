@@ -1,0 +1,446 @@
+"""Issue 8's calibration benchmark: 20 s of GNSS, then a 40 s outage, per receiver variant.
+
+For each receiver variant and seed a motorway drive (gentle curves, 23-27 m/s) is simulated
+with a yaw-rate bias drawn in +-0.6 deg/s and a wheel scale error in +-3 % (the config's
+``wheel_radius_m`` off the tyre's). GNSS is used from ``GNSS_START_S`` for ``GNSS_S``
+seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
+
+- ``end``: the 2-D distance of the last fix of the outage from the truth, replayed through
+  ``whonetd --replay LOG --fast --model none`` (the command line, as a user runs it);
+- ``dr``: the same with the receiver's slow error at the outage start taken out (the
+  simulator knows it): what the dead reckoning itself got wrong;
+- ``floor_dr``: the dead-reckoning error of a separate batch fit, generalised least squares
+  of start position, heading, yaw-rate bias and wheel scale to the same fixes with the
+  receiver's true error covariance from the simulator, dead-reckoned from the fit;
+- the filter's yaw-rate bias and wheel scale after 5, 10, 20, 40 and 60 s of GNSS (the
+  same Pipeline.feed the daemon runs, GNSS not cut) against the truth.
+
+    python tools/calibration_study.py --out /tmp/calibration-study          # 20 seeds
+    python tools/calibration_study.py --seeds 3 --out /tmp/cs               # quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import math
+import statistics
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pyproj import Transformer
+from tqdm import tqdm
+
+from whonetd.config import load_config, packaged_config_path
+from whonetd.core.fusion import States
+from whonetd.core.odometry import Odometry
+from whonetd.core.pipeline import Outage
+from whonetd.core.samples import WheelSpeeds, YawRate
+from whonetd.core.signals import Decoder
+from whonetd.run.app import build_pipeline
+from whonetd.run.cli import main as whonetd
+from whonetd.shell.replay import LogFrames
+from whonetd.sim import Drive, simulate, write_drive
+from whonetd.sim import sensors as sim_sensors
+from whonetd.sim.vehicle import NOMINAL_RADIUS_M
+
+SCENARIO = "motorway"
+GNSS_START_S = 20.0  # s of driving before the first fix is used
+GNSS_S = 20.0
+OUTAGE_S = 40.0
+CONVERGENCE_S = (5.0, 10.0, 20.0, 40.0, 60.0)
+MAX_BIAS_DEG_S = 0.6
+MAX_SCALE_ERROR = 0.03
+ANTENNA_M = 1.2
+DR_TARGET_M = 3.0
+FLOOR_FACTOR = 1.5
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A receiver and what the config maps of it."""
+
+    receiver: str
+    course: bool  # speed and course over ground mapped (gnss_speed, gnss_course roles)
+
+
+VARIANTS = {
+    "positions": Variant("consumer", course=False),
+    "speed_course": Variant("consumer_5hz", course=True),
+    "harsh": Variant("urban", course=False),
+}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One drive of one variant: its errors (m) and the filter's calibration over time."""
+
+    variant: str
+    seed: int
+    yaw_bias_deg_s: float
+    scale_error: float
+    true_scale: float
+    true_bias_deg_s: float
+    end_m: float
+    dr_m: float
+    floor_dr_m: float
+    end_eph_m: float | None
+    bias_error_deg_s: list[float]  # |estimate - truth| after each CONVERGENCE_S
+    scale_error_pct: list[float]
+    bias_sigma_deg_s: list[float]
+    scale_sigma_pct: list[float]
+
+
+def config_text(dbc: Path, radius_m: float, course: bool) -> str:
+    """A config for the reference layout with this wheel radius, speed/course mapped or not."""
+    lines = [
+        "[can]",
+        f'dbc = ["{dbc}"]',
+        "[signals]",
+        *(f'wheel_{w} = "WHEEL_SPEEDS.WHEEL_SPEED_{w.upper()}"' for w in ("fl", "fr", "rl", "rr")),
+        'yaw_rate = "YAW_RATE.YAW_RATE"',
+        'gnss_lat = "GNSS_POSITION.LATITUDE"',
+        'gnss_lon = "GNSS_POSITION.LONGITUDE"',
+        'gnss_fix = "GNSS_STATUS.FIX_TYPE"',
+        'gnss_hdop = "GNSS_STATUS.HDOP"',
+    ]
+    if course:
+        lines += ['gnss_speed = "GNSS_STATUS.SPEED"', 'gnss_course = "GNSS_STATUS.COURSE"']
+    lines += [
+        "[vehicle]",
+        f"wheel_radius_m = {radius_m!r}",
+        "track_width_m = 1.47",
+        f"antenna_forward_m = {ANTENNA_M}",
+        "[model]",
+        'path = "none"',
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def packaged_dbc() -> Path:
+    """The reference DBC the packaged config names."""
+    return load_config(packaged_config_path()).can.dbc[0]
+
+
+def to_plane(drive: Drive) -> Transformer:
+    """WGS84 lon/lat to the simulator's tangent plane (m east, north)."""
+    p = drive.params
+    proj = f"+proj=aeqd +lat_0={p.lat0} +lon_0={p.lon0} +ellps=WGS84 +units=m"
+    return Transformer.from_crs("EPSG:4326", proj, always_xy=True)
+
+
+def true_at(drive: Drive, t: float) -> np.ndarray:
+    """True rear-axle position (m, sim plane) at ``t`` s from the first frame."""
+    m = drive.motion
+    return np.array([np.interp(t, m.t_s, m.east_m), np.interp(t, m.t_s, m.north_m)])
+
+
+def slow_error_at(drive: Drive, t: float) -> np.ndarray:
+    """The receiver's slow error (m, east/north) at ``t``."""
+    g = drive.gnss
+    assert g is not None and g.error is not None
+    return np.array([np.interp(t, g.t_s, g.error.slow_m[i]) for i in range(2)])
+
+
+def end_to_end(log: Path, config: Path, out: Path) -> dict[str, Any]:
+    """The command line's last fix inside the outage."""
+    argv = ["--config", str(config), "--replay", str(log), "--fast", "--model", "none"]
+    argv += ["--outage", f"0:{GNSS_START_S:g}"]
+    argv += ["--outage", f"{GNSS_START_S + GNSS_S:g}:{OUTAGE_S:g}"]
+    argv += ["--output-jsonl", str(out)]
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        status = whonetd(argv)
+    if status != 0:
+        raise RuntimeError(f"whonetd {' '.join(argv)} exited {status}: {stderr.getvalue()}")
+    end_t = GNSS_START_S + GNSS_S + OUTAGE_S
+    fixes = [json.loads(line) for line in out.read_text().splitlines()]
+    inside = [f for f in fixes if f["t"] < end_t - 1e-6 and f.get("lat") is not None]
+    return inside[-1]
+
+
+def convergence(log: Path, config: Path) -> list[tuple[float, float, float, float]]:
+    """(scale, bias rad/s, their sigmas) of the filter after each of CONVERGENCE_S of GNSS."""
+    pipeline = build_pipeline(load_config(config), outages=(Outage(0.0, GNSS_START_S),))
+    marks = [GNSS_START_S + s for s in CONVERGENCE_S]
+    out: list[tuple[float, float, float, float]] = []
+    t0: float | None = None
+    for msg in LogFrames(log):
+        t0 = msg.timestamp if t0 is None else t0
+        while marks and msg.timestamp - t0 >= marks[0]:  # every frame before is in the filter
+            flt = pipeline.filter
+            p = flt.P
+            sigmas = (
+                math.sqrt(p[States.WHEEL_SCALE, States.WHEEL_SCALE]),
+                math.sqrt(p[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S]),
+            )
+            out.append((flt.wheel_scale, flt.yaw_bias_rad_s, *sigmas))
+            marks.pop(0)
+        pipeline.feed(msg)
+    return out
+
+
+def odometry_steps(log: Path, config: Path) -> np.ndarray:
+    """(t from the first frame, ds m, dpsi rad) of every odometry step the pipeline sees."""
+    cfg = load_config(config)
+    decoder = Decoder.from_config(cfg)
+    odo = Odometry(cfg.vehicle.wheel_radius_m, cfg.vehicle.track_width_m)
+    rows = []
+    t0: float | None = None
+    for msg in LogFrames(log):
+        t0 = msg.timestamp if t0 is None else t0
+        for sample in decoder.decode(msg):
+            if isinstance(sample, YawRate):
+                odo.yaw(sample)
+            elif isinstance(sample, WheelSpeeds):
+                step = odo.wheel(sample)
+                if step is not None:
+                    rows.append((step.t - t0, step.ds_m, step.dpsi_rad))
+    return np.array(rows)
+
+
+def _dead_reckon(theta: np.ndarray, steps: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Antenna positions (2, len(t_s)) from parameters (e0, n0, heading0 CCW from east, bias
+    rad/s, scale) integrating ``steps`` from their first time; also the rear axle at the end."""
+    e0, n0, h0, bias, scale = theta
+    t, ds, dpsi = steps.T
+    dt = np.diff(np.concatenate([[t[0]], t]))
+    h = h0 + np.cumsum(dpsi - bias * dt)
+    mid = h - 0.5 * (dpsi - bias * dt)
+    e = e0 + np.cumsum(scale * ds * np.cos(mid))
+    n = n0 + np.cumsum(scale * ds * np.sin(mid))
+    ei, ni, hi = (np.interp(t_s, t, v) for v in (e, n, h))
+    return np.stack([ei + ANTENNA_M * np.cos(hi), ni + ANTENNA_M * np.sin(hi), ei, ni])
+
+
+def floor_fit(drive: Drive, steps: np.ndarray) -> np.ndarray:
+    """The batch GLS fit's rear-axle position at the end of the outage (m, sim plane)."""
+    g = drive.gnss
+    assert g is not None and g.error is not None
+    t_end = GNSS_START_S + GNSS_S
+    sel = (g.t_s >= GNSS_START_S) & (g.t_s < t_end)
+    t_fix = g.t_s[sel]
+    z = np.stack([g.east_m[sel], g.north_m[sel]])
+    rx = sim_sensors.RECEIVERS[drive.params.gnss_receiver]
+    cov = sim_sensors.receiver_covariance(rx, g.error.slow_sigma_m, t_fix)
+    w = np.linalg.inv(cov)  # the same for both axes (independent, identical processes)
+    run = steps[steps[:, 0] > GNSS_START_S - 1.0]
+    # Start: position at the first fix, heading from the chord, no bias, unit scale.
+    chord = z[:, -1] - z[:, 0]
+    theta = np.array([z[0, 0], z[1, 0], math.atan2(chord[1], chord[0]), 0.0, 1.0])
+    for _ in range(8):
+        r = z - _dead_reckon(theta, run, t_fix)[:2]
+        jac = np.empty((2, len(t_fix), 5))
+        for k in range(5):
+            d = np.zeros(5)
+            d[k] = 1e-6 * max(1.0, abs(theta[k]))
+            jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix)[:2] - (z - r)) / d[k]
+        normal = sum(jac[a].T @ w @ jac[a] for a in range(2))
+        rhs = sum(jac[a].T @ w @ r[a] for a in range(2))
+        step = np.linalg.solve(normal, rhs)
+        theta = theta + step
+        if np.max(np.abs(step)) < 1e-9:
+            break
+    end = _dead_reckon(theta, run, np.array([t_end + OUTAGE_S - 0.1]))
+    return end[2:, 0]
+
+
+def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
+    """Simulate, replay, fit and score one drive of one variant."""
+    spec = VARIANTS[variant]
+    rng = np.random.default_rng([seed, list(VARIANTS).index(variant)])
+    bias = float(rng.uniform(-MAX_BIAS_DEG_S, MAX_BIAS_DEG_S))
+    scale_err = float(rng.uniform(-MAX_SCALE_ERROR, MAX_SCALE_ERROR))
+    duration = GNSS_START_S + max(GNSS_S + OUTAGE_S, max(CONVERGENCE_S)) + 1.0
+    drive = simulate(SCENARIO, duration, seed, yaw_bias_deg_s=bias, gnss_receiver=spec.receiver)
+    stem = out / f"{variant}-{seed}"
+    log, _ = write_drive(drive, stem.with_suffix(".asc"))
+    config = stem.with_suffix(".toml")
+    config.write_text(config_text(dbc, NOMINAL_RADIUS_M * (1.0 + scale_err), spec.course))
+    end_t = GNSS_START_S + GNSS_S + OUTAGE_S
+    # End to end through the command line.
+    last = end_to_end(log, config, stem.with_suffix(".jsonl"))
+    east, north = to_plane(drive).transform(last["lon"], last["lat"])
+    err = np.array([east, north]) - true_at(drive, last["t"])
+    slow = slow_error_at(drive, GNSS_START_S + GNSS_S)
+    # The floor.
+    steps = odometry_steps(log, config)
+    floor_err = floor_fit(drive, steps) - true_at(drive, end_t - 0.1) - slow
+    # The truth the calibration should reach: true distance over odometry distance, and the
+    # gyro's bias (set plus the Earth's rotation) over the same time.
+    sel = (steps[:, 0] >= GNSS_START_S) & (steps[:, 0] < duration - 1.0)
+    m = drive.motion
+    true_dist = np.interp(steps[sel, 0][-1], m.t_s, m.distance_m) - np.interp(
+        steps[sel, 0][0] - 0.02, m.t_s, m.distance_m
+    )
+    true_scale = float(true_dist / np.sum(steps[sel, 1]))
+    true_bias = bias + drive.info["yaw_earth_rate_deg_s"]
+    conv = convergence(log, config)
+    return Run(
+        variant=variant,
+        seed=seed,
+        yaw_bias_deg_s=round(bias, 4),
+        scale_error=round(scale_err, 5),
+        true_scale=round(true_scale, 6),
+        true_bias_deg_s=round(true_bias, 5),
+        end_m=round(float(np.hypot(*err)), 3),
+        dr_m=round(float(np.hypot(*(err - slow))), 3),
+        floor_dr_m=round(float(np.hypot(*floor_err)), 3),
+        end_eph_m=last.get("eph"),
+        bias_error_deg_s=[round(abs(math.degrees(b) - true_bias), 4) for _, b, _, _ in conv],
+        scale_error_pct=[round(100 * abs(s / true_scale - 1.0), 4) for s, _, _, _ in conv],
+        bias_sigma_deg_s=[round(math.degrees(sb), 4) for _, _, _, sb in conv],
+        scale_sigma_pct=[round(100 * ss, 4) for _, _, ss, _ in conv],
+    )
+
+
+def summary(runs: list[Run]) -> dict[str, dict[str, Any]]:
+    """Per variant: medians and p90 of the errors, and the convergence medians."""
+    out: dict[str, dict[str, Any]] = {}
+    for variant in VARIANTS:
+        rs = [r for r in runs if r.variant == variant]
+        if not rs:
+            continue
+
+        def p90(v: list[float]) -> float:
+            return float(np.percentile(v, 90))
+
+        dr = [r.dr_m for r in rs]
+        floor = [r.floor_dr_m for r in rs]
+        out[variant] = {
+            "receiver": VARIANTS[variant].receiver,
+            "course": VARIANTS[variant].course,
+            "runs": len(rs),
+            "end_median_m": round(statistics.median(r.end_m for r in rs), 2),
+            "end_p90_m": round(p90([r.end_m for r in rs]), 2),
+            "dr_median_m": round(statistics.median(dr), 2),
+            "dr_p90_m": round(p90(dr), 2),
+            "floor_dr_median_m": round(statistics.median(floor), 2),
+            "floor_dr_p90_m": round(p90(floor), 2),
+            "bias_error_median_deg_s": [
+                round(statistics.median(r.bias_error_deg_s[i] for r in rs), 3)
+                for i in range(len(CONVERGENCE_S))
+            ],
+            "scale_error_median_pct": [
+                round(statistics.median(r.scale_error_pct[i] for r in rs), 3)
+                for i in range(len(CONVERGENCE_S))
+            ],
+            "bias_sigma_median_deg_s": [
+                round(statistics.median(r.bias_sigma_deg_s[i] for r in rs), 3)
+                for i in range(len(CONVERGENCE_S))
+            ],
+            "scale_sigma_median_pct": [
+                round(statistics.median(r.scale_sigma_pct[i] for r in rs), 3)
+                for i in range(len(CONVERGENCE_S))
+            ],
+        }
+    return out
+
+
+def markdown(summ: dict[str, dict[str, Any]]) -> str:
+    """The two tables: errors after the outage, and convergence against seconds of GNSS."""
+    lines = [
+        "| variant | receiver | runs | end error median (p90) m | DR error median (p90) m "
+        "| floor DR median (p90) m |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, s in summ.items():
+        rx = s["receiver"] + (" + speed/course" if s["course"] else ", positions only")
+        lines.append(
+            f"| {name} | {rx} | {s['runs']} | {s['end_median_m']:.2f} ({s['end_p90_m']:.2f}) "
+            f"| {s['dr_median_m']:.2f} ({s['dr_p90_m']:.2f}) "
+            f"| {s['floor_dr_median_m']:.2f} ({s['floor_dr_p90_m']:.2f}) |"
+        )
+    head = " | ".join(f"{s:g} s" for s in CONVERGENCE_S)
+    lines += [
+        "",
+        f"| variant | quantity (median over runs) | {head} |",
+        "|---|---|" + "---|" * len(CONVERGENCE_S),
+    ]
+    for name, s in summ.items():
+        for key, label in (
+            ("bias_error_median_deg_s", "yaw-rate bias error (deg/s)"),
+            ("bias_sigma_median_deg_s", "yaw-rate bias sigma (deg/s)"),
+            ("scale_error_median_pct", "wheel scale error (%)"),
+            ("scale_sigma_median_pct", "wheel scale sigma (%)"),
+        ):
+            cells = " | ".join(f"{v:.3f}" for v in s[key])
+            lines.append(f"| {name} | {label} | {cells} |")
+    return "\n".join(lines)
+
+
+def plot(summ: dict[str, dict[str, Any]], path: Path) -> None:
+    """Bias and scale error (median over runs) against seconds of GNSS."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, s in summ.items():
+        axes[0].plot(CONVERGENCE_S, s["bias_error_median_deg_s"], "o-", label=name)
+        axes[1].plot(CONVERGENCE_S, s["scale_error_median_pct"], "o-", label=name)
+    axes[0].set(xlabel="s of GNSS", ylabel="|yaw-rate bias error| (deg/s), median")
+    axes[1].set(xlabel="s of GNSS", ylabel="|wheel scale error| (%), median")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run(seeds: Sequence[int], variants: Sequence[str], out: Path) -> dict[str, Any]:
+    """Every variant and seed; the JSON-able report."""
+    out.mkdir(parents=True, exist_ok=True)
+    dbc = packaged_dbc()
+    runs = []
+    jobs = [(v, s) for v in variants for s in seeds]
+    for variant, seed in tqdm(jobs, desc="drives", unit="drive"):
+        runs.append(study_run(variant, seed, out, dbc))
+    summ = summary(runs)
+    checks = {}
+    for name, s in summ.items():
+        if name == "harsh":
+            checks[name] = s["dr_median_m"] <= FLOOR_FACTOR * s["floor_dr_median_m"]
+        else:
+            checks[name] = s["dr_median_m"] <= DR_TARGET_M
+    return {
+        "scenario": SCENARIO,
+        "gnss_start_s": GNSS_START_S,
+        "gnss_s": GNSS_S,
+        "outage_s": OUTAGE_S,
+        "convergence_s": list(CONVERGENCE_S),
+        "seeds": list(seeds),
+        "summary": summ,
+        "checks": checks,
+        "runs": [asdict(r) for r in runs],
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: run the study, print the tables, write JSON and the plot."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("calibration-study"))
+    parser.add_argument("--seeds", type=int, default=20, help="seeds per variant (1..N)")
+    parser.add_argument("--variant", action="append", choices=list(VARIANTS))
+    args = parser.parse_args(argv)
+    report = run(range(1, args.seeds + 1), args.variant or list(VARIANTS), args.out)
+    (args.out / "calibration_study.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot(report["summary"], args.out / "convergence.png")
+    print(markdown(report["summary"]))
+    verdict = ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in report["checks"].items())
+    print(
+        f"\ntargets (DR median <= {DR_TARGET_M:g} m; harsh <= {FLOOR_FACTOR:g}x floor): {verdict}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
