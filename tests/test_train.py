@@ -363,7 +363,7 @@ def test_force_writes_a_worse_model_and_says_so_in_the_sidecar(tmp_path, capsys)
     assert h["drives"] == 1 and h["windows"] == 1 and h["reference"] == "gnss"
     assert h["model_worse"] and metrics["gate"] == {**metrics["gate"], "by": "holdout"}
     e = h["mean_end_error_2d_m"]
-    assert e["filter"] < 2.0 < e["model"]  # the untrained net pushes the car along
+    assert e["filter"] < 1.0 < e["model"]  # the untrained net pushes the car along
 
 
 def test_arch_paper_is_the_seed_configuration_and_reproducible(tmp_path, capsys):
