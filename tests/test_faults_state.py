@@ -134,7 +134,6 @@ def test_an_overflowing_number_in_the_text_is_set_aside(tmp_path: Path) -> None:
     assert list(tmp_path.glob("state.json.corrupt-*"))
 
 
-@pytest.mark.xfail(strict=True, reason="fusion owns covariance PD validation (issue 8)")
 def test_a_negative_covariance_diagonal_is_set_aside(tmp_path: Path) -> None:
     path = tmp_path / "state.json"
     state.save_state(path, {STATE_KEY: with_change(("filter", "P", 0, 0), -4.0)}, now_unix=T0)
