@@ -35,6 +35,7 @@ def test_filter_reset_calibration_restores_the_priors() -> None:
     cov = np.array(snap["P"])
     cov[States.WHEEL_SCALE, States.EAST_M] = cov[States.EAST_M, States.WHEEL_SCALE] = 1e-4
     cov[States.WHEEL_SCALE, States.WHEEL_SCALE] = 1e-6
+    cov[States.EAST_M, States.EAST_M] = cov[States.NORTH_M, States.NORTH_M] = 1.0  # PD
     snap["P"] = cov.tolist()
     snap["initialised"] = True
     flt.restore(snap, 0.0)
