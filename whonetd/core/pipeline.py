@@ -35,6 +35,9 @@ MAX_FILL_S: Final = 10.0
 #: GNSS 1-sigma per axis per unit of HDOP, and its floor (m).
 GNSS_SIGMA_PER_HDOP_M: Final = 2.5
 GNSS_SIGMA_FLOOR_M: Final = 1.5
+#: A frame stamped this much after every frame (and clock time) before it is held back
+#: until the next frame tells a time jump from a lone bad timestamp (s).
+TIME_JUMP_S: Final = 10.0
 #: Seconds before ``T`` in which a fused fix makes the fix at ``T`` a GNSS fix (status 6).
 FUSED_WINDOW_S: Final = 1.0
 #: Bounds of a tangent-plane origin restored from the state file (deg).
@@ -80,6 +83,8 @@ class PipelineCounters:
     corrections: int = 0
     corrections_skipped: int = 0
     skipped_gaps: int = 0
+    time_outliers: int = 0
+    time_jumps: int = 0
 
 
 def _origin(value: Any) -> tuple[float, float]:
@@ -130,6 +135,8 @@ class Pipeline:
         self.grid_t0: float | None = None
         self._next_index = 0
         self.last_frame_t: float | None = None
+        self._horizon_t: float | None = None  # the latest frame or clock time seen (s)
+        self._held: Message | None = None  # a frame far ahead, until the next one confirms it
         self.last_wheel_t: float | None = None
         self.last_gnss_fix_t: float | None = None
         self._last_fused_rel: float | None = None
@@ -142,7 +149,32 @@ class Pipeline:
     # --- input -------------------------------------------------------------------------
 
     def feed(self, msg: Message) -> list[Fix]:
-        """Decode one frame and return the fixes that are due before it."""
+        """Decode one frame and return the fixes that are due before it.
+
+        A frame stamped more than :data:`TIME_JUMP_S` after everything so far is held
+        back: if the next frame is near it, time did jump (a paused log, a clock set
+        forward) and both are used; if not, it was a lone bad timestamp, counted in
+        ``time_outliers`` and dropped, so it neither moves the grid nor turns every later
+        frame into an out-of-order one.
+        """
+        t = float(msg.timestamp)
+        fixes: list[Fix] = []
+        held = self._held
+        if held is not None:
+            self._held = None
+            if abs(t - float(held.timestamp)) <= TIME_JUMP_S:
+                self.counters.time_jumps += 1
+                fixes = self._accept(held)
+            else:
+                self.decoder.counters.frames += 1
+                self.counters.time_outliers += 1
+        if self._horizon_t is not None and t - self._horizon_t > TIME_JUMP_S:
+            self._held = msg
+            return fixes
+        return fixes + self._accept(msg)
+
+    def _accept(self, msg: Message) -> list[Fix]:
+        """Feed one frame whose time is believed: out of order counted, else decoded."""
         t = float(msg.timestamp)
         if self.grid_t0 is None:
             self._start(t)
@@ -152,6 +184,7 @@ class Pipeline:
             return []
         fixes = self._emit_before(t)
         self.last_frame_t = t
+        self._horizon_t = t if self._horizon_t is None else max(self._horizon_t, t)
         for sample in self.decoder.decode(msg):
             if isinstance(sample, WheelSpeeds):
                 self._wheel(sample)
@@ -170,13 +203,29 @@ class Pipeline:
         return fixes
 
     def advance(self, t: float) -> list[Fix]:
-        """The clock reached ``t`` with no frame after it (silent live bus): emit due fixes."""
+        """The clock reached ``t`` with no frame after it (silent live bus): emit due fixes.
+
+        A frame held back as far ahead is used once the clock comes near its time.
+        """
         if self.grid_t0 is None:
             return []
-        return self._emit_before(t)
+        fixes: list[Fix] = []
+        held = self._held
+        if held is not None and t >= float(held.timestamp) - TIME_JUMP_S:
+            self._held = None
+            fixes = self._accept(held)
+        self._horizon_t = t if self._horizon_t is None else max(self._horizon_t, t)
+        return fixes + self._emit_before(t)
 
     def finish(self) -> list[Fix]:
-        """End of the log: emit the fix at the last grid time at or before the last frame."""
+        """End of the log: emit the fix at the last grid time at or before the last frame.
+
+        A frame still held back (far ahead, nothing after it) is a counted outlier.
+        """
+        if self._held is not None:
+            self._held = None
+            self.decoder.counters.frames += 1
+            self.counters.time_outliers += 1
         if self.grid_t0 is None or self.last_frame_t is None:
             return []
         return self._emit_through(self.last_frame_t)
@@ -194,6 +243,7 @@ class Pipeline:
             **asdict(self.counters),
             "wheel_gaps": self.odometry.gaps,
             "empty_bins": self.window.empty_bins if self.window is not None else 0,
+            "window_jumps": self.window.jumps if self.window is not None else 0,
             "filter_ignored": self.filter.ignored_inputs,
             "filter_resets": self.filter.finite_resets,
         }

@@ -24,6 +24,11 @@ MAX_EMPTY_BINS: Final = 3
 #: A frame this close to a grid point counts as stamped at it (s): above float64's
 #: resolution of POSIX timestamps (0.24 us), below any CAN frame spacing.
 GRID_EPS_S: Final = 1e-5
+#: A gap between bins longer than this is jumped over, not walked bin by bin: its seconds
+#: would all be empty (unfit for the model), and a frame stamped a day ahead would
+#: otherwise cost a million bins of work and memory (s).
+MAX_WALK_S: Final = 60.0
+_MAX_WALK_BINS: Final = round(MAX_WALK_S * BINS_PER_SECOND)
 _RL: Final = wheel_features("rl")
 _RR: Final = wheel_features("rr")
 
@@ -61,6 +66,7 @@ class Window:
         self._seconds: deque[np.ndarray] = deque(maxlen=max(1, seq_len))
         self.seq_len = max(1, seq_len)
         self.empty_bins = 0
+        self.jumps = 0  # gaps longer than MAX_WALK_S jumped over
 
     def add(self, s: WheelSpeeds) -> list[ClosedSecond]:
         """Put one sample in its bin; returns the seconds that closed before it."""
@@ -80,13 +86,36 @@ class Window:
         return self.close_through(math.floor((t - self.t0 + GRID_EPS_S) / BIN_S))
 
     def close_through(self, last_bin: int) -> list[ClosedSecond]:
-        """Close bins up to and including ``last_bin``; returns the seconds completed."""
+        """Close bins up to and including ``last_bin``; returns the seconds completed.
+
+        A gap of more than :data:`MAX_WALK_S` is jumped: the current second is closed, the
+        history the model sees starts afresh, and closing resumes at the second holding
+        ``last_bin``; the work is bounded whatever the gap.
+        """
         closed: list[ClosedSecond] = []
+        if last_bin - self._bin > _MAX_WALK_BINS:
+            while self._bin <= last_bin and (self._bin - 1) % BINS_PER_SECOND != 0:
+                closed_second = self._close_bin()
+                if closed_second is not None:
+                    closed.append(closed_second)
+            self._jump(last_bin)
         while self._bin <= last_bin:
             closed_second = self._close_bin()
             if closed_second is not None:
                 closed.append(closed_second)
         return closed
+
+    def _jump(self, last_bin: int) -> None:
+        """Skip to the first bin of the second holding ``last_bin``, counting the jump."""
+        start = last_bin - (last_bin - 1) % BINS_PER_SECOND
+        if start <= self._bin:
+            return
+        self.jumps += 1
+        self._bin = start
+        self._sums = [0.0, 0.0, 0.0, 0.0]
+        self._count = 0
+        self._empty = 0
+        self._seconds.clear()
 
     def _close_bin(self) -> ClosedSecond | None:
         b = self._bin
