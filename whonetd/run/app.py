@@ -8,23 +8,21 @@ line turns into one line and exit status 2.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
-import sys
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any, Final
 
 from whonetd import __version__
 from whonetd.config import Config
 from whonetd.core import car
-from whonetd.core.fix import Fix
 from whonetd.core.model import Corrector, PhysicsOnly, load_model
 from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError, LogError
+from whonetd.shell.outputs import JsonlSink, Publisher
 from whonetd.shell.ratelimit import RateLimitedLogger
 from whonetd.shell.record import Recorder, RecordingThread, replay_config
 from whonetd.shell.replay import LogFrames, Pacer
@@ -33,6 +31,12 @@ LOG = logging.getLogger(__name__)
 
 #: In --fast replay, hand the event loop to socket clients this often (frames).
 YIELD_EVERY_FRAMES = 2000
+#: Paced replay: a jump between frames longer than this (either way) is not waited out;
+#: the pace starts again from the frame after it, as python-can's MessageSync ``skip`` (s).
+PACE_SKIP_S: Final = 10.0
+#: A log whose first frame is stamped before this (2000-01-01 UTC) has no absolute
+#: timestamps (can_logconvert starts at 0): its fixes would be dated 1970 (s).
+ABSOLUTE_SINCE_UNIX: Final = 946684800.0
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,7 @@ class RunOptions:
     speed: float = 1.0
     socket: Path | None = None
     tcp: str | None = None
+    log_start_unix: float | None = None  # --log-start: the UTC time of the log's first frame
 
 
 def build_corrector(config: Config) -> Corrector:
@@ -103,45 +108,6 @@ def build_pipeline(
     return pipeline
 
 
-class JsonlSink:
-    """Every published fix as one JSON object a line, to a file or stdout (``-``)."""
-
-    def __init__(self, target: str) -> None:
-        self._own = target != "-"
-        try:
-            self._file: IO[str] = (
-                Path(target).open("w", encoding="utf-8")  # noqa: SIM115 - lives as long as the sink
-                if self._own
-                else sys.stdout
-            )
-        except OSError as err:
-            raise LogError(f"{target}: cannot write fixes: {err.strerror or err}") from None
-
-    def publish(self, tpv: dict[str, Any]) -> None:
-        """Write one TPV line."""
-        self._file.write(json.dumps(tpv, separators=(",", ":")) + "\n")
-
-    def close(self) -> None:
-        """Flush, and close the file if we opened it."""
-        self._file.flush()
-        if self._own:
-            self._file.close()
-
-
-@dataclass
-class Publisher:
-    """Fans each fix out to the sinks (JSONL, socket server) as a TPV dict."""
-
-    sinks: list[Any] = field(default_factory=list)
-
-    def publish(self, fixes: list[Fix]) -> None:
-        """Send fixes to every sink, oldest first."""
-        for fix in fixes:
-            tpv = fix.tpv()
-            for sink in self.sinks:
-                sink.publish(tpv)
-
-
 @dataclass(frozen=True)
 class ReplaySummary:
     """What one replay did, for the closing line on stderr."""
@@ -153,6 +119,7 @@ class ReplaySummary:
     fixes: int
     log_s: float
     wall_s: float
+    stopped: bool = False  # a signal ended it early
 
     def line(self) -> str:
         """The contract's one summary line."""
@@ -203,38 +170,80 @@ class BadDataLog:
                 self._seen[key] = total
 
 
+@dataclass(frozen=True)
+class Sources:
+    """What feeds the pipeline, as ?STATUS shows it: the same fields in replay and live
+    (a replay has no bus errors or external GNSS, so those are 0 or "none")."""
+
+    mode: str  # "replay" | "live"
+    bus: str  # "replay", or the live bus state: up, down, connecting
+    interface: str
+    channel: str
+    gnss: str  # the config's [gnss].source
+    gnss_state: str = "none"  # gpsd/NMEA connection state
+    gnss_unused: int = 0  # gpsd/NMEA fixes not fed (before the first frame, clock steps)
+    bus_errors: int = 0
+    bus_dropped: int = 0
+    bus_losses: int = 0
+    internal_errors: int = 0  # frame handler failures (counted, survived)
+    late_frames: int = 0
+    clock_steps: int = 0
+
+
+@dataclass(frozen=True)
+class StateCounts:
+    """The state file as ?STATUS shows it (a replay keeps no state: all zero)."""
+
+    enabled: bool = False
+    restored: bool = False
+    saves: int = 0
+    save_errors: int = 0
+    set_aside: int = 0
+
+
 def status_of(
     pipeline: Pipeline,
     *,
     started: float,
     now: float,
-    bus: str,
+    sources: Sources,
     damaged: int,
+    publisher: Publisher,
+    state: StateCounts = StateCounts(),
     record: Recorder | RecordingThread | None = None,
-) -> dict:
-    """The ``?STATUS;`` object's fields (the server adds ``clients``)."""
+    clock_now: float | None = None,
+) -> dict[str, Any]:
+    """The ``?STATUS;`` object, one shape in replay and live (the server adds ``clients``
+    and its own counts under ``server``). Ages count from ``clock_now`` (live: the clock)
+    or from the last frame (replay); None values are omitted on the wire."""
     dec = pipeline.decoder.counters
     flt = pipeline.filter
-    last = pipeline.last_frame_t
+    ref = clock_now if clock_now is not None else pipeline.last_frame_t
 
     def age(t: float | None) -> float | None:
-        return None if t is None or last is None else round(max(0.0, last - t), 3)
+        return None if t is None or ref is None else round(max(0.0, ref - t), 3)
 
     return {
         "uptime_s": round(now - started, 1),
+        "mode": sources.mode,
         "frames": dec.frames,
         "damaged": damaged,
         "undecodable": dec.undecodable,
         "invalid": dec.invalid,
         "last_wheel_age_s": age(pipeline.last_wheel_t),
         "last_gnss_fix_age_s": age(pipeline.last_gnss_fix_t),
-        "bus": bus,
+        "bus": sources.bus,
         "model": pipeline.model_name,
+        "fixes": pipeline.counters.fixes,
         "pipeline": pipeline.counts(),
         "calibration": {
             "wheel_scale": round(flt.wheel_scale, 5),
             "yaw_bias_deg_s": round(flt.yaw_bias_rad_s * 57.29577951308232, 4),
         },
+        **{key: value for key, value in asdict(sources).items() if key not in ("mode", "bus")},
+        "restored": state.restored,
+        "state": asdict(state),
+        "outputs": publisher.status(),
         "record": record.status() if record is not None else {"state": "off"},
     }
 
@@ -253,9 +262,25 @@ def calibration_command(
             raise RequestError('expected {"reset":true}')
         reset()
         LOG.warning("calibration reset to the priors (wheel scale 1, yaw-rate bias 0)")
-        return {"class": "STATUS", **status(), "clients": server.clients}
+        return server.status_object(status())
 
     return command
+
+
+class _Stopped(Exception):
+    """Internal: a stop signal arrived while a paced replay was waiting."""
+
+
+async def _wait(seconds: float, stop: asyncio.Event | None) -> None:
+    """Sleep ``seconds``, or less when ``stop`` is set meanwhile."""
+    if stop is None:
+        await asyncio.sleep(seconds)
+        return
+    try:
+        await asyncio.wait_for(stop.wait(), seconds)
+    except TimeoutError:
+        return
+    raise _Stopped
 
 
 async def replay(
@@ -263,8 +288,13 @@ async def replay(
     options: RunOptions,
     *,
     clock: Callable[[], float] = time.monotonic,
+    stop: asyncio.Event | None = None,
 ) -> ReplaySummary:
-    """Feed a recorded log through the pipeline to the configured outputs."""
+    """Feed a recorded log through the pipeline to the configured outputs.
+
+    ``stop`` set (SIGTERM, SIGINT, SIGHUP) ends the replay early but cleanly: the fixes
+    so far are flushed, the socket removed, and the summary returned as at the end.
+    """
     assert options.replay is not None
     frames = LogFrames(options.replay)
     pipeline = build_pipeline(replay_config(config), outages=options.outages)
@@ -282,6 +312,13 @@ async def replay(
     server = None
     started = clock()
     socket_path = options.socket
+    sources = Sources(
+        mode="replay",
+        bus="replay",
+        interface="replay",
+        channel=options.replay.name,
+        gnss=config.gnss.source,
+    )
     if socket_path is not None or options.tcp:
         from whonetd.shell.server import FixServer
 
@@ -290,8 +327,9 @@ async def replay(
                 pipeline,
                 started=started,
                 now=clock(),
-                bus="replay",
+                sources=sources,
                 damaged=frames.damaged,
+                publisher=publisher,
                 record=recorder,
             )
 
@@ -310,46 +348,81 @@ async def replay(
     pacer = None if options.fast else Pacer(options.speed, clock)
     bad = BadDataLog()
     first_t: float | None = None
-    last_t = 0.0
+    shift = 0.0
+    prev_t = 0.0
+    stopped = False
     dropped = 0
     try:
         for count, msg in enumerate(frames, 1):
             if frames.dropped != dropped:
                 pipeline.decoder.count_unmapped(frames.dropped - dropped)
                 dropped = frames.dropped
-            t = float(msg.timestamp)
             if first_t is None:
-                first_t = t
-            last_t = max(last_t, t)
+                first_t = float(msg.timestamp)
+                shift = _log_shift(options, first_t)
+            if shift:
+                msg.timestamp += shift
+            t = float(msg.timestamp)
             if pacer is not None:
+                if abs(t - prev_t) > PACE_SKIP_S:
+                    pacer = Pacer(options.speed, clock)
+                prev_t = t
                 wait = pacer.delay(t)
                 if wait > 0:
-                    await asyncio.sleep(wait)
+                    await _wait(wait, stop)
             elif count % YIELD_EVERY_FRAMES == 0:
                 await asyncio.sleep(0)
             if count % YIELD_EVERY_FRAMES == 0:
                 bad.check(pipeline, frames.damaged)
+            if stop is not None and stop.is_set():
+                stopped = True
+                break
             if recorder is not None:
                 recorder.frame(msg)
             publisher.publish(pipeline.feed(msg))
-        pipeline.decoder.count_unmapped(frames.dropped - dropped)
-        publisher.publish(pipeline.finish())
-        bad.check(pipeline, frames.damaged)
+            if publisher.failed and not publisher.sinks:
+                break  # every output is gone (stdout's reader quit): nothing to replay for
+    except _Stopped:
+        stopped = True
     finally:
-        if recorder is not None:
-            recorder.close()
-        if jsonl:
-            jsonl.close()
-        if server is not None:
-            await server.close()
+        try:
+            pipeline.decoder.count_unmapped(frames.dropped - dropped)
+            publisher.publish(pipeline.finish())
+            bad.check(pipeline, frames.damaged)
+        finally:
+            if recorder is not None:
+                recorder.close()
+            if jsonl:
+                publisher.close(jsonl)
+            if server is not None:
+                await server.close()
     if first_t is None:
         raise LogError(f"{options.replay}: no readable frame in the log")
+    end_t = pipeline.last_frame_t if pipeline.last_frame_t is not None else first_t + shift
     return ReplaySummary(
         path=options.replay,
         frames=frames.frames,
         damaged=frames.damaged,
         undecodable=pipeline.decoder.counters.undecodable,
         fixes=pipeline.counters.fixes,
-        log_s=last_t - first_t,
+        log_s=end_t - (first_t + shift),
         wall_s=clock() - started,
+        stopped=stopped,
     )
+
+
+def _log_shift(options: RunOptions, first_t: float) -> float:
+    """Seconds to add to every frame: --log-start moves the first frame there; without
+    it, a log stamped from 0 is warned about once (its fixes would be dated 1970)."""
+    if options.log_start_unix is not None:
+        return options.log_start_unix - first_t
+    if first_t < ABSOLUTE_SINCE_UNIX:
+        assert options.replay is not None
+        LOG.warning(
+            "%s: timestamps are not absolute (first frame at %.3f s, e.g. can_logconvert "
+            "output): fixes are dated from 1970-01-01; give the log's start with "
+            "--log-start UTC-TIME",
+            options.replay,
+            first_t,
+        )
+    return 0.0

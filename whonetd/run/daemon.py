@@ -9,8 +9,8 @@ pipeline emits each grid time once, whoever triggers it). The clock is the frame
 from start. Nothing on the hot path blocks: the server's publish only queues bytes.
 
 systemd: ``READY=1`` once the socket listens, ``WATCHDOG=1`` from the tick (a stalled loop
-stops the pings), ``STATUS=`` now and then, ``STOPPING=1`` on SIGTERM/SIGINT; then the state
-is saved, the server closed and the process exits 0.
+stops the pings), ``STATUS=`` now and then, ``STOPPING=1`` on SIGTERM, SIGINT or SIGHUP;
+then the state is saved, the server closed and the process exits 0.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from whonetd.core.signals import Decoder
 from whonetd.errors import StateError, WhonetError
 from whonetd.run.app import (
     BadDataLog,
-    JsonlSink,
-    Publisher,
+    Sources,
+    StateCounts,
     build_pipeline,
     calibration_command,
     status_of,
@@ -50,6 +50,7 @@ from whonetd.run.app import (
 from whonetd.shell import notify, state
 from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
 from whonetd.shell.live import BusFactory, LiveBus, bus_factory
+from whonetd.shell.outputs import JsonlSink, Publisher
 from whonetd.shell.ratelimit import RateLimitedLogger
 from whonetd.shell.record import Recorder, RecordingThread
 
@@ -67,6 +68,10 @@ STATE_KEY: Final = "pipeline"
 #: A frame stamped this much before the previous one means the clock was set back (s).
 CLOCK_STEP_S: Final = 1.0
 DEG_PER_RAD: Final = 180.0 / math.pi
+#: Signals that stop the daemon cleanly (state saved, socket removed, exit 0). SIGHUP
+#: reloads nothing yet: it stops like SIGTERM, so systemd or a closed terminal never
+#: leaves the socket behind or loses the last state.
+STOP_SIGNALS: Final = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 Clock = Callable[[], float]
 
@@ -262,36 +267,39 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         """The ``?STATUS;`` object (the server adds ``clients``); ages against the clock."""
-        body = status_of(
+        counters = self.bus.counters
+        sources = Sources(
+            mode="live",
+            bus=self.bus.state,
+            interface=self.config.can.interface,
+            channel=self.config.can.channel,
+            gnss=self.config.gnss.source,
+            gnss_state=self.gnss.state if self.gnss is not None else "none",
+            gnss_unused=self.gnss_before_bus + self.gnss_dropped,
+            bus_errors=counters.error_frames + counters.recv_errors,
+            bus_dropped=counters.dropped,
+            bus_losses=counters.losses,
+            internal_errors=counters.handler_errors,
+            late_frames=self.late_frames,
+            clock_steps=self.clock_steps,
+        )
+        return status_of(
             self.pipeline,
             started=self.started_mono,
             now=self.monotonic(),
-            bus=self.bus.state,
+            sources=sources,
             damaged=0,
+            publisher=self.publisher,
+            state=StateCounts(
+                enabled=self.state_path() is not None,
+                restored=self.restored,
+                saves=self.state_saves,
+                save_errors=self.state_errors,
+                set_aside=self.state_set_aside,
+            ),
             record=self.recorder,
+            clock_now=self.clock(),
         )
-        now = self.clock()
-        for key, t in (
-            ("last_wheel_age_s", self.pipeline.last_wheel_t),
-            ("last_gnss_fix_age_s", self.pipeline.last_gnss_fix_t),
-        ):
-            body[key] = None if t is None else round(max(0.0, now - t), 3)
-        counters = self.bus.counters
-        body["bus_errors"] = counters.error_frames + counters.recv_errors
-        body["bus_dropped"] = counters.dropped
-        body["bus_losses"] = counters.losses
-        body["internal_errors"] = counters.handler_errors
-        body["interface"] = self.config.can.interface
-        body["channel"] = self.config.can.channel
-        body["gnss"] = self.config.gnss.source
-        if self.gnss is not None:
-            body["gnss_state"] = self.gnss.state
-            body["gnss_unused"] = self.gnss_before_bus + self.gnss_dropped
-        body["fixes"] = self.pipeline.counters.fixes
-        body["late_frames"] = self.late_frames
-        body["clock_steps"] = self.clock_steps
-        body["restored"] = self.restored
-        return body
 
     def reset_calibration(self) -> None:
         """Wheel scale and yaw-rate bias back to their priors (a tyre change); saved with the
@@ -504,7 +512,7 @@ class Daemon:
             await self.server.close()
             self.server = None
         if self.jsonl is not None:
-            self.jsonl.close()
+            self.publisher.close(self.jsonl)
             self.jsonl = None
 
 
@@ -512,7 +520,10 @@ def options_from_args(
     config: Config, args: argparse.Namespace, outages: tuple[Outage, ...]
 ) -> DaemonOptions:
     """DaemonOptions from the command line: ``--socket`` overrides ``[output].socket``."""
-    socket_path = getattr(args, "socket", None) or config.output.socket
+    from whonetd.shell.server import default_socket_path
+
+    flag = getattr(args, "socket", None)  # a path, "" for --socket alone, None without it
+    socket_path = Path(flag) if flag else default_socket_path(config.output.socket)
     return DaemonOptions(
         outages=outages,
         socket=socket_path,
@@ -523,7 +534,7 @@ def options_from_args(
 
 
 def run_live(config: Config, args: argparse.Namespace, outages: tuple[Outage, ...]) -> int:
-    """The ``whonetd`` live entry: run until SIGTERM/SIGINT, then exit 0.
+    """The ``whonetd`` live entry: run until SIGTERM, SIGINT or SIGHUP, then exit 0.
 
     :raises WhonetError: for setup faults (the command line prints one line, exit 2).
     """
@@ -532,12 +543,12 @@ def run_live(config: Config, args: argparse.Namespace, outages: tuple[Outage, ..
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        for signum in (signal.SIGTERM, signal.SIGINT):
+        for signum in STOP_SIGNALS:
             loop.add_signal_handler(signum, stop.set)
         try:
             await daemon.run(stop)
         finally:
-            for signum in (signal.SIGTERM, signal.SIGINT):
+            for signum in STOP_SIGNALS:
                 with contextlib.suppress(ValueError, RuntimeError):
                     loop.remove_signal_handler(signum)
 

@@ -715,10 +715,13 @@ class FixServer:
             self._rlog.error("status", "status callable failed: %r", err)
             self._reply(client, {"class": "ERROR", "message": f"STATUS unavailable: {err}"})
             return
-        body.pop("class", None)
-        self._reply(
-            client, {"class": "STATUS", **body, "clients": self.clients, "server": self.stats()}
-        )
+        self._reply(client, self.status_object(body))
+
+    def status_object(self, body: Mapping[str, Any]) -> dict[str, Any]:
+        """The STATUS reply around the daemon's status ``body``: plus ``clients`` and the
+        server's own counts (``server``), the one shape every STATUS answer has."""
+        fields = {key: value for key, value in body.items() if key != "class"}
+        return {"class": "STATUS", **fields, "clients": self.clients, "server": self.stats()}
 
 
 def _shorten(text: str, limit: int = 60) -> str:

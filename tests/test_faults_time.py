@@ -1,0 +1,126 @@
+"""Fault corpus: timestamps. A lone frame far in the future, a real jump, frames backwards,
+repeated stamps. Work and memory stay bounded; counters account for every frame."""
+
+from __future__ import annotations
+
+import asyncio
+import tracemalloc
+from pathlib import Path
+
+import can
+import pytest
+from helpers import PACKAGED_CONFIG, T0, encode, straight_drive, write_asc
+
+from whonetd.config import load_config
+from whonetd.core.pipeline import TIME_JUMP_S, Pipeline
+from whonetd.core.samples import WheelSpeeds
+from whonetd.core.window import MAX_WALK_S, Window
+from whonetd.run.app import RunOptions, build_pipeline, replay
+
+CONFIG = load_config(PACKAGED_CONFIG).with_changes(model=None)
+
+
+def pipeline() -> Pipeline:
+    """The reference pipeline, physics only."""
+    return build_pipeline(CONFIG)
+
+
+def run(frames: list[can.Message]) -> Pipeline:
+    """Feed every frame and finish; the pipeline for its counters."""
+    p = pipeline()
+    for msg in frames:
+        p.feed(msg)
+    p.finish()
+    return p
+
+
+def wheel(t: float, w: float = 50.0) -> can.Message:
+    """One reference wheel frame at ``t``."""
+    speeds = {f"WHEEL_SPEED_{k}": w for k in ("FL", "FR", "RL", "RR")}
+    return encode("WHEEL_SPEEDS", t, **speeds)
+
+
+def test_the_window_jumps_a_long_gap_instead_of_walking_it() -> None:
+    """Finding 2: close_through walked every 0.1 s bin of the gap (4.4 GB at +1e7 s)."""
+    window = Window(T0)
+    window.add(WheelSpeeds(T0 + 0.05, 1.0, 1.0, 1.0, 1.0))
+    closed = window.add(WheelSpeeds(T0 + 1e5, 1.0, 1.0, 1.0, 1.0))
+    assert len(closed) <= 2  # the second in progress, not 100,000 empty ones
+    assert window.jumps == 1 and window.empty_bins < 20
+    later = window.close_through_time(T0 + 1e5 + 2.0)
+    assert [s.index for s in later] == [100_000, 100_001, 100_002]  # on the same grid
+
+
+def test_a_gap_under_the_walk_limit_is_walked_as_before() -> None:
+    window = Window(T0)
+    window.add(WheelSpeeds(T0 + 0.05, 1.0, 1.0, 1.0, 1.0))
+    closed = window.add(WheelSpeeds(T0 + MAX_WALK_S - 1.0, 1.0, 1.0, 1.0, 1.0))
+    assert len(closed) == int(MAX_WALK_S - 2) and window.jumps == 0
+
+
+@pytest.mark.parametrize("ahead_s", [1e5, 1e7, 1e12])
+def test_a_lone_frame_far_in_the_future_is_a_counted_outlier(ahead_s: float) -> None:
+    frames = straight_drive(10.0)
+    clean = run(frames)
+    bad = [*frames[:200], wheel(T0 + ahead_s), *frames[200:]]
+    tracemalloc.start()
+    try:
+        p = run(bad)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 50e6
+    assert p.counters.time_outliers == 1 and p.counters.time_jumps == 0
+    assert p.counters.out_of_order == 0  # the frames after it are not "older than the last"
+    assert p.counters.fixes == clean.counters.fixes
+    assert p.decoder.counters.frames == len(bad)  # every input accounted for
+    assert p.latest is not None and clean.latest is not None
+    assert p.latest.lat == pytest.approx(clean.latest.lat, abs=1e-9)
+
+
+def test_a_jump_the_next_frames_confirm_moves_on_without_walking_the_gap() -> None:
+    """A log paused for a day: fixes resume after the jump, on the same grid."""
+    first = straight_drive(5.0)
+    day = 86400.0
+    second = [
+        can.Message(
+            timestamp=m.timestamp + day, arbitration_id=m.arbitration_id, data=m.data, dlc=8
+        )
+        for m in straight_drive(5.0)
+    ]
+    p = run(first + second)
+    assert p.counters.time_jumps == 1 and p.counters.time_outliers == 0
+    assert p.counters.out_of_order == 0 and p.counters.skipped_gaps == 1
+    assert p.counters.fixes < 2 * 50 + 20  # both halves, and at most ~1 s bridging the gap
+    assert p.latest is not None and p.latest.time_unix > T0 + day
+
+
+def test_frames_backwards_and_repeated_are_counted() -> None:
+    frames = straight_drive(3.0)
+    back = [wheel(T0 + 0.5), wheel(T0 + 0.5)]
+    p = run(frames[:300] + back + frames[300:])
+    assert p.counters.out_of_order == 2
+    assert p.decoder.counters.frames == len(frames) + 2
+
+
+def test_a_held_frame_is_used_once_the_live_clock_reaches_it() -> None:
+    """Live: a frame after a real silence is confirmed by the clock as well as by frames."""
+    p = pipeline()
+    for msg in straight_drive(2.0):
+        p.feed(msg)
+    late = T0 + 2.0 + 2 * TIME_JUMP_S
+    assert p.feed(wheel(late)) == []  # held: nothing confirms it yet
+    p.advance(late - 1.0)  # the clock has come within TIME_JUMP_S of it
+    assert p.last_frame_t == late
+    assert p.counters.time_outliers == 0
+
+
+def test_replay_paced_with_an_outlier_does_not_wait_for_it(tmp_path: Path) -> None:
+    """The pace skips a jump between frames instead of sleeping (1e7 s at --speed 1000)."""
+    frames = straight_drive(2.0)
+    bad = [*frames[:100], wheel(T0 + 1e7), *frames[100:]]
+    log = write_asc(tmp_path / "outlier.asc", bad)
+    options = RunOptions(replay=log, speed=1000.0)
+    summary = asyncio.run(asyncio.wait_for(replay(CONFIG, options), 60.0))
+    assert summary.fixes == 20
+    assert summary.log_s < 3.0
