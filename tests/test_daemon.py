@@ -221,7 +221,7 @@ def test_replay_pacing_without_replay_is_one_line_exit_2(
 # --- a run under systemd's protocol --------------------------------------------------------
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
 def test_stop_signal_saves_state_and_exits_0_with_ready_and_watchdog(
     short_dir: Path, signum: signal.Signals
 ) -> None:

@@ -56,12 +56,8 @@ def test_service_settings() -> None:
     }
     assert {key: unit.get(key, ["<absent>"])[-1] for key in expected} == expected
     (exec_start,) = unit["Service.ExecStart"]
-    assert exec_start.split()[1:] == [
-        "--config",
-        "/etc/whonetd/whonetd.toml",
-        "--socket",
-        "/run/whonetd/whonetd.sock",
-    ]
+    # The installed config names the socket (contract section 1), not the command line.
+    assert exec_start.split()[1:] == ["--config", "/etc/whonetd/whonetd.toml"]
 
 
 def test_networkd_files() -> None:

@@ -8,17 +8,23 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import math
 import os
 import sys
 from collections.abc import Sequence
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from whonetd import __version__
 from whonetd.config import Config, default_config_path, load_config
 from whonetd.core.pipeline import Outage
 from whonetd.errors import ConfigError, WhonetError
+
+if TYPE_CHECKING:
+    from whonetd.run.app import ReplaySummary, RunOptions
 
 EXIT_SETUP = 2
 RECORD_DEFAULT = Path("\0default")  # --record without a DIR
@@ -76,9 +82,22 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="START:DURATION",
         help="ignore GNSS in [START, START+DURATION) s from the first frame",
     )
-    p.add_argument("--socket", type=Path, help="Unix socket for fixes (overrides the config)")
+    p.add_argument(
+        "--socket",
+        nargs="?",
+        const="",
+        metavar="PATH",
+        help="Unix socket for fixes (overrides the config); alone: the default path, "
+        "also in replay (the one whonetctl asks)",
+    )
     p.add_argument(
         "--output-jsonl", metavar="PATH", help="write every fix as JSON lines ('-' = stdout)"
+    )
+    p.add_argument(
+        "--log-start",
+        metavar="UTC-TIME",
+        help="replay: the UTC time of the log's first frame (ISO 8601 or UNIX seconds), for "
+        "logs stamped from 0 such as can_logconvert's",
     )
     p.add_argument("--log-level", default="warning", type=str.lower, choices=LOG_LEVELS)
     p.add_argument(
@@ -183,7 +202,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) -> int:
-    from whonetd.run.app import RunOptions, replay
+    from whonetd.run.app import RunOptions
+    from whonetd.shell.server import default_socket_path
 
     if args.replay is None:
         if args.fast or args.speed is not None:
@@ -191,7 +211,12 @@ def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) 
         from whonetd.run.daemon import run_live
 
         return run_live(config, args, outages)
-    socket = args.socket or config.output.socket
+    if args.socket:
+        socket: Path | None = Path(args.socket)
+    elif config.output.socket is not None or args.socket == "":
+        socket = default_socket_path(config.output.socket)
+    else:
+        socket = None  # a replay serves no socket unless asked (no privileges needed)
     options = RunOptions(
         outages=outages,
         output_jsonl=args.output_jsonl,
@@ -199,11 +224,51 @@ def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) 
         fast=args.fast,
         speed=args.speed or 1.0,
         socket=socket,
-        tcp=config.output.tcp if (args.socket or config.output.socket) else None,
+        tcp=config.output.tcp if socket is not None else None,
+        log_start_unix=parse_log_start(args.log_start) if args.log_start else None,
     )
-    summary = asyncio.run(replay(config, options))
+    summary = asyncio.run(_replay_until_signal(config, options))
     print(summary.line(), file=sys.stderr)
     return 0
+
+
+async def _replay_until_signal(config: Config, options: RunOptions) -> ReplaySummary:
+    """Replay with SIGTERM, SIGINT and SIGHUP ending it cleanly (outputs flushed, socket
+    removed, summary printed), as they stop the live daemon."""
+    from whonetd.run.app import replay
+    from whonetd.run.daemon import STOP_SIGNALS
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for signum in STOP_SIGNALS:
+        with contextlib.suppress(ValueError, RuntimeError):  # not the main thread (tests)
+            loop.add_signal_handler(signum, stop.set)
+    try:
+        return await replay(config, options, stop=stop)
+    finally:
+        for signum in STOP_SIGNALS:
+            with contextlib.suppress(ValueError, RuntimeError):
+                loop.remove_signal_handler(signum)
+
+
+def parse_log_start(text: str) -> float:
+    """``--log-start``: ISO 8601 (UTC unless it says otherwise) or UNIX seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        try:
+            stamp = datetime.fromisoformat(text.replace("Z", "+00:00"))
+        except ValueError:
+            raise ConfigError(
+                f"command line: --log-start {text!r}: expected an ISO 8601 UTC time "
+                "(2026-12-12T10:00:00Z) or UNIX seconds"
+            ) from None
+        if stamp.tzinfo is None:
+            stamp = stamp.replace(tzinfo=UTC)
+        value = stamp.timestamp()
+    if not math.isfinite(value):
+        raise ConfigError(f"command line: --log-start {text!r}: not a finite time")
+    return value
 
 
 if __name__ == "__main__":

@@ -14,11 +14,11 @@ import os
 import socket
 import sys
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any, Final, TextIO
 
 from whonetd import __version__
 
-DEFAULT_SOCKET: Final = "/run/whonetd/whonetd.sock"
 DEFAULT_TIMEOUT_S: Final = 5.0
 WATCH_REQUEST: Final = b'?WATCH={"enable":true,"json":true};\n'
 MAX_LINE_BYTES: Final = 65536
@@ -134,6 +134,27 @@ def cmd_watch(sock: socket.socket, out: TextIO, count: int | None) -> int:
     raise CtlError("whonetd closed the connection")
 
 
+def socket_path(flag: str | None, config: str | None) -> str:
+    """The socket to ask, resolved as whonetd resolves the one it serves (contract section 1).
+
+    :raises CtlError: (exit 2) when ``--config`` names a config that cannot be read.
+    """
+    if flag:
+        return flag
+    from whonetd.config import SYSTEM_CONFIG, load_config
+    from whonetd.errors import ConfigError
+    from whonetd.shell.server import default_socket_path
+
+    path = Path(config) if config else SYSTEM_CONFIG
+    configured = None
+    if config or path.is_file():
+        try:
+            configured = load_config(path).output.socket
+        except ConfigError as err:
+            raise CtlError(str(err), 2) from None
+    return str(default_socket_path(configured))
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line grammar."""
     parser = argparse.ArgumentParser(
@@ -141,7 +162,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument(
-        "--socket", default=DEFAULT_SOCKET, help=f"daemon socket (default {DEFAULT_SOCKET})"
+        "--socket",
+        help="daemon socket (default: the config's [output].socket, else "
+        "/run/whonetd/whonetd.sock as root or under systemd, else $XDG_RUNTIME_DIR/whonetd.sock)",
+    )
+    parser.add_argument(
+        "--config",
+        help="the daemon's config, for its [output].socket "
+        "(default /etc/whonetd/whonetd.toml if it exists)",
     )
     parser.add_argument(
         "--timeout",
@@ -168,7 +196,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
     args = build_parser().parse_args(argv)
     stream = sys.stdout if out is None else out
     try:
-        with connect(args.socket, args.timeout) as sock:
+        with connect(socket_path(args.socket, args.config), args.timeout) as sock:
             if args.command == "poll":
                 return cmd_poll(sock, stream)
             if args.command == "status":

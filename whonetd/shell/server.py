@@ -29,6 +29,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any, Final
 
 from whonetd.errors import ConfigError
@@ -51,6 +52,9 @@ LISTEN_BACKLOG: Final = 64
 ACCEPT_BACKOFF_MIN_S: Final = 0.1
 ACCEPT_BACKOFF_MAX_S: Final = 5.0
 _RESOURCE_ERRNOS: Final = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
+#: The service's socket (systemd's RuntimeDirectory=whonetd), and the name of a user's own.
+SYSTEM_SOCKET: Final = Path("/run/whonetd/whonetd.sock")
+SOCKET_NAME: Final = "whonetd.sock"
 _NAME = re.compile(r"[A-Za-z]*")
 _JSON_DECODER = json.JSONDecoder()
 
@@ -87,6 +91,24 @@ def iso_utc(unix_s: float) -> str:
     """ISO 8601 UTC with milliseconds and a trailing Z, gpsd's ``time`` format."""
     stamp = datetime.fromtimestamp(unix_s, UTC)
     return stamp.strftime("%Y-%m-%dT%H:%M:%S.") + f"{stamp.microsecond // 1000:03d}Z"
+
+
+def default_socket_path(
+    configured: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] = os.environ,
+    euid: int | None = None,
+) -> Path:
+    """The socket whonetd serves and whonetctl asks (contract section 1), after ``--socket``:
+    the config's ``[output].socket``, else /run/whonetd/whonetd.sock under systemd
+    (``INVOCATION_ID`` set) or as root, else ``$XDG_RUNTIME_DIR/whonetd.sock`` (the
+    system path again when a user session has no runtime directory)."""
+    if configured is not None and str(configured) != "":
+        return Path(configured)
+    uid = os.geteuid() if euid is None else euid
+    runtime = env.get("XDG_RUNTIME_DIR", "")
+    if env.get("INVOCATION_ID") or uid == 0 or not runtime:
+        return SYSTEM_SOCKET
+    return Path(runtime) / SOCKET_NAME
 
 
 def parse_tcp_address(text: str) -> tuple[str, int]:
