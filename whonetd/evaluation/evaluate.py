@@ -59,6 +59,7 @@ MIN_FIT_TRAVEL_M: Final = 30.0  # corrected travel needed to refit WhONet's whee
 CALIBRATION_WINDOW_S: Final = 300  # reference seconds before a sequence the radius is fitted on
 MIN_FIT_ROTATION_RAD: Final = 100.0  # rear-wheel rotation (about 30 m) needed to refit a radius
 MIN_BIAS_SECONDS: Final = 30  # reference seconds needed to estimate the gyro bias for DR
+TRUTH_HEADER_MAX_CHARS: Final = 4096  # a header line longer than this is no truth CSV
 TRUTH_SLACK_S: Final = 1e-6  # a boundary this far outside the truth's time span still counts
 BATCH: Final = 4096  # windows per onnxruntime call
 LONG_GROUP_ORDER: Final = ("town", "country", "mixed")
@@ -140,9 +141,20 @@ def read_truth(path: Path) -> dict[str, np.ndarray]:
 
 
 def truth_path(log: Path) -> Path | None:
-    """The ground-truth CSV beside a log (``LOG`` with ``.csv``), None when absent."""
+    """The ground-truth CSV beside a log (``LOG`` with ``.csv``), None when absent.
+
+    Recognised by its header (``t,lat,lon,track_deg,speed_mps,distance_m``), never by the
+    name alone: a python-can CSV log beside ``drive.blf`` is another log, not the truth.
+    """
     csv = log.with_suffix(".csv")
-    return csv if csv != log and csv.is_file() else None
+    if csv == log or not csv.is_file():
+        return None
+    try:
+        with csv.open(encoding="utf-8", errors="replace") as fh:
+            header = [h.strip() for h in fh.readline(TRUTH_HEADER_MAX_CHARS).split(",")]
+    except OSError:
+        return None
+    return csv if all(column in header for column in _TRUTH_NEEDED) else None
 
 
 def _interp_heading(t: np.ndarray, track_deg: np.ndarray, at: np.ndarray) -> np.ndarray:
