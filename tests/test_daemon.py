@@ -274,3 +274,38 @@ def test_missing_can0_is_not_fatal(short_dir: Path) -> None:
     finally:
         notify.close()
     assert not (short_dir / "state" / "state.json").exists()  # nothing learnt, nothing saved
+
+
+def test_sigkill_then_restart_restores_the_saved_state(short_dir: Path) -> None:
+    """SIGKILL gives no chance to save: the last periodic save (atomic) is restored."""
+    config = write_config(short_dir)
+    sock = short_dir / "whonetd.sock"
+    saved = short_dir / "state" / "state.json"
+    notify = NotifySocket(short_dir / "notify")
+    try:
+        with whonetd(
+            short_dir, "--config", str(config), env={"NOTIFY_SOCKET": str(notify.path)}
+        ) as proc:
+            notify.wait_for("READY=1")
+            first_tpv(sock, status=6)
+            for _ in range(int(TIMEOUT_S / 0.1)):  # the first periodic save (every 5 s)
+                if saved.exists():
+                    break
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(0.1)
+            assert saved.exists()
+            proc.send_signal(signal.SIGKILL)
+            assert proc.wait(TIMEOUT_S) == -signal.SIGKILL
+        assert sock.exists()  # a stale socket file: the next start replaces it
+        notify.received.clear()
+        with whonetd(
+            short_dir, "--config", str(config), env={"NOTIFY_SOCKET": str(notify.path)}
+        ) as proc:
+            notify.wait_for("READY=1")
+            status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
+            assert status["restored"] is True and status["state"]["set_aside"] == 0
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(TIMEOUT_S) == 0
+    finally:
+        notify.close()
+    assert not list((short_dir / "state").glob("*.corrupt-*"))

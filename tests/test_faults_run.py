@@ -288,3 +288,20 @@ def test_a_bad_log_start_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) 
         "whonetd: command line: --log-start 'yesterday': expected an ISO 8601 UTC time "
         "(2026-12-12T10:00:00Z) or UNIX seconds\n"
     )
+
+
+# --- the evaluator's ground truth (new user) --------------------------------------------
+
+
+def test_ground_truth_is_recognised_by_its_header_not_its_name(tmp_path: Path) -> None:
+    """A python-can CSV log beside drive.blf was taken for the ground truth."""
+    from whonetd.evaluation.evaluate import truth_path
+
+    log = tmp_path / "drive.blf"
+    log.write_bytes(b"")
+    beside = tmp_path / "drive.csv"
+    beside.write_text("timestamp,arbitration_id,extended,remote,error,dlc,data\n", "utf-8")
+    assert truth_path(log) is None
+    beside.write_text("t,lat,lon,track_deg,speed_mps,distance_m\n0,52,-1,0,0,0\n", "utf-8")
+    assert truth_path(log) == beside
+    assert truth_path(beside) is None  # a CSV log is never its own truth

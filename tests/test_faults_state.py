@@ -7,8 +7,10 @@ command line in a child process to show that a bad file ends in neither a traceb
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import copy
+import errno
 import json
 import os
 import signal
@@ -187,3 +189,29 @@ def test_the_command_line_with_a_bad_state_file_does_not_exit_1(tmp_path: Path) 
 def test_prepare_state_dir_refuses_a_directory(tmp_path: Path) -> None:
     with pytest.raises(StateError, match="is a directory"):
         state.prepare_state_dir(tmp_path)
+
+
+@pytest.mark.parametrize("err", [errno.ENOSPC, errno.EROFS, errno.EACCES])
+def test_a_full_or_read_only_state_directory_keeps_the_last_good_state(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, err: int
+) -> None:
+    """The disk is the edge here (this suite may run as root, which ignores modes)."""
+    daemon = daemon_for(tmp_path)
+    frames = straight_drive(4.0)
+    for msg in frames[: len(frames) // 2]:
+        daemon._on_frame(msg)
+    path = tmp_path / "state.json"
+    assert asyncio.run(daemon.save_state(path)) is True
+    good = path.read_bytes()
+
+    def refuse(*args: object, **kwargs: object) -> tuple[int, str]:
+        raise OSError(err, os.strerror(err))
+
+    monkeypatch.setattr(state.tempfile, "mkstemp", refuse)
+    for msg in frames[len(frames) // 2 :]:
+        daemon._on_frame(msg)
+    assert asyncio.run(daemon.save_state(path)) is False
+    assert path.read_bytes() == good
+    status = daemon.status()
+    assert status["state"]["save_errors"] == 1 and status["state"]["saves"] == 1
+    assert daemon.pipeline.latest is not None  # still publishing
