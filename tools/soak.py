@@ -163,6 +163,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     if args.model:
         command += ["--model", args.model]
     started = time.monotonic()
+    load_before = os.getloadavg()[0]
     proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
     samples: list[tuple[float, float]] = []
     counts = ClientCounts()
@@ -199,6 +200,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
         "wall_s": round(wall, 1),
         "replay_wall_s": round(replay_s, 1),
         "exit_status": proc.returncode,
+        "loadavg_1min": {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)},
         "summary": summary,
         "rss_mb": {
             "samples": len(samples),
@@ -208,9 +210,17 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
             "end": round(steady[-1], 1) if steady else None,
             "spread_percent": round(100.0 * (high - low) / low, 2) if steady else None,
         },
-        "clients": asdict(counts) | {"errors": counts.errors[:10], "n_errors": len(counts.errors)},
+        "clients": asdict(counts) | {"errors": _tally(counts.errors)},
         "stderr": stderr.strip().splitlines()[-6:],
     }
+
+
+def _tally(errors: list[str]) -> dict[str, int]:
+    """Client errors by kind, e.g. ``{"watcher: timed out": 3}``."""
+    tally: dict[str, int] = {}
+    for error in errors:
+        tally[error] = tally.get(error, 0) + 1
+    return tally
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -203,7 +203,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) -> int:
     from whonetd.run.app import RunOptions
-    from whonetd.shell.server import default_socket_path
+    from whonetd.shell.server import serve_default_socket
 
     if args.replay is None:
         if args.fast or args.speed is not None:
@@ -214,7 +214,7 @@ def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) 
     if args.socket:
         socket: Path | None = Path(args.socket)
     elif config.output.socket is not None or args.socket == "":
-        socket = default_socket_path(config.output.socket)
+        socket = serve_default_socket(config.output.socket)
     else:
         socket = None  # a replay serves no socket unless asked (no privileges needed)
     options = RunOptions(

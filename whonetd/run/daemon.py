@@ -520,10 +520,10 @@ def options_from_args(
     config: Config, args: argparse.Namespace, outages: tuple[Outage, ...]
 ) -> DaemonOptions:
     """DaemonOptions from the command line: ``--socket`` overrides ``[output].socket``."""
-    from whonetd.shell.server import default_socket_path
+    from whonetd.shell.server import serve_default_socket
 
     flag = getattr(args, "socket", None)  # a path, "" for --socket alone, None without it
-    socket_path = Path(flag) if flag else default_socket_path(config.output.socket)
+    socket_path = Path(flag) if flag else serve_default_socket(config.output.socket)
     return DaemonOptions(
         outages=outages,
         socket=socket_path,

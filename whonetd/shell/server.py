@@ -111,6 +111,17 @@ def default_socket_path(
     return Path(runtime) / SOCKET_NAME
 
 
+def serve_default_socket(configured: str | os.PathLike[str] | None = None) -> Path:
+    """:func:`default_socket_path` for the daemon: when it is the built-in system path,
+    its directory (what systemd's RuntimeDirectory= makes) is created 0750 if missing, so
+    root outside systemd can serve it too; a failure shows when the socket is bound."""
+    path = default_socket_path(configured)
+    if configured is None and path == SYSTEM_SOCKET:
+        with contextlib.suppress(OSError):
+            path.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
+    return path
+
+
 def parse_tcp_address(text: str) -> tuple[str, int]:
     """``"127.0.0.1:2948"`` or ``"[::1]:2948"`` -> (host, port); loopback only (no auth).
 
