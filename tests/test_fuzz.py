@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from whonetd.config import load_config, parse_config
 from whonetd.core.nmea import COUNTERS, NmeaParser, checksum
-from whonetd.core.pipeline import Pipeline
+from whonetd.core.pipeline import MAX_FILL_S, Pipeline
 from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError
 from whonetd.run.app import build_pipeline
@@ -81,7 +81,9 @@ def test_any_frames_through_the_pipeline_are_counted_and_fixes_stay_finite(
     finite = [m for m in msgs if math.isfinite(m.timestamp)]
     fixes = [fix for msg in finite for fix in p.feed(msg)] + p.finish()
     assert p.decoder.counters.frames == len(finite)
-    assert len(fixes) <= 20 * len(finite) + 20  # a jump never emits its whole gap
+    # A silence is filled up to MAX_FILL_S and no further: a jump never emits its whole gap.
+    per_frame = round((MAX_FILL_S + 2.0) * CONFIG.output.rate_hz)
+    assert len(fixes) <= per_frame * (len(finite) + 1)
     for fix in fixes:
         for value in (fix.lat, fix.lon, fix.eph_m):
             assert value is None or math.isfinite(value)
