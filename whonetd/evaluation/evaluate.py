@@ -33,6 +33,7 @@ import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
 from typing import Any, Final
 
@@ -43,6 +44,7 @@ from whonetd.core.layout import FEATURES
 from whonetd.errors import ConfigError, LogError, WhonetError
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
+from whonetd.learn.cluster import Log, cluster_map, log_argument, log_name, log_stem, on_local_file
 from whonetd.learn.labels import fit_radius
 
 LOG = logging.getLogger(__name__)
@@ -895,7 +897,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", help="ONNX model (default: the config's), or 'none': no whonet rows")
     p.add_argument("--out", type=Path, required=True, help="directory for the report and figures")
-    p.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="CAN logs to evaluate")
+    p.add_argument(
+        "logs",
+        type=log_argument,
+        nargs="+",
+        metavar="LOG",
+        help="CAN logs to evaluate: paths or fsspec URLs",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="decode the logs on this Dask cluster (tcp://host:8786; fleet extra)",
+    )
     p.add_argument(
         "--heading",
         choices=HEADING_MODES,
@@ -909,29 +922,41 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _read_one(job: tuple[Path, Config, str]) -> EvalLog:
-    """Cut one log into seconds and attach its reference (runs in worker processes too)."""
+def _read_one(job: tuple[Log, Config, str]) -> EvalLog:
+    """Cut one log into seconds and attach its reference (runs in worker processes too;
+    a URL is copied to the machine that reads it, with its truth CSV)."""
+    log, config, group = job
+    return on_local_file(partial(_read_path, config=config, group=group, name=log_name(log)), log)
+
+
+def _read_path(path: Path, *, config: Config, group: str, name: str) -> EvalLog:
     from whonetd.learn.dataset import log_seconds
 
-    path, config, group = job
     seconds = log_seconds(path, config)
     csv = truth_path(path)
     truth = read_truth(csv) if csv is not None else None
     return dense_log(
         seconds,
         truth,
-        path=path,
+        path=path if path.name == name else Path(name),
         group=group,
         antenna_forward_m=config.vehicle.antenna_forward_m,
     )
 
 
 def _read_logs(
-    jobs: Sequence[tuple[Path, Config, str]], workers: int, progress: bool
+    jobs: Sequence[tuple[Log, Config, str]],
+    workers: int,
+    progress: bool,
+    scheduler: str | None = None,
 ) -> Iterator[EvalLog]:
-    """Yield the logs in order, read in ``workers`` processes, with a progress bar."""
+    """Yield the logs in order, read on the Dask cluster at ``scheduler`` or in ``workers``
+    local processes, with a progress bar."""
     from tqdm import tqdm
 
+    if scheduler is not None:
+        yield from cluster_map(_read_one, jobs, scheduler, desc="whonet-eval", progress=progress)
+        return
     bar = tqdm(total=len(jobs), desc="whonet-eval", unit="log", disable=not progress)
     try:
         if workers <= 1 or len(jobs) <= 1:
@@ -969,7 +994,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     if args.jobs < 1:
         raise ConfigError(f"command line: --jobs {args.jobs}: must be >= 1")
     for log in args.logs:
-        if not log.is_file():
+        if isinstance(log, Path) and not log.is_file():
             raise LogError(f"{log}: no such log file")
     model_path: Path | None
     if args.model is None:
@@ -984,7 +1009,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     physics_radius = physics_radius or config.vehicle.wheel_radius_m
     methods = list(METHODS) if corrector is not None else list(METHODS[:2])
     manifests = Manifests()
-    jobs = [(log, config, manifests.group(log)) for log in args.logs]
+    jobs = [
+        (log, config, manifests.group(log) if isinstance(log, Path) else log_stem(log))
+        for log in args.logs
+    ]
     out: Path = args.out
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -993,7 +1021,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
 
     results: list[SequenceResult] = []
     summaries: list[LogSummary] = []
-    for log in _read_logs(jobs, args.jobs, not args.no_progress):
+    for log in _read_logs(jobs, args.jobs, not args.no_progress, args.scheduler):
         corrections = whonet_corrections(log, corrector) if corrector is not None else None
         target = corrector.target if corrector is not None else "physics"
         seqs, summary = evaluate_log(log, physics_radius, corrections, args.heading, target)

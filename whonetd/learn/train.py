@@ -8,6 +8,7 @@ radius fit), :mod:`whonetd.learn.windows` (windows, split, normalisation range),
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
@@ -17,6 +18,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Final
 
@@ -32,7 +34,8 @@ from whonetd.core.model import (
     sidecar_path,
 )
 from whonetd.errors import WhonetError
-from whonetd.learn import holdout
+from whonetd.learn import cluster, holdout
+from whonetd.learn.cluster import Log, local_copy
 from whonetd.learn.export import export_onnx, utc_now_iso, write_sidecar
 from whonetd.learn.labels import (
     RADIUS_TRIM_M,
@@ -115,7 +118,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", type=Path, help="whonetd config (DBC, signal mapping, vehicle)")
     p.add_argument("-o", "--output", type=Path, required=True, help="MODEL.onnx to write")
-    p.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="CAN logs with GNSS")
+    p.add_argument(
+        "logs",
+        type=cluster.log_argument,
+        nargs="+",
+        metavar="LOG",
+        help="CAN logs with GNSS: paths or fsspec URLs",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="decode and label the logs on this Dask cluster (tcp://host:8786; fleet extra)",
+    )
     p.add_argument(
         "--arch",
         choices=(*ARCHITECTURES, "paper"),
@@ -210,41 +224,55 @@ def labelled_drive(path: Path, seconds: Any, config: Any, source: str) -> Drive:
     return replace(drive, gnss_m=np.where(usable, ref, np.nan), usable=usable)
 
 
+def _drive_of(path: Path, *, read: Callable[..., Any], config: Any, labels: str) -> Drive:
+    """One log decoded and labelled (in a worker process or on a Dask worker)."""
+    return labelled_drive(path, read(path, config), config, labels)
+
+
 def _read_drives(
-    logs: Sequence[Path],
+    logs: Sequence[Log],
     config: Any,
     progress: bool,
-    read: Callable[[Path, Any], Any],
+    read: Callable[..., Any],
     workers: int = 1,
     labels: str = "gnss",
+    scheduler: str | None = None,
 ) -> list[Drive]:
-    """Extract the per-second arrays of every log (in ``workers`` processes; order kept)."""
+    """Decode and label every log, order kept: on the Dask cluster at ``scheduler``, else in
+    ``workers`` local processes. A URL is copied to the machine that reads it."""
     from tqdm import tqdm
 
+    work = partial(
+        cluster.on_local_file, partial(_drive_of, read=read, config=config, labels=labels)
+    )
+    if scheduler is not None:
+        return list(
+            cluster.cluster_map(work, logs, scheduler, desc="reading logs", progress=progress)
+        )
     bar = tqdm(total=len(logs), desc="reading logs", unit="log", disable=not progress)
     drives = []
     if workers <= 1 or len(logs) <= 1:
         for path in logs:
-            drives.append(labelled_drive(path, read(path, config), config, labels))
+            drives.append(work(path))
             bar.update()
     else:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(min(workers, len(logs))) as pool:
-            for path, seconds in zip(logs, pool.map(read, logs, [config] * len(logs)), strict=True):
-                drives.append(labelled_drive(path, seconds, config, labels))
+            for drive in pool.map(work, logs):
+                drives.append(drive)
                 bar.update()
     bar.close()
     return drives
 
 
-def _describe_manifest(manifest: Path, logs: Sequence[Path]) -> dict[str, Any]:
+def _describe_manifest(manifest: Path, logs: Sequence[Log]) -> dict[str, Any]:
     """Scenario counts and corpus seed of the logs, from a whonet-sim manifest."""
     try:
         data = json.loads(manifest.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as err:
         raise WhonetError(f"{manifest}: cannot read manifest: {err}") from err
-    wanted = {p.resolve() for p in logs}
+    wanted = {p.resolve() for p in logs if isinstance(p, Path)}
     scenarios: dict[str, int] = {}
     for entry in data.get("files", []):
         log = (manifest.parent / str(entry.get("log", ""))).resolve()
@@ -288,7 +316,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
         args.target, args.labels, args.drive_scale = "physics", "gnss", False
     drives = _read_drives(
-        args.logs, config, progress, dataset.log_seconds, args.workers, args.labels
+        args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
     paths = {id(d): path for d, path in zip(drives, args.logs, strict=True)}
     train_drives, val_drives = split_drives(drives, args.val_fraction, args.seed)
@@ -399,7 +427,7 @@ class ModelWorse(WhonetError):
 
 
 def _holdout(
-    logs: Sequence[tuple[Path, float]],
+    logs: Sequence[tuple[Log, float]],
     config: Any,
     corrector: Any,
     timing: tuple[float, float],
@@ -415,14 +443,16 @@ def _holdout(
 
     results: list[holdout.WindowResult] = []
     kinds: set[str] = set()
-    for log, duration in tqdm(logs, desc="held-out replays", unit="log", disable=not progress):
+    for given, duration in tqdm(logs, desc="held-out replays", unit="log", disable=not progress):
         outage_s, warmup_s = timing
         outages = holdout.windows(duration, outage_s, warmup_s, holdout.GAP_S)
         if not outages:
             continue
-        csv = truth_path(log)
-        truth = holdout.truth_reference(csv) if csv is not None else None
-        windows, kind = holdout.replay_windows(log, config, corrector, outages, truth)
+        with contextlib.ExitStack() as stack:
+            log = given if isinstance(given, Path) else stack.enter_context(local_copy(given))
+            csv = truth_path(log)
+            truth = holdout.truth_reference(csv) if csv is not None else None
+            windows, kind = holdout.replay_windows(log, config, corrector, outages, truth)
         results += windows
         kinds.add(kind)
     summary = holdout.summarise(results, len(logs), "+".join(sorted(kinds)) or "none")

@@ -61,6 +61,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int, default=2, help="corpus worker processes (default 2)")
     p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="simulate the corpus files on this Dask cluster, which must see DIR (fleet extra)",
+    )
+    p.add_argument(
         "--short-per-scenario",
         type=int,
         default=corpus.SHORT_PER_SCENARIO,
@@ -182,7 +187,18 @@ def _corpus(args: argparse.Namespace) -> int:
     work = partial(corpus.run_job, root=root)
     # biggest first, so the two workers finish together
     ordered = sorted(jobs, key=lambda j: -j.duration_s)
-    if args.workers == 1:
+    if args.scheduler is not None:
+        from whonetd.errors import ConfigError
+        from whonetd.learn.cluster import cluster_map
+
+        try:
+            for e in cluster_map(work, ordered, args.scheduler, desc="", progress=False):
+                entries.append(e)
+                bar.update(int(e["duration_s"]))
+        except ConfigError as err:
+            print(f"whonet-sim: {err}", file=sys.stderr)
+            return 2
+    elif args.workers == 1:
         results = map(work, ordered)
         for e in results:
             entries.append(e)
