@@ -23,7 +23,7 @@ class Fix:
     t: float
     time_unix: float
     mode: int
-    status: int
+    status: int | None  # None (omitted) before any position is known
     lat: float | None
     lon: float | None
     track_deg: float | None
@@ -40,8 +40,9 @@ class Fix:
             "time": iso_time(self.time_unix),
             "t": round(self.t, 3),
             "mode": self.mode,
-            "status": self.status,
         }
+        if self.status is not None:
+            out["status"] = self.status
         if self.mode >= MODE_2D and self.lat is not None and self.lon is not None:
             out["lat"] = round(self.lat, 9)
             out["lon"] = round(self.lon, 9)

@@ -135,7 +135,9 @@ class FilterConfig:
     speed_sigma_mps: float = 0.2  # m/s: receiver noise plus wheel/fix timing in accelerations
     speed_corr_time_s: float = 1.0  # s, correlation time of the speed error
     # Coasting without wheel data: position follows the fixes with a learnt velocity.
-    coast_var_m2_per_s: float = 2.0  # m^2/s: random walk of the coasting position
+    coast_var_m2_per_s: float = 2.0  # m^2/s: random walk of the coasting position, plus ...
+    coast_velocity_sigma_mps: float = 1.0  # ... the velocity's error since the last fix ...
+    coast_accel_psd_m2_s3: float = 0.5  # ... and the car's unknown accelerations since then
     coast_track_var_rad2_per_s: float = 0.01  # rad^2/s: heading random walk while coasting
     coast_velocity_gain: float = 0.3  # share of each fix-difference velocity taken in
     # Restore after the car was off.
@@ -192,6 +194,7 @@ class Filter:
         self._coasting = False  # no wheel data: coast() moves the state, not predict()
         self._coast_v = np.zeros(2)  # m/s east, north: the coasting velocity
         self._last_fix: tuple[float, np.ndarray] | None = None  # (t, antenna fix) while coasting
+        self._coast_gap_s = 0.0  # s coasted since the last fused fix
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
         self.ignored_inputs = 0  # count of invalid predict/update inputs
@@ -340,8 +343,14 @@ class Filter:
             self._track_rate_rad_s = 0.0
         pos = States.POSITION_M
         if self._initialised:
+            # Velocity error v0 and white acceleration q since the last fix T ago: the
+            # position variance is v0^2 T^2 + q T^3 / 3; add its growth over this step.
+            t0, t1 = self._coast_gap_s, self._coast_gap_s + dt_s
+            grow = cfg.coast_velocity_sigma_mps**2 * (t1 * t1 - t0 * t0)
+            grow += cfg.coast_accel_psd_m2_s3 * (t1**3 - t0**3) / 3.0
+            self._coast_gap_s = t1
             self._x[pos] += self._coast_v * dt_s
-            self._P[pos, pos] += cfg.coast_var_m2_per_s * dt_s * np.eye(2)
+            self._P[pos, pos] += (cfg.coast_var_m2_per_s * dt_s + grow) * np.eye(2)
             self._P[States.TRACK_RAD, States.TRACK_RAD] += cfg.coast_track_var_rad2_per_s * dt_s
         self._time_update(dt_s, 0.0)
         self._t_s += dt_s
@@ -640,6 +649,7 @@ class Filter:
         self._reject_count = 0
         self._dist_since_fix_m = 0.0
         self._last_fused_fix_t_s = self._t_s
+        self._coast_gap_s = 0.0
         if self._coasting:
             self._coast_fix(z)
 

@@ -23,9 +23,11 @@ FEATURES: Final = len(WHEEL_ORDER) * BINS_PER_SECOND
 #: TPV ``mode``: no position yet / a horizontal position.
 MODE_NO_FIX: Final = 1
 MODE_2D: Final = 2
-#: TPV ``status``: dead reckoning / a GNSS fix fused in the second up to ``t``.
+#: TPV ``status``: dead reckoning / a GNSS fix fused in the second up to ``t`` / GNSS alone
+#: (gpsd's plain fix: no wheel data, the position follows the fixes).
 STATUS_DR: Final = 5
 STATUS_GNSS: Final = 6
+STATUS_GNSS_ONLY: Final = 1
 
 #: TPV ``corrector``: the neural correction applied to the last closed second / odometry
 #: without it / GNSS alone (no wheel data).

@@ -45,6 +45,11 @@ class Odometry:
         self._yaw: YawRate | None = None
         self.gaps = 0
 
+    def forget(self) -> None:
+        """Drop the previous wheel sample: the next one starts afresh instead of bridging a gap
+        (the filter has moved on without the wheels meanwhile)."""
+        self._prev = None
+
     def yaw(self, sample: YawRate) -> None:
         """Remember the latest yaw rate (rad/s, counter-clockwise positive)."""
         self._yaw = sample

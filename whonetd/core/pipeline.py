@@ -22,7 +22,14 @@ from can import Message
 from whonetd.core.fix import Fix
 from whonetd.core.fusion import Filter, FilterConfig, UpdateResult
 from whonetd.core.geodesy import LocalFrame
-from whonetd.core.layout import MODE_2D, MODE_NO_FIX, STATUS_DR, STATUS_GNSS
+from whonetd.core.layout import (
+    CORRECTOR_GNSS,
+    MODE_2D,
+    MODE_NO_FIX,
+    STATUS_DR,
+    STATUS_GNSS,
+    STATUS_GNSS_ONLY,
+)
 from whonetd.core.model import Corrector, PhysicsOnly
 from whonetd.core.odometry import Odometry, OdometryStep
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
@@ -33,13 +40,18 @@ from whonetd.core.window import GRID_EPS_S, ClosedSecond, Window
 #: or the car was off; fixes resume on the grid after it (s).
 MAX_FILL_S: Final = 10.0
 #: GNSS 1-sigma per axis per unit of HDOP, and its floor (m).
-GNSS_SIGMA_PER_HDOP_M: Final = 2.5
+GNSS_SIGMA_PER_HDOP_M: Final = 2.0
 GNSS_SIGMA_FLOOR_M: Final = 1.5
 #: A frame stamped this much after every frame (and clock time) before it is held back
 #: until the next frame tells a time jump from a lone bad timestamp (s).
 TIME_JUMP_S: Final = 10.0
 #: Seconds before ``T`` in which a fused fix makes the fix at ``T`` a GNSS fix (status 6).
 FUSED_WINDOW_S: Final = 1.0
+#: No wheel frame for this long: the filter coasts on GNSS alone, and the odometry does not
+#: bridge the gap when the wheels come back (s; wheel frames come at 50-100 Hz).
+WHEEL_STALE_S: Final = 0.3
+#: A position the filter admits to be worse than this (eph, m) is no position: mode 1.
+MAX_EPH_M: Final = 1000.0
 #: Bounds of a tangent-plane origin restored from the state file (deg).
 MAX_LAT_DEG: Final = 90.0
 MAX_LON_DEG: Final = 180.0
@@ -143,6 +155,8 @@ class Pipeline:
         self._speed_mps = 0.0
         self._pending_ds = self._pending_dpsi = self._pending_dt = 0.0
         self._pending_gyro = True
+        self._pending_end_t: float | None = None
+        self._filter_t: float | None = None  # frame time the filter has been moved to
         self._corrected_last = False  # the last closed second got the model's correction
         self.latest: Fix | None = None
 
@@ -302,6 +316,7 @@ class Pipeline:
         self._pending_dpsi += step.dpsi_rad
         self._pending_dt += step.dt_s
         self._pending_gyro = step.gyro
+        self._pending_end_t = step.t
         self._speed_mps = step.speed_mps
         if self.observer is not None:
             self.observer.on_step(step)
@@ -318,6 +333,29 @@ class Pipeline:
                 self._pending_ds, self._pending_dpsi, self._pending_dt, gyro=self._pending_gyro
             )
         self._pending_ds = self._pending_dpsi = self._pending_dt = 0.0
+        if self._pending_end_t is not None:
+            self._filter_t = self._pending_end_t
+            self._pending_end_t = None
+
+    def wheels_stale(self, t: float) -> bool:
+        """Whether no wheel frame came in the ``WHEEL_STALE_S`` before ``t`` (or ever)."""
+        return self.last_wheel_t is None or t - self.last_wheel_t > WHEEL_STALE_S
+
+    def _coast_to(self, t: float) -> None:
+        """Without wheel data, move the filter on to frame time ``t`` from GNSS alone."""
+        if not self.wheels_stale(t):
+            return
+        self._flush()
+        self.odometry.forget()
+        if self._filter_t is None or not self.filter.initialised:
+            self._filter_t = t
+            return
+        dt = t - self._filter_t
+        while dt > 0.0:
+            step = min(dt, 1.0)
+            self.filter.coast(step)
+            dt -= step
+        self._filter_t = max(self._filter_t, t)
 
     def _correct(self, second: ClosedSecond) -> None:
         """Apply WhONet's correction of one closed second to the filter."""
@@ -354,6 +392,7 @@ class Pipeline:
             self.frame = LocalFrame(fix.lat, fix.lon)
         east, north = self.frame.to_local(fix.lat, fix.lon)
         self._flush()
+        self._coast_to(fix.t)
         hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
         sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
         result = self.filter.update_position(east, north, sigma)
@@ -403,6 +442,7 @@ class Pipeline:
 
     def _fix(self, t_fix: float) -> Fix:
         self._flush()
+        self._coast_to(t_fix)
         t_rel = self.rel(t_fix)
         flt = self.filter
         fused = self._last_fused_rel
@@ -411,28 +451,37 @@ class Pipeline:
             and t_rel - FUSED_WINDOW_S < fused <= t_rel + GRID_EPS_S
             and not self.in_outage(t_rel)
         )
-        lat = lon = track = eph = None
+        lat = lon = track = eph = status = None
         mode = MODE_NO_FIX
-        if flt.initialised and self.frame is not None:
+        if flt.initialised and self.frame is not None and flt.eph_m() <= MAX_EPH_M:
             mode = MODE_2D
             lat, lon = self.frame.to_wgs84(flt.east_m, flt.north_m)
             track = flt.track_deg if flt.heading_known else None
             eph = flt.eph_m()
+            if gnss_now:
+                status = STATUS_GNSS_ONLY if flt.coasting else STATUS_GNSS
+            else:
+                status = STATUS_DR
         outage = 0.0
         if not gnss_now and fused is not None:
             outage = max(0.0, t_rel - fused)
+        if flt.coasting:
+            corrector, speed = CORRECTOR_GNSS, flt.speed_mps
+        else:
+            corrector = self.corrector.name if self._corrected_last else PhysicsOnly.name
+            speed = self._speed_mps * flt.wheel_scale
         fix = Fix(
             t=t_rel,
             time_unix=t_fix,
             mode=mode,
-            status=STATUS_GNSS if gnss_now else STATUS_DR,
+            status=status,
             lat=lat,
             lon=lon,
             track_deg=track,
-            speed_mps=self._speed_mps * flt.wheel_scale,
+            speed_mps=speed,
             eph_m=eph,
             outage_s=outage,
-            corrector=self.corrector.name if self._corrected_last else PhysicsOnly.name,
+            corrector=corrector,
         )
         self.counters.fixes += 1
         self.latest = fix
