@@ -87,8 +87,8 @@ def test_outage_status_and_end_of_outage_error_against_the_truth(tmp_path: Path)
     fixes = [json.loads(line) for line in out.read_text().splitlines()]
     inside = [f for f in fixes if 150.0 <= f["t"] < 210.0]
     outside = [f for f in fixes if 20.0 <= f["t"] < 150.0 or f["t"] >= 211.0]
-    assert len(inside) == 600 and all(f["status"] == 5 for f in inside)
-    assert all(f["status"] == 6 for f in outside)
+    assert len(inside) == 600 and all(f.get("status") == 5 for f in inside)
+    assert all(f.get("status") == 6 for f in outside)
     truth = np.genfromtxt(csv, delimiter=",", names=True)
     end = inside[-1]
     i = round(end["t"] * 10)

@@ -177,7 +177,7 @@ def first_tpv(path: Path, status: int) -> dict[str, Any]:
         with sock.makefile("rb") as lines:
             for line in lines:
                 obj = json.loads(line)
-                if obj["class"] == "TPV" and obj["status"] == status:
+                if obj["class"] == "TPV" and obj.get("status") == status:
                     return obj
     pytest.fail(f"the daemon published no TPV with status {status}")
 

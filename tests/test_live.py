@@ -302,7 +302,7 @@ def errors_against_truth(
     for tpv in tpvs:
         log_t = tpv_unix(tpv) - base
         if tpv["mode"] >= 2 and 0.0 <= log_t <= drive.duration_s:
-            out.append((log_t, error_m(drive, log_t, tpv["lat"], tpv["lon"]), tpv["status"]))
+            out.append((log_t, error_m(drive, log_t, tpv["lat"], tpv["lon"]), tpv.get("status")))
     return out
 
 
@@ -348,7 +348,7 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
     assert tpvs[0]["mode"] == 1 and "lat" not in tpvs[0]
     first_2d = next(i for i, tpv in enumerate(tpvs) if tpv["mode"] == 2)
     assert all(tpv["mode"] == 2 for tpv in tpvs[first_2d:])
-    assert all(tpv["status"] == 6 for tpv in tpvs[first_2d + 10 :])
+    assert all(tpv.get("status") == 6 for tpv in tpvs[first_2d + 10 :])
     assert all(tpv["corrector"] == "physics" and tpv["device"] == "whonetd" for tpv in tpvs)
     # t counts from the daemon's start, not from the first frame.
     assert tpvs[0]["t"] > 0.0
@@ -365,7 +365,11 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
     assert len(common) >= len(offline) - 2
     for ref in common:
         got = live[ref["time"]]
-        assert (got["mode"], got["status"], got["t"]) == (ref["mode"], ref["status"], ref["t"])
+        assert (got["mode"], got.get("status"), got["t"]) == (
+            ref["mode"],
+            ref.get("status"),
+            ref["t"],
+        )
         if ref["mode"] == 2:
             assert got["lat"] == pytest.approx(ref["lat"], abs=1e-6)
             assert got["lon"] == pytest.approx(ref["lon"], abs=1e-6)
@@ -407,9 +411,9 @@ def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> 
     after = [tpv for tpv in tpvs if tpv["t"] >= outage.start_s + outage.duration_s + 1.0]
     before = [tpv for tpv in tpvs if 5.0 <= tpv["t"] < outage.start_s]
     assert len(inside) == pytest.approx(100, abs=1)
-    assert all(tpv["status"] == 5 and tpv["mode"] == 2 for tpv in inside)
-    assert all(tpv["status"] == 6 for tpv in before) and before
-    assert all(tpv["status"] == 6 and tpv["outage_s"] == 0.0 for tpv in after) and after
+    assert all(tpv.get("status") == 5 and tpv["mode"] == 2 for tpv in inside)
+    assert all(tpv.get("status") == 6 for tpv in before) and before
+    assert all(tpv.get("status") == 6 and tpv["outage_s"] == 0.0 for tpv in after) and after
     # outage_s counts from the last fused fix before the window and grows through it.
     outage_s = [tpv["outage_s"] for tpv in inside]
     assert outage_s == sorted(outage_s)
@@ -444,7 +448,7 @@ def test_clock_set_back_carries_the_state_over(short_dir: Path, channel: str) ->
     stamps = [tpv_unix(tpv) for tpv in tpvs]
     assert sum(1 for a, b in itertools.pairwise(stamps) if b < a) == 1
     after = [tpv for tpv in tpvs if tpv["t"] - shift > 9.0]
-    assert len(after) > 50 and all(tpv["mode"] == 2 and tpv["status"] == 6 for tpv in after)
+    assert len(after) > 50 and all(tpv["mode"] == 2 and tpv.get("status") == 6 for tpv in after)
     errors = [error_m(drive, tpv["t"] - shift, tpv["lat"], tpv["lon"]) for tpv in after]
     assert max(errors) < 10.0
 
@@ -466,7 +470,7 @@ def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: 
                 await until(lambda: rep.sent == len(frames))
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
-            last = [tpv for tpv in client.tpvs if tpv["status"] == 6][-1]
+            last = [tpv for tpv in client.tpvs if tpv.get("status") == 6][-1]
         assert daemon.state_saves >= 3  # every 0.3 s of wall time here, and at stop
         return last
 
@@ -490,7 +494,7 @@ def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: 
     daemon, tpvs = asyncio.run(second_run())
     first = tpvs[0]
     assert first["mode"] == 2 and first["status"] == 5
-    assert all(tpv["mode"] == 2 and tpv["status"] == 5 for tpv in tpvs)
+    assert all(tpv["mode"] == 2 and tpv.get("status") == 5 for tpv in tpvs)
     north = (first["lat"] - last["lat"]) * 111_132.0
     east = (first["lon"] - last["lon"]) * 111_320.0 * math.cos(math.radians(last["lat"]))
     assert math.hypot(east, north) < 1.0  # the car stood where it was parked
@@ -783,7 +787,7 @@ def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -
         async with running(daemon), watching(daemon) as client:
             sender.start()
             with gpsfake(log, port, pace_s=0.03):
-                await until(lambda: any(tpv["status"] == 6 for tpv in client.tpvs))
+                await until(lambda: any(tpv.get("status") == 6 for tpv in client.tpvs))
                 status = await client.status()
             return client.tpvs, status
 
@@ -792,7 +796,7 @@ def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -
     finally:
         sender.halt.set()
         sender.join(TIMEOUT_S)
-    fused = [tpv for tpv in tpvs if tpv["status"] == 6]
+    fused = [tpv for tpv in tpvs if tpv.get("status") == 6]
     assert fused[0]["mode"] == 2
     assert abs(fused[0]["lat"] - lat) < 2e-5 and abs(fused[0]["lon"] - lon) < 3e-5
     assert status["gnss"] == "gpsd" and status["gnss_state"] == "up"
@@ -858,7 +862,7 @@ def test_nmea_gnss_fused_and_gpspipe_reads_the_tcp_endpoint(short_dir: Path, cha
             objects: list[dict[str, Any]] = []
             try:
                 async with asyncio.timeout(TIMEOUT_S):
-                    while not any(o["class"] == "TPV" and o["status"] == 6 for o in objects):
+                    while not any(o["class"] == "TPV" and o.get("status") == 6 for o in objects):
                         line = await pipe.stdout.readline()
                         assert line, "gpspipe ended"
                         objects.append(json.loads(line))
@@ -875,7 +879,7 @@ def test_nmea_gnss_fused_and_gpspipe_reads_the_tcp_endpoint(short_dir: Path, cha
             if thread.ident is not None:
                 thread.join(TIMEOUT_S)
     assert [o["class"] for o in objects[:2]] == ["VERSION", "WATCH"]
-    fused = [o for o in objects if o["class"] == "TPV" and o["status"] == 6]
+    fused = [o for o in objects if o["class"] == "TPV" and o.get("status") == 6]
     assert abs(fused[0]["lat"] - lat) < 2e-5 and abs(fused[0]["lon"] - lon) < 3e-5
     assert status["gnss"] == "nmea" and status["gnss_state"] == "up"
     assert daemon.gnss is not None and daemon.gnss.counters["bad_checksum"] == 0

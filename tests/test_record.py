@@ -201,7 +201,7 @@ def test_live_gpsd_recording_replays_to_the_published_fixes(tmp_path: Path) -> N
             sender.start()
             with gpsfake(log, port, pace_s=0.03):
                 async with asyncio.timeout(30):
-                    while sum(tpv["status"] == 6 for tpv in client.tpvs) < 10:
+                    while sum(tpv.get("status") == 6 for tpv in client.tpvs) < 10:
                         await asyncio.sleep(0.01)
                 status = await client.status()
             return list(client.tpvs), status
@@ -232,7 +232,7 @@ def test_live_gpsd_recording_replays_to_the_published_fixes(tmp_path: Path) -> N
         assert (got["mode"], got.get("status")) == (tpv["mode"], tpv.get("status"))
         if tpv["mode"] == 2:
             assert abs(got["lat"] - tpv["lat"]) < 3e-7 and abs(got["lon"] - tpv["lon"]) < 3e-7
-    assert compared > 20 and sum(tpv["status"] == 6 for tpv in tpvs) >= 10
+    assert compared > 20 and sum(tpv.get("status") == 6 for tpv in tpvs) >= 10
     print(json.dumps(status["record"]))
 
 

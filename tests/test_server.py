@@ -505,7 +505,7 @@ session = gps.gps(host=sys.argv[1], port=sys.argv[2], mode=gps.WATCH_ENABLE | gp
 for _ in range(20):
     report = session.next()
     if report["class"] == "TPV":
-        print(report["mode"], report["lat"], report["lon"], report["status"])
+        print(report["mode"], report["lat"], report["lon"], report.get("status"))
         break
 session.close()
 """

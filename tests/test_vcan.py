@@ -169,7 +169,7 @@ path = "none"
                 daemon.wait(TIMEOUT_S)
     assert len(tpvs) >= 10 * DRIVE_S * 0.8
     assert tpvs[0]["mode"] == 1
-    fused = [tpv for tpv in tpvs if tpv["mode"] == 2 and tpv["status"] == 6]
+    fused = [tpv for tpv in tpvs if tpv["mode"] == 2 and tpv.get("status") == 6]
     assert len(fused) >= 10 * (DRIVE_S - 2)
     errors = [cross_track_m(drive, tpv["lat"], tpv["lon"]) for tpv in fused[20:]]
     assert float(np.median(errors)) < 6.0 and max(errors) < 12.0

@@ -458,10 +458,9 @@ class Pipeline:
             lat, lon = self.frame.to_wgs84(flt.east_m, flt.north_m)
             track = flt.track_deg if flt.heading_known else None
             eph = flt.eph_m()
+            status = STATUS_DR
             if gnss_now:
                 status = STATUS_GNSS_ONLY if flt.coasting else STATUS_GNSS
-            else:
-                status = STATUS_DR
         outage = 0.0
         if not gnss_now and fused is not None:
             outage = max(0.0, t_rel - fused)
