@@ -47,6 +47,9 @@ def test_120_s_outage_end_error_is_10x_below_uncalibrated(tmp_path: Path) -> Non
     by_method = {r["method"]: r for r in report["results"]}
     assert by_method["filter"]["end_t_s"] == pytest.approx(299.9, abs=0.05)
     assert by_method["filter"]["end_eph_m"] > 0.0
+    end = by_method["filter"]
+    split = math.hypot(end["end_along_track_m"], end["end_cross_track_m"])
+    assert split == pytest.approx(end["end_error_2d_m"], abs=0.01)  # along and across: 2-D
 
 
 @pytest.mark.parametrize(

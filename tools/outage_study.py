@@ -5,7 +5,9 @@ each log is replayed through ``whonetd --replay LOG --fast --outage START:120 ..
 command line, as a user runs it) twice: with the filter calibrating (``--model`` as given,
 physics by default) and as uncalibrated odometry (``--no-calibrate --model none``). The last
 fix inside each window is compared with the simulator's ground truth (rear-axle centre) at
-the same time. Prints a markdown table and writes the figures as JSON.
+the same time, as a 2-D distance and split along the true track (positive: ahead of the
+car) and across it (positive: to its right). Prints a markdown table and writes the figures
+as JSON.
 
     python tools/outage_study.py --out /tmp/outage-study
     python tools/outage_study.py --quick          # one short drive, one outage
@@ -82,6 +84,8 @@ class OutageResult:
     method: str
     end_t_s: float
     end_error_2d_m: float
+    end_along_track_m: float
+    end_cross_track_m: float
     max_error_2d_m: float
     end_eph_m: float | None
 
@@ -94,9 +98,18 @@ def read_truth(csv: Path) -> dict[str, np.ndarray]:
 
 def error_m(truth: dict[str, np.ndarray], fix: dict[str, Any]) -> float:
     """2-D distance (m) of a TPV from the true rear-axle centre at the TPV's ``t``."""
+    return error_parts_m(truth, fix)[0]
+
+
+def error_parts_m(truth: dict[str, np.ndarray], fix: dict[str, Any]) -> tuple[float, float, float]:
+    """(2-D, along-track, cross-track) error (m) of a TPV against the truth at its ``t``:
+    along is positive ahead of the true rear axle, cross positive to its right."""
     lat = float(np.interp(fix["t"], truth["t"], truth["lat"]))
     lon = float(np.interp(fix["t"], truth["t"], truth["lon"]))
-    return geodesic(lat, lon, fix["lat"], fix["lon"])[0]
+    track = np.interp(fix["t"], truth["t"], np.unwrap(np.radians(truth["track_deg"])))
+    dist, az = geodesic(lat, lon, fix["lat"], fix["lon"])
+    rel = np.radians(az) - track
+    return dist, float(dist * np.cos(rel)), float(dist * np.sin(rel))
 
 
 def replay(log: Path, jsonl: Path, config: Path, outages: Sequence[str], extra: list[str]) -> None:
@@ -143,6 +156,7 @@ def study_drive(
                 raise RuntimeError(f"{log}: no fix inside the outage at {start} s ({method})")
             errors = [error_m(truth, f) for f in inside]
             end = inside[-1]
+            _, along, cross = error_parts_m(truth, end)
             results.append(
                 OutageResult(
                     drive=plan.name,
@@ -155,6 +169,8 @@ def study_drive(
                     method=method,
                     end_t_s=float(end["t"]),
                     end_error_2d_m=round(errors[-1], 3),
+                    end_along_track_m=round(along, 3),
+                    end_cross_track_m=round(cross, 3),
                     max_error_2d_m=round(max(errors), 3),
                     end_eph_m=end.get("eph"),
                 )
@@ -177,6 +193,8 @@ def ratios(results: list[OutageResult]) -> list[dict[str, Any]]:
                 "pressure_class": res.pressure_class,
                 "outage_start_s": start,
                 "filter_end_error_m": res.end_error_2d_m,
+                "filter_end_along_track_m": res.end_along_track_m,
+                "filter_end_cross_track_m": res.end_cross_track_m,
                 "uncalibrated_end_error_m": unc.end_error_2d_m,
                 "ratio": round(unc.end_error_2d_m / max(res.end_error_2d_m, 1e-3), 2),
                 "filter_end_eph_m": res.end_eph_m,
@@ -188,15 +206,16 @@ def ratios(results: list[OutageResult]) -> list[dict[str, Any]]:
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table for the README."""
     lines = [
-        "| drive | yaw bias (deg/s) | tyres | outage | filter end error (m) "
-        "| uncalibrated end error (m) | ratio |",
-        "|---|---|---|---|---|---|---|",
+        "| drive | yaw bias (deg/s) | tyres | outage | filter end error 2-D (m) "
+        "| along / across track (m) | uncalibrated end error (m) | ratio |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         start = row["outage_start_s"]
         lines.append(
             f"| {row['drive']} | {row['yaw_bias_deg_s']:+.2f} | {row['pressure_class']} "
             f"| {start:g}-{start + OUTAGE_S:g} s | {row['filter_end_error_m']:.1f} "
+            f"| {row['filter_end_along_track_m']:+.1f} / {row['filter_end_cross_track_m']:+.1f} "
             f"| {row['uncalibrated_end_error_m']:.1f} | {row['ratio']:.1f}x |"
         )
     return "\n".join(lines)
