@@ -144,3 +144,21 @@ def test_unknown_table(tmp_path: Path) -> None:
         f"{tmp_path / 'bad.toml'}: [fusoin]: unknown table (expected one of: can, signals, units, "
         "vehicle, fusion, gnss, model, output, state, record)"
     )
+
+
+def test_front_axle_odometry_needs_a_wheelbase(tmp_path: Path) -> None:
+    base = REFERENCE_CONFIG + '\n[vehicle]\nodometry_axle = "front"\n'
+    with pytest.raises(ConfigError, match=r"\[vehicle\] odometry_axle: .*needs wheelbase_m"):
+        load_config(write_config(tmp_path / "a.toml", base))
+    config = load_config(write_config(tmp_path / "b.toml", base + "wheelbase_m = 3.3\n"))
+    assert (config.vehicle.odometry_axle, config.vehicle.wheelbase_m) == ("front", 3.3)
+    with pytest.raises(ConfigError, match=r"\[vehicle\] odometry_axle: must be one of rear, front"):
+        load_config(write_config(tmp_path / "c.toml", base.replace('"front"', '"middle"')))
+
+
+def test_the_packaged_van_config_loads() -> None:
+    from whonetd.config import packaged_config_path
+
+    config = load_config(packaged_config_path().with_name("van.toml"))
+    assert config.vehicle.odometry_axle == "front" and config.vehicle.wheel_radius_m == 0.345
+    assert config.model is None

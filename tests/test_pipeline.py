@@ -192,3 +192,23 @@ def test_target_says_whether_the_wheel_scale_multiplies_the_correction(
     pipeline._correct(ClosedSecond(4, steps[1], 1.0, True, steps))
     moved = float(np.hypot(*(pipeline.filter.x[:2] - before)))
     assert moved == pytest.approx(expected_m, abs=1e-6)
+
+
+def test_front_axle_odometry_is_projected_to_the_rear_axle_centre() -> None:
+    from whonetd.core.odometry import Odometry
+    from whonetd.core.samples import WheelSpeeds, YawRate
+
+    radius, wheelbase, v, yaw = 0.345, 3.30, 8.0, 0.4  # a tight turn at 8 m/s
+    front = float(np.hypot(v, yaw * wheelbase)) / radius  # the front axle's centre, faster
+    odo = Odometry(radius, 1.74, "front", wheelbase)
+    odo.yaw(YawRate(t=0.0, rad_s=yaw))
+    odo.wheel(WheelSpeeds(t=0.0, fl=front, fr=front, rl=v / radius, rr=v / radius))
+    step = odo.wheel(WheelSpeeds(t=0.02, fl=front, fr=front, rl=9.0, rr=9.0))  # rears slip
+    assert step is not None and step.gyro
+    assert step.speed_mps == pytest.approx(v, rel=1e-9)
+    assert step.ds_m == pytest.approx(v * 0.02, rel=1e-9)
+    rear = Odometry(radius, 1.74)
+    rear.wheel(WheelSpeeds(t=0.0, fl=front, fr=front, rl=9.0, rr=9.0))
+    assert rear.wheel(WheelSpeeds(t=0.02, fl=front, fr=front, rl=9.0, rr=9.0)).speed_mps == (
+        pytest.approx(9.0 * radius)
+    )

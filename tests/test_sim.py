@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from datetime import UTC, datetime
@@ -440,3 +441,52 @@ def test_drive_exposes_the_receivers_slow_error_and_rate():
     assert 2.0 <= drive.info["gnss_slow_sigma_m"] <= 3.0
     with pytest.raises(ValueError, match="gnss_receiver"):
         simulate("motorway", 5.0, seed=2, gnss_receiver="nope")
+
+
+@pytest.mark.parametrize(("name", "driven", "free"), [("hatchback", 0, 2), ("van", 2, 0)])
+def test_the_driven_axle_slips_under_traction_and_the_free_one_does_not(name, driven, free):
+    from whonetd.sim.drive import simulate
+
+    m = simulate("acceleration_changes", 90.0, 3, vehicle=name, sensor_noise=False).motion
+    pulling = (m.a_x_mps2 > 0.8) & (m.v_mps > 3.0)
+    assert pulling.sum() > 100
+    assert np.median(m.slip[driven][pulling]) > 0.003  # a driven wheel turns faster
+    assert abs(np.median(m.slip[free][pulling])) < 0.001  # surface texture only
+
+
+def test_all_wheel_drive_shares_traction_like_the_weight():
+    from whonetd.sim.vehicle import HATCHBACK, longitudinal_forces_n
+
+    awd = dataclasses.replace(HATCHBACK, drive="all")
+    f = longitudinal_forces_n(np.array([20.0]), np.array([2.0]), awd)[:, 0]
+    assert f[0] == pytest.approx(f[1]) and f[2] == pytest.approx(f[3]) and f[2] > 0
+    assert f[0] / (f[0] + f[2]) == pytest.approx(HATCHBACK.front_weight)
+
+
+def test_van_load_shrinks_the_rear_radius_and_speed_grows_it():
+    from whonetd.sim.vehicle import VAN, Tyres, rolling_radius, static_loads_n
+
+    tyres = Tyres((3.8,) * 4, (6.0,) * 4)  # type: ignore[arg-type]
+
+    def rear(payload: float, speed: float) -> float:
+        loads = static_loads_n(VAN, payload)[:, None]
+        return float(rolling_radius(tyres, loads, np.array([speed]), True, VAN, payload)[2, 0])
+
+    assert rear(0.0, 0.0) == pytest.approx(VAN.nominal_radius_m, abs=1e-4)
+    assert rear(1000.0, 0.0) < rear(0.0, 0.0) - 5e-4  # a tonne on the rear axle
+    assert rear(0.0, 30.0) == pytest.approx(rear(0.0, 0.0) * (1 + 2e-6 * 900), rel=1e-4)
+
+
+def test_van_corpus_is_one_car(tmp_path, capsys):
+    from whonetd.sim.cli import main
+
+    root = tmp_path / "van"
+    argv = ["--corpus", str(root), "--seed", "2", "--vehicle", "van", "--workers", "1"]
+    argv += ["--hours", "0.02", "--test-hours", "0", "--short-per-scenario", "0"]
+    argv += ["--short-seconds", "60", "60", "--long-seconds", "60", "60"]
+    assert main(argv) == 0
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["vehicle"] == "van"
+    assert {f["vehicle"] for f in manifest["files"]} == {"van"}
+    assert all(0.8 <= f["wheel_dropout_speed_mps"] <= 1.0 for f in manifest["files"])
+    assert all(f["nominal_radius_m"] == 0.345 and f["drive"] == "rear" for f in manifest["files"])

@@ -54,6 +54,8 @@ GNSS_SOURCES: Final = ("can", "gpsd", "nmea", "none")
 #: Ranges of the numeric keys: what a road car can have, not what a typo gives.
 WHEEL_RADIUS_RANGE_M: Final = (0.05, 2.0)
 TRACK_WIDTH_RANGE_M: Final = (0.3, 5.0)
+WHEELBASE_RANGE_M: Final = (0.5, 10.0)
+ODOMETRY_AXLES: Final = ("rear", "front")
 ANTENNA_RANGE_M: Final = (-20.0, 20.0)
 #: The contract's publishing rates: below 1 Hz the tick would starve the watchdog.
 RATE_RANGE_HZ: Final = (1.0, 50.0)
@@ -97,6 +99,8 @@ class VehicleConfig:
     wheel_radius_m: float = 0.30
     track_width_m: float = 1.47
     antenna_forward_m: float = 0.0
+    odometry_axle: str = "rear"  # rear | front: the free-rolling axle of a rear-driven car
+    wheelbase_m: float | None = None  # needed with odometry_axle = "front"
 
 
 @dataclass(frozen=True)
@@ -295,12 +299,24 @@ def parse_config(text: str, path: Path) -> Config:
         path,
         "vehicle",
         data.get("vehicle", {}),
-        ("wheel_radius_m", "track_width_m", "antenna_forward_m"),
+        ("wheel_radius_m", "track_width_m", "antenna_forward_m", "odometry_axle", "wheelbase_m"),
     )
+    axle = veh_t.get("odometry_axle", str, "rear")
+    if axle not in ODOMETRY_AXLES:
+        veh_t.fail("odometry_axle", f"must be one of {', '.join(ODOMETRY_AXLES)}, got {axle!r}")
+    wheelbase = (
+        veh_t.number("wheelbase_m", 2.5, *WHEELBASE_RANGE_M)
+        if "wheelbase_m" in veh_t.data
+        else None
+    )
+    if axle == "front" and wheelbase is None:
+        veh_t.fail("odometry_axle", 'odometry_axle = "front" needs wheelbase_m')
     vehicle = VehicleConfig(
         wheel_radius_m=veh_t.number("wheel_radius_m", 0.30, *WHEEL_RADIUS_RANGE_M),
         track_width_m=veh_t.number("track_width_m", 1.47, *TRACK_WIDTH_RANGE_M),
         antenna_forward_m=veh_t.number("antenna_forward_m", 0.0, *ANTENNA_RANGE_M),
+        odometry_axle=axle,
+        wheelbase_m=wheelbase,
     )
 
     fusion_t = _Table(path, "fusion", data.get("fusion", {}), ("calibrate",))

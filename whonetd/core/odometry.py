@@ -5,10 +5,18 @@ The vehicle's speed is the mean angular speed of the rear wheels times the rolli
 10). The heading increment comes from the yaw-rate sensor when there is one, else from
 the difference of the rear wheels over the track width. Rotating steps into the
 navigation frame (equation 1) is the filter's job, which also owns the heading.
+
+With ``axle="front"`` (a rear-driven car, whose driven rear wheels slip under traction)
+the speed comes from the free-rolling front wheels instead, projected to the rear-axle
+centre: in the kinematic bicycle model (Rajamani, *Vehicle Dynamics and Control*, sect.
+2.2) the front axle's centre moves at ``hypot(v, r L)`` for the rear-axle speed ``v``,
+yaw rate ``r`` and wheelbase ``L``, so ``v = sqrt(v_f^2 - (r L)^2)`` with the sign of
+``v_f`` (``r`` from the gyro, else from the rear wheels' difference).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Final
 
@@ -38,9 +46,19 @@ class OdometryStep:
 class Odometry:
     """Turns successive wheel samples (and the latest yaw rate) into odometry steps."""
 
-    def __init__(self, radius_m: float, track_width_m: float) -> None:
+    def __init__(
+        self,
+        radius_m: float,
+        track_width_m: float,
+        axle: str = "rear",
+        wheelbase_m: float | None = None,
+    ) -> None:
+        if axle not in ("rear", "front") or (axle == "front" and not wheelbase_m):
+            raise ValueError(f"odometry axle {axle!r} (wheelbase {wheelbase_m}) not servable")
         self.radius_m = radius_m
         self.track_width_m = track_width_m
+        self.front = axle == "front"
+        self.wheelbase_m = wheelbase_m or 0.0
         self._prev: WheelSpeeds | None = None
         self._yaw: YawRate | None = None
         self.gaps = 0
@@ -65,15 +83,30 @@ class Odometry:
         r = self.radius_m
         rear = 0.5 * (s.rl + s.rr)
         diff = s.rr - s.rl
+        now = 0.5 * (s.fl + s.fr) if self.front else rear
+        axle = now
         if dt > NORMAL_STEP_S:
             if dt > MAX_GAP_S:
                 self.gaps += 1
                 return None
-            rear = 0.5 * (rear + 0.5 * (prev.rl + prev.rr))
+            before = 0.5 * (prev.fl + prev.fr) if self.front else 0.5 * (prev.rl + prev.rr)
+            axle = 0.5 * (axle + before)
             diff = 0.5 * (diff + prev.rr - prev.rl)
         yaw = self._yaw
         if yaw is not None and s.t - yaw.t <= YAW_STALE_S:
             dpsi, gyro = yaw.rad_s * dt, True
         else:
             dpsi, gyro = r * diff / self.track_width_m * dt, False
-        return OdometryStep(s.t, dt, r * rear * dt, dpsi, gyro, r * 0.5 * (s.rl + s.rr))
+        speed, step_speed = r * now, r * axle
+        if self.front:
+            lateral = (dpsi / dt) * self.wheelbase_m
+            speed = _project(speed, lateral)
+            step_speed = _project(step_speed, lateral)
+        return OdometryStep(s.t, dt, step_speed * dt, dpsi, gyro, speed)
+
+
+def _project(front_mps: float, lateral_mps: float) -> float:
+    """The rear-axle speed from the front axle's: ``sign(v_f) sqrt(v_f^2 - (r L)^2)``."""
+    return math.copysign(
+        math.sqrt(max(front_mps * front_mps - lateral_mps * lateral_mps, 0.0)), front_mps
+    )

@@ -125,6 +125,8 @@ class Pipeline:
         wheel_radius_m: float = 0.30,
         track_width_m: float = 1.47,
         antenna_forward_m: float = 0.0,
+        odometry_axle: str = "rear",
+        wheelbase_m: float | None = None,
         calibrate: bool = True,
         rate_hz: float = 10.0,
         outages: Sequence[Outage] = (),
@@ -136,7 +138,7 @@ class Pipeline:
         self.model_name = "none"  # the model file's name, for ?STATUS;
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
-        self.odometry = Odometry(radius, track_width_m)
+        self.odometry = Odometry(radius, track_width_m, odometry_axle, wheelbase_m)
         self.filter = Filter(FilterConfig(calibrate=calibrate, antenna_forward_m=antenna_forward_m))
         self.step_s = 1.0 / rate_hz
         self.outages = tuple(outages)

@@ -38,7 +38,9 @@ class LogSeconds:
 
     ``features`` (N, 40) float32 rad/s, wheel-major fl, fr, rl, rr x 10 bins, oldest first;
     ``rear_rad`` (N,) integral of the mean rear angular speed over the second (rad), so the
-    physics displacement is ``radius_m * rear_rad``; ``dpsi_rad`` (N,) the heading source's
+    physics displacement is ``radius_m * rear_rad`` (with ``odometry_axle = "front"``: the
+    odometry's own displacement of the second, the front axle projected to the rear-axle
+    centre, over the config's radius); ``dpsi_rad`` (N,) the heading source's
     counter-clockwise increment (raw: gyro bias included); ``heading_deg`` (N,) the filter's
     heading in the middle of the second (deg clockwise from north, NaN while unknown);
     ``valid`` (N,) the second had wheel data throughout; ``gnss_lat``/``gnss_lon`` (N+1,) the
@@ -72,7 +74,9 @@ class _Recorder:
         self.seconds: list[ClosedSecond] = []
         self.headings: list[float] = []
         self.dpsi: list[float] = []
+        self.ds: list[float] = []
         self._dpsi_acc = 0.0
+        self._ds_acc = 0.0
         self._heading_start = math.nan
         self.gnss_t: list[float] = []
         self.gnss_lat: list[float] = []
@@ -81,6 +85,7 @@ class _Recorder:
 
     def on_step(self, step: OdometryStep) -> None:
         self._dpsi_acc += step.dpsi_rad
+        self._ds_acc += step.ds_m
         self.gyro = self.gyro or step.gyro
 
     def on_second(self, second: ClosedSecond) -> None:
@@ -89,7 +94,9 @@ class _Recorder:
         self.seconds.append(second)
         self.headings.append(_mid_angle_deg(self._heading_start, end))
         self.dpsi.append(self._dpsi_acc)
+        self.ds.append(self._ds_acc)
         self._dpsi_acc = 0.0
+        self._ds_acc = 0.0
         self._heading_start = end
 
     def on_gnss(self, fix: GnssFix, fused: bool) -> None:
@@ -124,6 +131,8 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
         wheel_radius_m=config.vehicle.wheel_radius_m,
         track_width_m=config.vehicle.track_width_m,
         antenna_forward_m=config.vehicle.antenna_forward_m,
+        odometry_axle=config.vehicle.odometry_axle,
+        wheelbase_m=config.vehicle.wheelbase_m,
         calibrate=config.calibrate,
         rate_hz=10.0,
     )
@@ -159,7 +168,11 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
         start_unix=t0,
         t_end=t_end,
         features=features,
-        rear_rad=np.array([s.rear_rad for s in seconds], dtype=np.float64),
+        rear_rad=(
+            np.array(recorder.ds, dtype=np.float64) / config.vehicle.wheel_radius_m
+            if config.vehicle.odometry_axle == "front"
+            else np.array([s.rear_rad for s in seconds], dtype=np.float64)
+        ),
         dpsi_rad=np.array(recorder.dpsi, dtype=np.float64),
         heading_deg=np.array(recorder.headings, dtype=np.float64),
         valid=np.array([s.valid for s in seconds], dtype=bool),

@@ -99,6 +99,8 @@ def build_pipeline(
         wheel_radius_m=config.vehicle.wheel_radius_m,
         track_width_m=config.vehicle.track_width_m,
         antenna_forward_m=config.vehicle.antenna_forward_m,
+        odometry_axle=config.vehicle.odometry_axle,
+        wheelbase_m=config.vehicle.wheelbase_m,
         calibrate=config.calibrate,
         rate_hz=config.output.rate_hz,
         outages=outages,

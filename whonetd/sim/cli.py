@@ -16,15 +16,16 @@ from whonetd.sim import corpus
 from whonetd.sim.drive import simulate, write_drive
 from whonetd.sim.routes import SCENARIOS, SURFACES
 from whonetd.sim.traffic import with_bus_traffic
-from whonetd.sim.vehicle import PRESSURE_CLASSES
+from whonetd.sim.vehicle import CARS, PRESSURE_CLASSES
 
 
 def _parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(
         prog="whonet-sim",
-        description="Synthetic drives of a front-wheel-drive hatchback as .asc CAN logs in the "
-        "reference layout, with a ground-truth CSV beside each log.",
+        description="Synthetic drives of a car (a front-wheel-drive hatchback or a "
+        "rear-wheel-drive van) as .asc CAN logs in the reference layout, with a ground-truth "
+        "CSV beside each log.",
     )
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--list", action="store_true", help="print the scenario names, one a line")
@@ -40,6 +41,13 @@ def _parser() -> argparse.ArgumentParser:
         help="drive length (default 180)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--vehicle",
+        choices=sorted(CARS),
+        default="hatchback",
+        help="the car, for one drive or a whole corpus (a corpus is one car): hatchback "
+        "(front-wheel drive, default) or van (rear-wheel drive, loaded)",
+    )
     p.add_argument(
         "-o",
         "--output",
@@ -147,7 +155,7 @@ def _one(args: argparse.Namespace) -> int:
     if args.bus_traffic is not None and args.bus_traffic <= 0:
         print("whonet-sim: --bus-traffic must be positive", file=sys.stderr)
         return 2
-    drive = simulate(args.scenario, args.duration, args.seed, **over)
+    drive = simulate(args.scenario, args.duration, args.seed, vehicle=args.vehicle, **over)
     if args.bus_traffic:
         frames = with_bus_traffic(drive.frames, args.bus_traffic, args.seed)
         drive = dataclasses.replace(drive, frames=frames)
@@ -174,6 +182,7 @@ def _corpus(args: argparse.Namespace) -> int:
         tuple(args.short_seconds),
         tuple(args.long_seconds),
     )
+    jobs = [dataclasses.replace(j, vehicle=args.vehicle) for j in jobs]
     corpus.prepare_dirs(root)
     entries = []
     total = int(sum(j.duration_s for j in jobs))
@@ -210,7 +219,7 @@ def _corpus(args: argparse.Namespace) -> int:
                 entries.append(e)
                 bar.update(int(e["duration_s"]))
     bar.close()
-    text = corpus.manifest_text(entries, args.seed, jobs)
+    text = corpus.manifest_text(entries, args.seed, jobs, args.vehicle)
     (root / "manifest.json").write_text(text, encoding="utf-8")
     doc = json.loads(text)["summary"]
     size = sum(e["bytes"] for e in entries) / 1e6

@@ -36,6 +36,7 @@ class Job:
     scenario: str
     duration_s: float
     seed: int
+    vehicle: str = "hatchback"
 
     @property
     def stem(self) -> str:
@@ -97,7 +98,7 @@ def plan_corpus(
 
 def run_job(job: Job, root: Path) -> dict[str, Any]:
     """Simulate and write one file; returns its manifest entry (paths relative to ``root``)."""
-    drive = simulate(job.scenario, job.duration_s, job.seed)
+    drive = simulate(job.scenario, job.duration_s, job.seed, vehicle=job.vehicle)
     rel = Path(job.split) / f"{job.stem}.asc"
     log, csv = write_drive(drive, root / rel)
     entry: dict[str, Any] = {
@@ -112,7 +113,9 @@ def run_job(job: Job, root: Path) -> dict[str, Any]:
     return entry
 
 
-def manifest_text(entries: list[dict[str, Any]], seed: int, jobs: list[Job]) -> str:
+def manifest_text(
+    entries: list[dict[str, Any]], seed: int, jobs: list[Job], vehicle: str = "hatchback"
+) -> str:
     """The manifest JSON: files in plan order plus a summary per split."""
     order = {(j.split, j.index): n for n, j in enumerate(jobs)}
     files = sorted(entries, key=lambda e: order[(e["split"], int(Path(e["log"]).name[:4]))])
@@ -129,6 +132,7 @@ def manifest_text(entries: list[dict[str, Any]], seed: int, jobs: list[Job]) -> 
         "format": 1,
         "generator": "whonet-sim",
         "seed": int(seed),
+        "vehicle": vehicle,
         "summary": summary,
         "files": files,
     }

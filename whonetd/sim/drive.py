@@ -47,7 +47,8 @@ class DriveParams:
     original 10 Hz one of ``gnss_sigma_m``); ``sensor_noise`` switches the random sensor
     errors (pitch error, gyro drift and noise, accelerometer and GNSS noise; biases stay as
     set); ``start_epoch_s`` the UTC time of the first frame, ``lat0``/``lon0`` the start,
-    ``heading0_deg`` the initial track.
+    ``heading0_deg`` the initial track; ``vehicle`` the car (a name in
+    :data:`vehicle.CARS`), ``payload_kg`` its load.
     """
 
     pressure_class: str = "C"
@@ -70,10 +71,18 @@ class DriveParams:
     lat0: float = 52.4068
     lon0: float = -1.5197
     heading0_deg: float = 0.0
+    vehicle: str = "hatchback"
+    payload_kg: float = 0.0
 
 
-def draw_params(rng: np.random.Generator, scenario: str) -> DriveParams:
-    """Draw a drive's parameters: tyres, weather, sensor errors, start time and place."""
+def draw_params(
+    rng: np.random.Generator, scenario: str, car: vehicle.Car = vehicle.HATCHBACK
+) -> DriveParams:
+    """Draw a drive's parameters: tyres, weather, sensor errors, start time and place, load.
+
+    The load is drawn last, and only for a car with a payload range, so the hatchback's
+    draws are those of a corpus made before there were other cars.
+    """
     pclass = str(rng.choice(list(vehicle.PRESSURE_CLASSES)))
     rear = float(rng.uniform(4.5, 7.5))
     front = float(max(rear - rng.uniform(0.0, 1.5), 2.0))  # driven fronts wear faster
@@ -88,11 +97,13 @@ def draw_params(rng: np.random.Generator, scenario: str) -> DriveParams:
         friction=friction,
         yaw_bias_deg_s=float(np.clip(rng.normal(0.0, 0.25), -0.6, 0.6)),
         yaw_scale_error=float(rng.uniform(-0.01, 0.01)),
-        dropout_speed_mps=float(rng.uniform(0.5, 1.0)),
+        dropout_speed_mps=float(rng.uniform(*car.dropout_speed_mps)),
         start_epoch_s=_EPOCH_2024 + day * 86400 + second,
         lat0=float(rng.uniform(52.35, 52.47)),  # Coventry and around
         lon0=float(rng.uniform(-1.62, -1.40)),
         heading0_deg=float(rng.uniform(0.0, 360.0)),
+        vehicle=car.name,
+        payload_kg=float(rng.uniform(*car.payload_kg)) if car.payload_kg[1] > 0 else 0.0,
     )
 
 
@@ -126,14 +137,20 @@ class Drive:
         m = self.motion
         sel = (m.t_s >= 0.0) & (m.t_s <= self.duration_s)
         w = 0.5 * (m.omega_rad_s[2] + m.omega_rad_s[3])[sel]
-        return float(np.sum(0.5 * (w[1:] + w[:-1])) * DT_S * vehicle.NOMINAL_RADIUS_M)
+        radius = vehicle.CARS[self.params.vehicle].nominal_radius_m
+        return float(np.sum(0.5 * (w[1:] + w[:-1])) * DT_S * radius)
 
 
-def _tyres(p: DriveParams, rng: np.random.Generator) -> vehicle.Tyres:
-    """Per-wheel pressures (class pressure with a small spread) and treads."""
+def _tyres(p: DriveParams, rng: np.random.Generator, car: vehicle.Car) -> vehicle.Tyres:
+    """Per-wheel pressures (class pressure with a small spread) and treads.
+
+    The classes are the hatchback's pressures; another car's scale with its placard.
+    """
     if p.pressure_class not in vehicle.PRESSURE_CLASSES:
         raise ValueError(f"pressure_class must be one of A-E, got {p.pressure_class!r}")
     base = vehicle.PRESSURE_CLASSES[p.pressure_class]
+    if car is not vehicle.HATCHBACK:
+        base = base * car.placard_bar / vehicle.PLACARD_BAR
     spread = rng.normal(0.0, p.pressure_spread_bar, 4)
     press = tuple(float(x) for x in base + spread)
     front, rear = p.tread_mm
@@ -176,10 +193,14 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         [int(seed), routes.SCENARIOS.index(scenario) if scenario in routes.SCENARIOS else 99]
     ).spawn(8)
     rng = [np.random.default_rng(s) for s in streams]
-    params = draw_params(rng[0], scenario)
     unknown = set(overrides) - {f.name for f in dataclasses.fields(DriveParams)}
     if unknown:
         raise TypeError(f"unknown simulate() overrides: {', '.join(sorted(unknown))}")
+    name = str(overrides.get("vehicle", "hatchback"))
+    if name not in vehicle.CARS:
+        raise ValueError(f"vehicle must be one of {', '.join(vehicle.CARS)}, got {name!r}")
+    car = vehicle.CARS[name]
+    params = draw_params(rng[0], scenario, car)
     params = dataclasses.replace(params, **overrides)
     friction = {
         i: params.friction.get(s, float(np.mean(FRICTION_RANGE[i]))) for i, s in enumerate(SURFACES)
@@ -189,7 +210,7 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     forced = None if params.surface is None else SURFACES.index(params.surface)
     base = 1 if params.wet else 0
     prof, style = routes.build_profile(scenario, duration_s, rng[1], base, friction, forced)
-    tyres = _tyres(params, rng[2])
+    tyres = _tyres(params, rng[2], car)
     motion = vehicle.simulate_motion(
         prof,
         tyres,
@@ -198,6 +219,8 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         np.radians(90.0 - params.heading0_deg),
         slip=params.slip,
         radius_effects=params.radius_effects,
+        car=car,
+        payload_kg=params.payload_kg,
     )
     sp = sensors.SensorParams(
         dropout_speed_mps=params.dropout_speed_mps,
@@ -206,6 +229,8 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         antenna_forward_m=params.antenna_forward_m,
         gnss_sigma_m=params.gnss_sigma_m,
         noise=params.sensor_noise,
+        teeth=car.teeth,
+        radius_m=car.nominal_radius_m,
     )
     if params.gnss_receiver != "legacy" and params.gnss_receiver not in sensors.RECEIVERS:
         names = ", ".join(["legacy", *sensors.RECEIVERS])
@@ -213,6 +238,8 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     frames, gnss = _frames(motion, duration_s, sp, params, rng)
     truth = _truth(motion, duration_s, params)
     info = _info(scenario, seed, duration_s, params, tyres, motion, style, friction, truth)
+    if car is not vehicle.HATCHBACK:
+        info.update(vehicle=car.name, drive=car.drive, payload_kg=round(params.payload_kg, 1))
     assert gnss.error is not None
     info["gnss_error_rms_m"] = float(np.sqrt(np.mean(np.sum(gnss.error.total_m**2, axis=0))))
     info["gnss_receiver"] = params.gnss_receiver
@@ -310,7 +337,10 @@ def _info(
 ) -> dict[str, Any]:
     """The numbers a manifest records about a drive."""
     sel = (motion.t_s >= 0) & (motion.t_s <= duration_s)
-    static = vehicle.rolling_radius(tyres, vehicle.static_loads_n()[:, None], np.zeros(1))[:, 0]
+    car = vehicle.CARS[p.vehicle]
+    loads = vehicle.static_loads_n(car, p.payload_kg)[:, None]
+    static = vehicle.rolling_radius(tyres, loads, np.zeros(1), car=car, payload_kg=p.payload_kg)
+    static = static[:, 0]
     surf = motion.surface[sel]
     shares = {s: round(float(np.mean(surf == i)), 4) for i, s in enumerate(SURFACES)}
     return {
@@ -333,7 +363,7 @@ def _info(
         "slip": p.slip,
         "static_radius_m": [round(float(x), 6) for x in static],
         "rear_radius_m": round(float(np.mean(static[2:])), 6),
-        "nominal_radius_m": vehicle.NOMINAL_RADIUS_M,
+        "nominal_radius_m": car.nominal_radius_m,
         "wet": p.wet,
         "surface_share": shares,
         "friction": {s: round(friction[i], 3) for i, s in enumerate(SURFACES)},

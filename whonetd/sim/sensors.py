@@ -12,7 +12,7 @@ import numpy as np
 
 from whonetd.sim.vehicle import NOMINAL_RADIUS_M, Motion, ar1, gauss_markov
 
-TEETH: Final = 48  # tone-ring teeth per revolution
+TEETH: Final = 48  # tone-ring teeth per revolution (the hatchback's and the van's)
 WHEEL_PERIOD_S: Final = 0.02  # WHEEL_SPEEDS and YAW_RATE frame period (50 Hz)
 GNSS_PERIOD_S: Final = 0.1  # GNSS fix period (10 Hz)
 EARTH_RATE_RAD_S: Final = 7.2921159e-5
@@ -37,6 +37,8 @@ class SensorParams:
     antenna_forward_m: float = 1.2
     jitter_s: float = 0.0003
     noise: bool = True
+    teeth: int = TEETH
+    radius_m: float = NOMINAL_RADIUS_M  # the car's nominal radius, for the drop-out timeout
 
 
 def frame_times(
@@ -70,8 +72,9 @@ def wheel_readings(
     sense of rotation at its last edge. CAN quantisation (0.01 rad/s) is applied by the
     frame encoder.
     """
-    pitch = 2 * np.pi / TEETH
-    timeout = pitch * NOMINAL_RADIUS_M / p.dropout_speed_mps
+    teeth = p.teeth
+    pitch = 2 * np.pi / teeth
+    timeout = pitch * p.radius_m / p.dropout_speed_mps
     t = motion.t_s
     out = np.zeros((4, len(times_s)))
     for w in range(4):
@@ -81,8 +84,8 @@ def wheel_readings(
         phase = rng.uniform(0.0, 1.0)
         n_edges = int(travel[-1] / pitch) + 2
         idx = np.arange(n_edges)
-        err = rng.normal(0.0, p.tooth_pitch_sd, TEETH) if p.noise else np.zeros(TEETH)
-        edge_angle = (idx + phase + err[idx % TEETH]) * pitch
+        err = rng.normal(0.0, p.tooth_pitch_sd, teeth) if p.noise else np.zeros(teeth)
+        edge_angle = (idx + phase + err[idx % teeth]) * pitch
         edge_angle = edge_angle[edge_angle <= travel[-1]]
         # travel is non-decreasing; edges at a standstill plateau map to its start
         edge_t = np.interp(edge_angle, travel, t)

@@ -12,9 +12,13 @@ Wheel angular speed is ``w_i = v_i (1 + s_i) / R_i``: ``R_i`` the effective roll
 (:func:`rolling_radius`) and ``s_i`` the longitudinal slip ratio, positive when driving
 (SAE J670), from :func:`slip_ratio`.
 
-Car: a Ford-Fiesta-like front-wheel-drive hatchback (mk7: 1.0 EcoBoost, 195/50 R16):
-mass with driver 1250 kg, wheelbase 2.49 m, track 1.47 m, 60 % of the weight on the front
-axle, centre of gravity 0.53 m high, drag area Cd A = 0.70 m^2, rolling resistance 0.011.
+Cars (:data:`CARS`, one per corpus: a model is per car): the default ``hatchback``, a
+Ford-Fiesta-like front-wheel-drive hatchback (mk7: 1.0 EcoBoost, 195/50 R16): mass with
+driver 1250 kg, wheelbase 2.49 m, track 1.47 m, 60 % of the weight on the front axle,
+centre of gravity 0.53 m high, drag area Cd A = 0.70 m^2, rolling resistance 0.011; and
+``van``, a Ford-Transit-like rear-wheel-drive panel van (2.0 EcoBlue, 215/65 R16C, see
+:data:`VAN`). The driven axle (:attr:`Car.drive`: front, rear or all) carries the traction
+force, so its wheels slip under traction and read fast (:func:`longitudinal_forces_n`).
 """
 
 from __future__ import annotations
@@ -49,6 +53,74 @@ STIFFNESS_PRESSURE_GAIN: Final = 0.7  # MF-Tyre 6.1 p_Fz1: dC_z/C_z per dp/p
 REFF_B: Final = 8.4  # MF-Tyre effective-rolling-radius parameters (B_reff, D_reff, F_reff)
 REFF_D: Final = 0.27
 REFF_F: Final = 0.07
+
+DRIVES: Final = ("front", "rear", "all")
+
+
+@dataclass(frozen=True)
+class Car:
+    """One vehicle's constants (SI units); the hatchback's are the module constants above.
+
+    ``payload_kg`` is the per-drive extra load range (uniform draw), carried on the rear
+    axle's centre: it lowers the rear tyres' rolling radius (:func:`rolling_radius`) and
+    moves the weight split. ``drive`` is the driven axle. ``teeth`` and
+    ``dropout_speed_mps`` are the wheel-speed sensors' (:mod:`whonetd.sim.sensors`).
+    """
+
+    name: str = "hatchback"
+    mass_kg: float = MASS_KG
+    wheelbase_m: float = WHEELBASE_M
+    track_m: float = TRACK_M
+    front_weight: float = FRONT_WEIGHT
+    cg_height_m: float = CG_HEIGHT_M
+    drag_area_m2: float = DRAG_AREA_M2
+    roll_resist: float = ROLL_RESIST
+    brake_front: float = BRAKE_FRONT
+    engine_brake_mps2: float = ENGINE_BRAKE_MPS2
+    drive: str = "front"
+    nominal_radius_m: float = NOMINAL_RADIUS_M
+    placard_bar: float = PLACARD_BAR
+    nominal_load_n: float = NOMINAL_LOAD_N
+    vertical_stiffness_n_m: float = VERTICAL_STIFFNESS_N_M
+    payload_kg: tuple[float, float] = (0.0, 0.0)
+    teeth: int = 48
+    dropout_speed_mps: tuple[float, float] = (0.5, 1.0)
+
+
+HATCHBACK: Final = Car()
+
+VAN: Final = Car(
+    name="van",
+    mass_kg=2150.0,
+    wheelbase_m=3.30,
+    track_m=1.74,
+    front_weight=0.55,
+    cg_height_m=0.80,
+    drag_area_m2=1.30,
+    roll_resist=0.010,
+    brake_front=0.65,
+    engine_brake_mps2=0.4,
+    drive="rear",
+    nominal_radius_m=0.345,
+    placard_bar=3.8,
+    nominal_load_n=6500.0,
+    vertical_stiffness_n_m=330e3,
+    payload_kg=(0.0, 1000.0),
+    teeth=48,
+    dropout_speed_mps=(0.8, 1.0),
+)
+"""A Ford-Transit-like rear-wheel-drive panel van (mk8 2.0 EcoBlue, 350 L3, 215/65 R16C).
+
+Kerb weight with driver 2150 kg, payload 0-1000 kg per drive (Ford's brochure: 1.0-1.4 t
+gross payload), wheelbase 3.30 m, track 1.74 m, 55 % on the front axle empty, centre of
+gravity 0.80 m high, Cd 0.37 x 3.5 m^2 = 1.30 m^2, 215/65 R16C tyres (load index 109:
+1030 kg; nominal load 6.5 kN, vertical stiffness 330 kN/m, radius 0.345 m) at 3.8 bar,
+rear-wheel drive; 48-tooth ABS tone rings read 0 below about 0.9 m/s. Slip on the driven
+rear axle under traction follows from the same magic-formula tyre as the hatchback's
+(:func:`slip_ratio`): about 0.5-1 % at 0.1-0.2 g of traction.
+"""
+
+CARS: Final = {car.name: car for car in (HATCHBACK, VAN)}
 
 PRESSURE_CLASSES: Final = {"A": 2.6, "B": 2.4, "C": 2.2, "D": 2.0, "E": 1.8}
 """Cold inflation pressure (bar) of each of the paper's tyre-pressure classes.
@@ -85,14 +157,14 @@ class Tyres:
     ideal: bool = False
 
 
-def static_loads_n() -> np.ndarray:
-    """Static vertical load on each wheel (N), order fl, fr, rl, rr."""
-    front = MASS_KG * G * FRONT_WEIGHT / 2
-    rear = MASS_KG * G * (1 - FRONT_WEIGHT) / 2
+def static_loads_n(car: Car = HATCHBACK, payload_kg: float = 0.0) -> np.ndarray:
+    """Static vertical load on each wheel (N), order fl, fr, rl, rr; payload on the rear axle."""
+    front = car.mass_kg * G * car.front_weight / 2
+    rear = (car.mass_kg * G * (1 - car.front_weight) + payload_kg * G) / 2
     return np.array([front, front, rear, rear])
 
 
-def vertical_stiffness(pressure_bar: np.ndarray) -> np.ndarray:
+def vertical_stiffness(pressure_bar: np.ndarray, car: Car = HATCHBACK) -> np.ndarray:
     """Tyre vertical stiffness C_z (N/m) at inflation ``pressure_bar``.
 
     ``C_z = C_z0 (1 + p_Fz1 (p/p0 - 1))`` with ``C_z0 = 216 kN/m`` at ``p0 = 2.2 bar``
@@ -100,10 +172,13 @@ def vertical_stiffness(pressure_bar: np.ndarray) -> np.ndarray:
     Dynamics*, 3rd ed., sect. 4.3.2), with a stiffness typical of a 195/50 R16.
     """
     p = np.asarray(pressure_bar, dtype=float)
-    return VERTICAL_STIFFNESS_N_M * (1.0 + STIFFNESS_PRESSURE_GAIN * (p / PLACARD_BAR - 1.0))
+    gain = STIFFNESS_PRESSURE_GAIN * (p / car.placard_bar - 1.0)
+    return car.vertical_stiffness_n_m * (1.0 + gain)
 
 
-def _deflection_term_m(load_n: np.ndarray, pressure_bar: np.ndarray) -> np.ndarray:
+def _deflection_term_m(
+    load_n: np.ndarray, pressure_bar: np.ndarray, car: Car = HATCHBACK
+) -> np.ndarray:
     """How far the effective rolling radius lies below the free radius (m).
 
     MF-Tyre's effective rolling radius (Pacejka sect. 4.3.2, eq. 4.E23):
@@ -112,24 +187,29 @@ def _deflection_term_m(load_n: np.ndarray, pressure_bar: np.ndarray) -> np.ndarr
     Around the nominal load the slope is only about a tenth of the deflection (a radial
     tyre's belt hardly changes length as it flattens); inflation acts through ``C_z``.
     """
-    rho0 = NOMINAL_LOAD_N / vertical_stiffness(pressure_bar)
-    rho = np.asarray(load_n, dtype=float) / NOMINAL_LOAD_N
+    rho0 = car.nominal_load_n / vertical_stiffness(pressure_bar, car)
+    rho = np.asarray(load_n, dtype=float) / car.nominal_load_n
     return rho0 * (REFF_D * np.arctan(REFF_B * rho) + REFF_F * rho)
 
 
-def unloaded_radius_m(tread_mm: np.ndarray) -> np.ndarray:
+def unloaded_radius_m(tread_mm: np.ndarray, car: Car = HATCHBACK) -> np.ndarray:
     """Free radius (m) at rest for a tread depth: 1 mm of radius per mm of tread worn.
 
     Calibrated so that a rear tyre at the placard, with 6 mm of tread and its static load,
     rolls on exactly the nominal 0.300 m (a new tyre has 8 mm, the UK legal minimum is 1.6).
     """
-    rear_static = static_loads_n()[2]
-    r_ref = NOMINAL_RADIUS_M + _deflection_term_m(rear_static, PLACARD_BAR)
+    rear_static = static_loads_n(car)[2]
+    r_ref = car.nominal_radius_m + _deflection_term_m(rear_static, car.placard_bar, car)
     return r_ref + (np.asarray(tread_mm, dtype=float) - REFERENCE_TREAD_MM) * 1e-3
 
 
 def rolling_radius(
-    tyres: Tyres, loads_n: np.ndarray, speed_mps: np.ndarray, effects: bool = True
+    tyres: Tyres,
+    loads_n: np.ndarray,
+    speed_mps: np.ndarray,
+    effects: bool = True,
+    car: Car = HATCHBACK,
+    payload_kg: float = 0.0,
 ) -> np.ndarray:
     """Effective rolling radius (m) of each wheel, shape ``(4, n)``.
 
@@ -145,16 +225,19 @@ def rolling_radius(
     """
     n = len(speed_mps)
     if tyres.ideal:
-        return np.full((4, n), NOMINAL_RADIUS_M)
-    r_u = unloaded_radius_m(np.array(tyres.tread_mm))[:, None]
+        return np.full((4, n), car.nominal_radius_m)
+    r_u = unloaded_radius_m(np.array(tyres.tread_mm), car)[:, None]
     press = np.array(tyres.pressure_bar)[:, None]
     if not effects:
-        return np.repeat(r_u - _deflection_term_m(static_loads_n()[:, None], press), n, axis=1)
+        static = static_loads_n(car, payload_kg)[:, None]
+        return np.repeat(r_u - _deflection_term_m(static, press, car), n, axis=1)
     growth = 1.0 + SPEED_GROWTH_S2_M2 * np.asarray(speed_mps)[None, :] ** 2
-    return r_u * growth - _deflection_term_m(loads_n, press)
+    return r_u * growth - _deflection_term_m(loads_n, press, car)
 
 
-def wheel_loads_n(a_x: np.ndarray, a_y: np.ndarray) -> np.ndarray:
+def wheel_loads_n(
+    a_x: np.ndarray, a_y: np.ndarray, car: Car = HATCHBACK, payload_kg: float = 0.0
+) -> np.ndarray:
     """Vertical load (N) on each wheel under body accelerations (m/s^2), shape ``(4, n)``.
 
     Steady-state load transfer (Gillespie ch. 2 and 8): longitudinal ``dF = m a_x h / L``
@@ -162,32 +245,42 @@ def wheel_loads_n(a_x: np.ndarray, a_y: np.ndarray) -> np.ndarray:
     inner to the outer side, shared 55/45 front/rear by roll stiffness. Loads are kept above
     5 % of static (a wheel about to lift).
     """
-    fz0 = static_loads_n()[:, None]
-    dx = MASS_KG * a_x * CG_HEIGHT_M / WHEELBASE_M / 2  # per wheel
-    dy = MASS_KG * a_y * CG_HEIGHT_M / TRACK_M
+    fz0 = static_loads_n(car, payload_kg)[:, None]
+    mass = car.mass_kg + payload_kg
+    dx = mass * a_x * car.cg_height_m / car.wheelbase_m / 2  # per wheel
+    dy = mass * a_y * car.cg_height_m / car.track_m
     dyf, dyr = FRONT_ROLL_SHARE * dy, (1 - FRONT_ROLL_SHARE) * dy
     loads = fz0 + np.stack([-dx - dyf, -dx + dyf, dx - dyr, dx + dyr])
     return np.maximum(loads, 0.05 * fz0)
 
 
-def longitudinal_forces_n(speed_mps: np.ndarray, accel_along_mps2: np.ndarray) -> np.ndarray:
+def longitudinal_forces_n(
+    speed_mps: np.ndarray,
+    accel_along_mps2: np.ndarray,
+    car: Car = HATCHBACK,
+    payload_kg: float = 0.0,
+) -> np.ndarray:
     """Longitudinal tyre force (N, positive along the motion) of each wheel, ``(4, n)``.
 
     Newton along the path: ``F = m du/dt + 1/2 rho CdA u^2 + f_r m g`` (u = |v|). Positive
-    (traction) goes to the driven front wheels only, half each (open differential). Negative
-    (braking): the first ``m * 0.5 m/s^2`` is engine braking on the front axle; the rest is
-    friction braking shared 68/32 front/rear, a typical fixed proportioning of a small
-    front-heavy car. At rest there is no force.
+    (traction) goes to the driven axle, half each wheel (open differential); with all-wheel
+    drive it is split like the static weight (a centre coupling's nominal split). Negative
+    (braking): the first ``m * engine_brake_mps2`` is engine braking on the driven axle;
+    the rest is friction braking shared ``brake_front`` front (68/32 for the hatchback, a
+    typical fixed proportioning of a small front-heavy car). At rest there is no force.
     """
+    mass = car.mass_kg + payload_kg
     u = np.abs(speed_mps)
-    f = MASS_KG * accel_along_mps2 + 0.5 * AIR_KG_M3 * DRAG_AREA_M2 * u**2
-    f = f + ROLL_RESIST * MASS_KG * G * (u > 0.05)
+    f = mass * accel_along_mps2 + 0.5 * AIR_KG_M3 * car.drag_area_m2 * u**2
+    f = f + car.roll_resist * mass * G * (u > 0.05)
     traction = np.maximum(f, 0.0)
     brake = np.maximum(-f, 0.0)
-    engine = np.minimum(brake, MASS_KG * ENGINE_BRAKE_MPS2)
+    engine = np.minimum(brake, mass * car.engine_brake_mps2)
     friction = brake - engine
-    front = traction - engine - BRAKE_FRONT * friction
-    rear = -(1 - BRAKE_FRONT) * friction
+    front_share = {"front": 1.0, "rear": 0.0, "all": car.front_weight}[car.drive]
+    driven = traction - engine
+    front = front_share * driven - car.brake_front * friction
+    rear = (1 - front_share) * driven - (1 - car.brake_front) * friction
     moving = u > 0.05
     front, rear = front * moving, rear * moving
     return np.stack([front / 2, front / 2, rear / 2, rear / 2])
@@ -287,6 +380,8 @@ def simulate_motion(
     heading0_rad: float,
     slip: bool = True,
     radius_effects: bool = True,
+    car: Car = HATCHBACK,
+    payload_kg: float = 0.0,
 ) -> Motion:
     """Integrate the body and derive every wheel's true angular speed from ``prof``.
 
@@ -321,15 +416,15 @@ def simulate_motion(
     i0 = int(np.searchsorted(t, 0.0 - 1e-9))
     east, north, dist = east - east[i0], north - north[i0], dist - dist[i0]
 
-    half = TRACK_M / 2
+    half = car.track_m / 2
     y = np.array([half, -half, half, -half])[:, None]
     lon = v[None, :] - r[None, :] * y
     sgn = np.where(v >= 0, 1.0, -1.0)[None, :]
-    front = sgn * np.hypot(lon[:2], (r * WHEELBASE_M)[None, :])
+    front = sgn * np.hypot(lon[:2], (r * car.wheelbase_m)[None, :])
     ground = np.vstack([front, lon[2:]])
 
-    loads = wheel_loads_n(a_x, a_y)
-    radius = rolling_radius(tyres, loads, np.abs(v), effects=radius_effects)
+    loads = wheel_loads_n(a_x, a_y, car, payload_kg)
+    radius = rolling_radius(tyres, loads, np.abs(v), radius_effects, car, payload_kg)
     codes = np.asarray(prof.surface, dtype=int)
     mu = np.array([friction[i] for i in range(len(SURFACE_SLIP_NOISE))])[codes]
     stiff = np.array([SURFACE_SLIP_STIFFNESS[i] for i in range(len(SURFACE_SLIP_NOISE))])[codes]
@@ -337,7 +432,7 @@ def simulate_motion(
     abs_on = np.zeros(len(t), dtype=bool)
     if slip:
         accel_along = a_x * sgn[0]
-        forces = longitudinal_forces_n(v, accel_along)
+        forces = longitudinal_forces_n(v, accel_along, car, payload_kg)
         s, util = slip_ratio(forces, loads, mu[None, :], stiff[None, :])
         s_peak = peak_slip(mu, stiff)[None, :]
         # ABS: the driver asks for more than the road gives; wheels cycle around the peak
