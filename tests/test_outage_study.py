@@ -73,3 +73,29 @@ def test_calibration_converges_within_0_2_percent_and_0_05_deg_s(
     assert abs(true_scale - 1.0) > 5e-4  # the tyres are off nominal: there is something to learn
     assert pipeline.filter.wheel_scale == pytest.approx(true_scale, rel=2e-3)
     assert math.degrees(pipeline.filter.yaw_bias_rad_s) == pytest.approx(true_bias, abs=0.05)
+
+
+def test_learned_study_scores_filter_and_model_on_the_corpus_test_drives(tmp_path: Path) -> None:
+    import json
+
+    from test_model import sidecar_dict, write_pair
+
+    study = outage_study()
+    root = tmp_path / "van"
+    (root / "test").mkdir(parents=True)
+    drive = simulate("country", 320.0, 5, vehicle="van")
+    write_drive(drive, root / "test" / "0000_country.asc")
+    entry = {"log": "test/0000_country.asc", "split": "test", "scenario": "country"}
+    entry["duration_s"] = 320.0
+    (root / "manifest.json").write_text(json.dumps({"files": [entry]}))
+    model, _ = write_pair(tmp_path, seq_len=2, side=sidecar_dict(2, radius_m=0.345))
+    config = REPO / "whonetd" / "data" / "van.toml"
+    report = study.learned_study(root / "manifest.json", tmp_path / "out", config, str(model))
+    assert report["windows"] == 1  # 180-300 s
+    [row] = report["rows"]
+    assert row["outage_start_s"] == 180.0
+    assert row["filter_end_error_m"] >= abs(row["filter_along_track_m"])
+    # a random network moves the van differently from the filter alone
+    assert row["model_end_error_m"] != row["filter_end_error_m"]
+    a = report["mean_abs_along_track_m"]
+    assert report["along_track_reduction"] == pytest.approx(1 - a["model"] / a["filter"], abs=1e-3)

@@ -11,6 +11,17 @@ as JSON.
 
     python tools/outage_study.py --out /tmp/outage-study
     python tools/outage_study.py --quick          # one short drive, one outage
+
+Issue 9's check of a learned model on the car it was trained for (``--learned MANIFEST``):
+every test drive of a whonet-sim corpus is replayed through the ``whonetd`` command line with
+120 s outages (the first after 180 s of GNSS, then one every 180 s) with the filter alone
+(``--model none``) and with ``--model``; the last fix inside each window is scored against
+the truth: its 2-D error and its along-track part (projected on the true heading). It passes
+when the mean |along-track| error is at least 30 % lower with the model and the mean 2-D
+error not higher.
+
+    python tools/outage_study.py --learned VAN/manifest.json --config whonetd/data/van.toml \
+        --model van.onnx --out /tmp/van-study
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ import argparse
 import contextlib
 import io
 import json
+import math
 import statistics
 import sys
 from collections.abc import Sequence
@@ -249,6 +261,77 @@ def run(
     }
 
 
+LEARNED_ALONG_REDUCTION = 0.30  # issue 9: the model's along-track end error 30 % lower
+
+
+def learned_study(
+    manifest: Path, out: Path, config: Path, model: str, show_progress: bool = False
+) -> dict[str, Any]:
+    """Filter alone vs filter + model on a corpus's test drives (issue 9's 120 s check)."""
+    from whonetd.learn.holdout import GAP_S, WARMUP_S, windows
+
+    doc = json.loads(manifest.read_text(encoding="utf-8"))
+    drives = [f for f in doc["files"] if f["split"] == "test"]
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    with tqdm(total=2 * len(drives), desc="replays", unit="run", disable=not show_progress) as bar:
+        for entry in drives:
+            log = manifest.parent / entry["log"]
+            starts = [o.start_s for o in windows(entry["duration_s"], OUTAGE_S, WARMUP_S, GAP_S)]
+            if not starts:
+                bar.update(2)
+                continue
+            truth = read_truth(log.with_suffix(".csv"))
+            ends: dict[str, list[dict[str, Any]]] = {}
+            for method, flag in (("filter", "none"), ("model", model)):
+                jsonl = out / f"{log.stem}.{method}.jsonl"
+                outages = [f"{start:g}:{OUTAGE_S:g}" for start in starts]
+                replay(log, jsonl, config, outages, ["--model", flag])
+                bar.update()
+                fixes = [json.loads(line) for line in jsonl.read_text().splitlines()]
+                ends[method] = [
+                    [f for f in fixes if start <= f["t"] < start + OUTAGE_S and f["mode"] >= 2][-1]
+                    for start in starts
+                ]
+            for k, start in enumerate(starts):
+                row: dict[str, Any] = {"drive": log.stem, "scenario": entry["scenario"]}
+                row["outage_start_s"] = start
+                for method in ("filter", "model"):
+                    e2, along = end_and_along_m(truth, ends[method][k])
+                    row[f"{method}_end_error_m"] = round(e2, 3)
+                    row[f"{method}_along_track_m"] = round(along, 3)
+                rows.append(row)
+    if not rows:
+        raise RuntimeError(f"{manifest}: no test drive long enough for a {OUTAGE_S:g} s outage")
+
+    def mean(key: str) -> float:
+        return float(np.mean([abs(r[key]) for r in rows]))
+
+    along = {m: round(mean(f"{m}_along_track_m"), 3) for m in ("filter", "model")}
+    end = {m: round(mean(f"{m}_end_error_m"), 3) for m in ("filter", "model")}
+    reduction = 1.0 - along["model"] / along["filter"] if along["filter"] else 0.0
+    return {
+        "outage_s": OUTAGE_S,
+        "manifest": str(manifest),
+        "model": model,
+        "windows": len(rows),
+        "mean_abs_along_track_m": along,
+        "mean_end_error_2d_m": end,
+        "along_track_reduction": round(reduction, 4),
+        "passed": reduction >= LEARNED_ALONG_REDUCTION and end["model"] <= end["filter"],
+        "rows": rows,
+    }
+
+
+def end_and_along_m(truth: dict[str, np.ndarray], fix: dict[str, Any]) -> tuple[float, float]:
+    """2-D error of a TPV and its signed along-track part (on the true heading), m."""
+    lat = float(np.interp(fix["t"], truth["t"], truth["lat"]))
+    lon = float(np.interp(fix["t"], truth["t"], truth["lon"]))
+    track = float(truth["track_deg"][int(np.argmin(np.abs(truth["t"] - fix["t"])))])
+    dist, az = geodesic(lat, lon, fix["lat"], fix["lon"])
+    return dist, dist * math.cos(math.radians(az - track))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: run the study, print the table, write the JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -257,8 +340,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, default=packaged_config_path())
     parser.add_argument("--model", help="model for the filter run (default: none, physics)")
     parser.add_argument("--quick", action="store_true", help="one short drive, one outage")
+    parser.add_argument(
+        "--learned",
+        type=Path,
+        metavar="MANIFEST",
+        help="issue 9: filter alone vs --model on this corpus's test drives",
+    )
     args = parser.parse_args(argv)
     model = args.model or "none"
+    if args.learned is not None:
+        learned = learned_study(args.learned, args.out, args.config, model, True)
+        path = args.json or args.out / "learned_study.json"
+        path.write_text(json.dumps(learned, indent=2) + "\n", encoding="utf-8")
+        a, e = learned["mean_abs_along_track_m"], learned["mean_end_error_2d_m"]
+        print(
+            f"{learned['windows']} outages of {OUTAGE_S:g} s: mean |along-track| end error "
+            f"{a['model']:.2f} m with the model vs {a['filter']:.2f} m with the filter alone "
+            f"({100 * learned['along_track_reduction']:.0f} % lower, required "
+            f"{100 * LEARNED_ALONG_REDUCTION:.0f} %); 2-D {e['model']:.2f} vs {e['filter']:.2f} m: "
+            f"{'PASS' if learned['passed'] else 'FAIL'}; figures in {path}"
+        )
+        return 0 if learned["passed"] else 1
     report = run(QUICK if args.quick else DRIVES, args.out, args.config, model, True)
     path = args.json or args.out / "outage_study.json"
     path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")

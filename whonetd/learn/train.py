@@ -148,10 +148,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--labels",
         choices=LABEL_SOURCES,
-        default="rts",
-        help="per-second reference distance: rts (the drive's forward-backward smoothed "
-        "trajectory of GNSS and odometry, default), gnss (per-second GNSS differences, the "
-        "paper's) or truth (the simulator's LOG.csv: the ceiling, for studies)",
+        default="gnss",
+        help="per-second reference distance: gnss (per-second GNSS differences, the paper's, "
+        "default), rts (the drive's forward-backward smoothed trajectory of GNSS and "
+        "odometry: closer to the true distance, but its residual after the scale carries "
+        "less of the per-second error; docs/whonet.md) or truth (the simulator's LOG.csv: "
+        "the ceiling, for studies)",
     )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
