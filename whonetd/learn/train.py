@@ -401,7 +401,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics["best_epoch"] = result.best_epoch
         metrics["epochs_run"] = result.epochs_run
         metrics["holdout"] = _holdout(
-            [(paths[id(d)], float(len(d.features))) for d in val_drives if id(d) in paths],
+            [
+                (paths[id(d)], float(len(d.features)))
+                for d in val_drives
+                if isinstance(paths.get(id(d)), Path)  # a URL is replayed nowhere here
+            ],
             config,
             corrector,
             (args.holdout_outage, args.holdout_warmup),
