@@ -305,3 +305,16 @@ def test_ground_truth_is_recognised_by_its_header_not_its_name(tmp_path: Path) -
     beside.write_text("t,lat,lon,track_deg,speed_mps,distance_m\n0,52,-1,0,0,0\n", "utf-8")
     assert truth_path(log) == beside
     assert truth_path(beside) is None  # a CSV log is never its own truth
+
+
+def test_whonetctl_finds_the_socket_the_config_names(tmp_path: Path) -> None:
+    config = tmp_path / "c.toml"
+    text = PACKAGED_CONFIG.read_text(encoding="utf-8").replace(
+        '# socket = "/run/whonetd/whonetd.sock"', 'socket = "here.sock"'
+    )
+    config.write_text(text.replace('"dbc/', f'"{PACKAGED_CONFIG.parent}/dbc/'), "utf-8")
+    assert ctl.socket_path(None, str(config)) == str(tmp_path / "here.sock")
+    assert ctl.socket_path("/x.sock", str(config)) == "/x.sock"
+    with pytest.raises(ctl.CtlError) as info:
+        ctl.socket_path(None, str(tmp_path / "missing.toml"))
+    assert info.value.code == 2
