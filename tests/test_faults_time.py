@@ -124,3 +124,23 @@ def test_replay_paced_with_an_outlier_does_not_wait_for_it(tmp_path: Path) -> No
     summary = asyncio.run(asyncio.wait_for(replay(CONFIG, options), 60.0))
     assert summary.fixes == 20
     assert summary.log_s < 3.0
+
+
+def test_the_live_daemon_survives_a_frame_a_day_ahead() -> None:
+    """Live finding 2: RSS grew to 2.5 GB, STATUS went unanswered, SIGTERM was ignored."""
+    from whonetd.run.daemon import Daemon, DaemonOptions
+
+    now = [T0]
+    daemon = Daemon(CONFIG, DaemonOptions(latency_margin_s=0.25), clock=lambda: now[0], env={})
+    frames = straight_drive(4.0)
+    for i, msg in enumerate(frames):
+        if i == len(frames) // 2:
+            daemon._on_frame(wheel(T0 + 86400.0))
+        now[0] = float(msg.timestamp)
+        daemon._on_frame(msg)
+        if i % 50 == 0:
+            daemon.tick()
+    status = daemon.status()
+    assert status["pipeline"]["time_outliers"] == 1
+    assert status["pipeline"]["out_of_order"] == 0 and status["late_frames"] < 5
+    assert status["fixes"] >= 35
