@@ -53,7 +53,6 @@ _ASC_HEADER_END: Final = "no internal events logged\n"
 #: Text read at once in the fast path, then stripped of the dropped lines in one pass.
 BLOCK_CHARS: Final = 1 << 20
 _HEX2: Final = r"[0-9A-Fa-f]{1,2}"
-_EOL: Final = r"(?:\n|\Z)"
 
 
 def _not_kept(keep: Collection[tuple[int, bool]], std: str, ext: str) -> str:
@@ -70,32 +69,34 @@ def _not_kept(keep: Collection[tuple[int, bool]], std: str, ext: str) -> str:
 def _drop_pattern(
     suffix: str, keep: Collection[tuple[int, bool]], header: list[str]
 ) -> re.Pattern[str] | None:
-    """A multi-line pattern matching exactly the well-formed classic data frames of IDs
-    outside ``keep`` that python-can reads without fault; None where no line may be dropped.
+    """A pattern matching (with the newline before it) exactly the well-formed classic data
+    frames of IDs outside ``keep`` that python-can reads without fault; None where no line
+    may be dropped.
 
     Only lines that python-can would turn into a message are matched, so a line with any
     fault still reaches the reader and is counted as in a full parse. The lookaheads refuse
     the kept IDs (in any case, with leading zeros); refusing more than needed only keeps a
-    line, never miscounts.
+    line, never miscounts. Fields are taken as separated by spaces (as python-can, Vector
+    and candump write them): a line with tabs is kept, and python-can reads it.
     """
     if suffix == ".asc":
         text = "".join(header)
         if re.search(r"^\s*base\s+dec\b", text, re.IGNORECASE | re.MULTILINE):
             return None  # decimal IDs and bytes: keep every line
-        not_kept = _not_kept(keep, r"0*{:X}[ \t]", r"0*{:X}x[ \t]")
+        not_kept = _not_kept(keep, r"0*{:X}[ ]", r"0*{:X}x[ ]")
         body = (
-            r"[ \t]*\d+\.\d+[ \t]+\d+[ \t]+" + not_kept + r"[0-9A-Fa-f]{1,8}x?[ \t]+[RT]x"
-            r"[ \t]+d[ \t]+(?:0|"
-            + "|".join(f"{n}(?:[ \t]+{_HEX2}){{{n}}}" for n in range(1, 9))
-            + r")(?:[ \t][^\n]*)?"
+            r"[ ]*\d+\.\d+[ ]+\d+[ ]+" + not_kept + r"[0-9A-Fa-f]{1,8}x?[ ]+[RT]x"
+            r"[ ]+d[ ]+(?:0|"
+            + "|".join(f"{n}(?:[ ]+{_HEX2}){{{n}}}" for n in range(1, 9))
+            + r")(?:[ ][^\n]*)?"
         )
     elif suffix == ".log":
         # python-can tells extended IDs by their length and finds the direction only after
         # exactly one space
         not_kept = _not_kept(keep, "{:03X}#", "{:08X}#")
         body = (
-            r"[ \t]*\(\d+\.\d+\)[ \t]+\S+[ \t]+" + not_kept + r"(?:[0-9A-Fa-f]{3}|[01][0-9A-Fa-f]"
-            r"{7})#(?:[0-9A-Fa-f]{2}){0,8}(?: [RTrt])?[ \t]*"
+            r"[ ]*\(\d+\.\d+\)[ ]+\S+[ ]+" + not_kept + r"(?:[0-9A-Fa-f]{3}|[01][0-9A-Fa-f]"
+            r"{7})#(?:[0-9A-Fa-f]{2}){0,8}(?: [RTrt])?[ ]*"
         )
     elif suffix == ".csv":
         not_kept = _not_kept(keep, "0*{:X},0,", "0*{:X},1,")
@@ -107,7 +108,7 @@ def _drop_pattern(
         columns = _trc_columns(header)
         if columns is None:
             return None
-        not_kept = _not_kept(keep, r"0*{:X}[ \t]", r"0*{:X}[ \t]")
+        not_kept = _not_kept(keep, r"0*{:X}[ ]", r"0*{:X}[ ]")
         token = {
             "N": r"\d+",
             "O": r"\d+\.\d+",
@@ -118,15 +119,17 @@ def _drop_pattern(
         }
         # python-can reads the data column (bytearray.fromhex) only for a DLC above 0, and
         # then it must be there
-        pairs = r"(?:[0-9A-Fa-f]{2}[ \t]*)"
+        pairs = r"(?:[0-9A-Fa-f]{2}[ ]*)"
         body = (
-            r"[ \t]*"
-            + r"[ \t]+".join(token.get(name, r"\S+") for name in columns[:-2])
-            + rf"[ \t]+(?:0(?:[ \t]+{pairs}{{0,8}})?|[1-8][ \t]+{pairs}{{1,8}})[ \t]*"
+            r"[ ]*"
+            + r"[ ]+".join(token.get(name, r"\S+") for name in columns[:-2])
+            + rf"[ ]+(?:0(?:[ ]+{pairs}{{0,8}})?|[1-8][ ]+{pairs}{{1,8}})[ ]*"
         )
     else:
         return None
-    return re.compile(r"^" + body + _EOL, re.MULTILINE)
+    # "\n" first: the search skips to line starts at C speed; a match takes the newline
+    # before the line and leaves the line's own, so the text stays whole
+    return re.compile(r"\n" + body + r"(?=\n|\Z)")
 
 
 def _trc_columns(header: list[str]) -> list[str] | None:
@@ -223,7 +226,8 @@ class _Lines:
         if self._drop is None:
             self._pending.extend(block)
             return True
-        kept, dropped = self._drop.subn("", "".join(block))
+        kept, dropped = self._drop.subn("", "\n" + "".join(block))
+        kept = kept[1:]
         self.dropped += dropped
         self.frame_lines += dropped
         # split at newlines only, as the file's readline does (str.splitlines would also
