@@ -38,6 +38,7 @@ from whonetd.bench.context import (
 )
 from whonetd.bench.procfs import machine_info
 from whonetd.errors import WhonetError
+from whonetd.shell.replay import LogFrames
 
 EXIT_SETUP: Final = 2
 
@@ -53,12 +54,13 @@ class Profile:
     model_calls: int  # timed WhONet steps
     live_s: float  # wall seconds of the live runs at recorded pace
     soak_s: float  # length of the drive whose replay RSS is followed (0 = skipped)
+    memory_s: float  # seconds of log held in memory for the in-memory contenders
 
 
 PROFILES: Final = {
-    "default": Profile("default", 600.0, 3, 3, 3000, 60.0, 3600.0),
-    "quick": Profile("quick", 60.0, 2, 1, 500, 8.0, 0.0),
-    "tiny": Profile("tiny", 8.0, 1, 1, 50, 2.5, 0.0),
+    "default": Profile("default", 600.0, 3, 3, 3000, 60.0, 3600.0, 120.0),
+    "quick": Profile("quick", 60.0, 2, 1, 500, 8.0, 0.0, 30.0),
+    "tiny": Profile("tiny", 8.0, 1, 1, 50, 2.5, 0.0, 8.0),
 }
 
 
@@ -80,16 +82,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         else:
             log, command = simulate_log(workdir, profile.log_s, args.seed, BUS_FRAMES_PER_S)
             source = {"simulated": command}
-        frames = read_frames(log)
-        log_s = float(frames[-1].timestamp) - float(frames[0].timestamp)
         keep = set(Decoder.from_config(config).frame_ids)
-        mapped = sum((m.arbitration_id, m.is_extended_id) in keep for m in frames)
-        source.update(frames=len(frames), log_s=log_s, mapped_share=mapped / len(frames))
-        progress(args, f"{len(frames)} frames, {log_s:.0f} s; replay, whole processes")
+        count = mapped = 0
+        first = last = 0.0
+        for msg in LogFrames(log):
+            first = float(msg.timestamp) if count == 0 else first
+            last = float(msg.timestamp)
+            count += 1
+            mapped += (msg.arbitration_id, msg.is_extended_id) in keep
+        if count == 0:
+            raise BenchError(f"{log}: no readable frame in the log")
+        log_s = last - first
+        source.update(frames=count, log_s=log_s, mapped_share=mapped / count)
+        progress(args, f"{count} frames, {log_s:.0f} s; replay, whole processes")
         replay = throughput.processes(
-            log, len(frames), config, args.config, model_arg, profile.replay_reps, args.python
+            log, count, config, args.config, model_arg, profile.replay_reps, args.python
         )
-        progress(args, "in memory")
+        frames = read_frames(log, profile.memory_s)
+        progress(args, f"in memory: the first {len(frames)} frames")
         corrector = build_corrector(config)
         memory = throughput.in_memory(
             frames, config, corrector, peer_database(config), profile.rounds

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Final
 
@@ -61,9 +62,14 @@ def simulate_log(
     return path, command + f" -o {path.name}"
 
 
-def read_frames(path: Path) -> list[can.Message]:
-    """Every frame of the log, in memory (a full parse: no frame dropped)."""
-    frames = list(LogFrames(path))
+def read_frames(path: Path, max_log_s: float = math.inf) -> list[can.Message]:
+    """The log's frames of its first ``max_log_s`` seconds, in memory (a full parse: no
+    frame dropped; a whole bus takes about 0.5 kB of memory a frame)."""
+    frames: list[can.Message] = []
+    for msg in LogFrames(path):
+        if frames and float(msg.timestamp) - float(frames[0].timestamp) > max_log_s:
+            break
+        frames.append(msg)
     if not frames:
         raise BenchError(f"{path}: no readable frame in the log")
     return frames
