@@ -134,6 +134,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cpu_percent_of_core": daemon["cpu_percent_of_core"],
         "peer_cpu_percent_of_core": bare["cpu_percent_of_core"],
         "ratio_cpu_to_peer": _ratio(daemon["cpu_percent_of_core"], bare["cpu_percent_of_core"]),
+        "cpu_percent_of_core_at_log_rate": daemon["cpu_percent_of_core_at_log_rate"],
+        "peer_cpu_percent_of_core_at_log_rate": bare["cpu_percent_of_core_at_log_rate"],
+        "ratio_cpu_per_frame_to_peer": _ratio(
+            daemon["cpu_us_per_bus_frame"], bare["cpu_us_per_bus_frame"]
+        ),
         "rss_mb": daemon["rss_mb"],
         "model_step_us": step["onnx_us"],
         "model_step_numpy_us": step.get("numpy_us"),
@@ -198,6 +203,12 @@ def summary_table(r: dict[str, Any]) -> str:
         ("live CPU, % of one core: whonetd", _fmt(r["cpu_percent_of_core"], ".1f")),
         ("live CPU, % of one core: bare loop", _fmt(r["peer_cpu_percent_of_core"], ".1f")),
         ("  ratio whonetd / bare", _fmt(r["ratio_cpu_to_peer"], ".2f")),
+        (
+            "live CPU per frame x log rate: whonetd / bare",
+            f"{_fmt(r['cpu_percent_of_core_at_log_rate'], '.1f')} / "
+            f"{_fmt(r['peer_cpu_percent_of_core_at_log_rate'], '.1f')} % "
+            f"(ratio {_fmt(r['ratio_cpu_per_frame_to_peer'], '.2f')})",
+        ),
         ("latency p50 / p99 (to socket write)", _ms(d["latency_write"])),
         ("  bare loop's receive p50 / p99", _ms(b["receive_latency"])),
         ("  cold start (first second)", f"{d['cold_start_max_ms']:.1f} ms"),

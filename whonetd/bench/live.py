@@ -227,10 +227,17 @@ async def _daemon_async(spec: dict[str, Any]) -> dict[str, Any]:
         )
 
     sample()
+    await asyncio.sleep(IDLE_S)  # the bench feeds nothing yet: the daemon idle
+    sample()
     while not done.is_set() and not task.done():
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(done.wait(), interval)
         sample()
+    deadline = time.monotonic() + LIVE_GRACE_S  # a daemon behind the feed catches up
+    while daemon.pipeline.decoder.counters.frames < spec["mapped"] and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(FLUSH_S)
+    sample()
     machine = machine_load(ticks0, machine_ticks())
     server_stats = daemon.server.stats()
     bus = daemon.bus.counters
@@ -331,6 +338,7 @@ def daemon_run(
             "channel": path,
             "seconds": seconds,
             "max_log_s": seconds * speed,
+            "mapped": int(feed.mapped.sum()),
             "socket": str(workdir / "fix.sock"),
             "out": str(workdir / "result.json"),
         }
@@ -346,7 +354,7 @@ def daemon_run(
             _ready(proc, "daemon side")
             client = _Client(_watch(spec["socket"]))
             client.start()
-            time.sleep(IDLE_S)
+            time.sleep(IDLE_S + 0.5)
             sent = send(master, feed, speed)
             time.sleep(FLUSH_S)
             assert proc.stdin is not None
@@ -385,21 +393,22 @@ def _quantiles_ms(values: np.ndarray, t_fix: np.ndarray) -> dict[str, Any]:
     }
 
 
-def _window(samples: Sequence[dict[str, Any]], t_first: float, t_last: float) -> dict[str, Any]:
-    """CPU % of one core and RSS start/middle/end between warm-up and the last frame."""
+def _window(samples: Sequence[dict[str, Any]], t_first: float) -> dict[str, Any]:
+    """CPU % of one core and RSS start/middle/end between warm-up and the last frame taken."""
     warm = next((s for s in samples if s["t"] >= t_first + WARMUP_S), samples[-1])
-    end = next((s for s in samples if s["t"] >= t_last), samples[-1])
+    end = next((s for s in samples if s["frames"] >= samples[-1]["frames"]), samples[-1])
     wall = end["t"] - warm["t"]
     middle = min(samples, key=lambda s: abs(s["t"] - (warm["t"] + end["t"]) / 2))
-    idle = [s for s in samples if s["t"] <= t_first]
+    idle = samples[:2]  # the two readings around the idle spell before the feed
     idle_cpu = (
-        100.0 * (idle[-1]["cpu_s"] - idle[0]["cpu_s"]) / (idle[-1]["t"] - idle[0]["t"])
-        if len(idle) >= 2 and idle[-1]["t"] > idle[0]["t"]
+        100.0 * (idle[1]["cpu_s"] - idle[0]["cpu_s"]) / (idle[1]["t"] - idle[0]["t"])
+        if len(idle) == 2 and idle[1]["t"] > idle[0]["t"] and idle[1]["frames"] == 0
         else None
     )
     return {
         "cpu_percent_of_core": 100.0 * (end["cpu_s"] - warm["cpu_s"]) / wall if wall > 0 else None,
         "cpu_window_s": wall,
+        "cpu_window": [warm["frames"], end["cpu_s"] - warm["cpu_s"]],
         "cpu_idle_percent_of_core": idle_cpu,
         "rss_mb": {
             "start": warm["rss_mb"],
@@ -425,7 +434,7 @@ def _daemon_figures(
     published = np.asarray(result.pop("published"))
     got = np.zeros_like(fix_t)
     got[: min(len(got), len(received))] = received[: len(got)]
-    t_first, t_last = float(sent["written"][0]), float(sent["written"][-1])
+    t_first = float(sent["written"][0])
     closed = (closing > fix_t) & (closing > 0)
     warm = closed & (closing >= t_first + WARMUP_S)
     out = {
@@ -440,11 +449,34 @@ def _daemon_figures(
         "latency_client": _quantiles_ms((got - closing)[warm & (got > 0)], fix_t[warm]),
         "latency_publish": _quantiles_ms((published - closing)[warm], fix_t[warm]),
         "cold_start_max_ms": float(np.max((written - closing)[closed & ~warm], initial=0) * 1e3),
-        **_window(result["samples"], t_first, t_last),
+        **_window(result["samples"], t_first),
         **{k: v for k, v in result.items() if k != "samples"},
         "samples": result["samples"],
     }
+    out.update(cpu_per_frame(feed, sent["written"], *out.pop("cpu_window")))
     return out
+
+
+def cpu_per_frame(
+    feed: Feed, written: np.ndarray, mapped_done: int, cpu_s: float
+) -> dict[str, Any]:
+    """CPU per bus frame after the first ``mapped_done`` mapped frames (all of them taken
+    by the end of the span), and what it makes at the log's own rate.
+
+    On a busy machine a process gets the share of a core the scheduler grants and falls
+    behind the feed, so its CPU % is capped; its CPU time per frame is not, and times the
+    log's frame rate it is the share of a core the recorded pace needs.
+    """
+    after = np.flatnonzero(feed.mapped)
+    start = int(after[mapped_done]) + 1 if mapped_done < len(after) else len(feed)
+    frames = len(feed) - start
+    rate = len(feed) / float(feed.rel_s[-1]) if len(feed) > 1 and feed.rel_s[-1] > 0 else 0.0
+    us = 1e6 * cpu_s / frames if frames else None
+    return {
+        "cpu_us_per_bus_frame": us,
+        "cpu_percent_of_core_at_log_rate": None if us is None else us * rate / 1e4,
+        "log_frames_per_s": rate,
+    }
 
 
 def bare_run(
@@ -456,13 +488,13 @@ def bare_run(
     workdir = Path(tempfile.mkdtemp(prefix="whonet-bench-bare-"))
     master, slave, path = open_line()
     mapped = int(feed.mapped.sum())
-    warm_frames = int(np.searchsorted(feed.rel_s[feed.mapped], WARMUP_S))
+    warm_frames = max(1, int(np.searchsorted(feed.rel_s[feed.mapped], WARMUP_S)))
     try:
         spec = {
             "channel": path,
             "can_filters": bus_filters(sorted(keep)),
             "frames": mapped,
-            "warm_frames": max(1, warm_frames),
+            "warm_frames": warm_frames,
             "out": str(workdir / "bare.json"),
         }
         spec_path = workdir / "spec.json"
@@ -498,6 +530,7 @@ def bare_run(
         "mapped_fed": mapped,
         "cpu_percent_of_core": 100.0 * (c1 - c0) / (t1 - t0) if t1 > t0 else None,
         "cpu_window_s": t1 - t0,
+        **cpu_per_frame(feed, np.asarray(sent["written"]), warm_frames, c1 - c0),
         "receive_latency": _quantiles_ms(lat, rel[rel >= WARMUP_S]),
         "feed_late_max_ms": sent["late_max_ms"],
     }
