@@ -7,7 +7,7 @@ import pytest
 
 from whonetd.core.layout import BIN_S
 from whonetd.core.samples import WheelSpeeds
-from whonetd.core.window import Window, grid_index
+from whonetd.core.window import Window, correctable, grid_index
 
 T0 = 1765533600.0
 
@@ -66,3 +66,24 @@ def test_lost_frames_repeat_the_last_bin_and_too_many_invalidate_the_second() ->
     second = closed_few[1].features
     assert second[2] == second[3] == second[1], "empty bins hold the last value"
     assert closed_many[2].valid
+
+
+def test_correctable_needs_seq_len_valid_seconds_in_a_row() -> None:
+    valid = np.array([1, 1, 1, 0, 1, 1, 1, 1], dtype=bool)
+    assert correctable(valid, 1).tolist() == valid.tolist()
+    assert correctable(valid, 3).tolist() == [0, 0, 1, 0, 0, 0, 1, 1]
+    follows = np.ones(8, dtype=bool)
+    follows[6] = False  # a gap before second 6: its history is not the seconds before it
+    assert correctable(valid, 3, follows).tolist() == [0, 0, 1, 0, 0, 0, 0, 0]
+    assert correctable(valid[:2], 3).tolist() == [0, 0]
+
+
+def test_the_daemons_window_gives_no_steps_after_an_invalid_second() -> None:
+    times = T0 + np.arange(0, 6.0 + 1e-9, 0.02) + 0.005
+    rel = times - T0
+    lossy = times[~((rel > 1.2) & (rel <= 1.8))]  # second 2 invalid
+    closed = _feed(Window(T0, seq_len=2), lossy, lambda t: 10.0 * t)
+    assert [c.valid for c in closed] == [True, False, True, True, True, True]
+    assert [c.steps is not None for c in closed] == [False, False, False, True, True, True]
+    flags = correctable(np.array([c.valid for c in closed]), 2)
+    assert flags.tolist() == [c.steps is not None for c in closed], "the evaluator's rule"

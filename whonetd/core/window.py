@@ -38,11 +38,32 @@ def grid_index(t: float, t0: float, step_s: float) -> int:
     return math.ceil((t - t0 - GRID_EPS_S) / step_s)
 
 
+def correctable(valid: np.ndarray, seq_len: int, follows: np.ndarray | None = None) -> np.ndarray:
+    """Which seconds the model corrects: the one rule of the trainer, evaluator and daemon.
+
+    Second ``j`` is corrected when it and the ``seq_len - 1`` seconds before it are all
+    ``valid`` and each follows the one before without a gap (``follows[i]``: second ``i``
+    directly follows second ``i - 1``; None when they all do). The first ``seq_len - 1``
+    seconds never are: the model needs that much history.
+    """
+    flags = np.asarray(valid, dtype=bool)
+    out = np.zeros(len(flags), dtype=bool)
+    if len(flags) < seq_len:
+        return out
+    ok = np.lib.stride_tricks.sliding_window_view(flags, seq_len).all(axis=1)
+    if follows is not None and seq_len > 1:
+        links = np.asarray(follows, dtype=bool)[1:]
+        ok &= np.lib.stride_tricks.sliding_window_view(links, seq_len - 1).all(axis=1)
+    out[seq_len - 1 :] = ok
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class ClosedSecond:
     """One whole second ``index`` s after t0: its 40 features (rad/s), the integral of the
     mean rear angular speed over it (rad), whether it is fit for the model, and the last
-    ``seq_len`` seconds as the model's [seq_len, 40] input (None until there are enough)."""
+    ``seq_len`` seconds as the model's [seq_len, 40] input (None unless :func:`correctable`
+    says the second is corrected)."""
 
     index: int
     features: np.ndarray
@@ -64,6 +85,7 @@ class Window:
         self._empty = 0
         self._seen_any = False
         self._seconds: deque[np.ndarray] = deque(maxlen=max(1, seq_len))
+        self._valid: deque[bool] = deque(maxlen=max(1, seq_len))
         self.seq_len = max(1, seq_len)
         self.empty_bins = 0
         self.jumps = 0  # gaps longer than MAX_WALK_S jumped over
@@ -145,7 +167,9 @@ class Window:
         valid = self._seen_any and self._empty <= MAX_EMPTY_BINS
         self._empty = 0
         self._seconds.append(features)
+        self._valid.append(valid)
         rear_sum = features[_RL].sum() + features[_RR].sum()
         rear = float(rear_sum * 0.5 * BIN_S)
-        steps = np.stack(self._seconds) if len(self._seconds) == self.seq_len else None
+        fit = valid and correctable(np.fromiter(self._valid, bool), self.seq_len)[-1]
+        steps = np.stack(self._seconds) if fit else None
         return ClosedSecond(b // BINS_PER_SECOND, features, rear, valid, steps)

@@ -41,6 +41,7 @@ import numpy as np
 
 from whonetd.config import Config, default_config_path, load_config
 from whonetd.core.layout import FEATURES
+from whonetd.core.window import correctable
 from whonetd.errors import ConfigError, LogError, WhonetError
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
@@ -294,18 +295,14 @@ class Manifests:
 def whonet_corrections(log: EvalLog, corrector: Any) -> np.ndarray:
     """The model's correction of each second (m); 0 without ``seq_len`` valid seconds of history.
 
-    A second is corrected when it and the ``seq_len - 1`` seconds before it were closed
-    with valid wheel data, as in training; earlier seconds (the start of a log, after a gap)
-    get no correction, as the daemon gives none before its window fills.
+    A second is corrected when :func:`whonetd.core.window.correctable` says so (it and the
+    ``seq_len - 1`` seconds before it closed with valid wheel data), the rule the trainer
+    and the daemon use; other seconds (the start of a log, after a gap) get no correction.
     """
     n, seq = len(log), int(corrector.seq_len)
     out = np.zeros(n, dtype=np.float64)
     ok = log.present & log.valid & np.isfinite(log.features).all(axis=1)
-    if n < seq:
-        return out
-    has = np.zeros(n, dtype=bool)
-    has[seq - 1 :] = np.lib.stride_tricks.sliding_window_view(ok, seq).all(axis=1)
-    ends = np.flatnonzero(has)
+    ends = np.flatnonzero(correctable(ok, seq))
     offsets = np.arange(-seq + 1, 1)
     for start in range(0, len(ends), BATCH):
         chunk = ends[start : start + BATCH]

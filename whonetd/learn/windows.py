@@ -11,6 +11,7 @@ from typing import Final
 import numpy as np
 
 from whonetd.core.layout import FEATURES
+from whonetd.core.window import correctable
 from whonetd.learn.labels import Drive
 
 BLOCK_S: Final = 60  # validation blocks of a single log, seconds
@@ -27,11 +28,6 @@ class TrainingSet:
     drive: np.ndarray  # (M,) index of the drive each window came from
     seconds: int = 0  # usable seconds (labels) in these drives
     drives: int = 0
-
-
-def sliding_all(flags: np.ndarray, width: int) -> np.ndarray:
-    """``out[j]`` = all of ``flags[j : j + width]`` (length ``len(flags) - width + 1``)."""
-    return np.lib.stride_tricks.sliding_window_view(flags, width).all(axis=1)
 
 
 def build_training_set(
@@ -56,11 +52,7 @@ def build_training_set(
         seconds += int(drive.usable.sum())
         if n < seq_len:
             continue
-        # the window's seconds are all valid and follow each other without a gap
-        history_ok = np.zeros(n, dtype=bool)
-        history_ok[seq_len - 1 :] = sliding_all(drive.valid, seq_len)
-        if seq_len > 1:
-            history_ok[seq_len - 1 :] &= sliding_all(drive.contiguous[1:], seq_len - 1)
+        history_ok = correctable(drive.valid, seq_len, drive.contiguous)
         ends = np.flatnonzero(drive.usable & history_ok)
         if len(ends) == 0:
             continue
