@@ -21,8 +21,9 @@ from whonetd.bench import bench, modelstep
 from whonetd.bench.context import resolve_config
 from whonetd.bench.procfs import rss_mb
 from whonetd.core.layout import FEATURES
-from whonetd.core.model import Sidecar, load_model
+from whonetd.core.model import Sidecar
 from whonetd.run.app import build_corrector
+from whonetd.shell.loaders import load_model
 
 CONTRACT_KEYS = (
     "pipeline_frames_per_s",

@@ -8,15 +8,15 @@ import pytest
 from helpers import PACKAGED_CONFIG, REFERENCE_CONFIG, REFERENCE_DBC, write_config
 
 from whonetd.config import default_config_path, load_config
-from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError
 from whonetd.run.cli import main
+from whonetd.shell.loaders import load_decoder
 
 
 def _error(tmp_path: Path, text: str) -> str:
     path = write_config(tmp_path / "bad.toml", text)
     with pytest.raises(ConfigError) as info:
-        Decoder.from_config(load_config(path))
+        load_decoder(load_config(path))
     return str(info.value)
 
 
@@ -25,7 +25,7 @@ def test_packaged_default_config_loads_and_maps_every_role() -> None:
     assert config.can.dbc == (REFERENCE_DBC.resolve(),)
     assert config.model is not None and config.model.name == "whonet.onnx"
     assert config.output.socket is None, "replay must need no privileges"
-    decoder = Decoder.from_config(config)
+    decoder = load_decoder(config)
     assert decoder.frame_ids == [(0xB0, False), (0xB1, False), (0x3C0, False), (0x3C1, False)]
 
 

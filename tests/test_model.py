@@ -10,15 +10,9 @@ import numpy as np
 import pytest
 
 from whonetd.core.layout import FEATURES
-from whonetd.core.model import (
-    NUMPY_NETS,
-    NumpyCorrector,
-    PhysicsOnly,
-    Sidecar,
-    load_model,
-    parameter_count,
-)
+from whonetd.core.model import NUMPY_NETS, NumpyCorrector, PhysicsOnly, Sidecar, parameter_count
 from whonetd.errors import ModelError
+from whonetd.shell.loaders import load_model
 
 onnx = pytest.importorskip("onnx")
 

@@ -21,11 +21,11 @@ from test_live import Sender, make_daemon, parked_nmea, running, watching
 
 from whonetd.config import RecordConfig, load_config
 from whonetd.core.samples import GnssFix
-from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError
 from whonetd.run import cli
 from whonetd.run.app import build_pipeline
 from whonetd.shell.gnss import Backoff
+from whonetd.shell.loaders import load_decoder
 from whonetd.shell.record import RETRY_S, GnssEncoder, Recorder, open_private, replay_config
 from whonetd.shell.replay import LogFrames
 
@@ -113,7 +113,7 @@ def test_age_rotation_follows_frame_time(tmp_path: Path) -> None:
 def test_gnss_encoded_as_reference_frames_decodes_back(tmp_path: Path) -> None:
     encoder = GnssEncoder()
     config = replay_config(load_config(gpsd_config(tmp_path)))
-    decoder = Decoder.from_config(config)
+    decoder = load_decoder(config)
     moving = GnssFix(
         T0, 52.4068123, -1.5197456, fix_type=2, hdop=0.9, speed_mps=13.9, course_deg=87.5
     )
@@ -254,8 +254,8 @@ def record_like_the_daemon(
     """
     from whonetd.run.daemon import live_config
 
-    live = Decoder.from_config(live_config(config))  # gpsd: wheels and yaw only
-    gnss = Decoder.from_config(replay_config(config))
+    live = load_decoder(live_config(config))  # gpsd: wheels and yaw only
+    gnss = load_decoder(replay_config(config))
     rec = Recorder(RecordConfig(dir=directory, file_s=file_s), live.frame_ids, gnss=True)
     for msg in drive_frames:
         if msg.arbitration_id in (0x3C0, 0x3C1):

@@ -15,6 +15,7 @@ from helpers import FORD_DBC, REFERENCE_CONFIG, REFERENCE_DBC, T0, encode, write
 from whonetd.config import load_config
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
 from whonetd.core.signals import Decoder
+from whonetd.shell.loaders import load_decoder
 
 # The contract's table (section 3), typed in independently of dbc/whonet.dbc:
 # (message, id, [(signal, start, length, signed, scale, unit, min, max)]).
@@ -82,7 +83,7 @@ def _contract_db() -> Database:
 
 
 def _decoder(tmp_path: Path, text: str = REFERENCE_CONFIG) -> Decoder:
-    return Decoder.from_config(load_config(write_config(tmp_path / "c.toml", text)))
+    return load_decoder(load_config(write_config(tmp_path / "c.toml", text)))
 
 
 def _frame(db: Database, name: str, t: float, **values: float) -> can.Message:

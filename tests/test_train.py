@@ -10,7 +10,7 @@ import pytest
 
 from whonetd.core.geodesy import WGS84
 from whonetd.core.layout import FEATURES
-from whonetd.core.model import NUMPY_NETS, load_model, parameter_count
+from whonetd.core.model import NUMPY_NETS, parameter_count
 from whonetd.learn.labels import (
     RADIUS_TRIM_M,
     drive_from_arrays,
@@ -19,6 +19,7 @@ from whonetd.learn.labels import (
     gnss_displacement,
 )
 from whonetd.learn.windows import build_training_set, feature_range, normalise, split_drives
+from whonetd.shell.loaders import load_model
 
 TRUE_RADIUS_M = 0.305
 

@@ -66,8 +66,8 @@ PROFILES: Final = {
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """All phases; the result dict of the JSON file."""
-    from whonetd.core.signals import Decoder
     from whonetd.run.app import build_corrector
+    from whonetd.shell.loaders import load_decoder
 
     profile = PROFILES["tiny" if args.tiny else "quick" if args.quick else "default"]
     config, model_note = resolve_config(args.config, args.model)
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         else:
             log, command = simulate_log(workdir, profile.log_s, args.seed, BUS_FRAMES_PER_S)
             source = {"simulated": command}
-        keep = set(Decoder.from_config(config).frame_ids)
+        keep = set(load_decoder(config).frame_ids)
         count = mapped = 0
         first = last = 0.0
         for msg in LogFrames(log):

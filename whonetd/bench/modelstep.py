@@ -23,32 +23,26 @@ from whonetd.core.model import (
     PhysicsOnly,
     Sidecar,
 )
-from whonetd.core.pipeline import Pipeline
-from whonetd.core.signals import Decoder
+from whonetd.core.pipeline import Observer
 from whonetd.core.window import ClosedSecond
+from whonetd.run.app import build_pipeline
 
 #: Model step calls timed before the timed ones (caches, lazy allocations).
 MODEL_WARMUP_CALLS: Final = 50
 #: Stand-in network when no model is shipped: the shipped recipe's architecture.
 STANDIN_ARCH: Final = ("rnn", 72, 2)
-#: ONNX gate blocks back to torch order (inverse of whonetd.learn.train's torch -> ONNX order).
+#: ONNX gate blocks back to torch order (inverse of whonetd.learn.export's torch -> ONNX order).
 _ONNX_TO_TORCH: Final = {"rnn": (0,), "gru": (1, 0, 2), "lstm": (0, 2, 3, 1)}
 
 
-class _SecondsSeen:
+class _SecondsSeen(Observer):
     """Pipeline observer keeping the model inputs of the drive's closed seconds."""
 
     def __init__(self, limit: int) -> None:
         self.limit = limit
         self.steps: list[np.ndarray] = []
 
-    def on_step(self, step: Any) -> None:
-        """Not needed."""
-
-    def on_gnss(self, fix: Any, fused: bool) -> None:
-        """Not needed."""
-
-    def on_second(self, second: ClosedSecond) -> None:
+    def on_second(self, second: ClosedSecond, heading_deg: float) -> None:
         """Keep a copy of a valid second's ``[seq_len, 40]`` input."""
         if second.valid and second.steps is not None and len(self.steps) < self.limit:
             self.steps.append(np.array(second.steps, dtype=np.float32))
@@ -61,13 +55,7 @@ def drive_windows(
     seen = _SecondsSeen(limit)
     standin = PhysicsOnly()
     standin.seq_len = seq_len
-    pipeline = Pipeline(
-        Decoder.from_config(config),
-        corrector=standin,
-        wheel_radius_m=config.vehicle.wheel_radius_m,
-        track_width_m=config.vehicle.track_width_m,
-        observer=seen,
-    )
+    pipeline = build_pipeline(config, corrector=standin, observer=seen)
     for msg in frames:
         pipeline.feed(msg)
         if len(seen.steps) >= limit:

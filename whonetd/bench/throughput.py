@@ -24,7 +24,8 @@ from whonetd.bench.procfs import rss_mb
 from whonetd.config import Config
 from whonetd.core.model import Corrector, PhysicsOnly
 from whonetd.core.pipeline import Pipeline
-from whonetd.core.signals import Decoder, load_databases
+from whonetd.core.signals import Decoder
+from whonetd.shell.loaders import load_databases
 
 #: How often a replaying process's RSS is read (s).
 RSS_EVERY_S: Final = 0.25

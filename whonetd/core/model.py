@@ -13,8 +13,9 @@ the training loss is flat there and the network's output drifts (+25 mm on the s
 model); 0 is as good on the training labels (MAE 0.0687 m vs 0.0705 for the network's
 output) and exact when parked, so a car waiting at a light through an outage does not creep.
 
-Only :func:`load_model` touches files (path -> bytes); everything below it parses bytes and
-computes. Run time needs numpy and onnxruntime only, never torch or the onnx package.
+Nothing here touches files: :func:`whonetd.shell.loaders.load_model` reads the pair and
+hands :func:`corrector_from_bytes` the bytes and the sidecar's text. Run time needs numpy
+and onnxruntime only, never torch or the onnx package.
 """
 
 from __future__ import annotations
@@ -504,36 +505,6 @@ def corrector_from_bytes(
                 wheel_radius_m,
             )
     return corrector
-
-
-def load_model(path: Path, *, wheel_radius_m: float) -> OnnxCorrector:
-    """Load ``MODEL.onnx`` and its ``MODEL.json``; ModelError naming the file and the fault.
-
-    Warns (logging) when the sidecar's ``radius_m`` is more than 5 % from ``wheel_radius_m``.
-    """
-    path = Path(path)
-    side = sidecar_path(path)
-    try:
-        onnx_bytes = path.read_bytes()
-    except FileNotFoundError as err:
-        raise ModelError(f"{path}: model file not found") from err
-    except OSError as err:
-        raise ModelError(f"{path}: cannot read model: {err.strerror or err}") from err
-    try:
-        sidecar_text = side.read_text(encoding="utf-8")
-    except FileNotFoundError as err:
-        raise ModelError(
-            f"{side}: model sidecar not found (every MODEL.onnx needs its MODEL.json)"
-        ) from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise ModelError(f"{side}: cannot read model sidecar: {err}") from err
-    return corrector_from_bytes(
-        onnx_bytes,
-        sidecar_text,
-        source=str(path),
-        sidecar_source=str(side),
-        wheel_radius_m=wheel_radius_m,
-    )
 
 
 # ---------------------------------------------------------------------------------------------

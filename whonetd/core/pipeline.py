@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Final, Protocol
+from typing import Any, Final
 
 from can import Message
 
@@ -69,14 +69,19 @@ class Outage:
         return self.start_s <= t < self.start_s + self.duration_s
 
 
-class Observer(Protocol):
-    """Sees the pipeline's intermediate results (the trainer and evaluator record them)."""
+class Observer:
+    """Sees the pipeline's intermediate results (the trainer and evaluator record them).
+
+    Every hook does nothing here: an observer overrides the ones it needs, and is handed
+    what it needs as arguments, never the pipeline itself.
+    """
 
     def on_step(self, step: OdometryStep) -> None:
         """An odometry step was dead-reckoned."""
 
-    def on_second(self, second: ClosedSecond) -> None:
-        """A whole second of wheel speeds closed (before its correction is applied)."""
+    def on_second(self, second: ClosedSecond, heading_deg: float) -> None:
+        """A whole second of wheel speeds closed (before its correction is applied);
+        ``heading_deg`` is the filter's heading then (clockwise from north, NaN unknown)."""
 
     def on_gnss(self, fix: GnssFix, fused: bool) -> None:
         """A GNSS fix reached the filter; ``fused`` tells whether it was used."""
@@ -134,7 +139,7 @@ class Pipeline:
         observer: Observer | None = None,
     ) -> None:
         self.decoder = decoder
-        self.observer = observer
+        self.observer = observer if observer is not None else Observer()
         self.model_name = "none"  # the model file's name, for ?STATUS;
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
@@ -320,8 +325,7 @@ class Pipeline:
         self._pending_gyro = step.gyro
         self._pending_end_t = step.t
         self._speed_mps = step.speed_mps
-        if self.observer is not None:
-            self.observer.on_step(step)
+        self.observer.on_step(step)
 
     def _flush(self) -> None:
         """Hand the odometry accumulated since the last flush to the filter as one step.
@@ -361,8 +365,8 @@ class Pipeline:
 
     def _correct(self, second: ClosedSecond) -> None:
         """Apply WhONet's correction of one closed second to the filter."""
-        if self.observer is not None:
-            self.observer.on_second(second)
+        heading = self.filter.track_deg if self.filter.heading_known else math.nan
+        self.observer.on_second(second, heading)
         self._corrected_last = False
         if isinstance(self.corrector, PhysicsOnly):
             return
@@ -399,8 +403,7 @@ class Pipeline:
         sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
         result = self.filter.update_position(east, north, sigma)
         fused = result in (UpdateResult.ACCEPTED, UpdateResult.INITIALISED)
-        if self.observer is not None:
-            self.observer.on_gnss(fix, fused)
+        self.observer.on_gnss(fix, fused)
         if fused:
             self.counters.gnss_fused += 1
             self._last_fused_rel = t_rel

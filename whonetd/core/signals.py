@@ -1,15 +1,15 @@
-"""From CAN frames to samples: DBC loading, the role mapping and unit conversion.
+"""From CAN frames to samples: DBC parsing, the role mapping and unit conversion.
 
 The mapping is compiled once (cantools ``refresh()`` style): a dict from frame ID to the
 cantools message and the roles it carries, so a frame with any other ID is dropped by one
 dict lookup before any decoding. Bad frames are counted, never raised.
+The DBC files themselves are read by :mod:`whonetd.shell.loaders`; this module parses text.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -53,18 +53,6 @@ _GNSS_SPEED_UNITS: Final = {
     "kt": KNOT_TO_MPS,
     "mph": MPH_TO_MPS,
 }
-
-
-def load_databases(paths: Iterable[Path]) -> list[tuple[Path, cantools.database.can.Database]]:
-    """Load each DBC file; one that fails strict parsing is loaded leniently with a warning."""
-    loaded = []
-    for path in paths:
-        try:
-            raw = path.read_bytes()
-        except OSError as err:
-            raise DbcError(f"{path}: cannot read DBC: {err.strerror or err}") from None
-        loaded.append((path, parse_dbc(decode_dbc(raw), path)))
-    return loaded
 
 
 def decode_dbc(raw: bytes) -> str:
@@ -173,13 +161,6 @@ class Decoder:
         self._lat: tuple[float, float] | None = None
         self._lon: tuple[float, float] | None = None
         self._status: dict[str, tuple[float, float]] = {}
-
-    @classmethod
-    def from_config(cls, config: Config) -> Decoder:
-        """Load the config's DBC files and compile the mapping."""
-        if not config.can.dbc:
-            raise ConfigError(f"{config.label}: [can] dbc: no DBC file given")
-        return cls(config, load_databases(config.can.dbc))
 
     @property
     def frame_ids(self) -> list[tuple[int, bool]]:

@@ -984,7 +984,7 @@ def _json_ready(value: Any) -> Any:
 
 def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     """Evaluate the logs, write the report; return the report's JSON document."""
-    from whonetd.core.model import load_model
+    from whonetd.shell.loaders import load_model
 
     config_path: Path = args.config or default_config_path()
     config = load_config(config_path)

@@ -17,14 +17,16 @@ from typing import Final
 import numpy as np
 
 from whonetd.config import Config
-from whonetd.core.layout import FEATURES
+from whonetd.core.layout import BINS_PER_SECOND, FEATURES
 from whonetd.core.model import PhysicsOnly
 from whonetd.core.odometry import OdometryStep
-from whonetd.core.pipeline import Pipeline
+from whonetd.core.pipeline import Observer
 from whonetd.core.samples import GnssFix
 from whonetd.core.signals import Decoder
 from whonetd.core.window import ClosedSecond
 from whonetd.errors import LogError
+from whonetd.run.app import build_pipeline
+from whonetd.shell.loaders import load_decoder
 from whonetd.shell.record import replay_config
 from whonetd.shell.replay import LogFrames
 
@@ -66,11 +68,10 @@ class LogSeconds:
         return len(self.t_end)
 
 
-class _Recorder:
+class _Recorder(Observer):
     """Pipeline observer collecting the per-second record."""
 
-    def __init__(self, pipeline: Pipeline) -> None:
-        self.pipeline = pipeline
+    def __init__(self) -> None:
         self.seconds: list[ClosedSecond] = []
         self.headings: list[float] = []
         self.dpsi: list[float] = []
@@ -88,16 +89,14 @@ class _Recorder:
         self._ds_acc += step.ds_m
         self.gyro = self.gyro or step.gyro
 
-    def on_second(self, second: ClosedSecond) -> None:
-        flt = self.pipeline.filter
-        end = flt.track_deg if flt.heading_known else math.nan
+    def on_second(self, second: ClosedSecond, heading_deg: float) -> None:
         self.seconds.append(second)
-        self.headings.append(_mid_angle_deg(self._heading_start, end))
+        self.headings.append(_mid_angle_deg(self._heading_start, heading_deg))
         self.dpsi.append(self._dpsi_acc)
         self.ds.append(self._ds_acc)
         self._dpsi_acc = 0.0
         self._ds_acc = 0.0
-        self._heading_start = end
+        self._heading_start = heading_deg
 
     def on_gnss(self, fix: GnssFix, fused: bool) -> None:
         self.gnss_t.append(fix.t)
@@ -123,21 +122,18 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
     """
     config = replay_config(config)
     frames = LogFrames(path)
-    decoder = decoder or Decoder.from_config(config)
+    decoder = decoder or load_decoder(config)
     frames.keep = decoder.frame_ids  # the fast path: unmapped frames never become messages
-    pipeline = Pipeline(
-        decoder,
+    recorder = _Recorder()
+    # Fixes on the bins' grid whatever the config's output rate, so that a model's labels
+    # do not depend on how often the daemon that recorded the log published.
+    pipeline = build_pipeline(
+        config,
+        decoder=decoder,
         corrector=PhysicsOnly(),
-        wheel_radius_m=config.vehicle.wheel_radius_m,
-        track_width_m=config.vehicle.track_width_m,
-        antenna_forward_m=config.vehicle.antenna_forward_m,
-        odometry_axle=config.vehicle.odometry_axle,
-        wheelbase_m=config.vehicle.wheelbase_m,
-        calibrate=config.calibrate,
-        rate_hz=10.0,
+        rate_hz=BINS_PER_SECOND,
+        observer=recorder,
     )
-    recorder = _Recorder(pipeline)
-    pipeline.observer = recorder
     for msg in frames:
         pipeline.feed(msg)
     pipeline.finish()

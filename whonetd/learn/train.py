@@ -30,7 +30,6 @@ from whonetd.core.model import (
     ARCHITECTURES,
     TARGETS,
     Sidecar,
-    load_model,
     sidecar_path,
 )
 from whonetd.errors import WhonetError
@@ -52,6 +51,7 @@ from whonetd.learn.windows import (
     normalise,
     split_drives,
 )
+from whonetd.shell.loaders import load_model
 
 LOG = logging.getLogger(__name__)
 

@@ -18,10 +18,11 @@ from typing import Any, Final
 from whonetd import __version__
 from whonetd.config import Config
 from whonetd.core import car
-from whonetd.core.model import Corrector, PhysicsOnly, load_model
-from whonetd.core.pipeline import Outage, Pipeline
+from whonetd.core.model import Corrector, PhysicsOnly
+from whonetd.core.pipeline import Observer, Outage, Pipeline
 from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError, LogError
+from whonetd.shell.loaders import load_decoder, load_model
 from whonetd.shell.outputs import JsonlSink, Publisher
 from whonetd.shell.ratelimit import RateLimitedLogger
 from whonetd.shell.record import Recorder, RecordingThread, replay_config
@@ -91,10 +92,16 @@ def build_pipeline(
     corrector: Corrector | None = None,
     outages: tuple[Outage, ...] = (),
     origin_unix: float | None = None,
+    rate_hz: float | None = None,
+    observer: Observer | None = None,
 ) -> Pipeline:
-    """Wire decoder, model and filter from the config (loading DBCs and model as needed)."""
+    """Wire decoder, model and filter from the config (loading DBCs and model as needed).
+
+    The one place a pipeline is built (daemon, replay, dataset, bench); ``rate_hz``
+    overrides the config's output rate, ``observer`` sees the intermediate results.
+    """
     pipeline = Pipeline(
-        decoder or Decoder.from_config(config),
+        decoder or load_decoder(config),
         corrector=corrector if corrector is not None else build_corrector(config),
         wheel_radius_m=config.vehicle.wheel_radius_m,
         track_width_m=config.vehicle.track_width_m,
@@ -102,9 +109,10 @@ def build_pipeline(
         odometry_axle=config.vehicle.odometry_axle,
         wheelbase_m=config.vehicle.wheelbase_m,
         calibrate=config.calibrate,
-        rate_hz=config.output.rate_hz,
+        rate_hz=config.output.rate_hz if rate_hz is None else rate_hz,
         outages=outages,
         origin_unix=origin_unix,
+        observer=observer,
     )
     pipeline.model_name = config.model.name if config.model is not None else "none"
     return pipeline

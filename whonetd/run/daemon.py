@@ -37,7 +37,6 @@ from whonetd.core import car
 from whonetd.core.fix import Fix
 from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.samples import GnssFix
-from whonetd.core.signals import Decoder
 from whonetd.errors import StateError, WhonetError
 from whonetd.run.app import (
     BadDataLog,
@@ -50,6 +49,7 @@ from whonetd.run.app import (
 from whonetd.shell import notify, state
 from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
 from whonetd.shell.live import BusFactory, LiveBus, bus_factory
+from whonetd.shell.loaders import load_decoder
 from whonetd.shell.outputs import JsonlSink, Publisher
 from whonetd.shell.ratelimit import RateLimitedLogger
 from whonetd.shell.record import Recorder, RecordingThread
@@ -136,7 +136,7 @@ class Daemon:
         self.clock = clock
         self.monotonic = monotonic
         self.env = env
-        decoder = Decoder.from_config(self.config)
+        decoder = load_decoder(self.config)
         self.pipeline: Pipeline = build_pipeline(
             self.config, decoder=decoder, outages=options.outages
         )
