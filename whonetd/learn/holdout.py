@@ -111,15 +111,15 @@ def replay_windows(
     Returns the windows and the reference's kind.
     """
     from whonetd.core.samples import GnssFix
-    from whonetd.core.signals import Decoder
     from whonetd.run.app import build_pipeline
+    from whonetd.shell.loaders import load_decoder
 
     runs = {
         "filter": build_pipeline(config, corrector=PhysicsOnly(), outages=tuple(outages)),
         "model": build_pipeline(config, corrector=corrector, outages=tuple(outages)),
     }
     last: dict[str, dict[int, Fix]] = {name: {} for name in runs}
-    gnss_decoder = Decoder.from_config(config) if truth is None else None
+    gnss_decoder = load_decoder(config) if truth is None else None
     gnss: list[tuple[float, float, float]] = []
     t0: float | None = None
 
