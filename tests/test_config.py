@@ -162,3 +162,23 @@ def test_the_packaged_van_config_loads() -> None:
     config = load_config(packaged_config_path().with_name("van.toml"))
     assert config.vehicle.odometry_axle == "front" and config.vehicle.wheel_radius_m == 0.345
     assert config.model is None
+
+
+@pytest.mark.parametrize(
+    ("table", "text", "message"),
+    [
+        ("output", 'tcp = "0.0.0.0:2948"', "[output] tcp: '0.0.0.0:2948': only loopback addresses"),
+        ("output", 'tcp = "127.0.0.1"', "[output] tcp: '127.0.0.1': expected HOST:PORT"),
+        (
+            "gnss",
+            'gpsd = "127.0.0.1:99999"',
+            "[gnss] gpsd: '127.0.0.1:99999': port must be 1..65535",
+        ),
+        ("gnss", 'gpsd = "[::1"', "[gnss] gpsd: '[::1': expected HOST:PORT or [IPV6]:PORT"),
+    ],
+)
+def test_addresses_are_checked_at_load_naming_the_file(
+    tmp_path: Path, table: str, text: str, message: str
+) -> None:
+    error = _error(tmp_path, REFERENCE_CONFIG + f"\n[{table}]\n{text}\n")
+    assert error.startswith(f"{tmp_path / 'bad.toml'}: {message}")

@@ -36,7 +36,7 @@ from whonetd.core.pipeline import Outage
 from whonetd.run.app import build_pipeline
 from whonetd.run.daemon import STATE_KEY, Daemon, DaemonOptions
 from whonetd.shell import state
-from whonetd.shell.gnss import Backoff
+from whonetd.shell.backoff import Backoff
 from whonetd.shell.live import LiveBus, bus_factory, bus_filters
 from whonetd.sim import Drive, simulate
 

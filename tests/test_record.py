@@ -24,7 +24,7 @@ from whonetd.core.samples import GnssFix
 from whonetd.errors import ConfigError
 from whonetd.run import cli
 from whonetd.run.app import build_pipeline
-from whonetd.shell.gnss import Backoff
+from whonetd.shell.backoff import Backoff
 from whonetd.shell.loaders import load_decoder
 from whonetd.shell.record import RETRY_S, GnssEncoder, Recorder, open_private, replay_config
 from whonetd.shell.replay import LogFrames

@@ -413,7 +413,9 @@ def test_tcp_addresses_must_be_loopback() -> None:
     assert "only loopback addresses are allowed" in str(err.value)
     with pytest.raises(ConfigError) as err:
         parse_tcp_address("127.0.0.1")
-    assert str(err.value) == "output.tcp '127.0.0.1': expected HOST:PORT, e.g. 127.0.0.1:2948"
+    assert str(err.value) == (
+        "output.tcp '127.0.0.1': expected HOST:PORT or [IPV6]:PORT, e.g. 127.0.0.1:2948"
+    )
     with pytest.raises(ConfigError):
         parse_tcp_address("127.0.0.1:http")
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from whonetd.errors import ConfigError
+from whonetd.shell.address import gpsd_address, loopback_address
 
 SYSTEM_CONFIG: Final = Path("/etc/whonetd/whonetd.toml")
 
@@ -329,9 +330,14 @@ def parse_config(text: str, path: Path) -> Config:
     nmea = gnss_t.get("nmea", str, None)
     if source == "nmea" and not nmea:
         gnss_t.fail("nmea", 'source = "nmea" needs the serial device, e.g. "/dev/ttyACM0"')
+    gpsd = gnss_t.get("gpsd", str, "127.0.0.1:2947")
+    try:
+        gpsd_address(gpsd)
+    except ValueError as err:
+        gnss_t.fail("gpsd", f"{gpsd!r}: {err}")
     gnss = GnssConfig(
         source=source,
-        gpsd=gnss_t.get("gpsd", str, "127.0.0.1:2947"),
+        gpsd=gpsd,
         nmea=nmea,
         nmea_baud=gnss_t.integer("nmea_baud", 9600, 1, MAX_BAUD),
     )
@@ -352,6 +358,11 @@ def parse_config(text: str, path: Path) -> Config:
         tcp=out_t.get("tcp", str, None),
         max_clients=out_t.integer("max_clients", DEFAULT_MAX_CLIENTS, 1, MAX_CLIENTS),
     )
+    if output.tcp is not None:
+        try:
+            loopback_address(output.tcp)
+        except ValueError as err:
+            out_t.fail("tcp", f"{output.tcp!r}: {err}")
 
     state_t = _Table(path, "state", data.get("state", {}), ("path",))
     state_value = state_t.get("path", str, None)

@@ -47,6 +47,7 @@ from whonetd.run.app import (
     status_of,
 )
 from whonetd.shell import notify, state
+from whonetd.shell.backoff import BACKOFF_INITIAL_S, BACKOFF_MAX_S
 from whonetd.shell.gnss import GpsdClient, NmeaSerialReader, source_from_config
 from whonetd.shell.live import BusFactory, LiveBus, bus_factory
 from whonetd.shell.loaders import load_decoder
@@ -88,8 +89,8 @@ class DaemonOptions:
     latency_margin_s: float = LATENCY_MARGIN_S
     save_interval_s: float = SAVE_INTERVAL_S
     status_interval_s: float = STATUS_INTERVAL_S
-    backoff_initial_s: float = 0.5
-    backoff_max_s: float = 30.0
+    backoff_initial_s: float = BACKOFF_INITIAL_S
+    backoff_max_s: float = BACKOFF_MAX_S
 
 
 def live_config(config: Config) -> Config:

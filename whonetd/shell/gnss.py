@@ -27,6 +27,8 @@ from whonetd.config import GnssConfig
 from whonetd.core.nmea import NmeaParser
 from whonetd.core.samples import GnssFix
 from whonetd.errors import ConfigError
+from whonetd.shell.address import gpsd_address
+from whonetd.shell.backoff import BACKOFF_INITIAL_S, BACKOFF_MAX_S, Backoff
 from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
@@ -39,8 +41,6 @@ GPSD_MAX_LINE_BYTES: Final = 65536
 NMEA_MAX_LINE_BYTES: Final = 256
 """Longest serial line kept before it is dropped as runaway input, bytes."""
 
-BACKOFF_INITIAL_S: Final = 0.5
-BACKOFF_MAX_S: Final = 30.0
 CONNECT_TIMEOUT_S: Final = 5.0
 _READ_CHUNK_BYTES: Final = 4096
 
@@ -118,44 +118,12 @@ class LineSplitter:
         return rest
 
 
-class Backoff:
-    """Capped exponential delays between reconnection attempts, in seconds."""
-
-    def __init__(self, initial_s: float = BACKOFF_INITIAL_S, max_s: float = BACKOFF_MAX_S) -> None:
-        """Start at ``initial_s``, double on every failure, never exceed ``max_s``."""
-        self.initial_s = initial_s
-        self.max_s = max_s
-        self._next_s = initial_s
-
-    def next(self) -> float:
-        """Delay before the next attempt (s); the one after it is twice as long, capped."""
-        delay = self._next_s
-        self._next_s = min(self._next_s * 2.0, self.max_s)
-        return delay
-
-    def reset(self) -> None:
-        """Back to the initial delay after a success."""
-        self._next_s = self.initial_s
-
-
-def parse_address(text: str, default_port: int = 2947) -> tuple[str, int]:
+def parse_address(text: str) -> tuple[str, int]:
     """``host:port``, ``host`` or ``[v6]:port`` as (host, port); ConfigError when malformed."""
-    host, port_text = text, ""
-    if text.startswith("["):
-        end = text.find("]")
-        rest = text[end + 1 :] if end > 0 else "?"
-        if rest != "" and not rest.startswith(":"):
-            raise ConfigError(f"gpsd address {text!r}: expected HOST:PORT or [IPV6]:PORT")
-        host, port_text = text[1:end], rest[1:]
-    elif text.count(":") == 1:
-        host, port_text = text.split(":")
-    if host == "":
-        raise ConfigError(f"gpsd address {text!r}: no host")
-    if port_text == "":
-        return host, default_port
-    if not port_text.isdigit() or not 0 < int(port_text) < 65536:
-        raise ConfigError(f"gpsd address {text!r}: port must be 1..65535, got {port_text!r}")
-    return host, int(port_text)
+    try:
+        return gpsd_address(text)
+    except ValueError as err:
+        raise ConfigError(f"gpsd address {text!r}: {err}") from None
 
 
 def _finite(value: object) -> float | None:

@@ -37,7 +37,7 @@ from can import Message
 
 from whonetd.config import CanConfig
 from whonetd.errors import ConfigError
-from whonetd.shell.gnss import Backoff
+from whonetd.shell.backoff import BACKOFF_INITIAL_S, BACKOFF_MAX_S, Backoff
 from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
@@ -46,8 +46,6 @@ STANDARD_MASK: Final = 0x7FF
 EXTENDED_MASK: Final = 0x1FFFFFFF
 RECV_TIMEOUT_S: Final = 0.2  # s, how long the reader blocks before looking at its stop flag
 QUEUE_FRAMES: Final = 20000  # frames waiting for the loop before new ones are dropped
-BACKOFF_INITIAL_S: Final = 0.5
-BACKOFF_MAX_S: Final = 30.0
 #: Consecutive recv errors without a frame after which the bus is treated as gone (s of
 #: errors at ERROR_PAUSE_S each): a driver that keeps failing is reopened, not polled.
 MAX_CONSECUTIVE_ERRORS: Final = 50

@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
-import ipaddress
 import json
 import logging
 import math
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from whonetd.errors import ConfigError
+from whonetd.shell.address import loopback_address
 from whonetd.shell.ratelimit import RateLimitedLogger
 
 LOG = logging.getLogger(__name__)
@@ -127,29 +127,10 @@ def parse_tcp_address(text: str) -> tuple[str, int]:
 
     :raises ConfigError: for a malformed, non-numeric-port or non-loopback address.
     """
-    host, sep, port_text = text.rpartition(":")
-    if not sep or not host:
-        raise ConfigError(f"output.tcp {text!r}: expected HOST:PORT, e.g. 127.0.0.1:2948")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
     try:
-        port = int(port_text)
-    except ValueError:
-        raise ConfigError(f"output.tcp {text!r}: port {port_text!r} is not a number") from None
-    if not 0 <= port <= 65535:
-        raise ConfigError(f"output.tcp {text!r}: port {port} out of range 0..65535")
-    if host == "localhost":
-        host = "127.0.0.1"
-    try:
-        address = ipaddress.ip_address(host)
-    except ValueError:
-        raise ConfigError(f"output.tcp {text!r}: {host!r} is not an IP address") from None
-    if not address.is_loopback:
-        raise ConfigError(
-            f"output.tcp {text!r}: only loopback addresses are allowed (the protocol has no "
-            "authentication)"
-        )
-    return str(address), port
+        return loopback_address(text)
+    except ValueError as err:
+        raise ConfigError(f"output.tcp {text!r}: {err}") from None
 
 
 class _Client:
