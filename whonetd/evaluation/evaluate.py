@@ -32,7 +32,6 @@ import math
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 from typing import Any, Final
@@ -46,7 +45,9 @@ from whonetd.errors import ConfigError, LogError, WhonetError
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
 from whonetd.learn.cluster import Log, cluster_map, log_argument, log_name, log_stem, on_local_file
+from whonetd.learn.export import utc_now_iso
 from whonetd.learn.labels import fit_radius
+from whonetd.run.args import Parser
 
 LOG = logging.getLogger(__name__)
 
@@ -875,16 +876,9 @@ def write_figures(
 # the command
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad argument as one line, exit status 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise ConfigError(f"command line: {message}")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command line of whonet-eval."""
-    p = _Parser(
+    p = Parser(
         prog="whonet-eval",
         description="The WhONet paper's evaluation (CRSE, CTE, end-of-outage error) of the "
         "physics model, a calibrated physics model and WhONet on held-out CAN logs.",
@@ -1029,7 +1023,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     references = sorted({s.reference for s in summaries})
     meta: dict[str, Any] = {
         "command": " ".join(["whonet-eval", *argv]),
-        "created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "created": utc_now_iso(),
         "config": str(config_path),
         "model": str(model_path) if model_path is not None else "none",
         "methods": methods,

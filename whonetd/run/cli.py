@@ -22,6 +22,7 @@ from whonetd import __version__
 from whonetd.config import Config, default_config_path, load_config
 from whonetd.core.pipeline import Outage
 from whonetd.errors import ConfigError, WhonetError
+from whonetd.run.args import Parser
 
 if TYPE_CHECKING:
     from whonetd.run.app import ReplaySummary, RunOptions
@@ -31,16 +32,9 @@ RECORD_DEFAULT = Path("\0default")  # --record without a DIR
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad argument as one line and exit status 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise ConfigError(f"command line: {message}")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The contract's options, in its order."""
-    p = _Parser(
+    p = Parser(
         prog="whonetd",
         description="Wheel-odometry dead reckoning on the CAN bus, corrected by WhONet; "
         "publishes gpsd-style TPV fixes.",

@@ -27,10 +27,10 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Final
 
+from whonetd.core.fix import iso_time
 from whonetd.errors import ConfigError
 from whonetd.shell.address import loopback_address
 from whonetd.shell.ratelimit import RateLimitedLogger
@@ -85,12 +85,6 @@ def _clean(value: Any) -> Any:
 def encode(obj: Mapping[str, Any]) -> bytes:
     """One protocol line: compact JSON without None/NaN attributes, terminated by CR-LF."""
     return json.dumps(_clean(dict(obj)), separators=(",", ":")).encode() + b"\r\n"
-
-
-def iso_utc(unix_s: float) -> str:
-    """ISO 8601 UTC with milliseconds and a trailing Z, gpsd's ``time`` format."""
-    stamp = datetime.fromtimestamp(unix_s, UTC)
-    return stamp.strftime("%Y-%m-%dT%H:%M:%S.") + f"{stamp.microsecond // 1000:03d}Z"
 
 
 def default_socket_path(
@@ -667,7 +661,7 @@ class FixServer:
                             "class": "DEVICE",
                             "path": DEVICE,
                             "driver": "whonetd",
-                            "activated": iso_utc(self._wall_clock()),
+                            "activated": iso_time(self._wall_clock()),
                         }
                     ],
                 },
@@ -715,7 +709,7 @@ class FixServer:
             client,
             {
                 "class": "POLL",
-                "time": iso_utc(self._wall_clock()),
+                "time": iso_time(self._wall_clock()),
                 "active": 0 if latest is None else 1,
                 "tpv": [] if latest is None else [latest],
             },

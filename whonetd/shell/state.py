@@ -25,6 +25,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Final
 
+from whonetd.core.fix import iso_time
 from whonetd.errors import StateError
 
 LOG = logging.getLogger(__name__)
@@ -32,12 +33,6 @@ LOG = logging.getLogger(__name__)
 STATE_CLASS: Final = "WHONETD_STATE"
 STATE_FORMAT: Final = 1
 STATE_FILE_NAME: Final = "state.json"
-
-
-def _iso_utc(unix_s: float) -> str:
-    """ISO 8601 UTC with milliseconds and a Z, as in TPV ``time``."""
-    stamp = datetime.fromtimestamp(unix_s, UTC)
-    return stamp.strftime("%Y-%m-%dT%H:%M:%S.") + f"{stamp.microsecond // 1000:03d}Z"
 
 
 def default_state_path(
@@ -103,7 +98,7 @@ def save_state(
         "class": STATE_CLASS,
         "format": STATE_FORMAT,
         "saved_unix": saved_unix,
-        "saved": _iso_utc(saved_unix),
+        "saved": iso_time(saved_unix),
         "data": dict(data),
     }
     try:
