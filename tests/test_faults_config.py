@@ -9,9 +9,9 @@ import pytest
 from helpers import REFERENCE_CONFIG, REFERENCE_DBC, write_config
 
 from whonetd.config import load_config
-from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError
 from whonetd.run.cli import main
+from whonetd.shell.loaders import load_decoder
 
 EXAMPLE_LOG = Path(__file__).resolve().parents[1] / "examples" / "drive.asc"
 
@@ -20,7 +20,7 @@ def config_error(tmp_path: Path, extra: str) -> str:
     """The ConfigError message of the reference config with ``extra`` tables appended."""
     path = write_config(tmp_path / "bad.toml", REFERENCE_CONFIG + extra)
     with pytest.raises(ConfigError) as info:
-        Decoder.from_config(load_config(path))
+        load_decoder(load_config(path))
     return str(info.value)
 
 
@@ -130,7 +130,7 @@ def test_a_dbc_with_a_utf8_comment_loads(tmp_path: Path) -> None:
         encoding="utf-8",
     )
     path = write_config(tmp_path / "c.toml", REFERENCE_CONFIG.replace("@DBC@", str(dbc)))
-    decoder = Decoder.from_config(load_config(path))
+    decoder = load_decoder(load_config(path))
     assert (0xB0, False) in decoder.frame_ids
 
 
@@ -141,7 +141,7 @@ def test_a_cp1252_dbc_still_loads(tmp_path: Path) -> None:
         + '\nCM_ SG_ 176 WHEEL_SPEED_FL "Vorderrad °";\n'.encode("cp1252")
     )
     path = write_config(tmp_path / "c.toml", REFERENCE_CONFIG.replace("@DBC@", str(dbc)))
-    assert (0xB0, False) in Decoder.from_config(load_config(path)).frame_ids
+    assert (0xB0, False) in load_decoder(load_config(path)).frame_ids
 
 
 BAD_MODELS = {
