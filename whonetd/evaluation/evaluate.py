@@ -30,7 +30,7 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -44,10 +44,12 @@ from whonetd.core.window import correctable
 from whonetd.errors import ConfigError, LogError, WhonetError
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S, STAT_KEYS
-from whonetd.learn.cluster import Log, cluster_map, log_argument, log_name, log_stem, on_local_file
+from whonetd.learn.cluster import Log, log_argument, log_name, log_stem, on_local_file
 from whonetd.learn.export import utc_now_iso
 from whonetd.learn.labels import fit_radius
+from whonetd.learn.parallel import map_logs
 from whonetd.run.args import Parser
+from whonetd.sim.manifest import MANIFEST_NAME, Manifest, read_manifest
 
 LOG = logging.getLogger(__name__)
 
@@ -257,33 +259,17 @@ class Manifests:
     """Scenario of a log from a whonet-sim ``manifest.json`` in its folder or the one above."""
 
     def __init__(self) -> None:
-        self._cache: dict[Path, dict[Path, str]] = {}
-
-    def _load(self, manifest: Path) -> dict[Path, str]:
-        """Resolved log path -> scenario for one manifest (cached); LogError when unreadable."""
-        if manifest not in self._cache:
-            try:
-                data = json.loads(manifest.read_text(encoding="utf-8"))
-                files = data["files"]
-                table = {
-                    (manifest.parent / str(e["log"])).resolve(): str(e["scenario"])
-                    for e in files
-                    if isinstance(e, dict) and "log" in e and "scenario" in e
-                }
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-                raise LogError(f"{manifest}: cannot read manifest: {err}") from None
-            except (KeyError, TypeError):
-                raise LogError(f"{manifest}: manifest has no list of files") from None
-            self._cache[manifest] = table
-        return self._cache[manifest]
+        self._cache: dict[Path, Manifest] = {}
 
     def group(self, log: Path) -> str:
         """The log's scenario in the nearest manifest listing it, else its file name stem."""
         resolved = log.resolve()
         for folder in (resolved.parent, resolved.parent.parent):
-            manifest = folder / "manifest.json"
-            if manifest.is_file():
-                scenario = self._load(manifest).get(resolved)
+            path = folder / MANIFEST_NAME
+            if path.is_file():
+                if path not in self._cache:
+                    self._cache[path] = read_manifest(path)
+                scenario = self._cache[path].scenario(resolved)
                 if scenario is not None:
                     return scenario
         return log.stem
@@ -935,36 +921,6 @@ def _read_path(path: Path, *, config: Config, group: str, name: str) -> EvalLog:
     )
 
 
-def _read_logs(
-    jobs: Sequence[tuple[Log, Config, str]],
-    workers: int,
-    progress: bool,
-    scheduler: str | None = None,
-) -> Iterator[EvalLog]:
-    """Yield the logs in order, read on the Dask cluster at ``scheduler`` or in ``workers``
-    local processes, with a progress bar."""
-    from tqdm import tqdm
-
-    if scheduler is not None:
-        yield from cluster_map(_read_one, jobs, scheduler, desc="whonet-eval", progress=progress)
-        return
-    bar = tqdm(total=len(jobs), desc="whonet-eval", unit="log", disable=not progress)
-    try:
-        if workers <= 1 or len(jobs) <= 1:
-            for job in jobs:
-                yield _read_one(job)
-                bar.update(1)
-        else:
-            import multiprocessing
-
-            with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-                for log in pool.imap(_read_one, jobs):
-                    yield log
-                    bar.update(1)
-    finally:
-        bar.close()
-
-
 def _json_ready(value: Any) -> Any:
     """Replace non-finite floats by None so the report is strict JSON."""
     if isinstance(value, float):
@@ -1012,7 +968,15 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
 
     results: list[SequenceResult] = []
     summaries: list[LogSummary] = []
-    for log in _read_logs(jobs, args.jobs, not args.no_progress, args.scheduler):
+    reading = map_logs(
+        _read_one,
+        jobs,
+        args.jobs,
+        desc="whonet-eval",
+        progress=not args.no_progress,
+        scheduler=args.scheduler,
+    )
+    for log in reading:
         corrections = whonet_corrections(log, corrector) if corrector is not None else None
         target = corrector.target if corrector is not None else "physics"
         seqs, summary = evaluate_log(log, physics_radius, corrections, args.heading, target)

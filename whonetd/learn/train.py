@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import json
 import logging
 import os
 import sys
@@ -44,6 +43,7 @@ from whonetd.learn.labels import (
     fit_radius,
 )
 from whonetd.learn.loop import HIDDEN_UNITS, train_model
+from whonetd.learn.parallel import map_logs
 from whonetd.learn.windows import (
     TrainingSet,
     build_training_set,
@@ -52,6 +52,7 @@ from whonetd.learn.windows import (
     split_drives,
 )
 from whonetd.shell.loaders import load_model
+from whonetd.sim.manifest import read_manifest
 
 LOG = logging.getLogger(__name__)
 
@@ -242,49 +243,26 @@ def _read_drives(
 ) -> list[Drive]:
     """Decode and label every log, order kept: on the Dask cluster at ``scheduler``, else in
     ``workers`` local processes. A URL is copied to the machine that reads it."""
-    from tqdm import tqdm
-
     work = partial(
         cluster.on_local_file, partial(_drive_of, read=read, config=config, labels=labels)
     )
-    if scheduler is not None:
-        return list(
-            cluster.cluster_map(work, logs, scheduler, desc="reading logs", progress=progress)
-        )
-    bar = tqdm(total=len(logs), desc="reading logs", unit="log", disable=not progress)
-    drives = []
-    if workers <= 1 or len(logs) <= 1:
-        for path in logs:
-            drives.append(work(path))
-            bar.update()
-    else:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(min(workers, len(logs))) as pool:
-            for drive in pool.map(work, logs):
-                drives.append(drive)
-                bar.update()
-    bar.close()
-    return drives
+    return list(
+        map_logs(work, logs, workers, desc="reading logs", progress=progress, scheduler=scheduler)
+    )
 
 
-def _describe_manifest(manifest: Path, logs: Sequence[Log]) -> dict[str, Any]:
+def _describe_manifest(path: Path, logs: Sequence[Log]) -> dict[str, Any]:
     """Scenario counts and corpus seed of the logs, from a whonet-sim manifest."""
-    try:
-        data = json.loads(manifest.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise WhonetError(f"{manifest}: cannot read manifest: {err}") from err
-    wanted = {p.resolve() for p in logs if isinstance(p, Path)}
+    manifest = read_manifest(path)
     scenarios: dict[str, int] = {}
-    for entry in data.get("files", []):
-        log = (manifest.parent / str(entry.get("log", ""))).resolve()
-        if log in wanted:
-            name = str(entry.get("scenario", "?"))
+    for log in logs:
+        if isinstance(log, Path) and log.resolve() in manifest.entries:
+            name = manifest.scenario(log) or "?"
             scenarios[name] = scenarios.get(name, 0) + 1
     out: dict[str, Any] = {"scenarios": dict(sorted(scenarios.items()))}
     for key in ("seed", "generator", "vehicle"):
-        if key in data:
-            out[f"corpus_{key}"] = data[key]
+        if key in manifest.data:
+            out[f"corpus_{key}"] = manifest.data[key]
     return out
 
 

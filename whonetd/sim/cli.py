@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from whonetd.sim import corpus
 from whonetd.sim.drive import simulate, write_drive
+from whonetd.sim.manifest import write_manifest
 from whonetd.sim.routes import SCENARIOS, SURFACES
 from whonetd.sim.traffic import with_bus_traffic
 from whonetd.sim.vehicle import CARS, PRESSURE_CLASSES
@@ -219,9 +220,9 @@ def _corpus(args: argparse.Namespace) -> int:
                 entries.append(e)
                 bar.update(int(e["duration_s"]))
     bar.close()
-    text = corpus.manifest_text(entries, args.seed, jobs, args.vehicle)
-    (root / "manifest.json").write_text(text, encoding="utf-8")
-    doc = json.loads(text)["summary"]
+    manifest = corpus.manifest_doc(entries, args.seed, jobs, args.vehicle)
+    write_manifest(root, manifest)
+    doc = manifest["summary"]
     size = sum(e["bytes"] for e in entries) / 1e6
     print(
         f"whonet-sim: wrote {root}: train {doc['train']['files']} files "

@@ -9,7 +9,6 @@ town, country and mixed drives (>= 15 min, so that 180 s sequences exist, Table 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -113,10 +112,10 @@ def run_job(job: Job, root: Path) -> dict[str, Any]:
     return entry
 
 
-def manifest_text(
+def manifest_doc(
     entries: list[dict[str, Any]], seed: int, jobs: list[Job], vehicle: str = "hatchback"
-) -> str:
-    """The manifest JSON: files in plan order plus a summary per split."""
+) -> dict[str, Any]:
+    """The manifest: files in plan order plus a summary per split."""
     order = {(j.split, j.index): n for n, j in enumerate(jobs)}
     files = sorted(entries, key=lambda e: order[(e["split"], int(Path(e["log"]).name[:4]))])
     summary = {}
@@ -136,7 +135,7 @@ def manifest_text(
         "summary": summary,
         "files": files,
     }
-    return json.dumps(doc, indent=1, sort_keys=False) + "\n"
+    return doc
 
 
 def prepare_dirs(root: Path) -> None:
