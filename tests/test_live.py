@@ -29,7 +29,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from helpers import REFERENCE_DBC, REFERENCE_SIGNALS, free_port, gpsfake
+from helpers import free_port, gpsfake, reference_config
 
 from whonetd.config import CanConfig, load_config
 from whonetd.core.pipeline import Outage
@@ -230,31 +230,14 @@ def channel(request: pytest.FixtureRequest) -> str:
 
 def live_config(directory: Path, channel: str, extra: str = "") -> Path:
     """A config for the reference layout on a virtual bus, socket and state in ``directory``."""
-    path = directory / "whonetd.toml"
-    path.write_text(
-        f"""
-[can]
-interface = "virtual"
-channel = "{channel}"
-dbc = ["{REFERENCE_DBC}"]
-{REFERENCE_SIGNALS}
-[vehicle]
-antenna_forward_m = 1.2
-
-[model]
-path = "none"
-
-[output]
-socket = "whonetd.sock"
-rate_hz = 10
-
-[state]
-path = "state/state.json"
-{extra}
-""",
-        encoding="utf-8",
+    return reference_config(
+        directory / "whonetd.toml",
+        extra,
+        can={"interface": "virtual", "channel": channel},
+        vehicle={"antenna_forward_m": 1.2},
+        output={"socket": "whonetd.sock", "rate_hz": 10},
+        state={"path": "state/state.json"},
     )
-    return path
 
 
 def make_daemon(
@@ -345,7 +328,7 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
     assert len(tpvs) >= 290
     assert np.all(np.abs(steps - 0.1) < 2e-3)
     # No position before the first GNSS fix, then fused GNSS fixes all the way.
-    assert tpvs[0]["mode"] == 1 and "lat" not in tpvs[0]
+    assert tpvs[0]["mode"] == 1 and "lat" not in tpvs[0] and "status" not in tpvs[0]
     first_2d = next(i for i, tpv in enumerate(tpvs) if tpv["mode"] == 2)
     assert all(tpv["mode"] == 2 for tpv in tpvs[first_2d:])
     assert all(tpv.get("status") == 6 for tpv in tpvs[first_2d + 10 :])
