@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import shutil
@@ -11,6 +12,7 @@ import socket
 import subprocess
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -148,6 +150,36 @@ dbc = ["@DBC@"]
 path = "none"
 """
 )
+
+
+def _toml_value(value: Any) -> str:
+    """One TOML value: strings and lists of strings as JSON (a subset of TOML), numbers, bools."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, Path):
+        value = str(value)
+    return json.dumps(value)
+
+
+def reference_config(path: Path, extra: str = "", **tables: dict[str, Any]) -> Path:
+    """Write a config for the reference layout to ``path``: the shipped DBC, its signals and
+    no model, plus ``tables`` (``can={"interface": "virtual"}``, ``output={...}``) merged
+    key by key over that, and ``extra`` TOML text at the end. Relative paths in it are
+    relative to ``path``, as in any config."""
+    merged: dict[str, dict[str, Any]] = {"can": {"dbc": [str(REFERENCE_DBC)]}, "model": {}}
+    merged["model"]["path"] = "none"
+    for name, keys in tables.items():
+        merged.setdefault(name, {}).update(keys)
+    lines = []
+    for name, keys in merged.items():
+        lines.append(f"[{name}]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in keys.items()]
+        lines.append("")
+    text = "\n".join(lines) + REFERENCE_SIGNALS + "\n" + extra
+    path.write_text(text, encoding="utf-8")
+    return path
 
 
 def free_port() -> int:

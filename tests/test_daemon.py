@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import REFERENCE_DBC, REFERENCE_SIGNALS
+from helpers import REFERENCE_DBC, reference_config
 
 from whonetd.run.cli import main
 
@@ -84,26 +84,12 @@ def short_dir() -> Iterator[Path]:
 
 def write_config(directory: Path, interface: str = "virtual", channel: str = "wd-daemon") -> Path:
     """Reference layout, physics only, socket and state file in ``directory``."""
-    path = directory / "whonetd.toml"
-    path.write_text(
-        f"""
-[can]
-interface = "{interface}"
-channel = "{channel}"
-dbc = ["{REFERENCE_DBC}"]
-{REFERENCE_SIGNALS}
-[model]
-path = "none"
-
-[output]
-socket = "whonetd.sock"
-
-[state]
-path = "state/state.json"
-""",
-        encoding="utf-8",
+    return reference_config(
+        directory / "whonetd.toml",
+        can={"interface": interface, "channel": channel},
+        output={"socket": "whonetd.sock"},
+        state={"path": "state/state.json"},
     )
-    return path
 
 
 class NotifySocket:

@@ -21,7 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import PACKAGED_CONFIG, REFERENCE_DBC, REFERENCE_SIGNALS, T0, straight_drive
+from helpers import (
+    PACKAGED_CONFIG,
+    T0,
+    reference_config,
+    straight_drive,
+)
 
 from whonetd.config import load_config
 from whonetd.errors import StateError
@@ -45,13 +50,11 @@ GOOD_SNAPSHOT: dict[str, Any] = good_snapshot()
 
 def config_file(directory: Path) -> Path:
     """Reference layout on a virtual bus, physics only, state in ``directory``."""
-    path = directory / "whonetd.toml"
-    path.write_text(
-        f'[can]\ninterface = "virtual"\nchannel = "faults-state"\ndbc = ["{REFERENCE_DBC}"]\n'
-        f'{REFERENCE_SIGNALS}\n[model]\npath = "none"\n\n[state]\npath = "state.json"\n',
-        encoding="utf-8",
+    return reference_config(
+        directory / "whonetd.toml",
+        can={"interface": "virtual", "channel": "faults-state"},
+        state={"path": "state.json"},
     )
-    return path
 
 
 def daemon_for(directory: Path) -> Daemon:

@@ -16,7 +16,13 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from helpers import REFERENCE_DBC, REFERENCE_SIGNALS, T0, free_port, gpsfake, straight_drive
+from helpers import (
+    T0,
+    free_port,
+    gpsfake,
+    reference_config,
+    straight_drive,
+)
 from test_live import Sender, make_daemon, parked_nmea, running, watching
 
 from whonetd.config import RecordConfig, load_config
@@ -36,13 +42,7 @@ MAPPED = [(0xB0, False), (0xB1, False), (0x3C0, False), (0x3C1, False)]
 
 def gpsd_config(directory: Path, extra: str = "") -> Path:
     """Reference wheels and yaw, GNSS from gpsd (so CAN GNSS roles are not used live)."""
-    path = directory / "car.toml"
-    path.write_text(
-        f'[can]\ndbc = ["{REFERENCE_DBC}"]\n{REFERENCE_SIGNALS}\n'
-        f'[model]\npath = "none"\n[gnss]\nsource = "gpsd"\n{extra}',
-        encoding="utf-8",
-    )
-    return path
+    return reference_config(directory / "car.toml", extra, gnss={"source": "gpsd"})
 
 
 def recordings(directory: Path) -> list[Path]:

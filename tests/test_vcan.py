@@ -26,7 +26,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from helpers import REFERENCE_DBC, REFERENCE_SIGNALS
+from helpers import reference_config
 
 from whonetd.sim import Drive, simulate
 
@@ -123,19 +123,7 @@ def test_vcan0_end_to_end_with_canplayer(short_dir: Path) -> None:
     drive = simulate("country", DRIVE_S, seed=21)
     log = write_candump(drive, short_dir / "drive.log")
     config = short_dir / "whonetd.toml"
-    config.write_text(
-        f"""
-[can]
-dbc = ["{REFERENCE_DBC}"]
-{REFERENCE_SIGNALS}
-[vehicle]
-antenna_forward_m = 1.2
-
-[model]
-path = "none"
-""",
-        encoding="utf-8",
-    )
+    reference_config(config, vehicle={"antenna_forward_m": 1.2})
     sock = short_dir / "whonetd.sock"
     command = ["--config", str(config), "--interface", "socketcan", "--channel", "vcan0"]
     tpvs: list[dict[str, Any]] = []
