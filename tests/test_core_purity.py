@@ -30,6 +30,7 @@ PURE_STDLIB = {
     "datetime",
     "enum",
     "functools",
+    "hashlib",
     "heapq",
     "itertools",
     "json",

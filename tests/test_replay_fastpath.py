@@ -14,13 +14,14 @@ from helpers import PACKAGED_CONFIG, T0, straight_drive
 
 from whonetd.config import load_config
 from whonetd.core.signals import Decoder
+from whonetd.shell.loaders import load_decoder
 from whonetd.shell.replay import _FRAME_LINE, LogFrames
 
 TEXT = (".asc", ".log", ".trc", ".csv")
 
 
 def decoder() -> Decoder:
-    return Decoder.from_config(load_config(PACKAGED_CONFIG))
+    return load_decoder(load_config(PACKAGED_CONFIG))
 
 
 KEEP = frozenset(decoder().frame_ids)
