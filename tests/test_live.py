@@ -482,6 +482,7 @@ def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: 
     east = (first["lon"] - last["lon"]) * 111_320.0 * math.cos(math.radians(last["lat"]))
     assert math.hypot(east, north) < 1.0  # the car stood where it was parked
     assert first["eph"] > last["eph"]  # grown with the time the car was off
+    assert first["outage_s"] > 0.0, "status 5: counted from the last fix fused before the stop"
     assert daemon.state_saves >= 1  # frames came, so the state was saved again
 
 

@@ -91,6 +91,26 @@ def test_status_5_when_gnss_stops(tmp_path: Path) -> None:
     assert fixes[150].outage_s == pytest.approx(15.0 - 9.903, abs=0.11)
 
 
+def test_outage_s_after_a_restore_counts_from_the_last_fix_before_the_stop(
+    tmp_path: Path,
+) -> None:
+    first = _pipeline(tmp_path)
+    frames = [
+        m for m in straight_drive(6.0) if not (m.arbitration_id == 0x3C0 and m.timestamp > T0 + 4)
+    ]
+    fixes = _run(first, frames)
+    assert fixes[-1].status == 5 and fixes[-1].outage_s == pytest.approx(2.0, abs=0.15)
+    snap = first.snapshot()
+    assert snap is not None and snap["gnss_age_s"] == pytest.approx(fixes[-1].outage_s)
+    second = _pipeline(tmp_path)
+    second.restore(snap, off_s=600.0)  # ten minutes off, then wheels at rest, no GNSS
+    parked = [m for m in straight_drive(2.0, speed_mps=0.0) if m.arbitration_id == 0xB0]
+    resumed = _run(second, parked)
+    assert all(f.mode == 2 and f.status == 5 for f in resumed)
+    assert resumed[0].outage_s == pytest.approx(fixes[-1].outage_s + 600.0, abs=0.01)
+    assert resumed[-1].outage_s == pytest.approx(resumed[0].outage_s + resumed[-1].t, abs=0.01)
+
+
 def test_dead_reckoned_distance_matches_the_wheels(tmp_path: Path) -> None:
     frames = [
         m for m in straight_drive(30.0) if not (m.arbitration_id == 0x3C0 and m.timestamp > T0 + 5)

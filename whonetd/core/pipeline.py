@@ -278,29 +278,38 @@ class Pipeline:
         self._flush()
         if self.frame is None or not self.filter.initialised:
             return None
-        return {
+        snap: dict[str, Any] = {
             "origin": [self.frame.lat0, self.frame.lon0],
             "filter": self.filter.snapshot(),
         }
+        if self._last_fused_rel is not None and self.latest is not None:
+            snap["gnss_age_s"] = max(0.0, self.latest.t - self._last_fused_rel)
+        return snap
 
     def reset_calibration(self) -> None:
         """Wheel scale and yaw-rate bias back to their priors (``?CALIBRATION={"reset":true};``)."""
         self._flush()
         self.filter.reset_calibration()
 
-    def restore(self, snap: dict[str, Any], off_s: float) -> None:
-        """Resume from :meth:`snapshot` after ``off_s`` seconds off.
+    def restore(self, snap: dict[str, Any], off_s: float, resume_t: float = 0.0) -> None:
+        """Resume from :meth:`snapshot` after ``off_s`` seconds off, at ``t = resume_t``.
 
         Every field is checked before anything changes: ValueError names the first fault
-        (origin not two finite numbers in range, filter missing or not an object).
+        (origin not two finite numbers in range, filter missing or not an object). The last
+        fused GNSS fix's age (``gnss_age_s``, optional) plus ``off_s`` puts that fix before
+        the restart, so ``outage_s`` counts from it.
         """
         lat0, lon0 = _origin(snap.get("origin"))
         flt = snap.get("filter")
         if not isinstance(flt, dict):
             raise ValueError("pipeline snapshot: filter missing or not an object")
+        age = snap.get("gnss_age_s")
+        known_age = isinstance(age, int | float) and math.isfinite(age) and age >= 0
         frame = LocalFrame(lat0, lon0)
         self.filter.restore(flt, off_s)
         self.frame = frame
+        if known_age:  # outage_s keeps counting from the last fix fused before the stop
+            self._last_fused_rel = resume_t - float(age) - max(0.0, off_s)
 
     # --- internals ---------------------------------------------------------------------
 

@@ -225,7 +225,7 @@ class Daemon:
             origin_unix=origin,
         )
         if snap is not None:
-            fresh.restore(snap, 0.0)
+            fresh.restore(snap, 0.0, resume_t=old.latest.t if old.latest is not None else 0.0)
         fresh.counters = old.counters
         self.pipeline = fresh
         self.gnss_dropped += len(self._pending_gnss)
