@@ -867,3 +867,5 @@ def test_nmea_gnss_fused_and_gpspipe_reads_the_tcp_endpoint(short_dir: Path, cha
     assert abs(fused[0]["lat"] - lat) < 2e-5 and abs(fused[0]["lon"] - lon) < 3e-5
     assert status["gnss"] == "nmea" and status["gnss_state"] == "up"
     assert daemon.gnss is not None and daemon.gnss.counters["bad_checksum"] == 0
+    refused = status["gnss_counters"]  # NMEA's own and its parser's counts reach ?STATUS;
+    assert refused["sentences"] > 0 and refused["bad_checksum"] == 0 and refused["opens"] >= 1

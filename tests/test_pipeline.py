@@ -14,7 +14,7 @@ from whonetd.core.fix import Fix
 from whonetd.core.geodesy import geodesic
 from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.window import ClosedSecond
-from whonetd.run.app import build_pipeline
+from whonetd.run.app import build_pipeline, status_of
 
 
 def _pipeline(tmp_path: Path, **kwargs: object) -> Pipeline:
@@ -232,3 +232,13 @@ def test_front_axle_odometry_is_projected_to_the_rear_axle_centre() -> None:
     assert rear.wheel(WheelSpeeds(t=0.02, fl=front, fr=front, rl=9.0, rr=9.0)).speed_mps == (
         pytest.approx(9.0 * radius)
     )
+
+
+def test_status_shows_why_frames_were_not_decoded(tmp_path: Path) -> None:
+    pipeline = _pipeline(tmp_path)
+    good = straight_drive(1.0)
+    stamp = good[9].timestamp
+    short = can.Message(timestamp=stamp, arbitration_id=0xB0, data=b"\x01", is_extended_id=False)
+    _run(pipeline, [*good[:10], short, *good[10:]])
+    body = status_of(pipeline, started=0.0, now=1.0, bus="replay", damaged=0)
+    assert body["undecodable"] == 1 and body["decode_reasons"] == {"wrong_dlc": 1}

@@ -11,7 +11,7 @@ import asyncio
 import logging
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
@@ -198,6 +198,8 @@ class Sources:
     internal_errors: int = 0  # frame handler failures (counted, survived)
     late_frames: int = 0
     clock_steps: int = 0
+    #: the gpsd/NMEA source's own counts (NMEA rejections by reason, gpsd's bad reports)
+    gnss_counters: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,7 @@ def status_of(
         "damaged": damaged,
         "undecodable": dec.undecodable,
         "invalid": dec.invalid,
+        "decode_reasons": dict(sorted(dec.by_reason.items())),
         "last_wheel_age_s": age(pipeline.last_wheel_t),
         "last_gnss_fix_age_s": age(pipeline.last_gnss_fix_t),
         "bus": sources.bus,

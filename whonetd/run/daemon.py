@@ -277,6 +277,7 @@ class Daemon:
             gnss=self.config.gnss.source,
             gnss_state=self.gnss.state if self.gnss is not None else "none",
             gnss_unused=self.gnss_before_bus + self.gnss_dropped,
+            gnss_counters=dict(self.gnss.counters) if self.gnss is not None else {},
             bus_errors=counters.error_frames + counters.recv_errors,
             bus_dropped=counters.dropped,
             bus_losses=counters.losses,
