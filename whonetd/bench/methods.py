@@ -23,7 +23,7 @@ LIVE: Final = (
     "share of a core the scheduler grants (the process falls behind the feed), so the CPU "
     "time per bus frame offered in that span, times the log's frame rate, is given too "
     "(cpu_percent_of_core_at_log_rate): the share of a core the recorded pace needs. "
-    "Latency (contract section 7) = the server's "
+    "Latency = the server's "
     "write of a fix's TPV to the client socket (its write hook) minus the arrival of the "
     "frame that closed the fix's interval (its timestamp: python-can's slcan stamps a frame "
     "with time.time() as it reads it), fixes from 1 s of log on; fixes the tick emits in a "

@@ -8,10 +8,11 @@ Each log is cut into whole seconds through the daemon's own pipeline
   (linearly interpolated) at its two boundaries; positions and headings at the boundaries
   are the CSV's ``lat``/``lon``/``track_deg``, interpolated the same way (the CSV's ``t``
   and the seconds' ``t_end`` both count from the log's first frame);
-- GNSS: the signed displacement of equation 11 (:func:`whonetd.learn.labels.gnss_displacement`, the
-  trainer's label definition: geodesic between the boundary fixes projected on the filter's
-  mid-second heading); boundary headings are the filter's, and the antenna positions are
-  moved back to the rear axle by ``antenna_forward_m`` along them.
+- GNSS: the antenna positions at the boundaries are moved back to the rear axle by
+  ``antenna_forward_m`` along the filter's boundary headings; the reference displacement
+  is the signed chord between them (:func:`whonetd.learn.labels.gnss_displacement` without
+  the heading change, so not the trainer's arc-corrected label: the geodesic, its sign
+  from the filter's mid-second heading).
 
 The seconds are cut into non-overlapping sequences from the log's first whole second (10 s
 for the challenging groups, else 30, 60, 120 and 180 s); a sequence with a missing, invalid
@@ -492,10 +493,10 @@ def aggregate(results: Sequence[SequenceResult], methods: Sequence[str]) -> list
 
 
 def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Issue 3's acceptance figures, when there are whonet rows.
+    """How much the model helps, when there are whonet rows.
 
-    Per group with 180 s sequences: WhONet's mean CRSE over physics' (target <= 0.3); per
-    challenging group: WhONet's max CRSE against physics' (target: lower).
+    Per group with 180 s sequences: WhONet's mean CRSE over physics' (pass at most 0.3); per
+    challenging group: WhONet's max CRSE against physics' (pass when lower).
     """
     table = {(r["group"], r["outage_s"], r["method"]): r for r in rows}
     long_groups: dict[str, Any] = {}
@@ -665,7 +666,7 @@ def markdown(
                 for s in ("mean", "max")
             ]
             lines.append(f"| {group} | {outage} | " + " | ".join(_f(c, 0) for c in cells) + " |")
-        lines += ["", "## Acceptance (issue 3)", ""]
+        lines += ["", "## Does the model help? Ratios against the odometry alone", ""]
         lines += _acceptance_lines(accept)
     if figures:
         lines += ["## Figures", ""]
@@ -691,8 +692,10 @@ def _short_command(command: str, logs: Sequence[str], keep: int = 4) -> str:
 def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
     """The acceptance checks as small tables."""
     lines = [
-        "WhONet on the calibrated odometry against the calibration alone (issue 9, target "
-        f"<= {CALIBRATED_TARGET_RATIO:g}: mean CRSE at 180 s, max CRSE at 10 s):",
+        "WhONet on the calibrated odometry over the calibration alone, as the daemon runs "
+        "(mean CRSE at 180 s, max CRSE at 10 s; pass when the ratio is at most "
+        f"{CALIBRATED_TARGET_RATIO:g}, the model removing at least "
+        f"{100 * (1 - CALIBRATED_TARGET_RATIO):.0f} % of what calibration leaves):",
         "",
         "| Group | Outage (s) | Statistic | Sequences | CRSE WhONet+cal | CRSE Calibrated "
         "| Ratio | Pass |",
@@ -706,7 +709,8 @@ def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
         )
     lines += [
         "",
-        "WhONet's mean CRSE at 180 s over the physics model's (target <= 0.30):",
+        "WhONet's mean CRSE at 180 s over the physics model's (pass when at most 0.30, a "
+        "reduction of 70 % or more; the paper reports up to 93 % after 180 s):",
         "",
         "| Group | Sequences | μ CRSE WhONet | μ CRSE Physics | Ratio | Pass | Ratio WhONet+cal |",
         "|---|---|---|---|---|---|---|",
