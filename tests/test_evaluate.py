@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from helpers import PACKAGED_CONFIG
 
-from whonetd.evaluation.evaluate import EvalLog, Manifests, main, read_truth, whonet_corrections
+from whonetd.evaluation.evaluate import main
+from whonetd.evaluation.reference import EvalLog, Manifests, read_truth
+from whonetd.evaluation.scoring import whonet_corrections
 from whonetd.sim import simulate, write_drive
 
 ROW_KEYS = {
@@ -188,7 +190,8 @@ def test_with_a_tiny_model(corpus, tiny_model, tmp_path):
     assert learned["hard_brake"]["ratio"] == pytest.approx(brake / cal_brake)
     md = (tmp_path / "out" / "report.md").read_text()
     assert "CRSE WhONet" in md and "error reduction against the physics model" in md
-    assert "WhONet on the calibrated odometry against the calibration alone" in md
+    assert "WhONet on the calibrated odometry over the calibration alone" in md
+    assert "issue" not in md and "target <=" not in md
     assert (tmp_path / "out" / "trajectory_hard_brake.png").is_file()
 
 
@@ -263,7 +266,7 @@ def test_whonet_correction_needs_seq_len_valid_seconds_of_history():
 def test_whonet_calibrated_is_the_correction_on_the_calibrated_odometry(target):
     from pathlib import Path
 
-    from whonetd.evaluation.evaluate import evaluate_log
+    from whonetd.evaluation.scoring import evaluate_log
 
     n = 700
     rear = np.full(n, 30.0)  # rad a second: 9 m at the nominal 0.30 m

@@ -10,8 +10,8 @@ import tomllib
 
 from helpers import REPO
 
-from whonetd.evaluation.evaluate import FIGURES_SKIPPED
 from whonetd.evaluation.evaluate import main as eval_main
+from whonetd.evaluation.figures import FIGURES_SKIPPED
 from whonetd.learn.train import main as train_main
 from whonetd.sim import simulate, write_drive
 

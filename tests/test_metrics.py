@@ -10,7 +10,8 @@ import pytest
 from pyproj import Geod
 
 from whonetd.evaluation import metrics
-from whonetd.evaluation.evaluate import EvalLog, evaluate_log
+from whonetd.evaluation.reference import EvalLog
+from whonetd.evaluation.scoring import evaluate_log
 from whonetd.learn.labels import fit_radius
 
 GEOD = Geod(ellps="WGS84")

@@ -91,7 +91,7 @@ def end_errors(fix: Fix, ref: tuple[float, float, float]) -> tuple[float, float]
 
 def truth_reference(csv: Path) -> Reference:
     """The simulator's ground truth (``LOG.csv``) as a reference."""
-    from whonetd.evaluation.evaluate import read_truth
+    from whonetd.evaluation.reference import read_truth
 
     cols = read_truth(csv)
     return Reference("truth", cols["t"], cols["lat"], cols["lon"], cols["track_deg"])

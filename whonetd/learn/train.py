@@ -214,7 +214,7 @@ def labelled_drive(path: Path, seconds: Any, config: Any, source: str) -> Drive:
 
         ref = smoothed_displacement(seconds, config.vehicle.wheel_radius_m, antenna)
     else:
-        from whonetd.evaluation.evaluate import read_truth, truth_path
+        from whonetd.evaluation.reference import read_truth, truth_path
 
         csv = truth_path(path)
         if csv is None:
@@ -423,7 +423,7 @@ def _holdout(
     """
     from tqdm import tqdm
 
-    from whonetd.evaluation.evaluate import truth_path
+    from whonetd.evaluation.reference import truth_path
 
     results: list[holdout.WindowResult] = []
     kinds: set[str] = set()
