@@ -83,8 +83,10 @@ def test_watch_prints_count_tpvs_one_per_line(served: ServerThread) -> None:
         stderr=subprocess.PIPE,
     )
     try:
+        deadline = time.monotonic() + 30.0
         while served.call(lambda: served.server.watchers) == 0:
             assert watcher.poll() is None, watcher.stderr.read() if watcher.stderr else ""
+            assert time.monotonic() < deadline, "whonetctl watch never subscribed"
             time.sleep(0.01)
         for i in range(3):
             served.publish({**TPV, "t": i / 10})

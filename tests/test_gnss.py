@@ -370,8 +370,8 @@ def test_serial_reader_reads_a_plain_file_once(tmp_path: Path) -> None:
     reader = NmeaSerialReader(DRIVE, clock=counting_clock())
 
     async def body(fixes: list[GnssFix]) -> None:
-        await until(lambda: len(fixes) == 20)
-        await asyncio.sleep(0.05)
+        size = DRIVE.stat().st_size
+        await until(lambda: len(fixes) == 20 and reader.counters["bytes"] == size)
 
     fixes = asyncio.run(with_source(reader, body))
     assert len(fixes) == 20
@@ -408,15 +408,16 @@ def test_serial_reader_on_a_fifo_waits_for_writers_and_outlives_them(tmp_path: P
 
     async def body(fixes: list[GnssFix]) -> None:
         await until(lambda: reader.state == "up")
-        await asyncio.sleep(0.05)
-        assert reader.counters["disconnects"] == 0  # no writer yet is not a hangup
         write(b"".join(lines[:70]))
         await until(lambda: len(fixes) == 10)
         await until(lambda: reader.counters["disconnects"] == 1 and reader.state == "up")
         write(b"".join(lines[70:]))
-        await until(lambda: len(fixes) == 20)
+        await until(lambda: len(fixes) == 20 and reader.counters["disconnects"] == 2)
 
     fixes = asyncio.run(with_source(reader, body))
+    # One disconnect per writer that left: waiting for the first writer was not a hangup
+    # (each would have been counted, with a reopen every 10 ms).
+    assert reader.counters["disconnects"] == 2 and reader.counters["opens"] >= 2
     assert check_against_drive(fixes, drive_fixes()) == list(range(20))
 
 

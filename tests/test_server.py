@@ -116,10 +116,11 @@ async def connect(server: FixServer) -> Conn:
     return await (await Conn.unix(server)).greeted()
 
 
-async def settle(condition: Callable[[], bool]) -> None:
-    """Let the loop run until ``condition`` holds (the test timeout bounds it)."""
-    while not condition():
-        await asyncio.sleep(0.001)
+async def settle(condition: Callable[[], bool], timeout_s: float = 20.0) -> None:
+    """Let the loop run until ``condition`` holds; fail the test after ``timeout_s``."""
+    async with asyncio.timeout(timeout_s):
+        while not condition():
+            await asyncio.sleep(0.001)
 
 
 def test_version_on_connect(tmp_path: Path) -> None:
