@@ -21,11 +21,11 @@ from hypothesis import strategies as st
 from whonetd.config import load_config, parse_config
 from whonetd.core.nmea import COUNTERS, NmeaParser, checksum
 from whonetd.core.pipeline import MAX_FILL_S, Pipeline
-from whonetd.core.signals import Decoder
 from whonetd.errors import ConfigError
 from whonetd.run.app import build_pipeline
 from whonetd.run.daemon import STATE_KEY, Daemon, DaemonOptions
 from whonetd.shell import state
+from whonetd.shell.loaders import load_decoder
 from whonetd.shell.server import FixServer
 
 FUZZ = settings(
@@ -63,7 +63,7 @@ frames = st.builds(
 def test_any_frames_decode_without_an_exception_and_every_one_is_counted(
     msgs: list[can.Message],
 ) -> None:
-    decoder = Decoder.from_config(CONFIG)
+    decoder = load_decoder(CONFIG)
     for msg in msgs:
         decoder.decode(msg)
     c = decoder.counters
