@@ -1,10 +1,14 @@
 """The live daemon in this process on python-can's virtual bus, watched through its real socket.
 
-A replayer thread puts a simulated drive's frames on another virtual Bus of the same channel at
-ten times the recorded pace. Both sides share one injected clock that runs ten times faster
-than the wall clock (the frames keep their stamps: ``preserve_timestamps``), so for the daemon
-the drive happens at its own pace and 30 s of log take 3 s. A client on the Unix socket sends
-``?WATCH`` and collects the TPVs. Every wait is bounded; nothing asserts on wall-clock time.
+A replayer thread puts a simulated drive's frames on another virtual Bus of the same channel,
+in steps of 0.1 s of log. The daemon's clock is the test's :class:`StepClock`: it reads the
+time of the step being sent and moves only when the replayer moves it, after the daemon
+has taken every frame sent so far. So the daemon sees the drive at its own pace whatever
+the machine's load, no fix can overtake a frame still on its way, and nothing in the logic
+depends on the wall clock. A client on the Unix socket sends ``?WATCH`` and collects the
+TPVs. Every wait is bounded (``TIMEOUT_S`` of wall time); nothing asserts on wall time.
+The tests with gpsfake, an NMEA FIFO or a wall-paced sender keep the real clock: gpsfake
+and the kernel pace those in real time, outside the test's hands.
 """
 
 from __future__ import annotations
@@ -40,28 +44,32 @@ from whonetd.shell.backoff import Backoff
 from whonetd.shell.live import LiveBus, bus_factory, bus_filters
 from whonetd.sim import Drive, simulate
 
-SPEED = 10.0  # the test clock runs this many times faster than the wall clock
 TIMEOUT_S = 30.0  # bound on every wait (wall-clock seconds)
 GNSS_IDS = (0x3C0, 0x3C1)
+STEP_S = 0.1  # log seconds the replayer sends before it waits for the daemon
+#: The daemon's latency margin on the test clock: over one step, so the tick never emits a
+#: fix past a frame of the step being delivered.
+MARGIN_S = 0.3
 
 
-class FastClock:
-    """UNIX seconds that advance ``speed`` times faster than the wall clock, from now."""
+class StepClock:
+    """The test's clock: UNIX seconds that move only when set; ``monotonic`` never steps back."""
 
-    def __init__(self, speed: float = SPEED) -> None:
-        self.speed = speed
-        self._unix0 = time.time()
-        self._mono0 = time.monotonic()
-        self.offset_s = 0.0  # a step of the clock (NTP setting it back, say)
+    def __init__(self, t: float = 1_765_533_600.0) -> None:
+        self.t = t
+        self.mono = 0.0
 
     def __call__(self) -> float:
-        return self._unix0 + self.offset_s + (time.monotonic() - self._mono0) * self.speed
+        return self.t
 
-    def sleep_until(self, t: float) -> None:
-        """Block the calling thread until the clock reads ``t``."""
-        ahead = t - self()
-        if ahead > 0:
-            time.sleep(ahead / self.speed)
+    def monotonic(self) -> float:
+        """Seconds for intervals (saves, uptime): the forward moves of the clock summed."""
+        return self.mono
+
+    def set(self, t: float) -> None:
+        """Move to ``t``; a move back (the clock set back) leaves ``monotonic`` where it was."""
+        self.mono += max(0.0, t - self.t)
+        self.t = t
 
 
 Frame = tuple[float, int, bytes]  # seconds since the log's first frame, ID, data
@@ -78,40 +86,81 @@ def drive_frames(drive: Drive, without: tuple[int, ...] = ()) -> list[Frame]:
 
 
 class Replayer(threading.Thread):
-    """Sends frames on a virtual channel at the clock's pace, stamped ``base + t``."""
+    """Sends frames on a virtual channel stamped ``base + t``, one step of the clock at a time.
+
+    Before each step the clock is set to the step's end; after it the replayer waits until
+    the daemon has taken every frame sent (``taken``), then moves on. After the last frame the
+    clock runs ``tail_s`` further in silence so the tick emits the last fixes.
+    """
 
     def __init__(
         self,
         channel: str,
         frames: list[Frame],
-        clock: FastClock,
+        clock: StepClock,
         base: float,
+        daemon: Daemon,
         step: tuple[float, float] | None = None,
+        tail_s: float = 1.0,
     ) -> None:
         super().__init__(name="replayer", daemon=True)
         self.channel, self.frames, self.clock, self.base = channel, frames, clock, base
+        self.daemon = daemon
         self.step = step  # (log time, seconds): set the shared clock back by then
+        self.tail_s = tail_s
         self.halt = threading.Event()
         self.sent = 0
+        self.error: str | None = None
+
+    def _wait(self, done: Callable[[], bool], what: str) -> bool:
+        """Wait until ``done()``; False on a halt, and with ``error`` after TIMEOUT_S."""
+        deadline = time.monotonic() + TIMEOUT_S
+        while not done():
+            if self.halt.is_set():
+                return False
+            if time.monotonic() > deadline:
+                self.error = f"gave up waiting for {what} ({self.sent} frames sent)"
+                return False
+            time.sleep(0.001)
+        return True
+
+    def _taken(self) -> bool:
+        """The daemon has decoded every frame sent (its decoder outlives a clock step)."""
+        return self.daemon.pipeline.decoder.counters.frames >= self.sent
+
+    def _emitted(self) -> bool:
+        """The daemon has published its fixes up to the clock's now less the margin."""
+        latest = self.daemon.pipeline.latest
+        return latest is not None and latest.time_unix >= self.clock() - MARGIN_S - STEP_S
 
     def run(self) -> None:
         bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
         try:
-            for t, frame_id, data in self.frames:
-                if self.halt.is_set():
-                    return
-                if self.step is not None and t >= self.step[0]:
-                    self.clock.offset_s -= self.step[1]
+            k = 0
+            while k < len(self.frames) and not self.halt.is_set():
+                end = (math.floor(self.frames[k][0] / STEP_S + 1e-9) + 1) * STEP_S
+                if self.step is not None and self.frames[k][0] >= self.step[0]:
                     self.base -= self.step[1]
                     self.step = None
-                stamp = self.base + t
-                self.clock.sleep_until(stamp)
-                bus.send(
-                    can.Message(
-                        timestamp=stamp, arbitration_id=frame_id, data=data, is_extended_id=False
+                self.clock.set(self.base + end)
+                while k < len(self.frames) and self.frames[k][0] < end - 1e-9:
+                    t, frame_id, data = self.frames[k]
+                    msg = can.Message(
+                        timestamp=self.base + t,
+                        arbitration_id=frame_id,
+                        data=data,
+                        is_extended_id=False,
                     )
-                )
-                self.sent += 1
+                    bus.send(msg)
+                    self.sent += 1
+                    k += 1
+                if not self._wait(self._taken, "the daemon to take the frames"):
+                    return
+            last = self.frames[-1][0] if self.frames else 0.0
+            for n in range(1, round(self.tail_s / STEP_S) + 1):
+                self.clock.set(self.base + last + n * STEP_S)
+                if not self._wait(self._emitted, "the tick to emit the silence's fixes"):
+                    return
         finally:
             bus.shutdown()
 
@@ -120,18 +169,20 @@ class Replayer(threading.Thread):
 def replaying(
     channel: str,
     frames: list[Frame],
-    clock: FastClock,
+    clock: StepClock,
+    daemon: Daemon,
     lead_s: float = 0.5,
     step: tuple[float, float] | None = None,
 ) -> Iterator[Replayer]:
-    """A running replayer whose first frame is due ``lead_s`` clock seconds from now."""
-    rep = Replayer(channel, frames, clock, clock() + lead_s, step)
+    """A running replayer whose first frame is ``lead_s`` clock seconds after now."""
+    rep = Replayer(channel, frames, clock, clock() + lead_s, daemon, step)
     rep.start()
     try:
         yield rep
     finally:
         rep.halt.set()
         rep.join(TIMEOUT_S)
+    assert rep.error is None, rep.error
 
 
 class Client:
@@ -254,11 +305,13 @@ def make_daemon(
         tcp=config.output.tcp,
         state_path=config.state,
         output_jsonl=kwargs.pop("output_jsonl", None),
-        latency_margin_s=2.0,  # 200 ms of wall time at ten times the pace: a loaded machine
+        latency_margin_s=MARGIN_S,
         save_interval_s=0.3,
         backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
         backoff_max_s=kwargs.pop("backoff_max_s", 0.2),
     )
+    if isinstance(clock, StepClock):
+        kwargs.setdefault("monotonic", clock.monotonic)
     return Daemon(config, options, clock=clock, env={}, **kwargs)
 
 
@@ -307,12 +360,12 @@ def offline_fixes(daemon: Daemon, frames: list[Frame], base: float) -> list[dict
 def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, channel: str) -> None:
     drive = simulate("country", 30.0, seed=11, yaw_bias_deg_s=0.3)
     frames = drive_frames(drive)
-    clock = FastClock()
+    clock = StepClock()
     daemon = make_daemon(live_config(short_dir, channel), clock)
 
     async def main() -> tuple[list[dict[str, Any]], dict[str, Any], float]:
         async with running(daemon), watching(daemon) as client:
-            with replaying(channel, frames, clock) as rep:
+            with replaying(channel, frames, clock, daemon) as rep:
                 await until(lambda: rep.sent == len(frames))
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
@@ -372,7 +425,7 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
 def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> None:
     drive = simulate("country", 24.0, seed=12)
     frames = drive_frames(drive)
-    clock = FastClock()
+    clock = StepClock()
     outage = Outage(8.0, 10.0)  # seconds from the daemon's start
     jsonl = short_dir / "fixes.jsonl"
     daemon = make_daemon(
@@ -381,7 +434,7 @@ def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> 
 
     async def main() -> tuple[list[dict[str, Any]], float]:
         async with running(daemon), watching(daemon) as client:
-            with replaying(channel, frames, clock) as rep:
+            with replaying(channel, frames, clock, daemon) as rep:
                 await until(lambda: rep.sent == len(frames))
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
@@ -411,12 +464,12 @@ def test_live_outage_window_is_dead_reckoning(short_dir: Path, channel: str) -> 
 def test_clock_set_back_carries_the_state_over(short_dir: Path, channel: str) -> None:
     drive = simulate("country", 16.0, seed=14)
     frames = drive_frames(drive)
-    clock = FastClock()
+    clock = StepClock()
     daemon = make_daemon(live_config(short_dir, channel), clock)
 
     async def main() -> tuple[list[dict[str, Any]], float]:
         async with running(daemon), watching(daemon) as client:
-            with replaying(channel, frames, clock, step=(8.0, 3600.0)) as rep:
+            with replaying(channel, frames, clock, daemon, step=(8.0, 3600.0)) as rep:
                 await until(lambda: rep.sent == len(frames))
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
@@ -441,7 +494,7 @@ def test_clock_set_back_carries_the_state_over(short_dir: Path, channel: str) ->
 
 def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: str) -> None:
     drive = simulate("country", 16.0, seed=13)
-    clock = FastClock()
+    clock = StepClock()
     config = live_config(short_dir, channel)
     state_file = short_dir / "state" / "state.json"
 
@@ -449,12 +502,12 @@ def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: 
         daemon = make_daemon(config, clock)
         frames = drive_frames(drive)
         async with running(daemon), watching(daemon) as client:
-            with replaying(channel, frames, clock) as rep:
+            with replaying(channel, frames, clock, daemon) as rep:
                 await until(lambda: rep.sent == len(frames))
                 end = rep.base + frames[-1][0]
                 await until(lambda: bool(client.tpvs) and tpv_unix(client.tpvs[-1]) >= end - 0.2)
             last = [tpv for tpv in client.tpvs if tpv.get("status") == 6][-1]
-        assert daemon.state_saves >= 3  # every 0.3 s of wall time here, and at stop
+        assert daemon.state_saves >= 3  # every 0.3 s of the test clock, and at stop
         return last
 
     async def second_run() -> tuple[Daemon, list[dict[str, Any]]]:
@@ -465,7 +518,7 @@ def test_restart_restores_the_position_with_grown_eph(short_dir: Path, channel: 
         ]
         async with running(daemon), watching(daemon) as client:
             assert daemon.restored
-            with replaying(channel, standstill, clock) as rep:
+            with replaying(channel, standstill, clock, daemon) as rep:
                 await until(lambda: rep.sent == len(standstill))
                 await until(lambda: len(client.tpvs) >= 20)
             tpvs = client.tpvs
@@ -491,7 +544,7 @@ def test_corrupt_state_file_is_set_aside(short_dir: Path, channel: str) -> None:
     state_dir = short_dir / "state"
     state_dir.mkdir()
     (state_dir / "state.json").write_text('{"class": "WHONETD_STATE", "format": 1, "da')
-    daemon = make_daemon(config, FastClock())
+    daemon = make_daemon(config, StepClock())
 
     async def main() -> None:
         async with running(daemon), watching(daemon) as client:
@@ -509,7 +562,7 @@ def test_state_with_an_unrestorable_snapshot_is_set_aside(short_dir: Path, chann
     state_dir = short_dir / "state"
     state_dir.mkdir()
     state.save_state(state_dir / "state.json", {STATE_KEY: {"origin": "nowhere"}})
-    daemon = make_daemon(config, FastClock())
+    daemon = make_daemon(config, StepClock())
 
     async def main() -> None:
         async with running(daemon), watching(daemon) as client:

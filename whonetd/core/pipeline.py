@@ -159,6 +159,8 @@ class Pipeline:
         self.last_wheel_t: float | None = None
         self.last_gnss_fix_t: float | None = None
         self._last_fused_rel: float | None = None
+        #: The last fix fused before a restore (outage_s counts from it; never status 6).
+        self._restored_fused_rel: float | None = None
         self._speed_mps = 0.0
         self._pending_ds = self._pending_dpsi = self._pending_dt = 0.0
         self._pending_gyro = True
@@ -282,8 +284,11 @@ class Pipeline:
             "origin": [self.frame.lat0, self.frame.lon0],
             "filter": self.filter.snapshot(),
         }
-        if self._last_fused_rel is not None and self.latest is not None:
-            snap["gnss_age_s"] = max(0.0, self.latest.t - self._last_fused_rel)
+        since = (
+            self._last_fused_rel if self._last_fused_rel is not None else self._restored_fused_rel
+        )
+        if since is not None and self.latest is not None:
+            snap["gnss_age_s"] = max(0.0, self.latest.t - since)
         return snap
 
     def reset_calibration(self) -> None:
@@ -309,7 +314,7 @@ class Pipeline:
         self.filter.restore(flt, off_s)
         self.frame = frame
         if known_age:  # outage_s keeps counting from the last fix fused before the stop
-            self._last_fused_rel = resume_t - float(age) - max(0.0, off_s)
+            self._restored_fused_rel = resume_t - float(age) - max(0.0, off_s)
 
     # --- internals ---------------------------------------------------------------------
 
@@ -476,8 +481,9 @@ class Pipeline:
             if gnss_now:
                 status = STATUS_GNSS_ONLY if flt.coasting else STATUS_GNSS
         outage = 0.0
-        if not gnss_now and fused is not None:
-            outage = max(0.0, t_rel - fused)
+        since = fused if fused is not None else self._restored_fused_rel
+        if not gnss_now and since is not None:
+            outage = max(0.0, t_rel - since)
         if flt.coasting:
             corrector, speed = CORRECTOR_GNSS, flt.speed_mps
         else:
