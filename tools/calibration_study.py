@@ -42,9 +42,9 @@ from whonetd.core.fusion import States
 from whonetd.core.odometry import Odometry
 from whonetd.core.pipeline import Outage
 from whonetd.core.samples import WheelSpeeds, YawRate
-from whonetd.core.signals import Decoder
 from whonetd.run.app import build_pipeline
 from whonetd.run.cli import main as whonetd
+from whonetd.shell.loaders import load_decoder
 from whonetd.shell.replay import LogFrames
 from whonetd.sim import Drive, simulate, write_drive
 from whonetd.sim import sensors as sim_sensors
@@ -189,7 +189,7 @@ def convergence(log: Path, config: Path) -> list[tuple[float, float, float, floa
 def odometry_steps(log: Path, config: Path) -> np.ndarray:
     """(t from the first frame, ds m, dpsi rad) of every odometry step the pipeline sees."""
     cfg = load_config(config)
-    decoder = Decoder.from_config(cfg)
+    decoder = load_decoder(cfg)
     odo = Odometry(cfg.vehicle.wheel_radius_m, cfg.vehicle.track_width_m)
     rows = []
     t0: float | None = None
