@@ -14,7 +14,8 @@ from whonetd.core.fix import Fix
 from whonetd.core.geodesy import geodesic
 from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.window import ClosedSecond
-from whonetd.run.app import build_pipeline, status_of
+from whonetd.run.app import Sources, build_pipeline, status_of
+from whonetd.shell.outputs import Publisher
 
 
 def _pipeline(tmp_path: Path, **kwargs: object) -> Pipeline:
@@ -240,5 +241,8 @@ def test_status_shows_why_frames_were_not_decoded(tmp_path: Path) -> None:
     stamp = good[9].timestamp
     short = can.Message(timestamp=stamp, arbitration_id=0xB0, data=b"\x01", is_extended_id=False)
     _run(pipeline, [*good[:10], short, *good[10:]])
-    body = status_of(pipeline, started=0.0, now=1.0, bus="replay", damaged=0)
+    sources = Sources(mode="replay", bus="replay", interface="", channel="", gnss="can")
+    body = status_of(
+        pipeline, started=0.0, now=1.0, sources=sources, damaged=0, publisher=Publisher()
+    )
     assert body["undecodable"] == 1 and body["decode_reasons"] == {"wrong_dlc": 1}
