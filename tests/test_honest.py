@@ -8,6 +8,7 @@ pipeline the daemon runs (physics only), with frames cut out where a gap is want
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import statistics
 from collections.abc import Iterator
@@ -21,6 +22,7 @@ from whonetd.config import load_config, packaged_config_path
 from whonetd.core.fix import Fix
 from whonetd.core.model import PhysicsOnly
 from whonetd.core.pipeline import Outage
+from whonetd.core.samples import GnssFix
 from whonetd.run.app import build_pipeline
 from whonetd.sim import Drive, simulate
 
@@ -143,3 +145,48 @@ def test_coasting_without_gnss_drops_to_mode_1_past_1_km(country):
     assert all(b >= a for a, b in itertools.pairwise(ephs))
     assert late[-1].mode == 1 and late[-1].status is None and late[-1].lat is None
     assert {f.status for f in late if f.mode == 2} == {5}
+
+
+def late_gnss_errors(drive: Drive, *, epoch: bool, latency_s: float = 0.12) -> np.ndarray:
+    """Errors of the fixes while GNSS is fused, each GNSS fix arriving ``latency_s`` after its
+    epoch through Pipeline.feed_gnss (as from gpsd), with or without its receiver UTC."""
+    pipeline = build_pipeline(load_config(packaged_config_path()), corrector=PhysicsOnly())
+    waiting: list[GnssFix] = []
+    out: list[Fix] = []
+    for msg in frames(drive, None):
+        while waiting and waiting[0].t + latency_s <= msg.timestamp:
+            fix = waiting.pop(0)
+            utc = fix.t - 0.0068 if epoch else None  # the sim's frames follow the epoch
+            out += pipeline.feed_gnss(dataclasses.replace(fix, t=fix.t + latency_s, utc_s=utc))
+        if msg.arbitration_id in (0x3C0, 0x3C1):
+            waiting += [s for s in pipeline.decoder.decode(msg) if isinstance(s, GnssFix)]
+            continue
+        out += pipeline.feed(msg)
+    if epoch:
+        assert pipeline.counters.gnss_epoch_compensated > 1000
+    placed = [f for f in out if f.mode == 2 and f.t > 20.0]
+    return errors(drive, placed)
+
+
+def test_a_late_fix_is_fused_at_its_own_epoch(country):
+    """120 ms of latency at 15-25 m/s drags the fixes behind the car (median error 1.6 m on
+    time, 3.1 m late) unless each is fused at its receiver time (1.6 m again)."""
+    on_time = errors(country, [f for f in replay(country) if f.mode == 2 and f.t > 20.0])
+    late = late_gnss_errors(country, epoch=False)
+    compensated = late_gnss_errors(country, epoch=True)
+    assert np.median(late) > np.median(on_time) + 0.5
+    assert np.median(compensated) < np.median(on_time) + 0.2
+
+
+def test_receiver_time_of_nmea_and_gpsd_fixes():
+    from whonetd.core.nmea import utc_near
+    from whonetd.shell.gnss import fix_from_tpv
+
+    midnight = 1_797_120_000.0  # 2026-12-13T00:00:00Z
+    assert utc_near(86399.9, midnight + 0.05) == pytest.approx(midnight - 0.1)  # day before
+    assert utc_near(0.0, midnight + 0.12) == pytest.approx(midnight)
+    tpv = {"class": "TPV", "mode": 3, "lat": 52.4, "lon": -1.5, "time": "2026-12-13T00:00:00.100Z"}
+    fix = fix_from_tpv(tpv, midnight + 0.2, None)
+    assert isinstance(fix, GnssFix) and fix.utc_s == pytest.approx(midnight + 0.1)
+    bad = fix_from_tpv(tpv | {"time": "yesterday"}, midnight + 0.2, None)
+    assert isinstance(bad, GnssFix) and bad.utc_s is None

@@ -13,7 +13,10 @@ seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
   of start position, heading, yaw-rate bias and wheel scale to the same fixes with the
   receiver's true error covariance from the simulator, dead-reckoned from the fit;
 - the filter's yaw-rate bias and wheel scale after 5, 10, 20, 40 and 60 s of GNSS (the
-  same Pipeline.feed the daemon runs, GNSS not cut) against the truth.
+  same Pipeline.feed the daemon runs, GNSS not cut) against the truth;
+- ``dr_late`` and ``dr_late_epoch``: the dead-reckoning error when each fix arrives
+  50-150 ms after its epoch, as from gpsd or an NMEA receiver (Pipeline.feed_gnss), fused
+  at its arrival (no receiver time) or at its own epoch (the receiver's UTC given).
 
     python tools/calibration_study.py --out /tmp/calibration-study          # 20 seeds
     python tools/calibration_study.py --seeds 3 --out /tmp/cs               # quick look
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -38,10 +42,11 @@ from pyproj import Transformer
 from tqdm import tqdm
 
 from whonetd.config import load_config, packaged_config_path
+from whonetd.core.fix import Fix
 from whonetd.core.fusion import States
 from whonetd.core.odometry import Odometry
 from whonetd.core.pipeline import Outage
-from whonetd.core.samples import WheelSpeeds, YawRate
+from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
 from whonetd.run.app import build_pipeline
 from whonetd.run.cli import main as whonetd
 from whonetd.shell.loaders import load_decoder
@@ -60,6 +65,9 @@ MAX_SCALE_ERROR = 0.03
 ANTENNA_M = 1.2
 DR_TARGET_M = 3.0
 FLOOR_FACTOR = 1.5
+GNSS_IDS = (0x3C0, 0x3C1)  # GNSS_POSITION, GNSS_STATUS
+GNSS_FRAME_AFTER_EPOCH_S = 0.0068  # the simulator sends a fix's frames this long after its epoch
+LATENCY_S = (0.05, 0.15)  # gpsd/NMEA: a fix arrives this long after its epoch (uniform)
 
 
 @dataclass(frozen=True)
@@ -91,6 +99,8 @@ class Run:
     dr_m: float
     floor_dr_m: float
     end_eph_m: float | None
+    dr_late_m: float
+    dr_late_epoch_m: float
     bias_error_deg_s: list[float]  # |estimate - truth| after each CONVERGENCE_S
     scale_error_pct: list[float]
     bias_sigma_deg_s: list[float]
@@ -167,7 +177,7 @@ def end_to_end(log: Path, config: Path, out: Path) -> dict[str, Any]:
 
 def convergence(log: Path, config: Path) -> list[tuple[float, float, float, float]]:
     """(scale, bias rad/s, their sigmas) of the filter after each of CONVERGENCE_S of GNSS."""
-    pipeline = build_pipeline(load_config(config), outages=(Outage(0.0, GNSS_START_S),))
+    pipeline = build_pipeline(load_config(config), outages=outages_of_study()[:1])
     marks = [GNSS_START_S + s for s in CONVERGENCE_S]
     out: list[tuple[float, float, float, float]] = []
     t0: float | None = None
@@ -184,6 +194,39 @@ def convergence(log: Path, config: Path) -> list[tuple[float, float, float, floa
             marks.pop(0)
         pipeline.feed(msg)
     return out
+
+
+def late_gnss_end(log: Path, config: Path, seed: int, *, epoch: bool) -> tuple[float, float, float]:
+    """(t, lat, lon) of the outage's last fix when the log's GNSS arrives 50-150 ms late
+    through Pipeline.feed_gnss; ``epoch`` gives each fix its receiver UTC (the epoch on the
+    frames' clock), else it is fused at its arrival."""
+    pipeline = build_pipeline(load_config(config), outages=outages_of_study())
+    rng = np.random.default_rng(seed)
+    waiting: list[tuple[float, GnssFix]] = []
+    fixes: list[Fix] = []
+    t0: float | None = None
+    for msg in LogFrames(log):
+        t0 = msg.timestamp if t0 is None else t0
+        while waiting and waiting[0][0] <= msg.timestamp:
+            arrival, fix = waiting.pop(0)
+            utc = fix.t - GNSS_FRAME_AFTER_EPOCH_S if epoch else None
+            fixes += pipeline.feed_gnss(dataclasses.replace(fix, t=arrival, utc_s=utc))
+        if msg.arbitration_id in GNSS_IDS:
+            for sample in pipeline.decoder.decode(msg):
+                if isinstance(sample, GnssFix):
+                    waiting.append((sample.t + float(rng.uniform(*LATENCY_S)), sample))
+            continue
+        fixes += pipeline.feed(msg)
+    assert t0 is not None
+    end_t = GNSS_START_S + GNSS_S + OUTAGE_S
+    last = [f for f in fixes if f.t < end_t - 1e-6 and f.lat is not None][-1]
+    assert last.lat is not None and last.lon is not None
+    return last.t, last.lat, last.lon
+
+
+def outages_of_study() -> tuple[Outage, Outage]:
+    """GNSS ignored before the study's 20 s and through its outage."""
+    return Outage(0.0, GNSS_START_S), Outage(GNSS_START_S + GNSS_S, OUTAGE_S)
 
 
 def odometry_steps(log: Path, config: Path) -> np.ndarray:
@@ -282,6 +325,11 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     true_scale = float(true_dist / np.sum(steps[sel, 1]))
     true_bias = bias + drive.info["yaw_earth_rate_deg_s"]
     conv = convergence(log, config)
+    late = {}
+    for epoch in (False, True):
+        t_late, lat, lon = late_gnss_end(log, config, seed, epoch=epoch)
+        e_late, n_late = to_plane(drive).transform(lon, lat)
+        late[epoch] = np.array([e_late, n_late]) - true_at(drive, t_late) - slow
     return Run(
         variant=variant,
         seed=seed,
@@ -293,6 +341,8 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
         dr_m=round(float(np.hypot(*(err - slow))), 3),
         floor_dr_m=round(float(np.hypot(*floor_err)), 3),
         end_eph_m=last.get("eph"),
+        dr_late_m=round(float(np.hypot(*late[False])), 3),
+        dr_late_epoch_m=round(float(np.hypot(*late[True])), 3),
         bias_error_deg_s=[round(abs(math.degrees(b) - true_bias), 4) for _, b, _, _ in conv],
         scale_error_pct=[round(100 * abs(s / true_scale - 1.0), 4) for s, _, _, _ in conv],
         bias_sigma_deg_s=[round(math.degrees(sb), 4) for _, _, _, sb in conv],
@@ -312,6 +362,8 @@ def summary(runs: list[Run]) -> dict[str, dict[str, Any]]:
             return float(np.percentile(v, 90))
 
         dr = [r.dr_m for r in rs]
+        late = [r.dr_late_m for r in rs]
+        late_epoch = [r.dr_late_epoch_m for r in rs]
         floor = [r.floor_dr_m for r in rs]
         out[variant] = {
             "receiver": VARIANTS[variant].receiver,
@@ -323,6 +375,10 @@ def summary(runs: list[Run]) -> dict[str, dict[str, Any]]:
             "dr_p90_m": round(p90(dr), 2),
             "floor_dr_median_m": round(statistics.median(floor), 2),
             "floor_dr_p90_m": round(p90(floor), 2),
+            "dr_late_median_m": round(statistics.median(late), 2),
+            "dr_late_p90_m": round(p90(late), 2),
+            "dr_late_epoch_median_m": round(statistics.median(late_epoch), 2),
+            "dr_late_epoch_p90_m": round(p90(late_epoch), 2),
             "bias_error_median_deg_s": [
                 round(statistics.median(r.bias_error_deg_s[i] for r in rs), 3)
                 for i in range(len(CONVERGENCE_S))
@@ -356,6 +412,18 @@ def markdown(summ: dict[str, dict[str, Any]]) -> str:
             f"| {name} | {rx} | {s['runs']} | {s['end_median_m']:.2f} ({s['end_p90_m']:.2f}) "
             f"| {s['dr_median_m']:.2f} ({s['dr_p90_m']:.2f}) "
             f"| {s['floor_dr_median_m']:.2f} ({s['floor_dr_p90_m']:.2f}) |"
+        )
+    lines += [
+        "",
+        "| variant | DR error, fixes on time | fixes 50-150 ms late, fused at arrival "
+        "| late, fused at their epoch |",
+        "|---|---|---|---|",
+    ]
+    for name, s in summ.items():
+        lines.append(
+            f"| {name} | {s['dr_median_m']:.2f} ({s['dr_p90_m']:.2f}) "
+            f"| {s['dr_late_median_m']:.2f} ({s['dr_late_p90_m']:.2f}) "
+            f"| {s['dr_late_epoch_median_m']:.2f} ({s['dr_late_epoch_p90_m']:.2f}) |"
         )
     head = " | ".join(f"{s:g} s" for s in CONVERGENCE_S)
     lines += [

@@ -70,6 +70,13 @@ def checksum(body: str) -> int:
     return value
 
 
+def utc_near(tod_s: float, t: float) -> float:
+    """The POSIX time with UTC time of day ``tod_s`` nearest to ``t`` (the receive time on
+    the same clock): an NMEA epoch's own time, from a sentence without a date."""
+    day = 86400.0
+    return t + ((tod_s - t) + day / 2.0) % day - day / 2.0
+
+
 def _time_of_day_s(text: str) -> float:
     """UTC time of day ``hhmmss[.sss]`` in seconds since midnight."""
     if len(text) < 6 or not text[:6].isdigit():
@@ -306,6 +313,7 @@ class NmeaParser:
             hdop=epoch.hdop if epoch.hdop is not None else self._gsa_hdop,
             speed_mps=epoch.speed_mps,
             course_deg=epoch.course_deg,
+            utc_s=utc_near(epoch.tod_s, epoch.t),
         )
 
     def _vtg(self, fields: list[str]) -> None:

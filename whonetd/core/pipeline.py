@@ -52,6 +52,9 @@ FUSED_WINDOW_S: Final = 1.0
 WHEEL_STALE_S: Final = 0.3
 #: A position the filter admits to be worse than this (eph, m) is no position: mode 1.
 MAX_EPH_M: Final = 1000.0
+#: A fix's epoch (its receiver UTC on the frames' clock) is used when it is at most this
+#: much before the fix's arrival; otherwise the clocks disagree and the arrival is used (s).
+MAX_GNSS_LAG_S: Final = 1.0
 #: Bounds of a tangent-plane origin restored from the state file (deg).
 MAX_LAT_DEG: Final = 90.0
 MAX_LON_DEG: Final = 180.0
@@ -97,6 +100,7 @@ class PipelineCounters:
     gnss_rejected: int = 0
     gnss_ignored_outage: int = 0
     gnss_ignored: int = 0
+    gnss_epoch_compensated: int = 0
     corrections: int = 0
     corrections_skipped: int = 0
     skipped_gaps: int = 0
@@ -357,6 +361,16 @@ class Pipeline:
             self._filter_t = self._pending_end_t
             self._pending_end_t = None
 
+    def gnss_lag_s(self, fix: GnssFix) -> float:
+        """Seconds from the fix's epoch to the time the filter has reached: 0 without a
+        receiver UTC, or when it does not map onto the frames' clock within
+        ``MAX_GNSS_LAG_S`` (a host clock that is not synchronised)."""
+        if fix.utc_s is None or not math.isfinite(fix.utc_s):
+            return 0.0
+        now = fix.t if self._filter_t is None else self._filter_t
+        lag = now - fix.utc_s
+        return lag if 0.0 < lag <= MAX_GNSS_LAG_S else 0.0
+
     def wheels_stale(self, t: float) -> bool:
         """Whether no wheel frame came in the ``WHEEL_STALE_S`` before ``t`` (or ever)."""
         return self.last_wheel_t is None or t - self.last_wheel_t > WHEEL_STALE_S
@@ -413,6 +427,15 @@ class Pipeline:
         east, north = self.frame.to_local(fix.lat, fix.lon)
         self._flush()
         self._coast_to(fix.t)
+        lag = self.gnss_lag_s(fix)
+        if lag > 0.0 and self.filter.heading_known:
+            # The fix is where the antenna was at its epoch; the filter is ``lag`` later.
+            # Move the measurement on with the filter's velocity (innovation propagation).
+            track = math.radians(self.filter.track_deg)
+            ahead = self.filter.speed_mps * lag
+            east += ahead * math.sin(track)
+            north += ahead * math.cos(track)
+            self.counters.gnss_epoch_compensated += 1
         hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
         sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
         result = self.filter.update_position(east, north, sigma)

@@ -37,7 +37,9 @@ class GnssFix:
 
     ``fix_type`` is 2 (2D) or 3 (3D); ``hdop`` is dimensionless; ``speed_mps`` is the
     speed over ground (m/s, unsigned) and ``course_deg`` the course over ground, degrees
-    clockwise from true north. Optional fields are ``None`` where the source lacks them.
+    clockwise from true north; ``utc_s`` the receiver's UTC of the fix's epoch (POSIX s),
+    where the source says it (gpsd's TPV ``time``, an NMEA sentence's time of day), while
+    ``t`` is when the fix arrived. Optional fields are ``None`` where the source lacks them.
     """
 
     t: float
@@ -47,6 +49,7 @@ class GnssFix:
     hdop: float | None = None
     speed_mps: float | None = None
     course_deg: float | None = None
+    utc_s: float | None = None
 
 
 Sample = WheelSpeeds | YawRate | GnssFix

@@ -21,6 +21,7 @@ import stat
 import termios
 import time
 from collections.abc import Callable
+from datetime import datetime
 from typing import Any, Final
 
 from whonetd.config import GnssConfig
@@ -161,7 +162,20 @@ def fix_from_tpv(report: dict[str, Any], t: float, hdop: float | None) -> GnssFi
         hdop=hdop,
         speed_mps=speed,
         course_deg=None if track is None else track % 360.0,
+        utc_s=_tpv_time(report.get("time")),
     )
+
+
+def _tpv_time(value: object) -> float | None:
+    """A TPV ``time`` (ISO 8601 UTC, ``2026-12-12T10:00:00.100Z``) in POSIX s, None if absent
+    or malformed (the fix is then fused at its arrival)."""
+    if not isinstance(value, str):
+        return None
+    try:
+        stamp = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    except ValueError:
+        return None
+    return stamp.timestamp() if stamp.tzinfo is not None else None
 
 
 def _count(
