@@ -31,7 +31,7 @@ from whonetd.core.layout import (
     STATUS_GNSS_ONLY,
 )
 from whonetd.core.model import Corrector, PhysicsOnly
-from whonetd.core.odometry import Odometry, OdometryStep
+from whonetd.core.odometry import MAX_GAP_S, Odometry, OdometryStep
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
 from whonetd.core.signals import Decoder
 from whonetd.core.window import GRID_EPS_S, ClosedSecond, Window
@@ -47,9 +47,12 @@ GNSS_SIGMA_FLOOR_M: Final = 1.5
 TIME_JUMP_S: Final = 10.0
 #: Seconds before ``T`` in which a fused fix makes the fix at ``T`` a GNSS fix (status 6).
 FUSED_WINDOW_S: Final = 1.0
-#: No wheel frame for this long: the filter coasts on GNSS alone, and the odometry does not
-#: bridge the gap when the wheels come back (s; wheel frames come at 50-100 Hz).
+#: No wheel frame for this long before a GNSS fix: the filter coasts on GNSS alone, and the
+#: odometry does not bridge the gap when the wheels come back (s; wheels report at 50-100 Hz).
 WHEEL_STALE_S: Final = 0.3
+#: ... and before a published fix with no GNSS since: only a gap the odometry would not
+#: bridge either, so frames that a busy live loop delivers late do not start a coast (s).
+WHEEL_STALE_FIX_S: Final = MAX_GAP_S
 #: A position the filter admits to be worse than this (eph, m) is no position: mode 1.
 MAX_EPH_M: Final = 1000.0
 #: A fix's epoch (its receiver UTC on the frames' clock) is used when it is at most this
@@ -371,12 +374,14 @@ class Pipeline:
         lag = now - fix.utc_s
         return lag if 0.0 < lag <= MAX_GNSS_LAG_S else 0.0
 
-    def wheels_stale(self, t: float) -> bool:
-        """Whether no wheel frame came in the ``WHEEL_STALE_S`` before ``t`` (or ever)."""
-        return self.last_wheel_t is None or t - self.last_wheel_t > WHEEL_STALE_S
+    def wheels_stale(self, t: float, stale_s: float = WHEEL_STALE_S) -> bool:
+        """Whether no wheel frame came in the ``stale_s`` before ``t`` (or ever)."""
+        return self.last_wheel_t is None or t - self.last_wheel_t > stale_s
 
-    def _coast_to(self, t: float) -> None:
+    def _coast_to(self, t: float, stale_s: float = WHEEL_STALE_S) -> None:
         """Without wheel data, move the filter on to frame time ``t`` from GNSS alone."""
+        if not (self.filter.coasting or self.wheels_stale(t, stale_s)):
+            return
         if not self.wheels_stale(t):
             return
         self._flush()
@@ -484,7 +489,7 @@ class Pipeline:
 
     def _fix(self, t_fix: float) -> Fix:
         self._flush()
-        self._coast_to(t_fix)
+        self._coast_to(t_fix, WHEEL_STALE_FIX_S)
         t_rel = self.rel(t_fix)
         flt = self.filter
         fused = self._last_fused_rel
