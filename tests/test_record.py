@@ -328,3 +328,19 @@ def test_whonet_train_on_recordings_alone(tmp_path: Path, capsys: pytest.Capture
     assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == len(blfs)
     assert side["metrics"]["seconds"] > 0
     assert "whonet-train: wrote" in capsys.readouterr().err
+
+
+def test_a_file_cut_by_a_power_loss_replays_up_to_its_last_container(tmp_path: Path) -> None:
+    import shutil
+
+    rec = Recorder(RecordConfig(dir=tmp_path / "rec"), MAPPED, gnss=False)
+    frames = straight_drive(120.0)
+    for msg in frames:
+        rec.frame(msg)
+    (path,) = recordings(tmp_path / "rec")
+    cut = shutil.copy(path, tmp_path / "cut.blf")  # the disk's bytes before close()
+    got = list(LogFrames(Path(cut)))
+    assert got[0].timestamp == pytest.approx(frames[0].timestamp, abs=1e-6)  # header kept
+    lost = frames[len(got) :]
+    assert len(got) > 0.9 * len(frames) and len(lost) * 48 < 64 * 1024 + 8192
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in frames[: len(got)]]
