@@ -8,7 +8,6 @@ radius fit), :mod:`whonetd.learn.windows` (windows, split, normalisation range),
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import logging
 import os
@@ -33,7 +32,7 @@ from whonetd.core.model import (
 )
 from whonetd.errors import WhonetError
 from whonetd.learn import cluster, holdout
-from whonetd.learn.cluster import Log, local_copy
+from whonetd.learn.cluster import Log
 from whonetd.learn.export import export_onnx, utc_now_iso, write_sidecar
 from whonetd.learn.labels import (
     RADIUS_TRIM_M,
@@ -411,7 +410,7 @@ class ModelWorse(WhonetError):
 
 
 def _holdout(
-    logs: Sequence[tuple[Log, float]],
+    logs: Sequence[tuple[Path, float]],
     config: Any,
     corrector: Any,
     timing: tuple[float, float],
@@ -427,16 +426,14 @@ def _holdout(
 
     results: list[holdout.WindowResult] = []
     kinds: set[str] = set()
-    for given, duration in tqdm(logs, desc="held-out replays", unit="log", disable=not progress):
+    for log, duration in tqdm(logs, desc="held-out replays", unit="log", disable=not progress):
         outage_s, warmup_s = timing
         outages = holdout.windows(duration, outage_s, warmup_s, holdout.GAP_S)
         if not outages:
             continue
-        with contextlib.ExitStack() as stack:
-            log = given if isinstance(given, Path) else stack.enter_context(local_copy(given))
-            csv = truth_path(log)
-            truth = holdout.truth_reference(csv) if csv is not None else None
-            windows, kind = holdout.replay_windows(log, config, corrector, outages, truth)
+        csv = truth_path(log)
+        truth = holdout.truth_reference(csv) if csv is not None else None
+        windows, kind = holdout.replay_windows(log, config, corrector, outages, truth)
         results += windows
         kinds.add(kind)
     summary = holdout.summarise(results, len(logs), "+".join(sorted(kinds)) or "none")
