@@ -50,6 +50,9 @@ STEP_S = 0.1  # log seconds the replayer sends before it waits for the daemon
 #: The daemon's latency margin on the test clock: over one step, so the tick never emits a
 #: fix past a frame of the step being delivered.
 MARGIN_S = 0.3
+#: The margin of the tests on the real clock (gpsfake, NMEA FIFO, wall-paced senders): a
+#: frame can sit in the reader's queue that long on a loaded machine.
+WALL_MARGIN_S = 2.0
 
 
 class StepClock:
@@ -305,7 +308,7 @@ def make_daemon(
         tcp=config.output.tcp,
         state_path=config.state,
         output_jsonl=kwargs.pop("output_jsonl", None),
-        latency_margin_s=MARGIN_S,
+        latency_margin_s=MARGIN_S if isinstance(clock, StepClock) else WALL_MARGIN_S,
         save_interval_s=0.3,
         backoff_initial_s=kwargs.pop("backoff_initial_s", 0.05),
         backoff_max_s=kwargs.pop("backoff_max_s", 0.2),
