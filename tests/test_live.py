@@ -718,14 +718,17 @@ def test_bus_filters_deliver_only_the_mapped_ids(channel: str) -> None:
                 (0x18FEF100 & 0x7FF, False),
             ]:
                 sender.send(can.Message(arbitration_id=frame_id, is_extended_id=extended))
-            await until(lambda: len(got) == 4)
-            await asyncio.sleep(0.05)
+            # A last mapped frame marks the end: the bus keeps the order, so anything the
+            # filters let through would arrive before it (no sleep-then-assert-nothing).
+            sender.send(can.Message(arbitration_id=0xB0, is_extended_id=False, data=b"\xff"))
+            await until(lambda: any(m.data == b"\xff" for m in got))
         stop.set()
         await task
 
     asyncio.run(main())
     assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(0xB0, False)] * 3 + [
-        (0x18FEF100, True)
+        (0x18FEF100, True),
+        (0xB0, False),
     ]
     assert all(m.timestamp > 0 for m in got)  # the bus's own stamps
 
