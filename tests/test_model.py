@@ -338,3 +338,14 @@ def test_the_daemon_logs_the_held_out_result_at_start(tmp_path, caplog, holdout,
     with caplog.at_level(logging.INFO, logger="whonetd.run.app"):
         build_corrector(config)
     assert [(r.levelno, r.getMessage()) for r in caplog.records] == [(level, f"model {text}")]
+
+
+def test_refuses_a_feature_name_the_pipeline_does_not_compute(tmp_path):
+    side = sidecar_dict()
+    side["features"] = ["yaw_rate_rad_s"]
+    path, _ = write_pair(tmp_path, side=side)
+    with pytest.raises(ModelError, match=r"m\.json: feature 'yaw_rate_rad_s' is not one this "):
+        load_model(path, wheel_radius_m=0.30)
+    side["features"] = []
+    path, _ = write_pair(tmp_path, side=side)
+    assert load_model(path, wheel_radius_m=0.30).sidecar.to_dict()["features"] == []

@@ -46,6 +46,9 @@ ARCHITECTURES: Final = ("rnn", "gru", "lstm", "idnn")
 #: What the output is relative to (contract section 6): ``physics``, corrected = wheel scale x
 #: (physics + output); ``calibrated``, corrected = wheel scale x physics + output.
 TARGETS: Final = ("physics", "calibrated")
+#: Named inputs after the 40 wheel samples that the pipeline can compute (contract section 6).
+#: None yet: measured on the simulator, the 40 samples carry what is learnable (docs/whonet.md).
+EXTRA_FEATURES: Final[tuple[str, ...]] = ()
 RADIUS_WARN_FRACTION: Final = 0.05  # sidecar radius this far from the config's: another car
 INPUT_NAME: Final = "wheels"
 OUTPUT_NAME: Final = "correction"
@@ -176,6 +179,18 @@ class Sidecar:
             raise ModelError(
                 f"{source}: parameters must be an integer, got {_describe(parameters)}"
             )
+        features = data.get("features", [])
+        if not isinstance(features, list) or not all(isinstance(f, str) for f in features):
+            raise ModelError(
+                f"{source}: features must be a list of names, got {_describe(features)}"
+            )
+        unknown = [f for f in features if f not in EXTRA_FEATURES]
+        if unknown:
+            known_names = ", ".join(EXTRA_FEATURES) or "none beyond the 40 wheel samples"
+            raise ModelError(
+                f"{source}: feature {unknown[0]!r} is not one this pipeline computes "
+                f"(known: {known_names})"
+            )
         target = data.get("target", "physics")
         if target not in TARGETS:
             raise ModelError(
@@ -184,6 +199,7 @@ class Sidecar:
         known = {
             *_REQUIRED_KEYS,
             "target",
+            "features",
             "architecture",
             "hidden_units",
             "parameters",
@@ -224,6 +240,7 @@ class Sidecar:
             "metrics": self.metrics,
             "created": self.created,
             "target": self.target,
+            "features": [],  # names after the 40 wheel samples: none (EXTRA_FEATURES)
         }
         data.update(self.extra)
         return data
