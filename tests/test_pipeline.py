@@ -16,6 +16,7 @@ from whonetd.core.pipeline import Outage, Pipeline
 from whonetd.core.window import ClosedSecond
 from whonetd.run.app import Sources, build_pipeline, status_of
 from whonetd.shell.outputs import Publisher
+from whonetd.sim import simulate
 
 
 def _pipeline(tmp_path: Path, **kwargs: object) -> Pipeline:
@@ -110,6 +111,25 @@ def test_outage_s_after_a_restore_counts_from_the_last_fix_before_the_stop(
     assert all(f.mode == 2 and f.status == 5 for f in resumed)
     assert resumed[0].outage_s == pytest.approx(fixes[-1].outage_s + 600.0, abs=0.01)
     assert resumed[-1].outage_s == pytest.approx(resumed[0].outage_s + resumed[-1].t, abs=0.01)
+
+
+def test_a_snapshot_between_frames_does_not_change_the_fixes(tmp_path: Path) -> None:
+    """The daemon saves its state at wall-clock moments: the fixes must not depend on them."""
+    f = simulate("country", 20.0, seed=11, yaw_bias_deg_s=0.3).frames
+    frames = [
+        can.Message(
+            timestamp=T0 + float(t), arbitration_id=int(i), data=bytes(d), is_extended_id=False
+        )
+        for t, i, d in zip(f.t_s, f.ids, f.data, strict=True)
+    ]
+    saving = _pipeline(tmp_path)
+    fixes: list[Fix] = []
+    for k, msg in enumerate(frames):
+        fixes += saving.feed(msg)
+        if k % 17 == 0:
+            saving.snapshot()
+    fixes += saving.finish()
+    assert [fix.tpv() for fix in fixes] == [fix.tpv() for fix in _run(_pipeline(tmp_path), frames)]
 
 
 def test_dead_reckoned_distance_matches_the_wheels(tmp_path: Path) -> None:

@@ -12,6 +12,7 @@ correction is applied; then the fix is read off the filter.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -283,13 +284,18 @@ class Pipeline:
         return any(o.covers(t_rel) for o in self.outages)
 
     def snapshot(self) -> dict[str, Any] | None:
-        """What the state file keeps: the tangent plane's origin and the filter."""
-        self._flush()
-        if self.frame is None or not self.filter.initialised:
+        """What the state file keeps: the tangent plane's origin and the filter.
+
+        The odometry not yet handed to the filter is included, but in a copy: the daemon
+        saves at wall-clock moments, and a flush here would split the filter's prediction
+        there, so the fixes would depend on when it saved (offline replay never saves).
+        """
+        flt = self._filter_with_pending()
+        if self.frame is None or not flt.initialised:
             return None
         snap: dict[str, Any] = {
             "origin": [self.frame.lat0, self.frame.lon0],
-            "filter": self.filter.snapshot(),
+            "filter": flt.snapshot(),
         }
         since = (
             self._last_fused_rel if self._last_fused_rel is not None else self._restored_fused_rel
@@ -363,6 +369,14 @@ class Pipeline:
         if self._pending_end_t is not None:
             self._filter_t = self._pending_end_t
             self._pending_end_t = None
+
+    def _filter_with_pending(self) -> Filter:
+        """The filter as a flush would leave it, without flushing (the pipeline's is untouched)."""
+        if self._pending_dt <= 0.0:
+            return self.filter
+        flt = copy.deepcopy(self.filter)
+        flt.predict(self._pending_ds, self._pending_dpsi, self._pending_dt, gyro=self._pending_gyro)
+        return flt
 
     def gnss_lag_s(self, fix: GnssFix) -> float:
         """Seconds from the fix's epoch to the time the filter has reached: 0 without a
