@@ -193,7 +193,10 @@ class Client:
 
     def __init__(self) -> None:
         self.tpvs: list[dict[str, Any]] = []
-        self.replies: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        #: Each reply with how many TPVs came before it on the socket.
+        self.replies: asyncio.Queue[tuple[dict[str, Any], int]] = asyncio.Queue()
+        #: TPVs received before the last reply :meth:`reply` returned (its reader runs on).
+        self.tpvs_before_reply = 0
         self._task: asyncio.Task[None] | None = None
 
     async def connect(self, path: Path) -> None:
@@ -207,12 +210,12 @@ class Client:
             if obj["class"] == "TPV":
                 self.tpvs.append(obj)
             else:
-                await self.replies.put(obj)
+                await self.replies.put((obj, len(self.tpvs)))
 
     async def reply(self, cls: str) -> dict[str, Any]:
         async with asyncio.timeout(TIMEOUT_S):
             while True:
-                obj = await self.replies.get()
+                obj, self.tpvs_before_reply = await self.replies.get()
                 if obj["class"] == cls:
                     return obj
 
@@ -375,7 +378,9 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
                 # The last frames may still sit in the reader's queue: wait for their delivery.
                 await until(lambda: daemon.pipeline.decoder.counters.frames == len(frames))
             status = await client.status()
-            return client.tpvs, status, rep.base
+            # The tick may publish fixes up to the clock's last step after the STATUS reply:
+            # keep the TPVs that came before it, the ones the reply's count covers.
+            return client.tpvs[: client.tpvs_before_reply], status, rep.base
 
     tpvs, status, base = asyncio.run(main())
     # One TPV per grid time, 10 Hz, in order, none twice.
