@@ -261,13 +261,13 @@ def run(
     }
 
 
-LEARNED_ALONG_REDUCTION = 0.30  # issue 9: the model's along-track end error 30 % lower
+LEARNED_ALONG_REDUCTION = 0.30  # a learned model must cut the along-track end error by 30 %
 
 
 def learned_study(
     manifest: Path, out: Path, config: Path, model: str, show_progress: bool = False
 ) -> dict[str, Any]:
-    """Filter alone vs filter + model on a corpus's test drives (issue 9's 120 s check)."""
+    """Filter alone vs filter + model on a corpus's test drives, 120 s outages through the CLI."""
     from whonetd.learn.holdout import GAP_S, WARMUP_S, windows
 
     doc = json.loads(manifest.read_text(encoding="utf-8"))
@@ -344,7 +344,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--learned",
         type=Path,
         metavar="MANIFEST",
-        help="issue 9: filter alone vs --model on this corpus's test drives",
+        help="filter alone vs --model on this corpus's test drives (120 s outages)",
     )
     args = parser.parse_args(argv)
     model = args.model or "none"
