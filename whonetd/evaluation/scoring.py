@@ -283,7 +283,7 @@ def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-#: Issue 9's targets: WhONet on the calibrated odometry against the calibration alone.
+#: The learned correction's targets: WhONet on the calibrated odometry vs the calibration alone.
 CALIBRATED_TARGET_RATIO: Final = 0.7
 
 
