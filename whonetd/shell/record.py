@@ -18,6 +18,7 @@ with the disk (full, unwritable, gone) stops recording, never the daemon: the er
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import os
 import queue
@@ -161,18 +162,9 @@ def _blf_channel(msg: Message) -> Message:
     channel = can.util.channel2int(msg.channel)
     if msg.channel is None or (channel is not None and 0 <= channel < 0xFFFF):
         return msg
-    return Message(
-        timestamp=msg.timestamp,
-        arbitration_id=msg.arbitration_id,
-        is_extended_id=msg.is_extended_id,
-        is_remote_frame=msg.is_remote_frame,
-        is_error_frame=msg.is_error_frame,
-        is_fd=msg.is_fd,
-        bitrate_switch=msg.bitrate_switch,
-        error_state_indicator=msg.error_state_indicator,
-        dlc=msg.dlc,
-        data=msg.data,
-    )
+    frame = copy.copy(msg)
+    frame.channel = None
+    return frame
 
 
 def _clamp(value: float, lo: float, hi: float) -> float:
