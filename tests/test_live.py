@@ -822,7 +822,8 @@ def parked_nmea(path: Path, lat: float, lon: float, epochs: int) -> Path:
 def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -> None:
     lat, lon = 52.40680, -1.51970
     port = free_port()
-    log = parked_nmea(short_dir / "parked.nmea", lat, lon, epochs=60)
+    # 400 epochs stream for 36 s, longer than the wait: a late connect still sees fixes.
+    log = parked_nmea(short_dir / "parked.nmea", lat, lon, epochs=400)
     config = live_config(
         short_dir, channel, extra=f'\n[gnss]\nsource = "gpsd"\ngpsd = "127.0.0.1:{port}"\n'
     )

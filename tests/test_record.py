@@ -189,7 +189,8 @@ def test_live_gpsd_recording_replays_to_the_published_fixes(tmp_path: Path) -> N
     channel = f"record-{time.monotonic_ns()}"
     lat, lon = 52.40680, -1.51970
     port = free_port()
-    log = parked_nmea(short / "parked.nmea", lat, lon, epochs=60)
+    # 400 epochs stream for 36 s, longer than the wait: a late connect still sees fixes.
+    log = parked_nmea(short / "parked.nmea", lat, lon, epochs=400)
     extra = f'\n[gnss]\nsource = "gpsd"\ngpsd = "127.0.0.1:{port}"\n[record]\ndir = "rec"\n'
     daemon = make_daemon(live_config(short, channel, extra=extra), time.time)
     assert daemon.gnss is not None
