@@ -78,6 +78,35 @@ def test_a_lone_frame_far_in_the_future_is_a_counted_outlier(ahead_s: float) -> 
     assert p.latest.lat == pytest.approx(clean.latest.lat, abs=1e-9)
 
 
+@pytest.mark.parametrize("stamp", [0.0, T0 - 1e6, T0 + 1e7])
+def test_a_bad_timestamp_on_the_very_first_frame_does_not_start_the_grid(stamp: float) -> None:
+    frames = straight_drive(10.0)
+    clean = run(frames)
+    p = run([wheel(stamp), *frames])
+    assert p.counters.time_outliers == 1 and p.counters.time_jumps == 0
+    assert p.grid_t0 == clean.grid_t0 and p.counters.out_of_order == 0
+    assert p.counters.fixes == clean.counters.fixes
+    assert p.decoder.counters.frames == len(frames) + 1
+    assert p.latest is not None and clean.latest is not None
+    assert p.latest.lat == pytest.approx(clean.latest.lat, abs=1e-9)
+
+
+def test_the_first_frame_waits_for_the_second_or_the_clock() -> None:
+    frames = straight_drive(2.0)
+    p = pipeline()
+    assert p.feed(frames[0]) == [] and p.grid_t0 is None  # nothing yet agrees with it
+    p.feed(frames[1])
+    assert p.grid_t0 == frames[0].timestamp and p.counters.time_jumps == 0
+    live = pipeline()
+    live.feed(frames[0])
+    live.advance(frames[0].timestamp - 3 * TIME_JUMP_S)  # a clock far from it: still held
+    assert live.grid_t0 is None
+    live.advance(frames[0].timestamp + 0.5)  # the clock agrees
+    assert live.grid_t0 == frames[0].timestamp and live.last_frame_t == frames[0].timestamp
+    one = run(frames[:1])  # a log of one frame is that frame
+    assert one.grid_t0 == frames[0].timestamp and one.counters.time_outliers == 0
+
+
 def test_a_jump_the_next_frames_confirm_moves_on_without_walking_the_gap() -> None:
     """A log paused for a day: fixes resume after the jump, on the same grid."""
     first = straight_drive(5.0)

@@ -186,7 +186,8 @@ class Pipeline:
         back: if the next frame is near it, time did jump (a paused log, a clock set
         forward) and both are used; if not, it was a lone bad timestamp, counted in
         ``time_outliers`` and dropped, so it neither moves the grid nor turns every later
-        frame into an out-of-order one.
+        frame into an out-of-order one. The very first frame has nothing before it to be
+        far from, so it waits for the second: the grid starts at a time two frames agree on.
         """
         t = float(msg.timestamp)
         fixes: list[Fix] = []
@@ -194,12 +195,13 @@ class Pipeline:
         if held is not None:
             self._held = None
             if abs(t - float(held.timestamp)) <= TIME_JUMP_S:
-                self.counters.time_jumps += 1
+                if self._horizon_t is not None:
+                    self.counters.time_jumps += 1
                 fixes = self._accept(held)
             else:
                 self.decoder.counters.frames += 1
                 self.counters.time_outliers += 1
-        if self._horizon_t is not None and t - self._horizon_t > TIME_JUMP_S:
+        if self._horizon_t is None or t - self._horizon_t > TIME_JUMP_S:
             self._held = msg
             return fixes
         return fixes + self._accept(msg)
@@ -236,27 +238,37 @@ class Pipeline:
     def advance(self, t: float) -> list[Fix]:
         """The clock reached ``t`` with no frame after it (silent live bus): emit due fixes.
 
-        A frame held back as far ahead is used once the clock comes near its time.
+        A frame held back (far ahead, or the very first) is used once the clock comes near
+        its time.
         """
-        if self.grid_t0 is None:
-            return []
         fixes: list[Fix] = []
         held = self._held
-        if held is not None and t >= float(held.timestamp) - TIME_JUMP_S:
+        first = self._horizon_t is None  # nothing accepted yet: the clock must agree with it
+        if held is not None and (
+            abs(t - float(held.timestamp)) <= TIME_JUMP_S
+            if first
+            else t >= float(held.timestamp) - TIME_JUMP_S
+        ):
             self._held = None
             fixes = self._accept(held)
+        if self.grid_t0 is None:
+            return fixes
         self._horizon_t = t if self._horizon_t is None else max(self._horizon_t, t)
         return fixes + self._emit_before(t)
 
     def finish(self) -> list[Fix]:
         """End of the log: emit the fix at the last grid time at or before the last frame.
 
-        A frame still held back (far ahead, nothing after it) is a counted outlier.
+        A frame still held back far ahead, with nothing after it, is a counted outlier; a
+        log of one frame is that frame.
         """
         if self._held is not None:
-            self._held = None
-            self.decoder.counters.frames += 1
-            self.counters.time_outliers += 1
+            held, self._held = self._held, None
+            if self._horizon_t is None:
+                self._accept(held)
+            else:
+                self.decoder.counters.frames += 1
+                self.counters.time_outliers += 1
         if self.grid_t0 is None or self.last_frame_t is None:
             return []
         return self._emit_through(self.last_frame_t)
