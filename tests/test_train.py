@@ -323,19 +323,28 @@ def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):
     assert not out.exists()
 
 
-def _gated_run(tmp_path: Path, *flags: str) -> tuple[int, Path]:
-    """whonet-train, untrained (--epochs 0), on two straight 60 s drives, 20 s outages."""
+def _gated_run(tmp_path: Path, *flags: str, urls: bool = False) -> tuple[int, Path]:
+    """whonet-train, untrained (--epochs 0), on two straight 60 s drives, 20 s outages;
+    ``urls``: the logs are read from an fsspec memory:// store instead of paths."""
     from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
 
     from whonetd.learn.train import main
 
     config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
-    logs = [
-        write_asc(tmp_path / f"{name}.asc", straight_drive(60, speed_mps=15.0, radius_m=0.31))
+    logs: list[str] = [
+        str(write_asc(tmp_path / f"{name}.asc", straight_drive(60, speed_mps=15.0, radius_m=0.31)))
         for name in ("a", "b")
     ]
+    if urls:
+        import fsspec
+
+        for i, log in enumerate(logs):
+            url = f"memory://{tmp_path.name}/{Path(log).name}"
+            with fsspec.open(url, "wb") as dst:
+                dst.write(Path(log).read_bytes())
+            logs[i] = url
     out = tmp_path / "out" / "m.onnx"
-    argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--epochs", "0"]
+    argv = ["--config", str(config), "-o", str(out), *logs, "--epochs", "0"]
     argv += ["--val-fraction", "0.5", "--holdout-warmup", "20", "--holdout-outage", "20"]
     status = main([*argv, "--no-progress", *flags])
     return status, out
@@ -365,6 +374,18 @@ def test_force_writes_a_worse_model_and_says_so_in_the_sidecar(tmp_path, capsys)
     assert h["model_worse"] and metrics["gate"] == {**metrics["gate"], "by": "holdout"}
     e = h["mean_end_error_2d_m"]
     assert e["filter"] < 1.0 < e["model"]  # the untrained net pushes the car along
+
+
+def test_held_out_logs_given_by_url_are_replayed_too(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    pytest.importorskip("fsspec")
+    import json
+
+    status, out = _gated_run(tmp_path, "--force", urls=True)
+    assert status == 0, capsys.readouterr().err
+    h = json.loads(out.with_suffix(".json").read_text())["metrics"]["holdout"]
+    assert h["drives"] == 1 and h["windows"] == 1 and h["reference"] == "gnss"
 
 
 def test_arch_paper_is_the_seed_configuration_and_reproducible(tmp_path, capsys):

@@ -378,11 +378,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics["best_epoch"] = result.best_epoch
         metrics["epochs_run"] = result.epochs_run
         metrics["holdout"] = _holdout(
-            [
-                (paths[id(d)], float(len(d.features)))
-                for d in val_drives
-                if isinstance(paths.get(id(d)), Path)  # a URL is replayed nowhere here
-            ],
+            [(paths[id(d)], float(len(d.features))) for d in val_drives if id(d) in paths],
             config,
             corrector,
             (args.holdout_outage, args.holdout_warmup),
@@ -409,8 +405,19 @@ class ModelWorse(WhonetError):
         self.sidecar = sidecar
 
 
+def _replay_held_out(
+    path: Path, *, config: Any, corrector: Any, outages: Any
+) -> tuple[list[holdout.WindowResult], str]:
+    """One held-out log's outage windows, against the simulator's truth beside it if any."""
+    from whonetd.evaluation.reference import truth_path
+
+    csv = truth_path(path)
+    truth = holdout.truth_reference(csv) if csv is not None else None
+    return holdout.replay_windows(path, config, corrector, outages, truth)
+
+
 def _holdout(
-    logs: Sequence[tuple[Path, float]],
+    logs: Sequence[tuple[Log, float]],
     config: Any,
     corrector: Any,
     timing: tuple[float, float],
@@ -418,11 +425,10 @@ def _holdout(
 ) -> dict[str, Any]:
     """Replay the held-out logs end to end with outages, filter alone vs filter + model.
 
-    ``timing`` is (outage, warm-up) in seconds.
+    ``timing`` is (outage, warm-up) in seconds. A log given by URL is replayed from a local
+    copy, as it was read.
     """
     from tqdm import tqdm
-
-    from whonetd.evaluation.reference import truth_path
 
     results: list[holdout.WindowResult] = []
     kinds: set[str] = set()
@@ -431,9 +437,8 @@ def _holdout(
         outages = holdout.windows(duration, outage_s, warmup_s, holdout.GAP_S)
         if not outages:
             continue
-        csv = truth_path(log)
-        truth = holdout.truth_reference(csv) if csv is not None else None
-        windows, kind = holdout.replay_windows(log, config, corrector, outages, truth)
+        replay = partial(_replay_held_out, config=config, corrector=corrector, outages=outages)
+        windows, kind = cluster.on_local_file(replay, log)
         results += windows
         kinds.add(kind)
     summary = holdout.summarise(results, len(logs), "+".join(sorted(kinds)) or "none")
