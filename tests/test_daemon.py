@@ -115,6 +115,12 @@ class NotifySocket:
     def close(self) -> None:
         self.sock.close()
 
+    def __enter__(self) -> NotifySocket:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 @contextlib.contextmanager
 def whonetd(
@@ -138,6 +144,17 @@ def whonetd(
         proc.wait(TIMEOUT_S)
         if proc.stderr is not None:
             proc.stderr.close()
+
+
+@contextlib.contextmanager
+def ready_daemon(
+    directory: Path, config: Path, notify: NotifySocket, **env: str
+) -> Iterator[subprocess.Popen[str]]:
+    """:func:`whonetd` reporting to ``notify`` (plus ``env``), once it has said READY=1."""
+    environ = {"NOTIFY_SOCKET": str(notify.path), **env}
+    with whonetd(directory, "--config", str(config), env=environ) as proc:
+        notify.wait_for("READY=1")
+        yield proc
 
 
 def gpsd_request(path: Path, request: bytes, cls: str) -> dict[str, Any]:
@@ -213,26 +230,23 @@ def test_stop_signal_saves_state_and_exits_0_with_ready_and_watchdog(
 ) -> None:
     config = write_config(short_dir)
     sock = short_dir / "whonetd.sock"
-    notify = NotifySocket(short_dir / "notify")
-    env = {"NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "400000"}
-    try:
-        with whonetd(short_dir, "--config", str(config), env=env) as proc:
-            received = notify.wait_for("READY=1")
-            assert sock.exists() and (sock.stat().st_mode & 0o777) == 0o660
-            fused = first_tpv(sock, status=6)
-            assert fused["mode"] == 2
-            assert fused["lat"] == pytest.approx(LAT, abs=1e-5)
-            assert fused["lon"] == pytest.approx(LON, abs=1e-5)
-            status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
-            assert status["bus"] == "up" and status["frames"] > 0
-            notify.wait_for("WATCHDOG=1")
-            proc.send_signal(signum)
-            assert proc.wait(TIMEOUT_S) == 0
-            assert proc.stderr is not None
-            stderr = proc.stderr.read()
-            received = notify.wait_for("STOPPING=1")
-    finally:
-        notify.close()
+    with (
+        NotifySocket(short_dir / "notify") as notify,
+        ready_daemon(short_dir, config, notify, WATCHDOG_USEC="400000") as proc,
+    ):
+        assert sock.exists() and (sock.stat().st_mode & 0o777) == 0o660
+        fused = first_tpv(sock, status=6)
+        assert fused["mode"] == 2
+        assert fused["lat"] == pytest.approx(LAT, abs=1e-5)
+        assert fused["lon"] == pytest.approx(LON, abs=1e-5)
+        status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
+        assert status["bus"] == "up" and status["frames"] > 0
+        notify.wait_for("WATCHDOG=1")
+        proc.send_signal(signum)
+        assert proc.wait(TIMEOUT_S) == 0
+        assert proc.stderr is not None
+        stderr = proc.stderr.read()
+        received = notify.wait_for("STOPPING=1")
     assert "Traceback" not in stderr
     assert received.index("READY=1") < received.index("WATCHDOG=1") < received.index("STOPPING=1")
     assert any(line.startswith("STATUS=bus up") for line in received)
@@ -246,19 +260,15 @@ def test_stop_signal_saves_state_and_exits_0_with_ready_and_watchdog(
 def test_missing_can0_is_not_fatal(short_dir: Path) -> None:
     config = write_config(short_dir, interface="socketcan", channel="wdnosuch0")
     sock = short_dir / "whonetd.sock"
-    notify = NotifySocket(short_dir / "notify")
-    try:
-        with whonetd(
-            short_dir, "--config", str(config), env={"NOTIFY_SOCKET": str(notify.path)}
-        ) as proc:
-            notify.wait_for("READY=1")
-            status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
-            assert status["bus"] in ("down", "connecting")
-            assert status["frames"] == 0 and status["interface"] == "socketcan"
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(TIMEOUT_S) == 0
-    finally:
-        notify.close()
+    with (
+        NotifySocket(short_dir / "notify") as notify,
+        ready_daemon(short_dir, config, notify) as proc,
+    ):
+        status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
+        assert status["bus"] in ("down", "connecting")
+        assert status["frames"] == 0 and status["interface"] == "socketcan"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(TIMEOUT_S) == 0
     assert not (short_dir / "state" / "state.json").exists()  # nothing learnt, nothing saved
 
 
@@ -267,12 +277,8 @@ def test_sigkill_then_restart_restores_the_saved_state(short_dir: Path) -> None:
     config = write_config(short_dir)
     sock = short_dir / "whonetd.sock"
     saved = short_dir / "state" / "state.json"
-    notify = NotifySocket(short_dir / "notify")
-    try:
-        with whonetd(
-            short_dir, "--config", str(config), env={"NOTIFY_SOCKET": str(notify.path)}
-        ) as proc:
-            notify.wait_for("READY=1")
+    with NotifySocket(short_dir / "notify") as notify:
+        with ready_daemon(short_dir, config, notify) as proc:
             first_tpv(sock, status=6)
             for _ in range(int(TIMEOUT_S / 0.1)):  # the first periodic save (every 5 s)
                 if saved.exists():
@@ -284,14 +290,9 @@ def test_sigkill_then_restart_restores_the_saved_state(short_dir: Path) -> None:
             assert proc.wait(TIMEOUT_S) == -signal.SIGKILL
         assert sock.exists()  # a stale socket file: the next start replaces it
         notify.received.clear()
-        with whonetd(
-            short_dir, "--config", str(config), env={"NOTIFY_SOCKET": str(notify.path)}
-        ) as proc:
-            notify.wait_for("READY=1")
+        with ready_daemon(short_dir, config, notify) as proc:
             status = gpsd_request(sock, b"?STATUS;\n", "STATUS")
             assert status["restored"] is True and status["state"]["set_aside"] == 0
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(TIMEOUT_S) == 0
-    finally:
-        notify.close()
     assert not list((short_dir / "state").glob("*.corrupt-*"))
