@@ -160,6 +160,25 @@ def test_watch_streams_every_tpv_then_unwatch_stops(tmp_path: Path) -> None:
     run(test, make_server(tmp_path))
 
 
+def test_a_fix_is_written_within_publish_when_the_client_keeps_up(tmp_path: Path) -> None:
+    """No task switch between a fix and its send: the write hook has run when publish
+    returns, for a client whose socket took everything before."""
+
+    async def test(server: FixServer) -> None:
+        written: list[bytes] = []
+        server.write_hooks.append(written.append)
+        conn = await connect(server)
+        await conn.send(b'?WATCH={"enable":true,"json":true};\n')
+        assert (await conn.obj())["class"] == "WATCH"
+        written.clear()
+        server.publish(tpv(1))
+        assert [json.loads(line) for line in written] == [tpv(1)]
+        assert await conn.obj() == tpv(1)
+        conn.close()
+
+    run(test, make_server(tmp_path))
+
+
 def test_watch_without_argument_reports_policy(tmp_path: Path) -> None:
     async def test(server: FixServer) -> None:
         conn = await connect(server)

@@ -6,9 +6,11 @@ and python ``gps`` to read whonetd unchanged: VERSION on connect, ``?WATCH``,
 one object a line ending in CR-LF; attributes without a value are omitted, never null.
 
 Nothing a client does can delay the pipeline or another client: :meth:`FixServer.publish`
-encodes each fix once and appends the bytes to every watcher's bounded queue (no
-system call, no await); a per-client writer task drains it. A client whose queue
-overflows is dropped, and a request line over 4 KiB closes that client only.
+encodes each fix once and writes it to every watcher whose socket has taken everything
+before it (one non-blocking send, no await); for a client that has fallen behind it appends
+the bytes to that client's bounded queue, which a per-client writer task drains as the peer
+reads. A client whose queue overflows is dropped, and a request line over 4 KiB closes that
+client only.
 """
 
 from __future__ import annotations
@@ -164,7 +166,17 @@ class _Client:
         self.dropped = False
 
     def push(self, line: bytes) -> bool:
-        """Queue ``line``; False (and nothing queued) when the queue is full."""
+        """Write ``line`` now when nothing waits before it and the socket took all before
+        (one send, no task switch: a fix reaches the client as it is made); else queue it
+        for the writer task. False (and nothing queued) when the queue is full."""
+        transport = self.writer.transport
+        if not self.queue and transport.get_write_buffer_size() == 0:
+            if transport.is_closing():
+                return True  # the connection is ending: _serve's cleanup follows
+            self.writer.write(line)
+            for hook in self.write_hooks:
+                hook(line)
+            return True
         if len(self.queue) >= self.queue_limit:
             return False
         self.queue.append(line)
