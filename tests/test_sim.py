@@ -490,3 +490,26 @@ def test_van_corpus_is_one_car(tmp_path, capsys):
     assert {f["vehicle"] for f in manifest["files"]} == {"van"}
     assert all(0.8 <= f["wheel_dropout_speed_mps"] <= 1.0 for f in manifest["files"])
     assert all(f["nominal_radius_m"] == 0.345 and f["drive"] == "rear" for f in manifest["files"])
+
+
+@pytest.mark.parametrize(("receiver", "rate_hz"), [("legacy", 10), ("consumer", 10), ("urban", 5)])
+def test_receiver_option_sets_the_gnss_of_one_drive(tmp_path, receiver, rate_hz):
+    from helpers import REFERENCE_DBC
+
+    out = tmp_path / "d.asc"
+    argv = ["--scenario", "motorway", "--duration", "20", "--seed", "3", "-o", str(out)]
+    assert main([*argv, "--receiver", receiver, "--info"]) == 0
+    position = cantools.database.load_file(REFERENCE_DBC).get_message_by_name("GNSS_POSITION")
+    with can.LogReader(out) as reader:
+        fixes = [m for m in reader if m.arbitration_id == position.frame_id]
+    assert abs(len(fixes) - 20 * rate_hz) <= 2
+
+
+def test_receiver_option_reaches_every_file_of_a_corpus(tmp_path, capsys):
+    root = tmp_path / "c"
+    argv = ["--corpus", str(root), "--seed", "2", "--receiver", "consumer_5hz", "--workers", "1"]
+    argv += ["--hours", "0.02", "--test-hours", "0", "--short-per-scenario", "0"]
+    argv += ["--short-seconds", "60", "60", "--long-seconds", "60", "60"]
+    assert main(argv) == 0
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert {f["gnss_receiver"] for f in manifest["files"]} == {"consumer_5hz"}

@@ -16,6 +16,7 @@ from whonetd.sim import corpus
 from whonetd.sim.drive import simulate, write_drive
 from whonetd.sim.manifest import write_manifest
 from whonetd.sim.routes import SCENARIOS, SURFACES
+from whonetd.sim.sensors import RECEIVERS
 from whonetd.sim.traffic import with_bus_traffic
 from whonetd.sim.vehicle import CARS, PRESSURE_CLASSES
 
@@ -48,6 +49,15 @@ def _parser() -> argparse.ArgumentParser:
         default="hatchback",
         help="the car, for one drive or a whole corpus (a corpus is one car): hatchback "
         "(front-wheel drive, default) or van (rear-wheel drive, loaded)",
+    )
+    p.add_argument(
+        "--receiver",
+        choices=["legacy", *RECEIVERS],
+        default="legacy",
+        help="the GNSS receiver, for one drive or a whole corpus: legacy (2 m second-order "
+        "Gauss-Markov, 10 Hz, default), consumer (a u-blox-like 10 Hz receiver, 1-3 m wandering "
+        "over minutes), consumer_5hz (the same at 5 Hz) or urban (2-3 m, tau 60 s, multipath "
+        "jumps, 5 Hz); sim/sensors.py documents each",
     )
     p.add_argument(
         "-o",
@@ -156,7 +166,14 @@ def _one(args: argparse.Namespace) -> int:
     if args.bus_traffic is not None and args.bus_traffic <= 0:
         print("whonet-sim: --bus-traffic must be positive", file=sys.stderr)
         return 2
-    drive = simulate(args.scenario, args.duration, args.seed, vehicle=args.vehicle, **over)
+    drive = simulate(
+        args.scenario,
+        args.duration,
+        args.seed,
+        vehicle=args.vehicle,
+        gnss_receiver=args.receiver,
+        **over,
+    )
     if args.bus_traffic:
         frames = with_bus_traffic(drive.frames, args.bus_traffic, args.seed)
         drive = dataclasses.replace(drive, frames=frames)
@@ -183,7 +200,7 @@ def _corpus(args: argparse.Namespace) -> int:
         tuple(args.short_seconds),
         tuple(args.long_seconds),
     )
-    jobs = [dataclasses.replace(j, vehicle=args.vehicle) for j in jobs]
+    jobs = [dataclasses.replace(j, vehicle=args.vehicle, receiver=args.receiver) for j in jobs]
     corpus.prepare_dirs(root)
     entries = []
     total = int(sum(j.duration_s for j in jobs))

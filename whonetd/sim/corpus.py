@@ -36,6 +36,7 @@ class Job:
     duration_s: float
     seed: int
     vehicle: str = "hatchback"
+    receiver: str = "legacy"  # a name of sensors.RECEIVERS, or legacy
 
     @property
     def stem(self) -> str:
@@ -97,7 +98,9 @@ def plan_corpus(
 
 def run_job(job: Job, root: Path) -> dict[str, Any]:
     """Simulate and write one file; returns its manifest entry (paths relative to ``root``)."""
-    drive = simulate(job.scenario, job.duration_s, job.seed, vehicle=job.vehicle)
+    drive = simulate(
+        job.scenario, job.duration_s, job.seed, vehicle=job.vehicle, gnss_receiver=job.receiver
+    )
     rel = Path(job.split) / f"{job.stem}.asc"
     log, csv = write_drive(drive, root / rel)
     entry: dict[str, Any] = {
