@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import shutil
@@ -98,6 +99,39 @@ def test_watch_prints_count_tpvs_one_per_line(served: ServerThread) -> None:
     assert watcher.returncode == 0, err
     lines = out.decode().splitlines()
     assert [json.loads(line) for line in lines] == [{**TPV, "t": i / 10} for i in range(3)]
+
+
+def test_watch_keeps_the_fixes_that_arrive_with_the_watch_reply(tmp_path: Path) -> None:
+    """A busy daemon's first fixes can share one read with the WATCH reply; none is lost."""
+    import threading
+
+    path = tmp_path / "one-write.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(path))
+    listener.listen(1)
+    version = {"class": "VERSION", "release": "0.1.0", "proto_major": 3, "proto_minor": 14}
+    watch = {"class": "WATCH", "enable": True, "json": True}
+
+    def serve() -> None:
+        conn, _ = listener.accept()
+        with conn:
+            conn.sendall(json.dumps(version).encode() + b"\r\n")
+            conn.recv(4096)  # the ?WATCH request
+            lines = [watch, *({**TPV, "t": i / 10} for i in range(3))]
+            conn.sendall(b"".join(json.dumps(obj).encode() + b"\r\n" for obj in lines))
+            conn.settimeout(10.0)
+            with contextlib.suppress(TimeoutError):
+                conn.recv(4096)  # until whonetctl hangs up (or 10 s: then it lost fixes)
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    try:
+        code, out = ctl("--socket", str(path), "--timeout", "10", "watch", "--count", "3")
+    finally:
+        listener.close()
+        server.join(10)
+    assert code == 0
+    assert [json.loads(line)["t"] for line in out.splitlines()] == [0.0, 0.1, 0.2]
 
 
 def test_missing_socket_is_one_line_and_exit_2(

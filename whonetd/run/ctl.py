@@ -81,10 +81,16 @@ def objects(sock: socket.socket) -> Iterator[dict[str, Any]]:
                 yield obj
 
 
-def request(sock: socket.socket, line: bytes, wanted: str) -> dict[str, Any]:
-    """Send one request and return the first reply of class ``wanted`` (ERROR -> CtlError)."""
+def request(
+    sock: socket.socket, line: bytes, wanted: str, stream: Iterator[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """Send one request and return the first reply of class ``wanted`` (ERROR -> CtlError).
+
+    ``stream`` is the connection's :func:`objects` when the caller reads on after the reply:
+    what arrived in the same chunk behind it stays in that stream instead of being lost.
+    """
     sock.sendall(line)
-    for obj in objects(sock):
+    for obj in stream if stream is not None else objects(sock):
         cls = obj.get("class")
         if cls == wanted:
             return obj
@@ -119,12 +125,13 @@ def cmd_reset_calibration(sock: socket.socket, out: TextIO) -> int:
 
 def cmd_watch(sock: socket.socket, out: TextIO, count: int | None) -> int:
     """Print each TPV as it is published, one JSON line each, ``count`` of them or forever."""
-    request(sock, WATCH_REQUEST, "WATCH")
+    stream = objects(sock)
+    request(sock, WATCH_REQUEST, "WATCH", stream)
     sock.settimeout(None)
     seen = 0
     if count is not None and count <= 0:
         return 0
-    for obj in objects(sock):
+    for obj in stream:
         if obj.get("class") != "TPV":
             continue
         print(json.dumps(obj, separators=(",", ":")), file=out, flush=True)
