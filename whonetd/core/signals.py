@@ -89,6 +89,7 @@ class DecodeCounters:
     unmapped: int = 0
     undecodable: int = 0
     invalid: int = 0
+    not_available: int = 0  # values sent as "not available" (all raw bits set, out of range)
     gnss_no_fix: int = 0
     by_reason: dict[str, int] = field(default_factory=dict)
 
@@ -108,6 +109,19 @@ class _RoleSignal:
     maximum: float | None
     low: float = -math.inf
     high: float = math.inf
+    #: The value of an unsigned signal with every raw bit set when that lies outside its
+    #: range: the sender's "signal not available" (SNA, as J1939 and most OEM DBCs use it),
+    #: a value that is absent rather than wrong. NaN when the signal has no such value.
+    not_available: float = math.nan
+    half_step: float = 0.0  # half a raw step, the tolerance of comparing decoded values
+
+
+def _not_available(signal: Any, low: float, high: float) -> float:
+    """The physical value of ``signal``'s all-ones raw if unsigned and out of range, else NaN."""
+    if signal.is_signed or not isinstance(signal.length, int) or signal.length > 64:
+        return math.nan
+    value = float((1 << signal.length) - 1) * float(signal.scale) + float(signal.offset)
+    return value if not low <= value <= high else math.nan
 
 
 #: GNSS status roles, kept with their time for the next position.
@@ -186,8 +200,12 @@ class Decoder:
             key = (message.frame_id, bool(message.is_extended_frame))
             low = -math.inf if signal.minimum is None else signal.minimum
             high = math.inf if signal.maximum is None else signal.maximum
+            sna = _not_available(signal, low, high)
+            half = 0.5 * abs(float(signal.scale))
             grouped.setdefault(key, (message, []))[1].append(
-                _RoleSignal(role, signal_name, factor, signal.minimum, signal.maximum, low, high)
+                _RoleSignal(
+                    role, signal_name, factor, signal.minimum, signal.maximum, low, high, sna, half
+                )
             )
         for key, (message, roles) in grouped.items():
             self._codecs[key] = _FrameCodec.of(_mapped_only(message, roles), roles)
@@ -226,6 +244,9 @@ class Decoder:
                 counters.count("not_a_number")
             elif rs.low <= raw <= rs.high:
                 physical[rs.role] = float(raw) * rs.factor
+            elif abs(raw - rs.not_available) <= rs.half_step:
+                counters.not_available += 1
+                counters.count(f"not_available:{rs.role}")
             else:
                 counters.invalid += 1
                 counters.count(f"out_of_range:{rs.role}")

@@ -61,7 +61,8 @@ REFERENCE_GNSS: Final = {
     "gnss_speed": ("GNSS_STATUS", "SPEED"),
     "gnss_course": ("GNSS_STATUS", "COURSE"),
 }
-#: Written for a fix without a course: outside COURSE's DBC range, so a replay skips it.
+#: Written for a fix without a course: every raw bit set, outside COURSE's DBC range, which
+#: the decoder reads as "not available" (counted apart from bad data) and a replay skips.
 NO_COURSE: Final = 655.35
 #: Thread queue length (frames) between the event loop and the writer thread.
 QUEUE_FRAMES: Final = 20_000
@@ -124,7 +125,7 @@ class GnssEncoder:
 
         HDOP and speed are clamped to their DBC ranges; a missing HDOP is written as 0
         (the filter's default applies, as for a missing one); a fix without course or
-        speed gets an out-of-range course, so a replay fuses its position only.
+        speed gets its course as "not available", so a replay fuses its position only.
         """
         has_course = fix.course_deg is not None and fix.speed_mps is not None
         status = self._status.encode(
