@@ -738,6 +738,53 @@ def test_bus_filters_deliver_only_the_mapped_ids(channel: str) -> None:
     assert all(m.timestamp > 0 for m in got)  # the bus's own stamps
 
 
+def test_a_bus_with_a_descriptor_is_read_in_the_event_loop_and_its_loss_is_survived() -> None:
+    """python-can's slcan on a pseudo-terminal (a USB adapter's serial line): frames reach
+    on_frame in the loop's own thread, with no reader thread; when the line goes away the
+    bus is lost, counted, and reopened once it is back."""
+    pytest.importorskip("serial")
+    from whonetd.bench.live import open_line
+
+    master, slave, path = open_line()
+    config = CanConfig(interface="slcan", channel=path, bitrate=500000)
+    got: list[tuple[can.Message, str]] = []
+
+    def on_frame(msg: can.Message) -> None:
+        got.append((msg, threading.current_thread().name))
+
+    async def main() -> LiveBus:
+        nonlocal master, slave
+        live = LiveBus(
+            bus_factory(config, [(0xB0, False)]),
+            on_frame,
+            backoff_initial_s=0.05,
+            backoff_max_s=0.1,
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(live.run(stop))
+        await until(lambda: live.state == "up")
+        assert live._session is not None and not live._session.thread.is_alive()
+        os.write(master, b"t1230\rt0B02ABCD\rt0B01FF\r")  # 0x123 is filtered out
+        await until(lambda: len(got) == 2)
+        os.close(master)  # the adapter is unplugged
+        os.close(slave)
+        await until(lambda: live.counters.losses == 1)
+        master, slave, _ = open_line()  # a new line under another name: still down
+        stop.set()
+        await task
+        return live
+
+    try:
+        live = asyncio.run(main())
+    finally:
+        for fd in (master, slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+    assert [bytes(m.data) for m, _ in got] == [b"\xab\xcd", b"\xff"]
+    assert {name for _, name in got} == {threading.main_thread().name}
+    assert live.counters.frames == 2 and live.state == "down"
+
+
 def test_a_loop_that_falls_behind_drops_frames_counted(channel: str) -> None:
     got: list[can.Message] = []
 

@@ -3,10 +3,14 @@
 python-can's split is kept: the bus (``can.Bus(interface=..., channel=..., can_filters=...)``)
 delivers only the mapped IDs (in hardware or the kernel where the interface can, in
 python-can's software filter otherwise), stamped by the bus itself (socketcan: the kernel's
-realtime receive stamp, the same clock as :func:`time.time`). One reader thread per open bus
-blocks in ``bus.recv(timeout)`` and appends frames to a bounded queue; the event loop is woken
-once per batch (``call_soon_threadsafe``) and hands each frame to ``on_frame`` in its own
-thread, oldest first. A full queue drops the frame and counts it: the reader never blocks.
+realtime receive stamp, the same clock as :func:`time.time`). A bus with a file descriptor
+to watch (socketcan's socket, slcan's serial line: ``bus.fileno()``) is read in the event
+loop itself (``add_reader``, then ``recv(0)`` until nothing is ready), so a frame reaches
+``on_frame`` without a hand-over between threads. Any other bus gets one reader thread that
+blocks in ``bus.recv(timeout)`` and appends frames to a bounded queue; the event loop is
+woken once per batch (``call_soon_threadsafe``) and hands each frame to ``on_frame`` in its
+own thread, oldest first. A full queue drops the frame and counts it: the reader never
+blocks.
 
 Faults are survived: an error frame or a recv error is counted; an interface that goes away
 (ENODEV, ENETDOWN, a closed bus) turns the state to ``"down"``, the bus is shut down and
@@ -50,6 +54,8 @@ QUEUE_FRAMES: Final = 20000  # frames waiting for the loop before new ones are d
 #: errors at ERROR_PAUSE_S each): a driver that keeps failing is reopened, not polled.
 MAX_CONSECUTIVE_ERRORS: Final = 50
 ERROR_PAUSE_S: Final = 0.02  # s, pause after a recv error so a failing driver cannot spin
+#: Frames read per wake of the loop reader: a flood cannot keep the loop from its other work.
+FRAMES_PER_WAKE: Final = 500
 #: errno values that mean the interface is gone or down, not a passing bus error.
 GONE_ERRNOS: Final = frozenset(
     {errno.ENODEV, errno.ENETDOWN, errno.ENXIO, errno.EBADF, errno.ENETUNREACH, errno.EPIPE}
@@ -91,6 +97,15 @@ def bus_factory(config: CanConfig, frame_ids: Iterable[tuple[int, bool]]) -> Bus
         return can.Bus(**kwargs)
 
     return open_bus
+
+
+def _fileno(bus: can.BusABC) -> int | None:
+    """The bus's file descriptor for the event loop to watch, or None (read in a thread)."""
+    try:
+        fd = bus.fileno()
+    except Exception:  # noqa: BLE001 - NotImplementedError, or a driver's own refusal
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def _errno_of(err: BaseException) -> int | None:
@@ -138,6 +153,72 @@ class _Session:
         self.thread = threading.Thread(
             target=self._read, name=f"whonetd-can {bus.channel_info}", daemon=True
         )
+        self.fd: int | None = None  # watched by the event loop instead of a thread
+        self.consecutive_errors = 0
+
+    def start(self) -> None:
+        """Read in the event loop when the bus has a descriptor to watch, else in the thread."""
+        fd = _fileno(self.bus)
+        if fd is None:
+            self.thread.start()
+            return
+        self.fd = fd
+        self.loop.add_reader(fd, self._readable)
+
+    def stop_watching(self) -> None:
+        """Event loop: stop reading the descriptor (before the bus is shut down)."""
+        if self.fd is not None:
+            self.loop.remove_reader(self.fd)
+            self.fd = None
+
+    def _readable(self) -> None:
+        """Event loop: the frames the bus has ready (at most FRAMES_PER_WAKE), to on_frame."""
+        owner = self.owner
+        counters = owner.counters
+        for _ in range(FRAMES_PER_WAKE):
+            try:
+                msg = self.bus.recv(0.0)
+            except Exception as err:  # noqa: BLE001 - a driver fault is counted, never fatal
+                self._loop_error(err)
+                break
+            if msg is None:
+                break
+            self.consecutive_errors = 0
+            if msg.is_error_frame:
+                counters.error_frames += 1
+                owner.rlog.warning(
+                    "error_frame",
+                    "CAN %s: error frame (%d so far)",
+                    owner.label,
+                    counters.error_frames,
+                )
+                continue
+            owner.take(msg)
+            owner.deliver()  # now, not after the rest of the burst: it may close a fix
+
+    def _loop_error(self, err: Exception) -> None:
+        """A recv error in the loop reader: counted, then a pause, or the bus is lost."""
+        owner = self.owner
+        self.consecutive_errors += 1
+        self.stop_watching()
+        if interface_gone(err) or self.consecutive_errors >= MAX_CONSECUTIVE_ERRORS:
+            self.lost_reason = f"{err}"
+            self.lost.set()
+            return
+        owner.counters.recv_errors += 1
+        owner.rlog.warning(
+            "recv",
+            "CAN %s: receive error: %s (%d so far)",
+            owner.label,
+            err,
+            owner.counters.recv_errors,
+        )
+        self.loop.call_later(ERROR_PAUSE_S, self._rearm)
+
+    def _rearm(self) -> None:
+        """Watch the descriptor again after an error pause, unless the session has ended."""
+        if not self.stopping.is_set() and not self.lost.is_set() and self.fd is None:
+            self.start()
 
     def _read(self) -> None:
         """Reader thread: recv until stopped or the interface goes away."""
@@ -231,6 +312,10 @@ class LiveBus:
 
     # --- frames from the reader thread -----------------------------------------------
 
+    def take(self, msg: Message) -> None:
+        """Event loop: queue a frame read in the loop itself, for the next :meth:`deliver`."""
+        self._queue.append(msg)
+
     def enqueue(self, msg: Message) -> None:
         """Reader thread: queue a frame and wake the loop once per batch; drop when full."""
         if len(self._queue) >= self.queue_frames:
@@ -307,7 +392,7 @@ class LiveBus:
         self._session = _Session(self, bus, self._loop)
         self._fresh_session = True
         self.state = STATE_UP
-        self._session.thread.start()
+        self._session.start()
         LOG.info("CAN %s: open (%s)", self.label, bus.channel_info)
         return True
 
@@ -355,6 +440,7 @@ class LiveBus:
         if session is None:
             return
         session.stopping.set()
+        session.stop_watching()
         if session.thread.is_alive():
             await asyncio.to_thread(session.thread.join)
         with contextlib.suppress(Exception):
