@@ -29,6 +29,7 @@ from typing import Any
 from whonetd.config import packaged_config_path
 from whonetd.evaluation.evaluate import main as whonet_eval
 from whonetd.learn.train import main as whonet_train
+from whonetd.sim.routes import SCENARIOS
 
 #: name -> (whonet-train options beyond the protocol, what the row shows)
 VARIANTS: dict[str, tuple[list[str], str]] = {
@@ -37,17 +38,7 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "truth": (["--labels", "truth"], "true distances as labels (the ceiling), same"),
     "paper": (["--arch", "paper"], "--arch paper (the seed's exact configuration)"),
 }
-GROUPS = (
-    "motorway",
-    "roundabout",
-    "acceleration_changes",
-    "hard_brake",
-    "sharp_turns",
-    "wet_road",
-    "town",
-    "country",
-    "mixed",
-)
+GROUPS = SCENARIOS  # the challenging six (10 s), then town, country, mixed (180 s)
 
 
 def split(corpus: Path, name: str) -> list[str]:

@@ -174,7 +174,6 @@ class _Session:
     def _readable(self) -> None:
         """Event loop: the frames the bus has ready (at most FRAMES_PER_WAKE), to on_frame."""
         owner = self.owner
-        counters = owner.counters
         for _ in range(FRAMES_PER_WAKE):
             try:
                 msg = self.bus.recv(0.0)
@@ -185,16 +184,21 @@ class _Session:
                 break
             self.consecutive_errors = 0
             if msg.is_error_frame:
-                counters.error_frames += 1
-                owner.rlog.warning(
-                    "error_frame",
-                    "CAN %s: error frame (%d so far)",
-                    owner.label,
-                    counters.error_frames,
-                )
+                self._error_frame()
                 continue
             owner.take(msg)
             owner.deliver()  # now, not after the rest of the burst: it may close a fix
+
+    def _error_frame(self) -> None:
+        """An error frame from the bus: counted and logged (rate-limited), never delivered."""
+        owner = self.owner
+        owner.counters.error_frames += 1
+        owner.rlog.warning(
+            "error_frame",
+            "CAN %s: error frame (%d so far)",
+            owner.label,
+            owner.counters.error_frames,
+        )
 
     def _loop_error(self, err: Exception) -> None:
         """A recv error in the loop reader: counted, then a pause, or the bus is lost."""
@@ -247,13 +251,7 @@ class _Session:
                 continue
             consecutive = 0
             if msg.is_error_frame:
-                counters.error_frames += 1
-                owner.rlog.warning(
-                    "error_frame",
-                    "CAN %s: error frame (%d so far)",
-                    owner.label,
-                    counters.error_frames,
-                )
+                self._error_frame()
                 continue
             owner.enqueue(msg)
 
