@@ -127,8 +127,9 @@ def test_gnss_encoded_as_reference_frames_decodes_back(tmp_path: Path) -> None:
     assert abs(a.lat - moving.lat) < 1e-7 and abs(a.lon - moving.lon) < 1e-7
     assert a.speed_mps == pytest.approx(13.9) and a.course_deg == pytest.approx(87.5)
     assert b.fix_type == 3 and b.course_deg is None and b.hdop == 0.0
-    # the missing course is "not available", not bad data the replay would warn about
-    assert decoder.counters.invalid == 0 and decoder.counters.not_available == 1
+    # the missing course is out of COURSE's range (invalid), and its reason says "absent"
+    assert decoder.counters.invalid == 1
+    assert decoder.counters.by_reason == {"not_available:gnss_course": 1}
 
 
 def test_unwritable_dir_stops_recording_not_the_caller(tmp_path: Path) -> None:

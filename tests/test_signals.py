@@ -186,17 +186,17 @@ def test_values_outside_the_dbc_range_are_invalid(tmp_path: Path) -> None:
     assert decoder.counters.invalid == 1
 
 
-def test_an_all_ones_value_outside_the_range_is_not_available_not_invalid(tmp_path: Path) -> None:
-    """COURSE is 16 unsigned bits of 0.01 deg in [0, 360]: raw 0xFFFF (655.35) is the
-    sender's "not available" and is skipped without counting as bad data; 400 deg, also
-    outside the range, is invalid."""
+def test_an_all_ones_value_outside_the_range_is_invalid_as_not_available(tmp_path: Path) -> None:
+    """COURSE is 16 unsigned bits of 0.01 deg in [0, 360]: raw 0xFFFF (655.35) and 400 deg
+    are both outside the range, so invalid (contract section 3); the reasons tell the
+    sender's "not available" from a wrong value."""
     decoder = _decoder(tmp_path)
     raw = bytearray(encode("GNSS_STATUS", T0, FIX_TYPE=3).data)
     for value, t in ((0xFFFF, T0), (40000, T0 + 0.1)):
         raw[5:7] = value.to_bytes(2, "little")
         msg = can.Message(timestamp=t, arbitration_id=961, is_extended_id=False, data=raw)
         assert decoder.decode(msg) == []
-    assert decoder.counters.not_available == 1 and decoder.counters.invalid == 1
+    assert decoder.counters.invalid == 2
     assert decoder.counters.by_reason == {
         "not_available:gnss_course": 1,
         "out_of_range:gnss_course": 1,

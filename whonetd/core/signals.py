@@ -89,7 +89,6 @@ class DecodeCounters:
     unmapped: int = 0
     undecodable: int = 0
     invalid: int = 0
-    not_available: int = 0  # values sent as "not available" (all raw bits set, out of range)
     gnss_no_fix: int = 0
     by_reason: dict[str, int] = field(default_factory=dict)
 
@@ -110,8 +109,9 @@ class _RoleSignal:
     low: float = -math.inf
     high: float = math.inf
     #: The value of an unsigned signal with every raw bit set when that lies outside its
-    #: range: the sender's "signal not available" (SNA, as J1939 and most OEM DBCs use it),
-    #: a value that is absent rather than wrong. NaN when the signal has no such value.
+    #: range: the sender's "signal not available" (SNA, as J1939 and most OEM DBCs use it).
+    #: It is invalid like any value outside the range, but its reason says it was absent
+    #: rather than wrong. NaN when the signal has no such value.
     not_available: float = math.nan
     half_step: float = 0.0  # half a raw step, the tolerance of comparing decoded values
 
@@ -244,12 +244,10 @@ class Decoder:
                 counters.count("not_a_number")
             elif rs.low <= raw <= rs.high:
                 physical[rs.role] = float(raw) * rs.factor
-            elif abs(raw - rs.not_available) <= rs.half_step:
-                counters.not_available += 1
-                counters.count(f"not_available:{rs.role}")
-            else:
+            else:  # outside the range: invalid (contract section 3), with why in by_reason
                 counters.invalid += 1
-                counters.count(f"out_of_range:{rs.role}")
+                sna = abs(raw - rs.not_available) <= rs.half_step
+                counters.count(f"{'not_available' if sna else 'out_of_range'}:{rs.role}")
         return self._assemble(t, physical, codec)
 
     def _assemble(self, t: float, physical: dict[str, float], codec: _FrameCodec) -> list[Sample]:

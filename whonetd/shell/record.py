@@ -61,8 +61,8 @@ REFERENCE_GNSS: Final = {
     "gnss_speed": ("GNSS_STATUS", "SPEED"),
     "gnss_course": ("GNSS_STATUS", "COURSE"),
 }
-#: Written for a fix without a course: every raw bit set, outside COURSE's DBC range, which
-#: the decoder reads as "not available" (counted apart from bad data) and a replay skips.
+#: Written for a fix without a course: every raw bit set, outside COURSE's DBC range, so a
+#: replay skips it (counted invalid, with the reason ``not_available:gnss_course``).
 NO_COURSE: Final = 655.35
 #: Thread queue length (frames) between the event loop and the writer thread.
 QUEUE_FRAMES: Final = 20_000
