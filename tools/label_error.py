@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from whonetd.config import load_config, packaged_config_path
+from whonetd.config import Config, load_config, packaged_config_path
+from whonetd.core.model import Corrector
 from whonetd.learn.dataset import log_seconds
 from whonetd.learn.labels import drive_scales
 from whonetd.learn.train import labelled_drive
@@ -73,32 +74,28 @@ def wheel_terms(features: np.ndarray, radius_m: float) -> np.ndarray:
     )
 
 
-def label_errors(log: Path, config_path: Path, model: Path | None = None) -> dict[str, Any]:
-    """The figures of one log (module docstring)."""
-    config = load_config(config_path)
+def label_errors(log: Path, config: Config, corrector: Corrector | None = None) -> dict[str, Any]:
+    """The figures of one log (module docstring); ``corrector`` adds the model's columns."""
     seconds = log_seconds(log, config)
     radius = config.vehicle.wheel_radius_m
     truth = labelled_drive(log, seconds, config, "truth")
     scale_of = drive_scales([truth], radius)
     scale = float(scale_of[0])
     physics = radius * scale * truth.rear_rad
-    out: dict[str, Any] = {"seconds": 0.0}
     drives = {kind: labelled_drive(log, seconds, config, kind) for kind in KINDS}
     keep = truth.usable.copy()
     for drive in drives.values():
         keep &= drive.usable
     true_res = truth.gnss_m[keep] - physics[keep]
-    out["seconds"] = float(keep.sum())
-    out["true residual"] = float(np.mean(np.abs(true_res)))
-    out["_terms"] = wheel_terms(truth.features[keep], radius * scale)
-    out["_residual"] = true_res
-    if model is not None:
-        corrector = load_model(model, wheel_radius_m=radius)
-        if corrector.target != "calibrated":
-            raise SystemExit(f"label_error: {model}: target {corrector.target}, not calibrated")
+    out: dict[str, Any] = {
+        "seconds": float(keep.sum()),
+        "true residual": float(np.mean(np.abs(true_res))),
+        "_terms": wheel_terms(truth.features[keep], radius * scale),
+        "_residual": true_res,
+    }
+    if corrector is not None:
         windows = build_training_set([truth], corrector.seq_len, radius, scale_of, "calibrated")
         y = windows.y.astype(np.float64)
-        out["model seconds"] = float(len(y))
         out["model before"] = float(np.mean(np.abs(y)))
         out["model mean abs"] = float(np.mean(np.abs(y - corrector.correct_batch(windows.x))))
     for kind, drive in drives.items():
@@ -119,7 +116,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.model is not None:
         columns += ["model before", "model mean abs"]
     columns += [f"{k} {what}" for what in ("error", "residual corr") for k in KINDS]
-    rows = [label_errors(log, args.config, args.model) for log in args.logs]
+    config = load_config(args.config)
+    corrector = None
+    if args.model is not None:
+        corrector = load_model(args.model, wheel_radius_m=config.vehicle.wheel_radius_m)
+        if corrector.target != "calibrated":
+            parser.error(f"{args.model}: target {corrector.target}, not calibrated")
+    rows = [label_errors(log, config, corrector) for log in args.logs]
     for i, row in enumerate(rows):
         others = [r for j, r in enumerate(rows) if j != i]
         if not others:
