@@ -154,7 +154,7 @@ class _Session:
             target=self._read, name=f"whonetd-can {bus.channel_info}", daemon=True
         )
         self.fd: int | None = None  # watched by the event loop instead of a thread
-        self.consecutive_errors = 0
+        self.consecutive_errors = 0  # recv errors since the last frame, either reader
 
     def start(self) -> None:
         """Read in the event loop when the bus has a descriptor to watch, else in the thread."""
@@ -200,15 +200,13 @@ class _Session:
             owner.counters.error_frames,
         )
 
-    def _loop_error(self, err: Exception) -> None:
-        """A recv error in the loop reader: counted, then a pause, or the bus is lost."""
+    def _recv_failed(self, err: Exception) -> bool:
+        """A recv error, either reader's: True when it means the interface is gone (too many
+        in a row, or an errno that says so); else counted and logged (rate-limited)."""
         owner = self.owner
         self.consecutive_errors += 1
-        self.stop_watching()
         if interface_gone(err) or self.consecutive_errors >= MAX_CONSECUTIVE_ERRORS:
-            self.lost_reason = f"{err}"
-            self.lost.set()
-            return
+            return True
         owner.counters.recv_errors += 1
         owner.rlog.warning(
             "recv",
@@ -217,6 +215,15 @@ class _Session:
             err,
             owner.counters.recv_errors,
         )
+        return False
+
+    def _loop_error(self, err: Exception) -> None:
+        """A recv error in the loop reader: a pause before reading again, or the bus is lost."""
+        self.stop_watching()
+        if self._recv_failed(err):
+            self.lost_reason = f"{err}"
+            self.lost.set()
+            return
         self.loop.call_later(ERROR_PAUSE_S, self._rearm)
 
     def _rearm(self) -> None:
@@ -227,29 +234,18 @@ class _Session:
     def _read(self) -> None:
         """Reader thread: recv until stopped or the interface goes away."""
         owner = self.owner
-        counters = owner.counters
-        consecutive = 0
         while not self.stopping.is_set():
             try:
                 msg = self.bus.recv(owner.recv_timeout_s)
             except Exception as err:  # noqa: BLE001 - a driver fault is counted, never fatal
-                consecutive += 1
-                if interface_gone(err) or consecutive >= MAX_CONSECUTIVE_ERRORS:
+                if self._recv_failed(err):
                     self._lose(f"{err}")
                     return
-                counters.recv_errors += 1
-                owner.rlog.warning(
-                    "recv",
-                    "CAN %s: receive error: %s (%d so far)",
-                    owner.label,
-                    err,
-                    counters.recv_errors,
-                )
                 self.stopping.wait(ERROR_PAUSE_S)
                 continue
             if msg is None:
                 continue
-            consecutive = 0
+            self.consecutive_errors = 0
             if msg.is_error_frame:
                 self._error_frame()
                 continue
