@@ -477,15 +477,17 @@ def test_van_load_shrinks_the_rear_radius_and_speed_grows_it():
     assert rear(0.0, 30.0) == pytest.approx(rear(0.0, 0.0) * (1 + 2e-6 * 900), rel=1e-4)
 
 
-def test_van_corpus_is_one_car(tmp_path, capsys):
-    from whonetd.sim.cli import main
-
-    root = tmp_path / "van"
-    argv = ["--corpus", str(root), "--seed", "2", "--vehicle", "van", "--workers", "1"]
+def tiny_corpus(root: Path, *options: str) -> dict:
+    """A one-file corpus (72 s of training, no test split) with ``options``; its manifest."""
+    argv = ["--corpus", str(root), "--seed", "2", "--workers", "1", *options]
     argv += ["--hours", "0.02", "--test-hours", "0", "--short-per-scenario", "0"]
     argv += ["--short-seconds", "60", "60", "--long-seconds", "60", "60"]
     assert main(argv) == 0
-    manifest = json.loads((root / "manifest.json").read_text())
+    return json.loads((root / "manifest.json").read_text())
+
+
+def test_van_corpus_is_one_car(tmp_path, capsys):
+    manifest = tiny_corpus(tmp_path / "van", "--vehicle", "van")
     assert manifest["vehicle"] == "van"
     assert {f["vehicle"] for f in manifest["files"]} == {"van"}
     assert all(0.8 <= f["wheel_dropout_speed_mps"] <= 1.0 for f in manifest["files"])
@@ -506,10 +508,5 @@ def test_receiver_option_sets_the_gnss_of_one_drive(tmp_path, receiver, rate_hz)
 
 
 def test_receiver_option_reaches_every_file_of_a_corpus(tmp_path, capsys):
-    root = tmp_path / "c"
-    argv = ["--corpus", str(root), "--seed", "2", "--receiver", "consumer_5hz", "--workers", "1"]
-    argv += ["--hours", "0.02", "--test-hours", "0", "--short-per-scenario", "0"]
-    argv += ["--short-seconds", "60", "60", "--long-seconds", "60", "60"]
-    assert main(argv) == 0
-    manifest = json.loads((root / "manifest.json").read_text())
+    manifest = tiny_corpus(tmp_path / "c", "--receiver", "consumer_5hz")
     assert {f["gnss_receiver"] for f in manifest["files"]} == {"consumer_5hz"}
