@@ -22,19 +22,21 @@ ARCHS = ("rnn", "gru", "lstm", "idnn")
 HIDDEN = 8
 
 
-def random_weights(arch: str, hidden: int, seq_len: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """Torch-named weights of a small random network (no torch needed)."""
+def random_weights(
+    arch: str, hidden: int, seq_len: int, seed: int = 0, width: int = FEATURES
+) -> dict[str, np.ndarray]:
+    """Torch-named weights of a small random network on ``width`` inputs (no torch needed)."""
     rng = np.random.default_rng(seed)
 
     def r(*shape: int) -> np.ndarray:
         return (0.3 * rng.standard_normal(shape)).astype(np.float32)
 
     if arch == "idnn":
-        w = {"hidden.weight": r(hidden, seq_len * FEATURES), "hidden.bias": r(hidden)}
+        w = {"hidden.weight": r(hidden, seq_len * width), "hidden.bias": r(hidden)}
     else:
         gates = {"rnn": 1, "gru": 3, "lstm": 4}[arch]
         w = {
-            "rnn.weight_ih_l0": r(gates * hidden, FEATURES),
+            "rnn.weight_ih_l0": r(gates * hidden, width),
             "rnn.weight_hh_l0": r(gates * hidden, hidden),
             "rnn.bias_ih_l0": r(gates * hidden),
             "rnn.bias_hh_l0": r(gates * hidden),
@@ -241,8 +243,8 @@ def test_refuses_graph_whose_seq_len_differs_from_the_sidecar(tmp_path):
     with pytest.raises(ModelError) as info:
         load_model(path, wheel_radius_m=0.30)
     assert str(info.value) == (
-        f"{path}: input 'wheels' must have shape [batch, 3, 40] (seq_len from the sidecar), "
-        "got ['batch', 2, 40]"
+        f"{path}: input 'wheels' must have shape [batch, 3, 40] "
+        "(seq_len and features from the sidecar), got ['batch', 2, 40]"
     )
 
 
@@ -338,6 +340,64 @@ def test_the_daemon_logs_the_held_out_result_at_start(tmp_path, caplog, holdout,
     with caplog.at_level(logging.INFO, logger="whonetd.run.app"):
         build_corrector(config)
     assert [(r.levelno, r.getMessage()) for r in caplog.records] == [(level, f"model {text}")]
+
+
+def features_pair(tmp_path: Path, arch: str, names: list[str]) -> tuple[Path, dict, dict]:
+    """A model pair on the 40 samples plus ``names``: path, sidecar dict, weights."""
+    width = FEATURES + len(names)
+    weights = random_weights(arch, HIDDEN, 2, width=width)
+    side = sidecar_dict(2, arch)
+    side["features"] = names
+    side["min"] = [0.0] * FEATURES + [-2.0] * len(names)
+    side["max"] = [40.0] * FEATURES + [2.0] * len(names)
+    side["parameters"] = parameter_count(arch, HIDDEN, 2, width)
+    path = tmp_path / "f.onnx"
+    path.write_bytes(onnx_model_bytes(weights, arch, 2))
+    path.with_suffix(".json").write_text(json.dumps(side))
+    return path, side, weights
+
+
+@pytest.mark.parametrize("arch", ["rnn", "idnn"])
+def test_a_model_with_named_features_computes_them_from_the_wheel_samples(tmp_path, arch):
+    from whonetd.core.features import extend
+
+    names = ["axle_diff_rad_s", "accel_rad_s2", "side_diff_rad_s"]
+    path, side, weights = features_pair(tmp_path, arch, names)
+    corr = load_model(path, wheel_radius_m=0.30)
+    assert corr.sidecar.width == FEATURES + 3 and corr.sidecar.to_dict()["features"] == names
+    x = raw_windows(32, 2)
+    got = corr.correct_batch(x)
+    net = NUMPY_NETS[arch](weights)
+    lo, hi = np.array(side["min"]), np.array(side["max"])
+    want = net.forward((extend(x, names) - lo) / (hi - lo))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    twin = NumpyCorrector(net, Sidecar.from_dict(side, "test"))
+    np.testing.assert_allclose(twin.correct_batch(x), got, atol=1e-5)
+    assert corr.correct(x[3]) == pytest.approx(float(got[3]), abs=1e-5)
+    # the features matter: a window that differs only in its axle difference corrects otherwise
+    y = x.copy()
+    y[:, :, 20:] += 0.5  # rear wheels 0.5 rad/s faster
+    assert np.abs(corr.correct_batch(y) - got).max() > 1e-4
+
+
+def test_refuses_features_whose_range_or_graph_does_not_match(tmp_path):
+    path, side, _ = features_pair(tmp_path, "rnn", ["axle_diff_rad_s"])
+    side["min"] = [0.0] * FEATURES
+    path.with_suffix(".json").write_text(json.dumps(side))
+    with pytest.raises(ModelError, match="min must be a list of 41 numbers, got a list of 40"):
+        load_model(path, wheel_radius_m=0.30)
+    side["min"] = [0.0] * (FEATURES + 1)
+    side["features"] = ["axle_diff_rad_s", "axle_diff_rad_s"]
+    path.with_suffix(".json").write_text(json.dumps(side))
+    with pytest.raises(ModelError, match="features name one twice"):
+        load_model(path, wheel_radius_m=0.30)
+    side["features"] = []  # the graph takes 41 inputs, the sidecar says 40
+    side["min"], side["max"] = side["min"][:FEATURES], side["max"][:FEATURES]
+    path.with_suffix(".json").write_text(json.dumps(side))
+    with pytest.raises(
+        ModelError, match=r"must have shape \[batch, 2, 40\].*got \['batch', 2, 41\]"
+    ):
+        load_model(path, wheel_radius_m=0.30)
 
 
 def test_refuses_a_feature_name_the_pipeline_does_not_compute(tmp_path):

@@ -307,6 +307,37 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert np.isfinite(corr.correct(np.full((5, FEATURES), 48.0, np.float32)))
 
 
+def test_whonet_train_features_are_named_in_the_sidecar_and_served(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
+
+    from whonetd.learn.train import main
+
+    config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
+    logs = [
+        write_asc(tmp_path / "a.asc", straight_drive(30, speed_mps=15.0)),
+        write_asc(tmp_path / "b.asc", straight_drive(30, speed_mps=12.0)),
+    ]
+    out = tmp_path / "m.onnx"
+    argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--no-progress"]
+    flags = ["--epochs", "1", "--force", "--hidden", "8", "--seq-len", "2"]
+    assert main([*argv, *flags, "--features", "side_diff_rad_s, axle_diff_rad_s"]) == 0
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["features"] == ["side_diff_rad_s", "axle_diff_rad_s"]
+    assert len(side["min"]) == len(side["max"]) == FEATURES + 2
+    assert side["parameters"] == parameter_count("rnn", 8, 2, FEATURES + 2)
+    corr = load_model(out, wheel_radius_m=0.30)
+    assert np.isfinite(corr.correct(np.full((2, FEATURES), 48.0, np.float32)))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, *flags, "--features", "yaw_rate_rad_s"])
+    assert exit_info.value.code == 2
+    assert "unknown feature 'yaw_rate_rad_s' (known: accel_rad_s2" in capsys.readouterr().err
+
+
 def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):
     pytest.importorskip("torch")
     from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config

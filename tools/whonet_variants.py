@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from whonetd.config import packaged_config_path
+from whonetd.core.model import EXTRA_FEATURES
 from whonetd.evaluation.evaluate import main as whonet_eval
 from whonetd.learn.train import main as whonet_train
 from whonetd.sim.routes import SCENARIOS
@@ -37,6 +38,15 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "rts": (["--labels", "rts"], "RTS-smoothed labels, same"),
     "truth": (["--labels", "truth"], "true distances as labels (the ceiling), same"),
     "paper": (["--arch", "paper"], "--arch paper (the seed's exact configuration)"),
+    "features": (
+        ["--labels", "gnss", "--features", ",".join(EXTRA_FEATURES)],
+        "GNSS labels, the default, plus the named features (acceleration, axle and side "
+        "differences)",
+    ),
+    "truth_features": (
+        ["--labels", "truth", "--features", ",".join(EXTRA_FEATURES)],
+        "true distances as labels, plus the named features",
+    ),
 }
 GROUPS = SCENARIOS  # the challenging six (10 s), then town, country, mixed (180 s)
 

@@ -30,6 +30,7 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
+from whonetd.core import features as extra_features
 from whonetd.core.layout import (
     BINS_PER_SECOND,
     CORRECTOR_PHYSICS,
@@ -47,8 +48,7 @@ ARCHITECTURES: Final = ("rnn", "gru", "lstm", "idnn")
 #: (physics + output); ``calibrated``, corrected = wheel scale x physics + output.
 TARGETS: Final = ("physics", "calibrated")
 #: Named inputs after the 40 wheel samples that the pipeline can compute (contract section 6).
-#: None yet: measured on the simulator, the 40 samples carry what is learnable (docs/whonet.md).
-EXTRA_FEATURES: Final[tuple[str, ...]] = ()
+EXTRA_FEATURES: Final[tuple[str, ...]] = extra_features.NAMES
 RADIUS_WARN_FRACTION: Final = 0.05  # sidecar radius this far from the config's: another car
 INPUT_NAME: Final = "wheels"
 OUTPUT_NAME: Final = "correction"
@@ -87,20 +87,20 @@ def _describe(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _feature_vector(source: str, key: str, value: Any) -> np.ndarray:
-    """Validate ``min`` or ``max``: a list of 40 finite numbers, as float32."""
+def _feature_vector(source: str, key: str, value: Any, width: int) -> np.ndarray:
+    """Validate ``min`` or ``max``: a list of ``width`` finite numbers, as float32."""
     if not isinstance(value, list):
         raise ModelError(
-            f"{source}: {key} must be a list of {FEATURES} numbers, got {_describe(value)}"
+            f"{source}: {key} must be a list of {width} numbers, got {_describe(value)}"
         )
-    if len(value) != FEATURES:
+    if len(value) != width:
         raise ModelError(
-            f"{source}: {key} must be a list of {FEATURES} numbers, got a list of {len(value)}"
+            f"{source}: {key} must be a list of {width} numbers, got a list of {len(value)}"
         )
     bad = [i for i, v in enumerate(value) if not _is_number(v)]
     if bad:
         raise ModelError(
-            f"{source}: {key} must be a list of {FEATURES} numbers, "
+            f"{source}: {key} must be a list of {width} numbers, "
             f"got {_describe(value[bad[0]])} at index {bad[0]}"
         )
     return np.asarray(value, dtype=np.float32)
@@ -110,8 +110,8 @@ def _feature_vector(source: str, key: str, value: Any) -> np.ndarray:
 class Sidecar:
     """The contents of ``MODEL.json`` (contract section 6), validated for what the pipeline serves.
 
-    ``feature_min`` and ``feature_max`` are the sidecar's ``min`` and ``max`` (rad/s, 40 each);
-    ``radius_m`` is the rolling radius the labels were computed with.
+    ``feature_min`` and ``feature_max`` are the sidecar's ``min`` and ``max`` (40 in rad/s,
+    then one per name in ``features``); ``radius_m`` is the rolling radius the labels used.
     """
 
     seq_len: int
@@ -129,7 +129,17 @@ class Sidecar:
     metrics: dict[str, Any] = field(default_factory=dict)
     created: str | None = None
     target: str = "physics"
+    features: tuple[str, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def width(self) -> int:
+        """Inputs per step: the 40 wheel samples and the named features."""
+        return FEATURES + len(self.features)
+
+    def inputs(self, x: np.ndarray) -> np.ndarray:
+        """Raw ``[..., 40]`` wheel samples -> ``[..., width]`` raw inputs, features appended."""
+        return extra_features.extend(x, self.features) if self.features else x
 
     @classmethod
     def from_dict(cls, data: Any, source: str) -> Sidecar:
@@ -184,13 +194,15 @@ class Sidecar:
             raise ModelError(
                 f"{source}: features must be a list of names, got {_describe(features)}"
             )
-        unknown = [f for f in features if f not in EXTRA_FEATURES]
+        unknown = extra_features.unknown(features)
         if unknown:
-            known_names = ", ".join(EXTRA_FEATURES) or "none beyond the 40 wheel samples"
             raise ModelError(
                 f"{source}: feature {unknown[0]!r} is not one this pipeline computes "
-                f"(known: {known_names})"
+                f"(known: {', '.join(EXTRA_FEATURES)})"
             )
+        if len(set(features)) != len(features):
+            raise ModelError(f"{source}: features name one twice: {_describe(features)}")
+        width = FEATURES + len(features)
         target = data.get("target", "physics")
         if target not in TARGETS:
             raise ModelError(
@@ -210,8 +222,8 @@ class Sidecar:
         return cls(
             seq_len=seq_len,
             radius_m=float(radius),
-            feature_min=_feature_vector(source, "min", data["min"]),
-            feature_max=_feature_vector(source, "max", data["max"]),
+            feature_min=_feature_vector(source, "min", data["min"], width),
+            feature_max=_feature_vector(source, "max", data["max"], width),
             architecture=architecture,
             hidden_units=hidden,
             parameters=parameters,
@@ -219,6 +231,7 @@ class Sidecar:
             metrics=dict(data.get("metrics") or {}),
             created=data.get("created"),
             target=target,
+            features=tuple(features),
             extra={k: v for k, v in data.items() if k not in known},
         )
 
@@ -240,7 +253,7 @@ class Sidecar:
             "metrics": self.metrics,
             "created": self.created,
             "target": self.target,
-            "features": [],  # names after the 40 wheel samples: none (EXTRA_FEATURES)
+            "features": list(self.features),
         }
         data.update(self.extra)
         return data
@@ -250,7 +263,7 @@ class Normaliser:
     """``(x - min) / (max - min)`` per feature, not clipped; a constant feature divides by 1."""
 
     def __init__(self, feature_min: np.ndarray, feature_max: np.ndarray) -> None:
-        """Keep float32 offset and reciprocal span, broadcast over the last axis (40)."""
+        """Keep float32 offset and reciprocal span, broadcast over the last axis."""
         lo = np.asarray(feature_min, dtype=np.float32)
         span = np.asarray(feature_max, dtype=np.float32) - lo
         span = np.where(np.abs(span) < _MIN_SPAN, np.float32(1.0), span)
@@ -258,7 +271,7 @@ class Normaliser:
         self.scale = (np.float32(1.0) / span).astype(np.float32)
 
     def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Normalise raw rad/s ``x [..., 40]`` into ``out`` (allocated when None)."""
+        """Normalise raw ``x [..., F]`` into ``out`` (allocated when None)."""
         out = np.subtract(x, self.offset, out=out, dtype=np.float32)
         np.multiply(out, self.scale, out=out)
         return out
@@ -331,13 +344,13 @@ class OnnxCorrector:
         except Exception as err:  # onnxruntime raises its own untyped errors
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise ModelError(f"{source}: onnxruntime cannot load the model: {first}") from err
-        _check_signature(self._session, sidecar.seq_len, source)
+        _check_signature(self._session, sidecar.seq_len, sidecar.width, source)
         self.sidecar = sidecar
         self.seq_len = sidecar.seq_len
         self.radius_m: float | None = sidecar.radius_m
         self.target = sidecar.target
         self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
-        self._input = np.zeros((1, self.seq_len, FEATURES), dtype=np.float32)
+        self._input = np.zeros((1, self.seq_len, sidecar.width), dtype=np.float32)
         self._output = np.zeros((1, 1), dtype=np.float32)
         self._binding = self._session.io_binding()
         self._binding.bind_ortvalue_input(INPUT_NAME, ort.OrtValue.ortvalue_from_numpy(self._input))
@@ -350,7 +363,7 @@ class OnnxCorrector:
         _check_steps(steps, self.seq_len)
         if not steps.any():
             return 0.0  # standing still: no correction (module docstring)
-        self._normalise(steps, out=self._input[0])
+        self._normalise(self.sidecar.inputs(steps), out=self._input[0])
         self._session.run_with_iobinding(self._binding)
         return float(self._output[0, 0])
 
@@ -360,7 +373,8 @@ class OnnxCorrector:
             raise ValueError(f"expected [B, {self.seq_len}, {FEATURES}], got {x.shape}")
         if len(x) == 0:
             return np.zeros(0, dtype=np.float32)
-        y = self._session.run([OUTPUT_NAME], {INPUT_NAME: self._normalise(x)})[0]
+        inputs = self._normalise(self.sidecar.inputs(x))
+        y = self._session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
         return _still_is_zero(x, np.asarray(y, dtype=np.float32).reshape(-1))
 
 
@@ -370,8 +384,8 @@ def _still_is_zero(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return y
 
 
-def _check_signature(session: Any, seq_len: int, source: str) -> None:
-    """The graph must take float32 ``[batch, seq_len, 40]`` and give ``[batch, 1]``."""
+def _check_signature(session: Any, seq_len: int, width: int, source: str) -> None:
+    """The graph must take float32 ``[batch, seq_len, width]`` and give ``[batch, 1]``."""
     inputs = session.get_inputs()
     outputs = session.get_outputs()
     if len(inputs) != 1:
@@ -382,10 +396,10 @@ def _check_signature(session: Any, seq_len: int, source: str) -> None:
     if inp.type != "tensor(float)":
         raise ModelError(f"{source}: input {inp.name!r} must be float32, got {inp.type}")
     shape = list(inp.shape)
-    if len(shape) != 3 or shape[1] != seq_len or shape[2] != FEATURES or isinstance(shape[0], int):
+    if len(shape) != 3 or shape[1] != seq_len or shape[2] != width or isinstance(shape[0], int):
         raise ModelError(
-            f"{source}: input {inp.name!r} must have shape [batch, {seq_len}, {FEATURES}] "
-            f"(seq_len from the sidecar), got {shape}"
+            f"{source}: input {inp.name!r} must have shape [batch, {seq_len}, {width}] "
+            f"(seq_len and features from the sidecar), got {shape}"
         )
     oshape = list(out.shape)
     if out.type != "tensor(float)" or len(oshape) != 2 or oshape[1] != 1:
@@ -656,25 +670,29 @@ class NumpyCorrector:
         _check_steps(steps, self.seq_len)
         if not steps.any():
             return 0.0
-        return float(self.net.forward(self._normalise(steps)[None])[0])
+        return float(self.net.forward(self._normalise(self.sidecar.inputs(steps))[None])[0])
 
     def correct_batch(self, x: np.ndarray) -> np.ndarray:
         """``[B, seq_len, 40]`` raw -> ``[B]`` metres."""
-        return _still_is_zero(x, self.net.forward(self._normalise(x)).astype(np.float32))
+        y = self.net.forward(self._normalise(self.sidecar.inputs(x)))
+        return _still_is_zero(x, y.astype(np.float32))
 
 
-def parameter_count(architecture: str, hidden_units: int, seq_len: int = 1) -> int:
+def parameter_count(
+    architecture: str, hidden_units: int, seq_len: int = 1, inputs: int = FEATURES
+) -> int:
     """Trainable parameters as torch counts them (two bias vectors per recurrent gate).
 
     Keras' Table 2 counts one bias per gate (``reset_after=False`` GRU), so for the recurrent
     nets torch has ``gates * hidden_units`` more: RNN 1 gate, GRU 3, LSTM 4; IDNN (a
     ``seq_len*40``-input MLP) has none extra and matches Table 2 at ``seq_len = 1``.
+    ``inputs`` per step: 40, plus the sidecar's named features.
     """
     h = hidden_units
     head = h + 1
     gates = {"rnn": 1, "gru": 3, "lstm": 4}
     if architecture in gates:
-        return gates[architecture] * (FEATURES * h + h * h + 2 * h) + head
+        return gates[architecture] * (inputs * h + h * h + 2 * h) + head
     if architecture == "idnn":
-        return (seq_len * FEATURES + 1) * h + head
+        return (seq_len * inputs + 1) * h + head
     raise ValueError(f"unknown architecture {architecture!r}")

@@ -15,7 +15,6 @@ from typing import Any, Final
 
 import numpy as np
 
-from whonetd.core.layout import FEATURES
 from whonetd.core.model import (
     ARCHITECTURES,
     INPUT_NAME,
@@ -37,7 +36,10 @@ def _reorder(w: np.ndarray, order: Sequence[int]) -> np.ndarray:
 
 
 def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len: int) -> bytes:
-    """Self-contained ONNX: float32 ``wheels [batch, seq_len, 40]`` -> ``correction [batch, 1]``."""
+    """Self-contained ONNX: float32 ``wheels [batch, seq_len, F]`` -> ``correction [batch, 1]``.
+
+    F, the inputs per step (40 wheel samples and any named features), is the weights' own.
+    """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -52,6 +54,7 @@ def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len:
         return name
 
     if architecture == "idnn":
+        width = w["hidden.weight"].shape[1] // seq_len
         nodes.append(helper.make_node("Flatten", [INPUT_NAME], ["flat"], axis=1))
         nodes.append(
             helper.make_node(
@@ -65,6 +68,7 @@ def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len:
     else:
         hidden = w["rnn.weight_hh_l0"].shape[1]
         wi, wh = w["rnn.weight_ih_l0"], w["rnn.weight_hh_l0"]
+        width = wi.shape[1]
         bi, bh = w["rnn.bias_ih_l0"], w["rnn.bias_hh_l0"]
         attrs: dict[str, Any] = {"hidden_size": hidden}
         if architecture == "gru":
@@ -104,11 +108,7 @@ def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len:
     graph = helper.make_graph(
         nodes,
         f"whonet_{architecture}",
-        [
-            helper.make_tensor_value_info(
-                INPUT_NAME, TensorProto.FLOAT, ["batch", seq_len, FEATURES]
-            )
-        ],
+        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["batch", seq_len, width])],
         [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["batch", 1])],
         inits,
     )

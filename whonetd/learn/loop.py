@@ -57,7 +57,7 @@ def train_model(
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(1)
     seq_len = x_train.shape[1]
-    net = WhoNet(architecture, hidden_units, seq_len, dropout)
+    net = WhoNet(architecture, hidden_units, seq_len, dropout, inputs=x_train.shape[-1])
     opt = torch.optim.Adamax(net.parameters(), lr=learning_rate)
     xt = torch.from_numpy(np.ascontiguousarray(x_train, dtype=np.float32))
     yt = torch.from_numpy(np.ascontiguousarray(y_train, dtype=np.float32)).reshape(-1, 1)

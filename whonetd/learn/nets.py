@@ -24,7 +24,8 @@ _RECURRENT: Final[dict[str, type[nn.RNNBase]]] = {"rnn": nn.RNN, "gru": nn.GRU, 
 
 
 class WhoNet(nn.Module):
-    """``[B, seq_len, 40]`` normalised wheel speeds -> ``[B, 1]`` metres to add to physics."""
+    """``[B, seq_len, F]`` normalised inputs (40 wheel speeds, then named features) -> ``[B, 1]``
+    metres to add to physics."""
 
     def __init__(
         self,
@@ -32,8 +33,9 @@ class WhoNet(nn.Module):
         hidden_units: int = DEFAULT_HIDDEN,
         seq_len: int = 2,
         dropout: float = DEFAULT_DROPOUT,
+        inputs: int = FEATURES,
     ) -> None:
-        """Build one hidden layer of ``hidden_units`` and the linear head."""
+        """Build one hidden layer of ``hidden_units`` on ``inputs`` per step, and the head."""
         super().__init__()
         if architecture not in ARCHITECTURES:
             raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {architecture!r}")
@@ -41,11 +43,11 @@ class WhoNet(nn.Module):
         self.hidden_units = hidden_units
         self.seq_len = seq_len
         if architecture == "idnn":
-            self.hidden = nn.Linear(seq_len * FEATURES, hidden_units)
+            self.hidden = nn.Linear(seq_len * inputs, hidden_units)
         elif architecture == "rnn":
-            self.rnn = nn.RNN(FEATURES, hidden_units, batch_first=True, nonlinearity="tanh")
+            self.rnn = nn.RNN(inputs, hidden_units, batch_first=True, nonlinearity="tanh")
         else:
-            self.rnn = _RECURRENT[architecture](FEATURES, hidden_units, batch_first=True)
+            self.rnn = _RECURRENT[architecture](inputs, hidden_units, batch_first=True)
         self.dropout = nn.Dropout(dropout)
         self.head = nn.Linear(hidden_units, 1)
 

@@ -23,9 +23,11 @@ from typing import Any, Final
 import numpy as np
 
 from whonetd.core import car
+from whonetd.core.features import extend
 from whonetd.core.layout import BINS_PER_SECOND, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
+    EXTRA_FEATURES,
     TARGETS,
     Sidecar,
     sidecar_path,
@@ -155,6 +157,14 @@ def _parser() -> argparse.ArgumentParser:
         "less of the per-second error; docs/whonet.md) or truth (the simulator's LOG.csv: "
         "the ceiling, for studies)",
     )
+    p.add_argument(
+        "--features",
+        type=_feature_names,
+        default=DEFAULT_FEATURES,
+        metavar="NAME,...",
+        help="named inputs after the 40 wheel samples, comma-separated, or none (default: "
+        f"{','.join(DEFAULT_FEATURES) or 'none'}; known: {', '.join(EXTRA_FEATURES)})",
+    )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
         "--seq-len", type=int, default=SEQ_LEN, help=f"seconds per input window ({SEQ_LEN})"
@@ -196,6 +206,23 @@ def _parser() -> argparse.ArgumentParser:
 
 
 LABEL_SOURCES: Final = ("rts", "gnss", "truth")
+#: ``--features`` when not given (docs/whonet.md measures each choice).
+DEFAULT_FEATURES: Final[tuple[str, ...]] = ()
+
+
+def _feature_names(text: str) -> tuple[str, ...]:
+    """``--features``: comma-separated names the pipeline computes, or ``none``."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if names in ((), ("none",)):
+        return ()
+    bad = [n for n in names if n not in EXTRA_FEATURES]
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"unknown feature {bad[0]!r} (known: {', '.join(EXTRA_FEATURES)})"
+        )
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"a feature is named twice in {text!r}")
+    return names
 
 
 def labelled_drive(path: Path, seconds: Any, config: Any, source: str) -> Drive:
@@ -294,6 +321,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.arch == "paper":
         args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
         args.target, args.labels, args.drive_scale = "physics", "gnss", False
+        args.features = ()
     drives = _read_drives(
         args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
@@ -315,11 +343,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     val_set = build_training_set(val_drives, args.seq_len, radius, val_scales, args.target)
     if len(train_set.y) == 0:
         raise WhonetError(f"no training window of {args.seq_len} valid seconds in the logs")
-    lo, hi = feature_range(train_drives)
+    lo, hi = feature_range(train_drives, args.features)
     result = train_model(
-        normalise(train_set.x, lo, hi),
+        normalise(extend(train_set.x, args.features), lo, hi),
         train_set.y,
-        normalise(val_set.x, lo, hi) if len(val_set.y) else None,
+        normalise(extend(val_set.x, args.features), lo, hi) if len(val_set.y) else None,
         val_set.y if len(val_set.y) else None,
         architecture=args.arch,
         hidden_units=args.hidden,
@@ -361,6 +389,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics={},
         created=utc_now_iso(),
         target=args.target,
+        features=args.features,
         extra={"car": car.identity(config, [d.wheel_scale for d in train_drives])},
     )
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:

@@ -10,6 +10,7 @@ from typing import Final
 
 import numpy as np
 
+from whonetd.core.features import extend
 from whonetd.core.layout import FEATURES
 from whonetd.core.window import correctable
 from whonetd.learn.labels import Drive
@@ -131,9 +132,12 @@ def _blocks(drive: Drive, block_s: int) -> list[Drive]:
     return out
 
 
-def feature_range(drives: Sequence[Drive]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-feature min and max (rad/s) over the valid seconds of the training drives."""
-    rows = [d.features[d.valid] for d in drives if d.valid.any()]
+def feature_range(
+    drives: Sequence[Drive], names: Sequence[str] = ()
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-input min and max over the valid seconds of the training drives: the 40 wheel
+    samples (rad/s), then the named features (:mod:`whonetd.core.features`)."""
+    rows = [extend(d.features[d.valid], names) for d in drives if d.valid.any()]
     if not rows:
         raise ValueError("no valid second in the training drives")
     allrows = np.concatenate(rows)

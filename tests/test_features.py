@@ -1,0 +1,58 @@
+"""The named model inputs after the 40 wheel samples (whonetd.core.features)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from whonetd.core.features import NAMES, extend, unknown
+from whonetd.core.layout import FEATURES
+
+
+def second(fl, fr, rl, rr) -> np.ndarray:
+    """One step of 40 samples from four wheels' 10 bins each (rad/s)."""
+    bins = [np.broadcast_to(np.asarray(w, dtype=np.float64), (10,)) for w in (fl, fr, rl, rr)]
+    return np.concatenate(bins).astype(np.float32)
+
+
+def named(x: np.ndarray) -> dict[str, float]:
+    """The features of one step by name."""
+    return dict(zip(NAMES, extend(x, NAMES)[FEATURES:].tolist(), strict=True))
+
+
+def test_a_driven_rear_axle_reading_fast_is_a_negative_axle_difference():
+    f = named(second(50.0, 50.0, 50.3, 50.3))
+    assert f["axle_diff_rad_s"] == pytest.approx(-0.3, abs=1e-5)
+    assert f["side_diff_rad_s"] == pytest.approx(0.0, abs=1e-5)
+    assert f["accel_rad_s2"] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_a_left_turn_makes_the_right_wheels_faster():
+    f = named(second(40.0, 42.0, 39.8, 41.6))
+    assert f["side_diff_rad_s"] == pytest.approx((42.0 + 41.6 - 40.0 - 39.8) / 2, abs=1e-5)
+    assert f["axle_diff_rad_s"] == pytest.approx((40.0 + 42.0 - 39.8 - 41.6) / 2, abs=1e-5)
+
+
+def test_acceleration_is_the_change_across_the_second():
+    ramp = 30.0 + 5.0 * np.arange(10) * 0.1  # 5 rad/s^2 on every wheel
+    f = named(second(ramp, ramp, ramp, ramp))
+    assert f["accel_rad_s2"] == pytest.approx(5.0, rel=1e-5)
+
+
+def test_extend_keeps_the_samples_and_batch_axes():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 100, (3, 5, FEATURES)).astype(np.float32)
+    out = extend(x, ("side_diff_rad_s", "accel_rad_s2"))
+    assert out.shape == (3, 5, FEATURES + 2) and out.dtype == np.float32
+    np.testing.assert_array_equal(out[..., :FEATURES], x)
+    one = named(x[1, 2])
+    np.testing.assert_allclose(
+        out[1, 2, FEATURES:], [one["side_diff_rad_s"], one["accel_rad_s2"]], rtol=1e-5
+    )
+    np.testing.assert_array_equal(extend(x, ()), x)
+
+
+def test_unknown_names_are_reported_and_a_wrong_width_is_an_error():
+    assert unknown(["axle_diff_rad_s", "yaw_rate_rad_s"]) == ["yaw_rate_rad_s"]
+    with pytest.raises(ValueError, match="expected 40 wheel samples"):
+        extend(np.zeros((2, 41), np.float32), NAMES)
