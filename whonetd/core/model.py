@@ -561,11 +561,11 @@ class NumpyNet:
         self.w = {k: np.asarray(v, dtype=np.float64) for k, v in weights.items()}
 
     def hidden(self, x: np.ndarray) -> np.ndarray:
-        """``x [B, T, 40]`` -> last hidden state ``[B, H]``."""
+        """``x [B, T, F]`` -> last hidden state ``[B, H]``."""
         raise NotImplementedError
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        """``x [B, T, 40]`` normalised -> ``[B]`` metres (the linear head on the last state)."""
+        """``x [B, T, F]`` normalised -> ``[B]`` metres (the linear head on the last state)."""
         h = self.hidden(np.asarray(x, dtype=np.float64))
         return h @ self.w["head.weight"].T[:, 0] + self.w["head.bias"][0]
 
