@@ -18,7 +18,13 @@ from whonetd.learn.labels import (
     fit_radius,
     gnss_displacement,
 )
-from whonetd.learn.windows import build_training_set, feature_range, normalise, split_drives
+from whonetd.learn.windows import (
+    build_training_set,
+    feature_range,
+    label_groups,
+    normalise,
+    split_drives,
+)
 from whonetd.shell.loaders import load_model
 
 TRUE_RADIUS_M = 0.305
@@ -209,30 +215,104 @@ def test_torch_matches_numpy(arch):
     np.testing.assert_allclose(got, expected, atol=1e-5)
 
 
-def tiny_run(seed: int, epochs: int = 15) -> tuple:
-    """Train a small RNN on synthetic drives; return the result and the validation set."""
-    from whonetd.learn.loop import train_model
-
-    drives = [drive_from_arrays(f"d{i}", synthetic_drive(300, seed=i)) for i in range(4)]
-    train, val = split_drives(drives, 0.25, seed=seed)
+def radius_of(drives: list) -> float:
+    """The trainer's radius fit over the usable seconds of ``drives``."""
     radius = fit_radius(
-        np.concatenate([d.gnss_m[d.usable] for d in train]),
-        np.concatenate([d.rear_rad[d.usable] for d in train]),
+        np.concatenate([d.gnss_m[d.usable] for d in drives]),
+        np.concatenate([d.rear_rad[d.usable] for d in drives]),
     )
     assert radius is not None
+    return radius
+
+
+def train_tiny(tr, va, lo: np.ndarray, hi: np.ndarray, **options):
+    """A 16-unit RNN trained on windows ``tr``, validated on ``va``, normalised by lo/hi."""
+    from whonetd.learn.loop import train_model
+
+    x_val = normalise(va.x, lo, hi)
+    options = {"hidden_units": 16, "progress": False, **options}
+    return train_model(normalise(tr.x, lo, hi), tr.y, x_val, va.y, **options)
+
+
+def tiny_run(seed: int, epochs: int = 15) -> tuple:
+    """Train a small RNN on synthetic drives; return the result and the validation set."""
+    drives = [drive_from_arrays(f"d{i}", synthetic_drive(300, seed=i)) for i in range(4)]
+    train, val = split_drives(drives, 0.25, seed=seed)
+    radius = radius_of(train)
     tr, va = build_training_set(train, 2, radius), build_training_set(val, 2, radius)
     lo, hi = feature_range(train)
-    result = train_model(
-        normalise(tr.x, lo, hi),
-        tr.y,
-        normalise(va.x, lo, hi),
-        va.y,
-        hidden_units=16,
-        epochs=epochs,
-        seed=seed,
-        progress=False,
-    )
+    result = train_tiny(tr, va, lo, hi, epochs=epochs, seed=seed)
     return result, va, radius, lo, hi
+
+
+def test_label_groups_are_runs_of_consecutive_seconds_of_one_drive():
+    first, second = synthetic_drive(20, seed=1), synthetic_drive(9, seed=2)
+    first.valid[7] = False  # windows ending on 7 and 8 lack a valid history of 2
+    data = build_training_set(
+        [drive_from_arrays("a", first), drive_from_arrays("b", second)], 2, TRUE_RADIUS_M
+    )
+    groups = label_groups(data, 3)
+    assert groups.shape[1] == 3 and len(np.unique(groups)) == groups.size  # no overlap
+    for g in groups:
+        assert len(set(data.drive[g])) == 1 and np.array_equal(np.diff(data.end[g]), [1, 1])
+    ends_a = [list(data.end[g]) for g in groups if data.drive[g[0]] == 0]
+    assert ends_a[:3] == [[1, 2, 3], [4, 5, 6], [9, 10, 11]]  # the gap at 7-8 is skipped
+    assert len(label_groups(data, 1)) == len(data.y)
+
+
+def test_summed_labels_learn_through_gnss_noise_that_single_seconds_drown_in():
+    """GNSS positions with 0.45 m of noise: per-second labels are off by 0.5 m, three times
+    the residual to learn. Their 5 s sums telescope to one label's error, so the network
+    trained on sums gets nearer the true residual than the one trained second by second."""
+    pytest.importorskip("torch")
+
+    def noisy(seed: int) -> tuple:
+        seconds = synthetic_drive(300, seed=seed)
+        clean = drive_from_arrays(f"clean{seed}", seconds)
+        seconds.gnss_lat = seconds.gnss_lat + np.random.default_rng(100 + seed).normal(
+            0.0, 4e-6, len(seconds.gnss_lat)
+        )
+        return drive_from_arrays(f"noisy{seed}", seconds), clean
+
+    train = [noisy(i)[0] for i in range(4)]
+    val, val_clean = zip(*(noisy(i) for i in (10, 11)), strict=True)
+    radius = radius_of(train)
+    tr, va = build_training_set(train, 2, radius), build_training_set(list(val), 2, radius)
+    truth = build_training_set(list(val_clean), 2, radius)
+    lo, hi = feature_range(train)
+    assert np.abs(va.y - truth.y).mean() > 2.5 * np.abs(truth.y).mean()
+    errors = {}
+    for k in (1, 5):
+        result = train_tiny(
+            tr,
+            va,
+            lo,
+            hi,
+            epochs=20,
+            patience=20,
+            train_groups=label_groups(tr, k) if k > 1 else None,
+            val_groups=label_groups(va, k) if k > 1 else None,
+        )
+        pred = NUMPY_NETS["rnn"](result.weights).forward(normalise(truth.x, lo, hi))
+        errors[k] = float(np.abs(pred - truth.y).mean())
+    assert errors[5] < 0.8 * errors[1]
+    assert errors[5] < 0.8 * float(np.abs(truth.y).mean())  # it learnt the residual
+
+
+def test_groups_of_one_train_exactly_as_single_seconds():
+    pytest.importorskip("torch")
+    from whonetd.learn.loop import train_model
+
+    drives = [drive_from_arrays(f"d{i}", synthetic_drive(60, seed=i)) for i in range(2)]
+    data = build_training_set(drives, 2, TRUE_RADIUS_M)
+    lo, hi = feature_range(drives)
+    x = normalise(data.x, lo, hi)
+    plain = train_model(x, data.y, hidden_units=8, epochs=2, progress=False)
+    ones = train_model(
+        x, data.y, hidden_units=8, epochs=2, progress=False, train_groups=label_groups(data, 1)
+    )
+    for key in plain.weights:
+        np.testing.assert_array_equal(plain.weights[key], ones.weights[key])
 
 
 def test_training_is_deterministic():
@@ -307,7 +387,7 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert np.isfinite(corr.correct(np.full((5, FEATURES), 48.0, np.float32)))
 
 
-def test_whonet_train_features_are_named_in_the_sidecar_and_served(tmp_path, capsys):
+def test_whonet_train_features_and_label_seconds_are_in_the_sidecar(tmp_path, capsys):
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
     import json
@@ -324,8 +404,10 @@ def test_whonet_train_features_are_named_in_the_sidecar_and_served(tmp_path, cap
     out = tmp_path / "m.onnx"
     argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--no-progress"]
     flags = ["--epochs", "1", "--force", "--hidden", "8", "--seq-len", "2"]
-    assert main([*argv, *flags, "--features", "side_diff_rad_s, axle_diff_rad_s"]) == 0
+    named = ["--features", "side_diff_rad_s, axle_diff_rad_s", "--label-seconds", "3"]
+    assert main([*argv, *flags, *named]) == 0
     side = json.loads(out.with_suffix(".json").read_text())
+    assert side["trained_on"]["label_seconds"] == 3
     assert side["features"] == ["side_diff_rad_s", "axle_diff_rad_s"]
     assert len(side["min"]) == len(side["max"]) == FEATURES + 2
     assert side["parameters"] == parameter_count("rnn", 8, 2, FEATURES + 2)

@@ -43,6 +43,10 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
         "GNSS labels, the default, plus the named features (acceleration, axle and side "
         "differences)",
     ),
+    "gnss_sum5": (
+        ["--labels", "gnss", "--label-seconds", "5"],
+        "GNSS labels summed over 5 s (--label-seconds 5), the default otherwise",
+    ),
     "truth_features": (
         ["--labels", "truth", "--features", ",".join(EXTRA_FEATURES)],
         "true distances as labels, plus the named features",

@@ -42,9 +42,14 @@ def train_model(
     learning_rate: float = LEARNING_RATE,
     dropout: float = DROPOUT,
     progress: bool = True,
+    train_groups: np.ndarray | None = None,
+    val_groups: np.ndarray | None = None,
 ) -> TrainResult:
-    """Adamax on MAE over normalised windows ``[M, seq_len, 40]``; early stop on val MAE.
+    """Adamax on MAE over normalised windows ``[M, seq_len, F]``; early stop on val MAE.
 
+    With ``train_groups`` (``(G, K)`` window indices, :func:`whonetd.learn.windows.label_groups`)
+    the loss is on each group's summed output against its summed label, and so is the
+    validation score with ``val_groups``; the MAEs reported are per group then.
     Deterministic for a seed: seeded init and shuffling, deterministic algorithms, one thread.
     Returns the weights of the epoch with the best validation MAE (training MAE without val).
     """
@@ -69,13 +74,29 @@ def train_model(
         else None
     )
     gen = torch.Generator().manual_seed(seed)
+    k = 1 if train_groups is None else train_groups.shape[1]
+    tg = torch.from_numpy(
+        np.arange(len(xt)).reshape(-1, 1) if train_groups is None else train_groups
+    )
+    vg = None
+    if xv is not None:
+        vg = torch.from_numpy(
+            np.arange(len(xv)).reshape(-1, 1) if val_groups is None else val_groups
+        )
 
-    def mae(x: torch.Tensor, y: torch.Tensor) -> float:
+    def summed(x: torch.Tensor, y: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Output and label summed over each group of windows."""
+        flat = g.reshape(-1)
+        out = net(x[flat]).reshape(g.shape).sum(dim=1, keepdim=True)
+        return out, y[flat].reshape(g.shape).sum(dim=1, keepdim=True)
+
+    def mae(x: torch.Tensor, y: torch.Tensor, g: torch.Tensor) -> float:
         net.eval()
         with torch.no_grad():
-            out = float(torch.mean(torch.abs(net(x) - y)))
+            out, want = summed(x, y, g)
+            value = float(torch.mean(torch.abs(out - want)))
         net.train()
-        return out
+        return value
 
     best = math.inf
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -85,15 +106,16 @@ def train_model(
     epoch = 0
     for epoch in bar:
         net.train()
-        perm = torch.randperm(len(xt), generator=gen)
-        for start in range(0, len(xt), batch_size):
-            b = perm[start : start + batch_size]
+        perm = torch.randperm(len(tg), generator=gen)
+        step = max(1, batch_size // k)  # about batch_size windows a step
+        for start in range(0, len(tg), step):
+            out, want = summed(xt, yt, tg[perm[start : start + step]])
             opt.zero_grad()
-            loss = torch.mean(torch.abs(net(xt[b]) - yt[b]))
+            loss = torch.mean(torch.abs(out - want))
             loss.backward()
             opt.step()
-        train_mae = mae(xt, yt)
-        val_mae = mae(xv, yv) if xv is not None and yv is not None else None
+        train_mae = mae(xt, yt, tg)
+        val_mae = mae(xv, yv, vg) if xv is not None and yv is not None and vg is not None else None
         history.append((train_mae, val_mae))
         score = val_mae if val_mae is not None else train_mae
         if score < best - 1e-6:
@@ -104,8 +126,8 @@ def train_model(
             break
     bar.close()
     net.load_state_dict(best_state)
-    train_mae = mae(xt, yt)
-    val_mae = mae(xv, yv) if xv is not None and yv is not None else None
+    train_mae = mae(xt, yt, tg)
+    val_mae = mae(xv, yv, vg) if xv is not None and yv is not None and vg is not None else None
     return TrainResult(
         weights=net.numpy_weights(),
         parameters=net.parameter_count(),

@@ -49,6 +49,7 @@ from whonetd.learn.windows import (
     TrainingSet,
     build_training_set,
     feature_range,
+    label_groups,
     normalise,
     split_drives,
 )
@@ -164,6 +165,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="NAME,...",
         help="named inputs after the 40 wheel samples, comma-separated, or none (default: "
         f"{','.join(DEFAULT_FEATURES) or 'none'}; known: {', '.join(EXTRA_FEATURES)})",
+    )
+    p.add_argument(
+        "--label-seconds",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train on sums of K consecutive seconds' outputs against their summed labels "
+        "(1: every second alone, the paper's); a sum of GNSS labels has the error of one",
     )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
@@ -311,6 +320,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.seq_len < 1:
         raise WhonetError(f"--seq-len must be >= 1, got {args.seq_len}")
+    if args.label_seconds < 1:
+        raise WhonetError(f"--label-seconds must be >= 1, got {args.label_seconds}")
     if not 0 <= args.val_fraction < 1:
         raise WhonetError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     require_train_extra()
@@ -321,7 +332,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.arch == "paper":
         args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
         args.target, args.labels, args.drive_scale = "physics", "gnss", False
-        args.features = ()
+        args.features, args.label_seconds = (), 1
     drives = _read_drives(
         args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
@@ -344,6 +355,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if len(train_set.y) == 0:
         raise WhonetError(f"no training window of {args.seq_len} valid seconds in the logs")
     lo, hi = feature_range(train_drives, args.features)
+
+    def groups(data: TrainingSet) -> np.ndarray | None:
+        return None if args.label_seconds == 1 else label_groups(data, args.label_seconds)
+
     result = train_model(
         normalise(extend(train_set.x, args.features), lo, hi),
         train_set.y,
@@ -355,6 +370,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         patience=args.patience,
         seed=args.seed,
         progress=progress,
+        train_groups=groups(train_set),
+        val_groups=groups(val_set) if len(val_set.y) else None,
     )
     out: Path = args.output
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -365,6 +382,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "label": LABEL_TEXT[(args.target, bool(args.drive_scale))].format(LABEL_NAMES[args.labels]),
         "labels": args.labels,
+        "label_seconds": args.label_seconds,
     }
     if train_scales is not None:
         trained_on["drive_scale_range"] = [

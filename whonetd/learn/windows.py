@@ -27,6 +27,7 @@ class TrainingSet:
     physics_m: np.ndarray  # (M,) physics displacement, m
     gnss_m: np.ndarray  # (M,) GNSS displacement (divided by the drive's scale), m
     drive: np.ndarray  # (M,) index of the drive each window came from
+    end: np.ndarray  # (M,) the labelled second each window ends on, within its drive
     seconds: int = 0  # usable seconds (labels) in these drives
     drives: int = 0
 
@@ -46,7 +47,7 @@ def build_training_set(
     after the calibration, added to the calibrated distance as it is). ``physics_m`` is
     the displacement the label is relative to.
     """
-    xs, ys, phys, gnss, idx = [], [], [], [], []
+    xs, ys, phys, gnss, idx, last = [], [], [], [], [], []
     seconds = 0
     for d, drive in enumerate(drives):
         n = len(drive.features)
@@ -70,19 +71,45 @@ def build_training_set(
         gnss.append(g)
         ys.append(g - p)
         idx.append(np.full(len(ends), d))
+        last.append(ends)
     if not xs:
         empty = np.zeros((0, seq_len, FEATURES), dtype=np.float32)
         z = np.zeros(0, dtype=np.float32)
-        return TrainingSet(empty, z, z, z, np.zeros(0, dtype=np.int64), seconds, len(drives))
+        none = np.zeros(0, dtype=np.int64)
+        return TrainingSet(empty, z, z, z, none, none, seconds, len(drives))
     return TrainingSet(
         x=np.concatenate(xs).astype(np.float32),
         y=np.concatenate(ys).astype(np.float32),
         physics_m=np.concatenate(phys).astype(np.float32),
         gnss_m=np.concatenate(gnss).astype(np.float32),
         drive=np.concatenate(idx),
+        end=np.concatenate(last),
         seconds=seconds,
         drives=len(drives),
     )
+
+
+def label_groups(data: TrainingSet, seconds: int) -> np.ndarray:
+    """Runs of ``seconds`` windows ending on consecutive seconds of one drive, ``(G, seconds)``
+    indices into ``data``, not overlapping.
+
+    The GNSS label of a second is the difference of two fixes, so the labels of consecutive
+    seconds telescope: their sum has the error of one label, while a correction that holds
+    for several seconds adds up in it. Training on the sums raises what is learnt against
+    the fixes' noise; each window still gets its own step of the network.
+    """
+    if seconds < 1:
+        raise ValueError(f"seconds must be >= 1, got {seconds}")
+    groups: list[np.ndarray] = []
+    i, n = 0, len(data.y)
+    while i + seconds <= n:
+        j = i + seconds - 1
+        if data.drive[j] == data.drive[i] and data.end[j] - data.end[i] == seconds - 1:
+            groups.append(np.arange(i, i + seconds))
+            i += seconds
+        else:
+            i += 1
+    return np.array(groups, dtype=np.int64).reshape(-1, seconds)
 
 
 def split_drives(
