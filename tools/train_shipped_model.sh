@@ -8,7 +8,7 @@
 #
 # 1. whonet-sim writes its corpus (fixed seed) into SCRATCH_DIR/corpus (a fresh temporary
 #    directory by default, removed afterwards);
-# 2. whonet-train fits the RNN on the corpus's train split only (its own validation split
+# 2. whonet-train fits the RNN on the corpus's train split only, on 5 s sums of GNSS labels (its own validation split
 #    holds out whole drives of it, replayed end to end with 120 s outages: a model worse
 #    than the filter alone is not written and the script stops; the test split is left to
 #    whonet-eval) with the shipped config, seed 0, target calibrated, GNSS labels;
@@ -49,7 +49,7 @@ if [[ ${#logs[@]} -eq 0 ]]; then
 fi
 
 whonet-train --config "$config" -o "$scratch/whonet.onnx" \
-    --arch rnn --hidden 72 --seq-len 5 --target calibrated --labels gnss \
+    --arch rnn --hidden 72 --seq-len 5 --target calibrated --labels gnss --label-seconds 5 \
     --epochs 80 --patience 10 --seed "$train_seed" --workers 2 \
     --manifest "$scratch/corpus/manifest.json" \
     --what "simulated drives of the reference car (whonet-sim --corpus, seed $corpus_seed, train split)" \

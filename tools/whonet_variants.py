@@ -32,24 +32,33 @@ from whonetd.evaluation.evaluate import main as whonet_eval
 from whonetd.learn.train import main as whonet_train
 from whonetd.sim.routes import SCENARIOS
 
+FEATURES = ["--features", ",".join(EXTRA_FEATURES)]
+ONE_S = ["--label-seconds", "1"]  # per-second labels, the paper's (the default before)
+
 #: name -> (whonet-train options beyond the protocol, what the row shows)
 VARIANTS: dict[str, tuple[list[str], str]] = {
-    "gnss": (["--labels", "gnss"], "GNSS labels, target calibrated, RNN 72, 5 steps (default)"),
-    "rts": (["--labels", "rts"], "RTS-smoothed labels, same"),
-    "truth": (["--labels", "truth"], "true distances as labels (the ceiling), same"),
+    "gnss": (
+        ["--labels", "gnss", *ONE_S],
+        "GNSS labels per second, target calibrated, RNN 72, 5 steps",
+    ),
+    "rts": (["--labels", "rts", *ONE_S], "RTS-smoothed labels, same"),
+    "truth": (["--labels", "truth", *ONE_S], "true distances as labels (the ceiling), same"),
     "paper": (["--arch", "paper"], "--arch paper (the seed's exact configuration)"),
     "features": (
-        ["--labels", "gnss", "--features", ",".join(EXTRA_FEATURES)],
-        "GNSS labels, the default, plus the named features (acceleration, axle and side "
-        "differences)",
+        ["--labels", "gnss", *ONE_S, *FEATURES],
+        "GNSS labels per second plus the named features (acceleration, axle and side differences)",
+    ),
+    "truth_features": (
+        ["--labels", "truth", *ONE_S, *FEATURES],
+        "true distances as labels, plus the named features (the ceiling with them)",
     ),
     "gnss_sum5": (
         ["--labels", "gnss", "--label-seconds", "5"],
-        "GNSS labels summed over 5 s (--label-seconds 5), the default otherwise",
+        "GNSS labels summed over 5 s (--label-seconds 5; the default)",
     ),
-    "truth_features": (
-        ["--labels", "truth", "--features", ",".join(EXTRA_FEATURES)],
-        "true distances as labels, plus the named features",
+    "gnss_sum5_features": (
+        ["--labels", "gnss", "--label-seconds", "5", *FEATURES],
+        "GNSS labels summed over 5 s, plus the named features",
     ),
 }
 GROUPS = SCENARIOS  # the challenging six (10 s), then town, country, mixed (180 s)

@@ -169,10 +169,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--label-seconds",
         type=int,
-        default=1,
+        default=LABEL_SECONDS,
         metavar="K",
         help="train on sums of K consecutive seconds' outputs against their summed labels "
-        "(1: every second alone, the paper's); a sum of GNSS labels has the error of one",
+        f"({LABEL_SECONDS}; 1: every second alone, the paper's): a sum of GNSS labels has "
+        "the error of one label",
     )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
@@ -215,6 +216,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 LABEL_SOURCES: Final = ("rts", "gnss", "truth")
+#: ``--label-seconds`` when not given: won the held-out gate on both simulated cars and cut the
+#: van's along-track error twice as much as 1 (docs/whonet.md).
+LABEL_SECONDS: Final = 5
 #: ``--features`` when not given (docs/whonet.md measures each choice).
 DEFAULT_FEATURES: Final[tuple[str, ...]] = ()
 
