@@ -8,10 +8,11 @@
 #
 # 1. whonet-sim writes its corpus (fixed seed) into SCRATCH_DIR/corpus (a fresh temporary
 #    directory by default, removed afterwards);
-# 2. whonet-train fits the RNN on the corpus's train split only, on 5 s sums of GNSS labels (its own validation split
+# 2. whonet-train fits the RNN on the corpus's train split only (its own validation split
 #    holds out whole drives of it, replayed end to end with 120 s outages: a model worse
 #    than the filter alone is not written and the script stops; the test split is left to
-#    whonet-eval) with the shipped config, seed 0, target calibrated, GNSS labels;
+#    whonet-eval) with the shipped config, seed 0, target calibrated, GNSS labels summed
+#    over 5 s;
 # 3. the pair is written to SCRATCH_DIR first and copied into whonetd/data/models/ (the
 #    target of the models/ symlink) only when training succeeded.
 # Needs the train extra: pip install -e '.[train]'. Takes a few minutes on 2 cores.
