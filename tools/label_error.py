@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from whonetd.config import Config, load_config, packaged_config_path
+from whonetd.core.features import EXTRA
 from whonetd.core.model import Corrector
 from whonetd.learn.dataset import log_seconds
 from whonetd.learn.labels import drive_scales
@@ -51,13 +52,13 @@ KINDS = ("gnss", "rts")
 
 def wheel_terms(features: np.ndarray, radius_m: float) -> np.ndarray:
     """Per second, simple functions of the 40 wheel samples (wheel-major fl, fr, rl, rr x
-    10 bins of 0.1 s, rad/s), with a constant: the regressors of ``explained``."""
-    w = features.reshape(len(features), 4, 10).astype(np.float64) * radius_m
-    fl, fr, rl, rr = (w[:, k, :].mean(axis=1) for k in range(4))
-    speed = w.mean(axis=(1, 2))
-    accel = (w[:, :, -2:].mean(axis=(1, 2)) - w[:, :, :2].mean(axis=(1, 2))) / 0.8
-    turn = (fr + rr) - (fl + rl)  # right minus left wheels: positive turning left
-    axle = (fl + fr) - (rl + rr)
+    10 bins of 0.1 s, rad/s), with a constant: the regressors of ``explained``. Speed,
+    acceleration and the differences are the model's named features (m/s here)."""
+    w = np.asarray(features, dtype=np.float64)
+    speed = w.mean(axis=1) * radius_m
+    accel = EXTRA["accel_rad_s2"](w) * radius_m
+    turn = EXTRA["side_diff_rad_s"](w) * radius_m  # right minus left: positive turning left
+    axle = EXTRA["axle_diff_rad_s"](w) * radius_m
     return np.column_stack(
         [
             np.ones(len(w)),

@@ -34,6 +34,7 @@ from whonetd.sim.routes import SCENARIOS
 
 FEATURES = ["--features", ",".join(EXTRA_FEATURES)]
 ONE_S = ["--label-seconds", "1"]  # per-second labels, the paper's (the default before)
+SUM5 = ["--label-seconds", "5"]  # the default, named so the rows say what they measure
 
 #: name -> (whonet-train options beyond the protocol, what the row shows)
 VARIANTS: dict[str, tuple[list[str], str]] = {
@@ -53,11 +54,11 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
         "true distances as labels, plus the named features (the ceiling with them)",
     ),
     "gnss_sum5": (
-        ["--labels", "gnss", "--label-seconds", "5"],
+        ["--labels", "gnss", *SUM5],
         "GNSS labels summed over 5 s (--label-seconds 5; the default)",
     ),
     "gnss_sum5_features": (
-        ["--labels", "gnss", "--label-seconds", "5", *FEATURES],
+        ["--labels", "gnss", *SUM5, *FEATURES],
         "GNSS labels summed over 5 s, plus the named features",
     ),
 }

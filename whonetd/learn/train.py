@@ -23,7 +23,7 @@ from typing import Any, Final
 import numpy as np
 
 from whonetd.core import car
-from whonetd.core.features import extend
+from whonetd.core.features import extend, unknown
 from whonetd.core.layout import BINS_PER_SECOND, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
@@ -228,7 +228,7 @@ def _feature_names(text: str) -> tuple[str, ...]:
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     if names in ((), ("none",)):
         return ()
-    bad = [n for n in names if n not in EXTRA_FEATURES]
+    bad = unknown(names)
     if bad:
         raise argparse.ArgumentTypeError(
             f"unknown feature {bad[0]!r} (known: {', '.join(EXTRA_FEATURES)})"
