@@ -72,6 +72,20 @@ def test_mode_1_until_gnss_then_status_6(tmp_path: Path) -> None:
     assert tpv["corrector"] == "physics" and tpv["speed"] == pytest.approx(20.0, abs=0.01)
 
 
+def test_a_fix_summary_names_its_status_in_words() -> None:
+    """The status line under systemd says what a fix is, never a bare number or None."""
+    fix = Fix(1.0, 0.0, 1, None, None, None, None, 0.0, None, 0.0, "physics")
+    assert fix.summary() == "no position yet"
+    fix = Fix(1.0, 0.0, 2, 6, 52.0, -1.5, 90.0, 20.0, 2.14, 0.0, "physics")
+    assert fix.summary() == "mode 2 GNSS, eph 2.1 m"
+    fix = Fix(1.0, 0.0, 2, 1, 52.0, -1.5, 90.0, 20.0, 3.0, 0.0, "gnss")
+    assert fix.summary() == "mode 2 GNSS only, no wheel data, eph 3.0 m"
+    fix = Fix(1.0, 0.0, 2, 5, 52.0, -1.5, 90.0, 20.0, 9.96, 4.0, "whonet")
+    assert fix.summary() == "mode 2 dead reckoning, eph 10.0 m"
+    fix = Fix(1.0, 0.0, 1, 1, None, None, None, 0.0, 2000.0, 0.0, "gnss")
+    assert fix.summary() == "mode 1, no position"
+
+
 def test_outage_window_turns_fixes_to_status_5(tmp_path: Path) -> None:
     pipeline = _pipeline(tmp_path, outages=(Outage(10.0, 20.0),))
     fixes = _run(pipeline, straight_drive(40.0))

@@ -11,9 +11,14 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Final
 
-from whonetd.core.layout import MODE_2D
+from whonetd.core.layout import MODE_2D, STATUS_DR, STATUS_GNSS, STATUS_GNSS_ONLY
 
 DEVICE: Final = "whonetd"
+STATUS_WORDS: Final = {
+    STATUS_GNSS: "GNSS",
+    STATUS_DR: "dead reckoning",
+    STATUS_GNSS_ONLY: "GNSS only, no wheel data",
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +58,15 @@ class Fix:
             out["eph"] = round(self.eph_m, 3)
         out["outage_s"] = round(self.outage_s, 3)
         out["corrector"] = self.corrector
+        return out
+
+    def summary(self) -> str:
+        """A few words for a status line, e.g. ``mode 2 dead reckoning, eph 4.2 m``."""
+        if self.status is None or self.mode < MODE_2D:
+            return "no position yet" if self.status is None else f"mode {self.mode}, no position"
+        out = f"mode {self.mode} {STATUS_WORDS.get(self.status, f'status {self.status}')}"
+        if self.eph_m is not None and math.isfinite(self.eph_m):
+            out += f", eph {self.eph_m:.1f} m"
         return out
 
 

@@ -311,12 +311,7 @@ class Daemon:
     def status_line(self) -> str:
         """One line for ``systemctl status`` (sd_notify STATUS=)."""
         latest = self.pipeline.latest
-        where = "no fix yet"
-        if latest is not None:
-            kind = {6: "GNSS", 5: "dead reckoning"}.get(latest.status, str(latest.status))
-            where = f"mode {latest.mode} {kind}"
-            if latest.eph_m is not None and math.isfinite(latest.eph_m):
-                where += f", eph {latest.eph_m:.1f} m"
+        where = "no fix yet" if latest is None else latest.summary()
         flt = self.pipeline.filter
         return (
             f"bus {self.bus.state}, {self.pipeline.decoder.counters.frames} frames, {where}, "
