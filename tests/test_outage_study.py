@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 from helpers import PACKAGED_CONFIG, REPO
 
@@ -99,3 +100,26 @@ def test_learned_study_scores_filter_and_model_on_the_corpus_test_drives(tmp_pat
     assert row["model_end_error_m"] != row["filter_end_error_m"]
     a = report["mean_abs_along_track_m"]
     assert report["along_track_reduction"] == pytest.approx(1 - a["model"] / a["filter"], abs=1e-3)
+    # the van travels about 2 km in the window; the filter's distance is within a few metres
+    assert abs(row["filter_distance_error_m"]) < 20.0
+    assert report["mean_abs_distance_error_m"]["filter"] == abs(row["filter_distance_error_m"])
+
+
+def test_distance_error_is_the_length_travelled_not_the_fixes_jitter() -> None:
+    """1 s chords: 2 % long reads +2 % of the distance, 10 Hz jitter of 5 cm adds nothing,
+    and a stretch driven backwards counts negative on both sides."""
+    study = outage_study()
+    lat0, m_per_deg = 52.0, 111_250.0  # north along a meridian: lat = lat0 + north / m_per_deg
+    t = np.arange(0.0, 60.01, 0.1)
+    speed = np.where(t < 40.0, 10.0, -2.0)
+    north = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * 0.1)])
+    truth = {"t": t, "lat": lat0 + north / m_per_deg, "lon": np.zeros_like(t), "speed_mps": speed}
+    rng = np.random.default_rng(0)
+    jitter = 0.05 * rng.standard_normal(t.size) / (m_per_deg * math.cos(math.radians(lat0)))
+    fixes = [
+        {"t": float(ti), "lat": lat0 + 1.02 * n / m_per_deg, "lon": float(j), "speed": float(v)}
+        for ti, n, j, v in zip(t, north, jitter, speed, strict=True)
+    ]
+    travelled = 400.0 - 40.0  # 40 s at 10 m/s, then 20 s at 2 m/s backwards
+    assert study.distance_error_m(truth, fixes) == pytest.approx(0.02 * travelled, abs=0.1)
+    assert study.distance_error_m(truth, fixes[:401]) == pytest.approx(8.0, abs=0.1)

@@ -42,7 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from whonetd.config import packaged_config_path
-from whonetd.core.geodesy import geodesic
+from whonetd.core.geodesy import WGS84, geodesic
 from whonetd.run.cli import main as whonetd
 from whonetd.sim import simulate, write_drive
 
@@ -283,16 +283,19 @@ def learned_study(
                 continue
             truth = read_truth(log.with_suffix(".csv"))
             ends: dict[str, list[dict[str, Any]]] = {}
+            spans: dict[str, list[float]] = {}
             for method, flag in (("filter", "none"), ("model", model)):
                 jsonl = out / f"{log.stem}.{method}.jsonl"
                 outages = [f"{start:g}:{OUTAGE_S:g}" for start in starts]
                 replay(log, jsonl, config, outages, ["--model", flag])
                 bar.update()
                 fixes = [json.loads(line) for line in jsonl.read_text().splitlines()]
-                ends[method] = [
-                    [f for f in fixes if start <= f["t"] < start + OUTAGE_S and f["mode"] >= 2][-1]
+                inside = [
+                    [f for f in fixes if start <= f["t"] < start + OUTAGE_S and f["mode"] >= 2]
                     for start in starts
                 ]
+                ends[method] = [window[-1] for window in inside]
+                spans[method] = [distance_error_m(truth, window) for window in inside]
             for k, start in enumerate(starts):
                 row: dict[str, Any] = {"drive": log.stem, "scenario": entry["scenario"]}
                 row["outage_start_s"] = start
@@ -300,6 +303,7 @@ def learned_study(
                     e2, along = end_and_along_m(truth, ends[method][k])
                     row[f"{method}_end_error_m"] = round(e2, 3)
                     row[f"{method}_along_track_m"] = round(along, 3)
+                    row[f"{method}_distance_error_m"] = round(spans[method][k], 3)
                 rows.append(row)
     if not rows:
         raise RuntimeError(f"{manifest}: no test drive long enough for a {OUTAGE_S:g} s outage")
@@ -309,6 +313,9 @@ def learned_study(
 
     along = {m: round(mean(f"{m}_along_track_m"), 3) for m in ("filter", "model")}
     end = {m: round(mean(f"{m}_end_error_m"), 3) for m in ("filter", "model")}
+    dist = {m: round(mean(f"{m}_distance_error_m"), 3) for m in ("filter", "model")}
+    signed = [(r["filter_distance_error_m"], r["filter_along_track_m"]) for r in rows]
+    corr = float(np.corrcoef(np.array(signed).T)[0, 1]) if len(rows) > 2 else math.nan
     reduction = 1.0 - along["model"] / along["filter"] if along["filter"] else 0.0
     return {
         "outage_s": OUTAGE_S,
@@ -318,9 +325,33 @@ def learned_study(
         "mean_abs_along_track_m": along,
         "mean_end_error_2d_m": end,
         "along_track_reduction": round(reduction, 4),
+        "mean_abs_distance_error_m": dist,
+        "filter_distance_along_track_correlation": round(corr, 3),
         "passed": reduction >= LEARNED_ALONG_REDUCTION and end["model"] <= end["filter"],
         "rows": rows,
     }
+
+
+def distance_error_m(truth: dict[str, np.ndarray], fixes: list[dict[str, Any]]) -> float:
+    """Distance the fixes travelled over the window minus the truth's (m, signed): what a
+    distance correction (WhONet's output) can change, unlike the heading's share of the
+    end error. Both paths are sums of 1 s chords between the window's first and last fix
+    (a 10 Hz polyline would add each fix's jitter to the length), each chord signed by the
+    speed at its middle, so that reversing subtracts."""
+    t = np.array([f["t"] for f in fixes])
+    grid = np.arange(t[0], t[-1] + 1e-6, 1.0)
+    if grid[-1] < t[-1] - 1e-6:
+        grid = np.append(grid, t[-1])
+    mid = 0.5 * (grid[:-1] + grid[1:])
+
+    def path(ts: np.ndarray, lat: np.ndarray, lon: np.ndarray, speed: np.ndarray) -> float:
+        la, lo = np.interp(grid, ts, lat), np.interp(grid, ts, lon)
+        _, _, chords = WGS84.inv(lo[:-1], la[:-1], lo[1:], la[1:])
+        sign = np.where(np.interp(mid, ts, speed) < 0.0, -1.0, 1.0)
+        return float(np.sum(sign * chords))
+
+    ours = path(t, *(np.array([f[k] for f in fixes]) for k in ("lat", "lon", "speed")))
+    return ours - path(truth["t"], truth["lat"], truth["lon"], truth["speed_mps"])
 
 
 def end_and_along_m(truth: dict[str, np.ndarray], fix: dict[str, Any]) -> tuple[float, float]:
@@ -359,6 +390,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"({100 * learned['along_track_reduction']:.0f} % lower, required "
             f"{100 * LEARNED_ALONG_REDUCTION:.0f} %); 2-D {e['model']:.2f} vs {e['filter']:.2f} m: "
             f"{'PASS' if learned['passed'] else 'FAIL'}; figures in {path}"
+        )
+        d = learned["mean_abs_distance_error_m"]
+        print(
+            f"distance travelled in the outages (what the model corrects): mean |error| "
+            f"{d['model']:.2f} m with the model vs {d['filter']:.2f} m alone; correlation of "
+            f"the filter's distance error with its along-track end error "
+            f"{learned['filter_distance_along_track_correlation']:.2f}"
         )
         return 0 if learned["passed"] else 1
     report = run(QUICK if args.quick else DRIVES, args.out, args.config, model, True)
