@@ -103,23 +103,32 @@ def test_learned_study_scores_filter_and_model_on_the_corpus_test_drives(tmp_pat
     # the van travels about 2 km in the window; the filter's distance is within a few metres
     assert abs(row["filter_distance_error_m"]) < 20.0
     assert report["mean_abs_distance_error_m"]["filter"] == abs(row["filter_distance_error_m"])
+    exact = abs(row["filter_along_track_m"] - row["filter_distance_error_m"])
+    assert report["filter_along_track_with_exact_distance_m"] == pytest.approx(exact, abs=2e-3)
 
 
-def test_distance_error_is_the_length_travelled_not_the_fixes_jitter() -> None:
-    """1 s chords: 2 % long reads +2 % of the distance, 10 Hz jitter of 5 cm adds nothing,
-    and a stretch driven backwards counts negative on both sides."""
+def test_distance_error_is_the_length_travelled_not_the_estimates_moves() -> None:
+    """2 % long reads +2 % of the distance travelled; 10 Hz jitter, and the estimate moving
+    sideways and back and forth while the car stands (a filter correction), add nothing; a
+    stretch driven backwards counts negative on both sides."""
     study = outage_study()
     lat0, m_per_deg = 52.0, 111_250.0  # north along a meridian: lat = lat0 + north / m_per_deg
-    t = np.arange(0.0, 60.01, 0.1)
-    speed = np.where(t < 40.0, 10.0, -2.0)
+    m_per_deg_lon = m_per_deg * math.cos(math.radians(lat0))
+    t = np.arange(0.0, 70.01, 0.1)
+    speed = np.select([t < 40.0, t < 50.0], [10.0, 0.0], -2.0)
     north = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * 0.1)])
-    truth = {"t": t, "lat": lat0 + north / m_per_deg, "lon": np.zeros_like(t), "speed_mps": speed}
+    zeros = np.zeros_like(t)
+    truth = {"t": t, "lat": lat0 + north / m_per_deg, "lon": zeros, "track_deg": zeros}
     rng = np.random.default_rng(0)
-    jitter = 0.05 * rng.standard_normal(t.size) / (m_per_deg * math.cos(math.radians(lat0)))
+    east = 0.05 * rng.standard_normal(t.size)
+    standing = (t > 40.05) & (t < 49.95)
+    north_fix = 1.02 * north + np.where(standing, 2.0 * rng.standard_normal(t.size), 0.0)
+    east += np.where(standing, 3.0 * rng.standard_normal(t.size), 0.0)
     fixes = [
-        {"t": float(ti), "lat": lat0 + 1.02 * n / m_per_deg, "lon": float(j), "speed": float(v)}
-        for ti, n, j, v in zip(t, north, jitter, speed, strict=True)
+        {"t": float(ti), "lat": lat0 + n / m_per_deg, "lon": e / m_per_deg_lon, "track": 0.0}
+        for ti, n, e in zip(t, north_fix, east, strict=True)
     ]
-    travelled = 400.0 - 40.0  # 40 s at 10 m/s, then 20 s at 2 m/s backwards
-    assert study.distance_error_m(truth, fixes) == pytest.approx(0.02 * travelled, abs=0.1)
-    assert study.distance_error_m(truth, fixes[:401]) == pytest.approx(8.0, abs=0.1)
+    travelled = float(north[-1])  # 40 s at 10 m/s, 10 s standing, 20 s at 2 m/s backwards
+    assert travelled == pytest.approx(400.0 - 40.0, abs=1.0)
+    assert study.distance_error_m(truth, fixes) == pytest.approx(0.02 * travelled, abs=0.05)
+    assert study.distance_error_m(truth, fixes[:401]) == pytest.approx(0.02 * north[400], abs=0.05)

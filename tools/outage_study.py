@@ -314,8 +314,11 @@ def learned_study(
     along = {m: round(mean(f"{m}_along_track_m"), 3) for m in ("filter", "model")}
     end = {m: round(mean(f"{m}_end_error_m"), 3) for m in ("filter", "model")}
     dist = {m: round(mean(f"{m}_distance_error_m"), 3) for m in ("filter", "model")}
-    signed = [(r["filter_distance_error_m"], r["filter_along_track_m"]) for r in rows]
-    corr = float(np.corrcoef(np.array(signed).T)[0, 1]) if len(rows) > 2 else math.nan
+    signed = np.array([(r["filter_distance_error_m"], r["filter_along_track_m"]) for r in rows])
+    corr = float(np.corrcoef(signed.T)[0, 1]) if len(rows) > 2 else math.nan
+    # A distance error moves the end along the path, i.e. along the final heading: the
+    # along-track error an exact distance would leave (the best any distance correction does).
+    exact = float(np.mean(np.abs(signed[:, 1] - signed[:, 0])))
     reduction = 1.0 - along["model"] / along["filter"] if along["filter"] else 0.0
     return {
         "outage_s": OUTAGE_S,
@@ -327,6 +330,7 @@ def learned_study(
         "along_track_reduction": round(reduction, 4),
         "mean_abs_distance_error_m": dist,
         "filter_distance_along_track_correlation": round(corr, 3),
+        "filter_along_track_with_exact_distance_m": round(exact, 3),
         "passed": reduction >= LEARNED_ALONG_REDUCTION and end["model"] <= end["filter"],
         "rows": rows,
     }
@@ -335,23 +339,27 @@ def learned_study(
 def distance_error_m(truth: dict[str, np.ndarray], fixes: list[dict[str, Any]]) -> float:
     """Distance the fixes travelled over the window minus the truth's (m, signed): what a
     distance correction (WhONet's output) can change, unlike the heading's share of the
-    end error. Both paths are sums of 1 s chords between the window's first and last fix
-    (a 10 Hz polyline would add each fix's jitter to the length), each chord signed by the
-    speed at its middle, so that reversing subtracts."""
+    end error. Both paths are sums of 1 s chords between the window's first and last fix,
+    each projected on the heading (``track``) at its middle. So reversing subtracts, and
+    moves of the estimate that are not travel (a 10 Hz fix's jitter, the filter's
+    corrections sideways or back and forth while the car stands) add next to nothing."""
     t = np.array([f["t"] for f in fixes])
     grid = np.arange(t[0], t[-1] + 1e-6, 1.0)
     if grid[-1] < t[-1] - 1e-6:
         grid = np.append(grid, t[-1])
     mid = 0.5 * (grid[:-1] + grid[1:])
 
-    def path(ts: np.ndarray, lat: np.ndarray, lon: np.ndarray, speed: np.ndarray) -> float:
+    def path(ts: np.ndarray, lat: np.ndarray, lon: np.ndarray, track_deg: np.ndarray) -> float:
         la, lo = np.interp(grid, ts, lat), np.interp(grid, ts, lon)
-        _, _, chords = WGS84.inv(lo[:-1], la[:-1], lo[1:], la[1:])
-        sign = np.where(np.interp(mid, ts, speed) < 0.0, -1.0, 1.0)
-        return float(np.sum(sign * chords))
+        azimuth, _, chords = WGS84.inv(lo[:-1], la[:-1], lo[1:], la[1:])
+        track = np.radians(track_deg)
+        heading = np.arctan2(np.interp(mid, ts, np.sin(track)), np.interp(mid, ts, np.cos(track)))
+        heading = np.where(np.isnan(heading), np.radians(azimuth), heading)  # no track: unsigned
+        return float(np.sum(chords * np.cos(np.radians(azimuth) - heading)))
 
-    ours = path(t, *(np.array([f[k] for f in fixes]) for k in ("lat", "lon", "speed")))
-    return ours - path(truth["t"], truth["lat"], truth["lon"], truth["speed_mps"])
+    columns = (np.array([f.get(k, math.nan) for f in fixes]) for k in ("lat", "lon", "track"))
+    ours = path(t, *columns)
+    return ours - path(truth["t"], truth["lat"], truth["lon"], truth["track_deg"])
 
 
 def end_and_along_m(truth: dict[str, np.ndarray], fix: dict[str, Any]) -> tuple[float, float]:
@@ -392,11 +400,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{'PASS' if learned['passed'] else 'FAIL'}; figures in {path}"
         )
         d = learned["mean_abs_distance_error_m"]
+        exact = learned["filter_along_track_with_exact_distance_m"]
         print(
             f"distance travelled in the outages (what the model corrects): mean |error| "
             f"{d['model']:.2f} m with the model vs {d['filter']:.2f} m alone; correlation of "
             f"the filter's distance error with its along-track end error "
-            f"{learned['filter_distance_along_track_correlation']:.2f}"
+            f"{learned['filter_distance_along_track_correlation']:.2f}; the filter's along-track "
+            f"error with an exact distance {exact:.2f} m"
         )
         return 0 if learned["passed"] else 1
     report = run(QUICK if args.quick else DRIVES, args.out, args.config, model, True)
