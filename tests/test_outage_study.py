@@ -76,7 +76,7 @@ def test_calibration_converges_within_0_2_percent_and_0_05_deg_s(
     assert math.degrees(pipeline.filter.yaw_bias_rad_s) == pytest.approx(true_bias, abs=0.05)
 
 
-def test_learned_study_scores_filter_and_model_on_the_corpus_test_drives(tmp_path: Path) -> None:
+def test_learned_study_scores_filter_model_and_exact_distance(tmp_path: Path) -> None:
     import json
 
     from test_model import sidecar_dict, write_pair
@@ -91,7 +91,9 @@ def test_learned_study_scores_filter_and_model_on_the_corpus_test_drives(tmp_pat
     (root / "manifest.json").write_text(json.dumps({"files": [entry]}))
     model, _ = write_pair(tmp_path, seq_len=2, side=sidecar_dict(2, radius_m=0.345))
     config = REPO / "whonetd" / "data" / "van.toml"
-    report = study.learned_study(root / "manifest.json", tmp_path / "out", config, str(model))
+    report = study.learned_study(
+        root / "manifest.json", tmp_path / "out", config, str(model), exact=True
+    )
     assert report["windows"] == 1  # 180-300 s
     [row] = report["rows"]
     assert row["outage_start_s"] == 180.0
@@ -103,8 +105,9 @@ def test_learned_study_scores_filter_and_model_on_the_corpus_test_drives(tmp_pat
     # the van travels about 2 km in the window; the filter's distance is within a few metres
     assert abs(row["filter_distance_error_m"]) < 20.0
     assert report["mean_abs_distance_error_m"]["filter"] == abs(row["filter_distance_error_m"])
-    exact = abs(row["filter_along_track_m"] - row["filter_distance_error_m"])
-    assert report["filter_along_track_with_exact_distance_m"] == pytest.approx(exact, abs=2e-3)
+    # the oracle makes every second's distance the truth's: only the heading is left
+    assert abs(row["exact_distance_error_m"]) < 0.3
+    assert row["exact_end_error_m"] >= abs(row["exact_along_track_m"])
 
 
 def test_distance_error_is_the_length_travelled_not_the_estimates_moves() -> None:

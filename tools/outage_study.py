@@ -22,6 +22,11 @@ error not higher.
 
     python tools/outage_study.py --learned VAN/manifest.json --config whonetd/data/van.toml \
         --model van.onnx --out /tmp/van-study
+
+It also reports each outage's distance error (what a distance correction changes), and with
+``--exact-distance`` a third replay whose every second's distance is made the truth's by an
+oracle in place of the model: the along-track error left then is what no distance
+correction can remove.
 """
 
 from __future__ import annotations
@@ -41,9 +46,17 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from whonetd.config import packaged_config_path
+from whonetd.config import load_config, packaged_config_path
+from whonetd.core.fix import Fix
 from whonetd.core.geodesy import WGS84, geodesic
+from whonetd.core.layout import CORRECTOR_WHONET
+from whonetd.core.odometry import OdometryStep
+from whonetd.core.pipeline import Observer, Outage, Pipeline
+from whonetd.core.window import ClosedSecond, grid_index
+from whonetd.run.app import build_pipeline
 from whonetd.run.cli import main as whonetd
+from whonetd.shell.record import replay_config
+from whonetd.shell.replay import LogFrames
 from whonetd.sim import simulate, write_drive
 
 OUTAGE_S = 120.0
@@ -134,6 +147,64 @@ def replay(log: Path, jsonl: Path, config: Path, outages: Sequence[str], extra: 
         status = whonetd([*argv, *extra])
     if status != 0:
         raise RuntimeError(f"whonetd {' '.join(argv + extra)} exited {status}: {stderr.getvalue()}")
+
+
+class ExactDistance(Observer):
+    """An oracle in place of the model: each closed second's correction makes the distance
+    the filter dead-reckons over it the truth's, so an outage run with it shows the best
+    any distance correction (WhONet's kind) can do. The filter's heading is untouched."""
+
+    name = CORRECTOR_WHONET
+    seq_len = 1
+    radius_m: float | None = None
+    target = "calibrated"
+
+    def __init__(self, truth: dict[str, np.ndarray]) -> None:
+        self.truth = truth
+        self.pipeline: Pipeline | None = None
+        self._ds: dict[int, float] = {}  # raw odometry metres per second index
+        self._next = 0.0
+
+    def on_step(self, step: OdometryStep) -> None:
+        """Bucket the odometry's raw displacement by the second its end lies in: second ``k``
+        is ``(k - 1, k]`` s after the first frame, as :class:`ClosedSecond` counts, and closes
+        when the first sample after it arrives, before that sample's own step."""
+        assert self.pipeline is not None and self.pipeline.grid_t0 is not None
+        k = grid_index(step.t, self.pipeline.grid_t0, 1.0)
+        self._ds[k] = self._ds.get(k, 0.0) + step.ds_m
+
+    def on_second(self, second: ClosedSecond, heading_deg: float) -> None:
+        """The true distance of the second minus what the filter dead-reckoned over it."""
+        assert self.pipeline is not None
+        k = second.index
+        true = np.interp([k - 1.0, k], self.truth["t"], self.truth["distance_m"])
+        scale = self.pipeline.filter.wheel_scale
+        self._next = float(true[1] - true[0]) - scale * self._ds.pop(k, 0.0)
+
+    def correct(self, steps: np.ndarray) -> float:
+        """The metres that make the second's distance exact."""
+        return self._next
+
+    def correct_batch(self, x: np.ndarray) -> np.ndarray:
+        """Not used in a replay."""
+        raise NotImplementedError
+
+
+def replay_exact(
+    log: Path, jsonl: Path, config: Path, starts: Sequence[float], truth: dict[str, np.ndarray]
+) -> None:
+    """The replay of :func:`replay` with :class:`ExactDistance` as the corrector, in process
+    through the same pipeline (``whonetd`` has no oracle to load)."""
+    oracle = ExactDistance(truth)
+    outages = tuple(Outage(start, OUTAGE_S) for start in starts)
+    cfg = replay_config(load_config(config))
+    pipeline = build_pipeline(cfg, corrector=oracle, outages=outages, observer=oracle)
+    oracle.pipeline = pipeline
+    fixes: list[Fix] = []
+    for msg in LogFrames(log):
+        fixes += pipeline.feed(msg)
+    fixes += pipeline.finish()
+    jsonl.write_text("".join(json.dumps(f.tpv()) + "\n" for f in fixes), encoding="utf-8")
 
 
 def study_drive(
@@ -265,29 +336,42 @@ LEARNED_ALONG_REDUCTION = 0.30  # a learned model must cut the along-track end e
 
 
 def learned_study(
-    manifest: Path, out: Path, config: Path, model: str, show_progress: bool = False
+    manifest: Path,
+    out: Path,
+    config: Path,
+    model: str,
+    show_progress: bool = False,
+    exact: bool = False,
 ) -> dict[str, Any]:
-    """Filter alone vs filter + model on a corpus's test drives, 120 s outages through the CLI."""
+    """Filter alone vs filter + model on a corpus's test drives, 120 s outages through the CLI;
+    with ``exact``, also the filter with :class:`ExactDistance` (the bound of the model's kind).
+    """
     from whonetd.learn.holdout import GAP_S, WARMUP_S, windows
 
     doc = json.loads(manifest.read_text(encoding="utf-8"))
     drives = [f for f in doc["files"] if f["split"] == "test"]
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
-    with tqdm(total=2 * len(drives), desc="replays", unit="run", disable=not show_progress) as bar:
+    methods = ("filter", "model", "exact") if exact else ("filter", "model")
+    total = len(methods) * len(drives)
+    with tqdm(total=total, desc="replays", unit="run", disable=not show_progress) as bar:
         for entry in drives:
             log = manifest.parent / entry["log"]
             starts = [o.start_s for o in windows(entry["duration_s"], OUTAGE_S, WARMUP_S, GAP_S)]
             if not starts:
-                bar.update(2)
+                bar.update(len(methods))
                 continue
             truth = read_truth(log.with_suffix(".csv"))
             ends: dict[str, list[dict[str, Any]]] = {}
             spans: dict[str, list[float]] = {}
-            for method, flag in (("filter", "none"), ("model", model)):
+            for method in methods:
                 jsonl = out / f"{log.stem}.{method}.jsonl"
-                outages = [f"{start:g}:{OUTAGE_S:g}" for start in starts]
-                replay(log, jsonl, config, outages, ["--model", flag])
+                if method == "exact":
+                    replay_exact(log, jsonl, config, starts, truth)
+                else:
+                    outages = [f"{start:g}:{OUTAGE_S:g}" for start in starts]
+                    flag = "none" if method == "filter" else model
+                    replay(log, jsonl, config, outages, ["--model", flag])
                 bar.update()
                 fixes = [json.loads(line) for line in jsonl.read_text().splitlines()]
                 inside = [
@@ -299,7 +383,7 @@ def learned_study(
             for k, start in enumerate(starts):
                 row: dict[str, Any] = {"drive": log.stem, "scenario": entry["scenario"]}
                 row["outage_start_s"] = start
-                for method in ("filter", "model"):
+                for method in methods:
                     e2, along = end_and_along_m(truth, ends[method][k])
                     row[f"{method}_end_error_m"] = round(e2, 3)
                     row[f"{method}_along_track_m"] = round(along, 3)
@@ -311,14 +395,11 @@ def learned_study(
     def mean(key: str) -> float:
         return float(np.mean([abs(r[key]) for r in rows]))
 
-    along = {m: round(mean(f"{m}_along_track_m"), 3) for m in ("filter", "model")}
-    end = {m: round(mean(f"{m}_end_error_m"), 3) for m in ("filter", "model")}
-    dist = {m: round(mean(f"{m}_distance_error_m"), 3) for m in ("filter", "model")}
+    along = {m: round(mean(f"{m}_along_track_m"), 3) for m in methods}
+    end = {m: round(mean(f"{m}_end_error_m"), 3) for m in methods}
+    dist = {m: round(mean(f"{m}_distance_error_m"), 3) for m in methods}
     signed = np.array([(r["filter_distance_error_m"], r["filter_along_track_m"]) for r in rows])
     corr = float(np.corrcoef(signed.T)[0, 1]) if len(rows) > 2 else math.nan
-    # A distance error moves the end along the path, i.e. along the final heading: the
-    # along-track error an exact distance would leave (the best any distance correction does).
-    exact = float(np.mean(np.abs(signed[:, 1] - signed[:, 0])))
     reduction = 1.0 - along["model"] / along["filter"] if along["filter"] else 0.0
     return {
         "outage_s": OUTAGE_S,
@@ -330,7 +411,6 @@ def learned_study(
         "along_track_reduction": round(reduction, 4),
         "mean_abs_distance_error_m": dist,
         "filter_distance_along_track_correlation": round(corr, 3),
-        "filter_along_track_with_exact_distance_m": round(exact, 3),
         "passed": reduction >= LEARNED_ALONG_REDUCTION and end["model"] <= end["filter"],
         "rows": rows,
     }
@@ -385,10 +465,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="MANIFEST",
         help="filter alone vs --model on this corpus's test drives (120 s outages)",
     )
+    parser.add_argument(
+        "--exact-distance",
+        action="store_true",
+        help="with --learned: also replay with every second's distance made the truth's",
+    )
     args = parser.parse_args(argv)
     model = args.model or "none"
     if args.learned is not None:
-        learned = learned_study(args.learned, args.out, args.config, model, True)
+        learned = learned_study(
+            args.learned, args.out, args.config, model, True, exact=args.exact_distance
+        )
         path = args.json or args.out / "learned_study.json"
         path.write_text(json.dumps(learned, indent=2) + "\n", encoding="utf-8")
         a, e = learned["mean_abs_along_track_m"], learned["mean_end_error_2d_m"]
@@ -400,14 +487,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{'PASS' if learned['passed'] else 'FAIL'}; figures in {path}"
         )
         d = learned["mean_abs_distance_error_m"]
-        exact = learned["filter_along_track_with_exact_distance_m"]
         print(
             f"distance travelled in the outages (what the model corrects): mean |error| "
             f"{d['model']:.2f} m with the model vs {d['filter']:.2f} m alone; correlation of "
             f"the filter's distance error with its along-track end error "
-            f"{learned['filter_distance_along_track_correlation']:.2f}; the filter's along-track "
-            f"error with an exact distance {exact:.2f} m"
+            f"{learned['filter_distance_along_track_correlation']:.2f}"
         )
+        if "exact" in a:
+            print(
+                f"every second's distance exact: mean |along-track| {a['exact']:.2f} m, 2-D "
+                f"{e['exact']:.2f} m, distance error {d['exact']:.2f} m (the bound of any "
+                f"distance correction)"
+            )
         return 0 if learned["passed"] else 1
     report = run(QUICK if args.quick else DRIVES, args.out, args.config, model, True)
     path = args.json or args.out / "outage_study.json"
