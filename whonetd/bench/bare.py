@@ -34,7 +34,7 @@ def replay(log: str, dbcs: list[str]) -> int:
     for msg in can.LogReader(log):
         frames += 1
         try:  # noqa: SIM105 - the loop as a user writes it, and cheaper than suppress()
-            decode(msg.arbitration_id, msg.data)
+            decode(msg.arbitration_id, msg.data)  # type: ignore[arg-type]  # bytearray works
         except KeyError:
             pass
     return frames

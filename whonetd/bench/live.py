@@ -332,7 +332,7 @@ def daemon_run(
     workdir = Path(tempfile.mkdtemp(prefix="whonet-bench-"))
     master, slave, path = open_line()
     try:
-        spec = {
+        spec: dict[str, Any] = {
             "config": str(config_path) if config_path else None,
             "model": model,
             "channel": path,
@@ -490,7 +490,7 @@ def bare_run(
     mapped = int(feed.mapped.sum())
     warm_frames = max(1, int(np.searchsorted(feed.rel_s[feed.mapped], WARMUP_S)))
     try:
-        spec = {
+        spec: dict[str, Any] = {
             "channel": path,
             "can_filters": bus_filters(sorted(keep)),
             "frames": mapped,

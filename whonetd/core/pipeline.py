@@ -334,12 +334,12 @@ class Pipeline:
         if not isinstance(flt, dict):
             raise ValueError("pipeline snapshot: filter missing or not an object")
         age = snap.get("gnss_age_s")
-        known_age = isinstance(age, int | float) and math.isfinite(age) and age >= 0
+        age_s = float(age) if isinstance(age, int | float) else math.nan
         frame = LocalFrame(lat0, lon0)
         self.filter.restore(flt, off_s)
         self.frame = frame
-        if known_age:  # outage_s keeps counting from the last fix fused before the stop
-            self._restored_fused_rel = resume_t - float(age) - max(0.0, off_s)
+        if math.isfinite(age_s) and age_s >= 0:  # outage_s counts on from the last fused fix
+            self._restored_fused_rel = resume_t - age_s - max(0.0, off_s)
 
     # --- internals ---------------------------------------------------------------------
 

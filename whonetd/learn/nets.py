@@ -8,6 +8,7 @@ Parameter names match :class:`whonetd.core.model.NumpyNet` (``rnn.*``, ``hidden.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Final
 
 import numpy as np
@@ -20,7 +21,11 @@ from whonetd.core.model import ARCHITECTURES
 DEFAULT_HIDDEN: Final = 72
 DEFAULT_DROPOUT: Final = 0.05
 
-_RECURRENT: Final[dict[str, type[nn.RNNBase]]] = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}
+_RECURRENT: Final[dict[str, Callable[..., nn.RNNBase]]] = {
+    "rnn": nn.RNN,
+    "gru": nn.GRU,
+    "lstm": nn.LSTM,
+}
 
 
 class WhoNet(nn.Module):
@@ -45,7 +50,9 @@ class WhoNet(nn.Module):
         if architecture == "idnn":
             self.hidden = nn.Linear(seq_len * inputs, hidden_units)
         elif architecture == "rnn":
-            self.rnn = nn.RNN(inputs, hidden_units, batch_first=True, nonlinearity="tanh")
+            self.rnn: nn.RNNBase = nn.RNN(
+                inputs, hidden_units, batch_first=True, nonlinearity="tanh"
+            )
         else:
             self.rnn = _RECURRENT[architecture](inputs, hidden_units, batch_first=True)
         self.dropout = nn.Dropout(dropout)

@@ -28,7 +28,7 @@ from dataclasses import replace
 from datetime import UTC, datetime
 from importlib import resources
 from pathlib import Path
-from typing import IO, Any, Final
+from typing import Any, BinaryIO, Final
 
 import can
 import cantools
@@ -36,6 +36,7 @@ from can import Message
 
 from whonetd.config import GNSS_ROLES, Config, RecordConfig
 from whonetd.core.samples import GnssFix
+from whonetd.core.signals import can_database
 from whonetd.errors import ConfigError
 
 LOG = logging.getLogger(__name__)
@@ -111,7 +112,8 @@ class GnssEncoder:
     """GNSS fixes as the reference layout's GNSS_STATUS and GNSS_POSITION frames (cantools)."""
 
     def __init__(self) -> None:
-        db = cantools.database.load_file(str(reference_dbc()))
+        path = reference_dbc()
+        db = can_database(cantools.database.load_file(str(path)), path)
         self._position = db.get_message_by_name("GNSS_POSITION")
         self._status = db.get_message_by_name("GNSS_STATUS")
 
@@ -172,7 +174,7 @@ def _clamp(value: float, lo: float, hi: float) -> float:
     return max(lo, min(hi, float(value)))
 
 
-def open_private(path: Path) -> IO[bytes]:
+def open_private(path: Path) -> BinaryIO:
     """A new file, mode 0640 whatever the umask (recordings are a location history)."""
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o640)
     try:
@@ -217,7 +219,7 @@ class Recorder:
         frame_ids: Iterable[tuple[int, bool]],
         *,
         gnss: bool,
-        opener: Callable[[Path], IO[bytes]] = open_private,
+        opener: Callable[[Path], BinaryIO] = open_private,
     ) -> None:
         assert settings.dir is not None
         self.directory = settings.dir

@@ -56,7 +56,10 @@ class Frames:
 
 def load_reference_dbc(path: Path = DBC_PATH) -> cantools.database.can.Database:
     """The shipped reference DBC, loaded with cantools."""
-    return cantools.database.load_file(str(path))
+    db = cantools.database.load_file(str(path))
+    if not isinstance(db, cantools.database.can.Database):  # a DBC always is one
+        raise TypeError(f"{path}: not a CAN database")
+    return db
 
 
 def encode(

@@ -164,7 +164,7 @@ def static_loads_n(car: Car = HATCHBACK, payload_kg: float = 0.0) -> np.ndarray:
     return np.array([front, front, rear, rear])
 
 
-def vertical_stiffness(pressure_bar: np.ndarray, car: Car = HATCHBACK) -> np.ndarray:
+def vertical_stiffness(pressure_bar: np.ndarray | float, car: Car = HATCHBACK) -> np.ndarray:
     """Tyre vertical stiffness C_z (N/m) at inflation ``pressure_bar``.
 
     ``C_z = C_z0 (1 + p_Fz1 (p/p0 - 1))`` with ``C_z0 = 216 kN/m`` at ``p0 = 2.2 bar``
@@ -177,7 +177,7 @@ def vertical_stiffness(pressure_bar: np.ndarray, car: Car = HATCHBACK) -> np.nda
 
 
 def _deflection_term_m(
-    load_n: np.ndarray, pressure_bar: np.ndarray, car: Car = HATCHBACK
+    load_n: np.ndarray, pressure_bar: np.ndarray | float, car: Car = HATCHBACK
 ) -> np.ndarray:
     """How far the effective rolling radius lies below the free radius (m).
 
