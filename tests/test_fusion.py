@@ -10,6 +10,7 @@ with a Doppler course and speed (0.1 m/s white noise per axis).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import statistics
@@ -492,6 +493,40 @@ def test_standing_still_measures_the_gyro_bias_and_holds_the_heading():
     for _ in range(200):
         uncalibrated.predict(0.0, bias * DT_S, DT_S, gyro=True)
     assert uncalibrated.track_deg == pytest.approx(45.0 - BIAS_DEG_S * 20.0)
+
+
+def _stop_after_an_outage(batch_s: float) -> list[tuple[float, float]]:
+    """Positions at each 0.1 s step of a 10 s stop that follows 90 s of dead reckoning
+    with a bias still uncertain (the prior's 1 deg/s; truly 0.05): by then the position is
+    correlated with the bias."""
+    rng = np.random.default_rng(7)
+    flt = Filter(config(zaru_batch_s=batch_s))
+    flt.update_position(0.0, 0.0, 3.0)
+    flt.update_course(0.0, 15.0)
+    bias = math.radians(0.05)
+    for _ in range(900):
+        flt.predict(1.5, (bias + rng.normal(0.0, 1e-3)) * DT_S, DT_S, gyro=True)
+    positions = []
+    for _ in range(100):
+        flt.predict(0.0, (bias + rng.normal(0.0, 1e-3)) * DT_S, DT_S, gyro=True)
+        positions.append((flt.east_m, flt.north_m))
+    return positions
+
+
+def test_a_stop_after_an_outage_moves_the_position_once_a_second():
+    """Learning the bias at a stop moves the position (it is correlated with the bias after
+    an outage); fused as 1 s means it moves in ten steps to where sample by sample it goes
+    in a hundred: the same estimate, without the dot dancing at a red light."""
+    batched, sampled = _stop_after_an_outage(1.0), _stop_after_an_outage(0.0)
+
+    def moves(positions: list[tuple[float, float]]) -> list[float]:
+        return [math.dist(a, b) for a, b in itertools.pairwise(positions)]
+
+    assert math.dist(sampled[0], sampled[-1]) > 5.0  # the correction this is about
+    assert sum(m > 1e-9 for m in moves(batched)) <= 9  # ~1 s of standing before the first
+    assert sum(m > 1e-9 for m in moves(sampled)) > 80
+    assert math.dist(batched[-1], sampled[-1]) < 0.05 * math.dist(sampled[0], sampled[-1])
+    assert sum(moves(batched)) < 0.5 * sum(moves(sampled))
 
 
 def test_turning_on_the_spot_is_not_taken_for_a_bias():

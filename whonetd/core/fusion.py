@@ -111,6 +111,9 @@ class FilterConfig:
     zaru_after_s: float = 1.0  # s standing still before the gyro reading is taken as its bias
     zaru_max_rate_deg_s: float = 1.0  # deg/s, larger readings at a standstill are a real turn
     zaru_gate_chi2: float = CHI2_1DOF_999  # ... and so are readings outside this bias gate
+    # s of standing readings fused as one mean: after an outage the position is correlated
+    # with the bias, and it moves once a batch instead of with every gyro sample
+    zaru_batch_s: float = 1.0
     # Initial uncertainty.
     wheel_scale_sigma0: float = 0.03  # 1: tyres within 3 % of the nominal radius
     yaw_bias_sigma0_rad_s: float = math.radians(1.0)  # rad/s
@@ -181,6 +184,8 @@ class Filter:
         self._speed_mps = 0.0  # signed rear-axle speed of the last prediction
         self._raw_speed_mps = 0.0  # the same before the wheel scale
         self._still_s = 0.0  # s the wheels have been standing still
+        self._zaru_dpsi_rad = 0.0  # standing gyro increment held for the next zero-rate ...
+        self._zaru_dt_s = 0.0  # ... update, over this long (the heading is held meanwhile)
         self._last_fused_speed_t_s: float | None = None
         self._track_rate_rad_s = 0.0  # clockwise track rate of the last prediction
         self._dist_since_fix_m = 0.0  # m travelled since the last fix, while heading is unknown
@@ -312,10 +317,15 @@ class Filter:
             and self._still_s >= cfg.zaru_after_s
             and abs(dpsi_rad / dt_s - self._x[States.YAW_BIAS_RAD_S])
             < math.radians(cfg.zaru_max_rate_deg_s)
-            and self._zero_rate_update(dpsi_rad / dt_s, dt_s)
+            and self._zero_rate_gate(dpsi_rad / dt_s, dt_s)
         ):
-            pass
+            self._zaru_dpsi_rad += dpsi_rad
+            self._zaru_dt_s += dt_s
+            self._track_rate_rad_s = 0.0
+            if self._zaru_dt_s >= cfg.zaru_batch_s - 1e-9:
+                self._flush_zero_rate()
         else:
+            self._flush_zero_rate()
             self._propagate(ds_m, dpsi_rad, dt_s, gyro=gyro)
         self._time_update(dt_s, 0.0 if still else cfg.position_var_m2_per_s)
         self._t_s += dt_s
@@ -335,6 +345,7 @@ class Filter:
             return
         cfg = self.config
         if not self._coasting:
+            self._flush_zero_rate()
             self._coasting = True
             track = self._x[States.TRACK_RAD]
             speed = self._speed_mps if self._heading_known else 0.0
@@ -408,24 +419,39 @@ class Filter:
         self._propagate(ds_m, 0.0, 0.0, gyro=True)
         self._finish()
 
-    def _zero_rate_update(self, rate_rad_s: float, dt_s: float) -> bool:
-        """Standing still: fuse the gyro's mean reading over ``dt_s`` as the bias plus white
-        noise; False (nothing changed) when it is outside the gate, i.e. the car turns."""
+    def _zero_rate_gate(self, rate_rad_s: float, dt_s: float) -> bool:
+        """Whether a standing gyro reading (its mean over ``dt_s``) is the bias plus noise;
+        outside the gate it is a turn the still wheels cannot see."""
         cfg = self.config
         q_bias = cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
         R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
         y = rate_rad_s - self._x[States.YAW_BIAS_RAD_S]
-        if y * y / (self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] + q_bias + R) > (
-            cfg.zaru_gate_chi2
-        ):
-            return False
+        S = self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] + q_bias + R
+        return y * y / S <= cfg.zaru_gate_chi2
+
+    def _flush_zero_rate(self) -> None:
+        """Fuse the standing readings held since the last zero-rate update as their mean
+        (each passed the gate on its own): the same information as one by one, but the
+        position, correlated with the bias after an outage, moves once a batch."""
+        dpsi, dt = self._zaru_dpsi_rad, self._zaru_dt_s
+        if dt <= 0.0:
+            return
+        self._zaru_dpsi_rad = self._zaru_dt_s = 0.0
+        self._zero_rate_update(dpsi / dt, dt)
+
+    def _zero_rate_update(self, rate_rad_s: float, dt_s: float) -> None:
+        """Standing still: fuse the gyro's mean reading over ``dt_s`` as the bias plus white
+        noise (a zero angular-rate update)."""
+        cfg = self.config
+        q_bias = cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
+        R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
+        y = rate_rad_s - self._x[States.YAW_BIAS_RAD_S]
         self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += q_bias
         self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] += cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
         H = np.zeros((1, N_STATES))
         H[0, States.YAW_BIAS_RAD_S] = 1.0
         self._kalman(np.array([y]), H, np.array([[R]]))
         self._track_rate_rad_s = 0.0
-        return True
 
     def _propagate(self, ds_m: float, dpsi_rad: float, dt_s: float, *, gyro: bool) -> None:
         """EKF time update for one odometry step (inputs already checked)."""
