@@ -10,6 +10,7 @@ with a Doppler course and speed (0.1 m/s white noise per axis).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -661,7 +662,57 @@ def test_version_1_snapshot_migrates_keeping_position_and_calibration():
     np.testing.assert_array_equal(flt.x[:5], old["x"])
     assert flt.receiver_error_m == (0.0, 0.0)
     assert flt.P[States.RECEIVER_EAST_M, States.RECEIVER_EAST_M] == flt.config.gnss_sigma_m**2
-    assert flt.snapshot()["version"] == 2 and len(flt.snapshot()["x"]) == N_STATES
+    assert flt.yaw_scale_error == 0.0
+    assert flt.P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] == flt.config.yaw_scale_sigma0**2
+    assert flt.snapshot()["version"] == 3 and len(flt.snapshot()["x"]) == N_STATES
+
+
+def test_version_2_snapshot_migrates_keeping_everything_it_holds():
+    """An upgrade from the seven-state filter keeps position, heading, calibration and the
+    receiver error with their covariances; the yaw-rate scale error starts at its prior."""
+    flt = Filter(config())
+    run(flt, make_drive(30.0, 22))
+    snap = flt.snapshot()
+    old = {
+        "version": 2,
+        "states": 7,
+        "x": snap["x"][:7],
+        "P": [row[:7] for row in snap["P"][:7]],
+        "initialised": True,
+        "heading_known": True,
+    }
+    upgraded = Filter(config())
+    upgraded.restore(json.loads(json.dumps(old)), off_s=0.0)
+    np.testing.assert_array_equal(upgraded.x[:7], old["x"])
+    P = upgraded.P
+    assert P[States.EAST_M, States.RECEIVER_EAST_M] == old["P"][0][5]
+    assert P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] == config().yaw_scale_sigma0 ** 2
+    assert not P[States.YAW_SCALE_ERROR, : States.YAW_SCALE_ERROR].any()
+    frozen = Filter(config(calibrate=False))
+    frozen.restore(json.loads(json.dumps(old)), 0.0)
+    assert frozen.yaw_scale_error == 0.0 and frozen.P[States.YAW_SCALE_ERROR].sum() == 0.0
+
+
+def _with_yaw_scale_error(drive: Drive, error: float) -> Drive:
+    """The same drive with a gyro that reads (1 + error) times every turn."""
+    turns = -np.diff(np.concatenate([[drive.track[0]], drive.track]))
+    turns[0] = 0.0
+    return dataclasses.replace(drive, dpsi=drive.dpsi + error * turns)
+
+
+def test_the_yaw_rate_sensors_sensitivity_is_calibrated_from_the_turns():
+    """A gyro 1 % too sensitive, 10 minutes of turns with GNSS: the error is learnt to
+    0.2 %, and a 90 degree turn after an outage then leaves 0.2 deg of heading error, not 0.9.
+    Uncalibrated, it stays exactly 0."""
+    drive = _with_yaw_scale_error(make_drive(600.0, 31), 0.01)
+    flt = Filter(config())
+    run(flt, drive)
+    assert flt.yaw_scale_error == pytest.approx(0.01, abs=0.002)
+    sigma = math.sqrt(flt.P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR])
+    assert sigma < 0.5 * config().yaw_scale_sigma0
+    frozen = Filter(config(calibrate=False))
+    run(frozen, drive)
+    assert frozen.yaw_scale_error == 0.0
 
 
 def good_snapshot() -> dict:
@@ -687,6 +738,16 @@ def test_bad_snapshot_fields_raise_the_state_error_and_leave_the_filter(change, 
         flt.restore(good_snapshot() | change, 0.0)
     assert isinstance(err.value, StateError) and isinstance(err.value, ValueError)
     assert not flt.initialised
+
+
+def test_a_yaw_rate_scale_error_beyond_20_percent_is_refused():
+    from whonetd.errors import SnapshotError
+
+    snap = good_snapshot()
+    x = np.array(snap["x"])
+    x[States.YAW_SCALE_ERROR] = 0.5
+    with pytest.raises(SnapshotError, match="yaw-rate scale error out of range"):
+        Filter(config()).restore(snap | {"x": x.tolist()}, 0.0)
 
 
 def test_asymmetric_or_out_of_range_covariance_and_track_are_refused():

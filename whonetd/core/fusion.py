@@ -1,4 +1,5 @@
-"""Extended Kalman filter: position, heading, wheel scale and yaw-rate bias from odometry and GNSS.
+"""Extended Kalman filter: position, heading, wheel scale and yaw-rate bias and sensitivity from
+odometry and GNSS.
 
 A pure model (no I/O, no clock, no globals): time only enters through ``dt_s`` of
 :meth:`Filter.predict`, which the filter sums into its own elapsed-time counter. Positions
@@ -18,7 +19,8 @@ are fused beside them with a 1 s correlation time.
 
 What observes what: the wheel scale comes from the distance between fixes and, much faster,
 from the GNSS speed; the yaw-rate bias from the track's curvature against the gyro (or the
-GNSS course), and directly at every standstill (zero angular-rate update). The heading
+GNSS course), and directly at every standstill (zero angular-rate update); the yaw-rate
+sensor's sensitivity error from the heading change of every turn against the track's. The heading
 starts unknown and is set by the first course above ``course_min_speed_mps`` or by two fixes
 ``heading_init_distance_m`` apart (rotated by the odometry's own turn between them); until
 then fixes only move the position.
@@ -55,14 +57,16 @@ CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of
 CHI2_1DOF_999: Final = 10.828  # 99.9 % quantile of chi-square with 1 degree of freedom
 EPH_95_FACTOR: Final = 2.4477  # sqrt(-2 ln 0.05): 95 % radius of a circular 2-D Gaussian / sigma
 
-SNAPSHOT_VERSION: Final = 2
-N_STATES: Final = 7
+SNAPSHOT_VERSION: Final = 3
+N_STATES: Final = 8
 N_STATES_V1: Final = 5  # snapshot version 1: position, track, scale, bias (no receiver error)
+N_STATES_V2: Final = 7  # snapshot version 2: ... and the receiver error (no yaw-rate scale)
 # Ranges a restored state must lie in (beyond them the snapshot is not this filter's).
 MAX_POSITION_M: Final = 1e7
 WHEEL_SCALE_RANGE: Final = (0.5, 1.5)
 MAX_YAW_BIAS_RAD_S: Final = math.radians(10.0)
 MAX_RECEIVER_ERROR_M: Final = 1000.0
+MAX_YAW_SCALE_ERROR: Final = 0.2
 
 
 class States:
@@ -75,6 +79,7 @@ class States:
     YAW_BIAS_RAD_S = 4  # rad/s, gyro bias, counter-clockwise positive like the yaw rate
     RECEIVER_EAST_M = 5  # m, the receiver's slow (Gauss-Markov) error, east
     RECEIVER_NORTH_M = 6  # m, ... north: a fix = antenna position + this + white noise
+    YAW_SCALE_ERROR = 7  # 1, the yaw-rate sensor's sensitivity error: it reads (1 + this) x
     POSITION_M = slice(0, 2)  # m, east and north
     CALIBRATION = slice(3, 5)  # wheel scale and yaw-rate bias
     RECEIVER_M = slice(5, 7)  # m, the receiver's slow error, east and north
@@ -108,6 +113,7 @@ class FilterConfig:
     position_var_m2_per_s: float = 0.01  # m^2/s while moving: unmodelled error grows with time
     wheel_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): tyre radius drift (warm-up, pressure)
     yaw_bias_rw_rad_s_per_sqrt_s: float = 3e-5  # rad/s/sqrt(s): bias drift, 0.03 deg/s in 5 min
+    yaw_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): drift of the gyro's sensitivity
     zaru_after_s: float = 1.0  # s standing still before the gyro reading is taken as its bias
     zaru_max_rate_deg_s: float = 1.0  # deg/s, larger readings at a standstill are a real turn
     zaru_gate_chi2: float = CHI2_1DOF_999  # ... and so are readings outside this bias gate
@@ -117,6 +123,7 @@ class FilterConfig:
     # Initial uncertainty.
     wheel_scale_sigma0: float = 0.03  # 1: tyres within 3 % of the nominal radius
     yaw_bias_sigma0_rad_s: float = math.radians(1.0)  # rad/s
+    yaw_scale_sigma0: float = 0.02  # 1: automotive MEMS yaw-rate sensors within 2 % sensitivity
     # GNSS.
     gnss_sigma_m: float = 2.0  # m, 1-sigma per axis of the slow error when the source gives none
     gnss_tau_s: float = 60.0  # s, correlation time of the receiver's slow error
@@ -168,13 +175,14 @@ class Filter:
     def __init__(self, config: FilterConfig) -> None:
         """Start uninitialised at the origin, track 0, scale 1, bias 0."""
         self.config = config
-        self._x = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        self._x = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
         self._P = np.zeros((N_STATES, N_STATES))
         self._P[States.TRACK_RAD, States.TRACK_RAD] = math.pi**2
         self._P[States.RECEIVER_M, States.RECEIVER_M] = config.gnss_sigma_m**2 * np.eye(2)
         if config.calibrate:
             self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] = config.wheel_scale_sigma0**2
             self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = config.yaw_bias_sigma0_rad_s**2
+            self._P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = config.yaw_scale_sigma0**2
         self._initialised = False
         self._heading_known = False
         self._t_s = 0.0  # s, sum of predict() dt_s: the filter's own clock
@@ -251,6 +259,11 @@ class Filter:
     def yaw_bias_rad_s(self) -> float:
         """Gyro bias in rad/s, counter-clockwise positive (0 when uncalibrated)."""
         return float(self._x[States.YAW_BIAS_RAD_S])
+
+    @property
+    def yaw_scale_error(self) -> float:
+        """The gyro's sensitivity error: it reads (1 + this) times the turn (0 uncalibrated)."""
+        return float(self._x[States.YAW_SCALE_ERROR])
 
     @property
     def speed_mps(self) -> float:
@@ -459,13 +472,17 @@ class Filter:
         x = self._x
         scale = x[States.WHEEL_SCALE]
         bias = x[States.YAW_BIAS_RAD_S]
+        yaw_scale = x[States.YAW_SCALE_ERROR]
         if gyro:
-            dtrack = -(dpsi_rad - bias * dt_s)
-            dtrack_dscale, dtrack_dbias = 0.0, dt_s
+            # the gyro reads (1 + e) times the turn plus the bias: turn = (reading - bias)(1 - e)
+            turn = dpsi_rad - bias * dt_s
+            dtrack = -turn * (1.0 - yaw_scale)
+            dtrack_dscale, dtrack_dbias = 0.0, dt_s * (1.0 - yaw_scale)
+            dtrack_dyaw_scale = turn
             heading_var = cfg.gyro_arw_rad_sqrt_s**2 * dt_s
         else:
             dtrack = -scale * dpsi_rad
-            dtrack_dscale, dtrack_dbias = -dpsi_rad, 0.0
+            dtrack_dscale, dtrack_dbias, dtrack_dyaw_scale = -dpsi_rad, 0.0, 0.0
             heading_var = cfg.wheel_heading_var_rad2_per_m * abs(scale * ds_m)
         heading_var += cfg.turn_var_rad2_per_rad * abs(dpsi_rad)
         mid = x[States.TRACK_RAD] + 0.5 * dtrack
@@ -482,6 +499,7 @@ class Filter:
             F[States.NORTH_M, States.TRACK_RAD] = -step * sin_m
             F[pos, States.WHEEL_SCALE] = ds_m * along + 0.5 * dtrack_dscale * step * right
             F[pos, States.YAW_BIAS_RAD_S] = 0.5 * dtrack_dbias * step * right
+            F[pos, States.YAW_SCALE_ERROR] = 0.5 * dtrack_dyaw_scale * step * right
             Q[pos, pos] = cfg.along_track_var_m2_per_m * abs(step) * np.outer(along, along)
             Q[pos, pos] += cfg.cross_track_var_m2_per_m * abs(step) * np.outer(right, right)
         else:
@@ -492,14 +510,19 @@ class Filter:
             self._anchor_odo_m += step * np.array([sin_m, cos_m])
         F[States.TRACK_RAD, States.WHEEL_SCALE] = dtrack_dscale
         F[States.TRACK_RAD, States.YAW_BIAS_RAD_S] = dtrack_dbias
+        F[States.TRACK_RAD, States.YAW_SCALE_ERROR] = dtrack_dyaw_scale
         Q[States.TRACK_RAD, States.TRACK_RAD] = heading_var
         if cfg.calibrate:
             Q[States.WHEEL_SCALE, States.WHEEL_SCALE] = cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
             Q[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = (
                 cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
             )
+            Q[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = (
+                cfg.yaw_scale_rw_per_sqrt_s**2 * dt_s
+            )
         else:
             F[:, States.CALIBRATION] = 0.0
+            F[:, States.YAW_SCALE_ERROR] = 0.0
 
         x[States.EAST_M] += step * sin_m
         x[States.NORTH_M] += step * cos_m
@@ -804,6 +827,7 @@ class Filter:
         K = np.linalg.solve(S, H @ P).T
         if not self.config.calibrate:
             K[States.CALIBRATION, :] = 0.0
+            K[States.YAW_SCALE_ERROR, :] = 0.0
         self._x = self._x + K @ y
         self._x[States.TRACK_RAD] %= 2.0 * math.pi
         A = np.eye(N_STATES) - K @ H
@@ -816,8 +840,10 @@ class Filter:
         if not self.config.calibrate:
             self._x[States.WHEEL_SCALE] = 1.0
             self._x[States.YAW_BIAS_RAD_S] = 0.0
-            self._P[States.CALIBRATION, :] = 0.0
-            self._P[:, States.CALIBRATION] = 0.0
+            self._x[States.YAW_SCALE_ERROR] = 0.0
+            for frozen in (States.CALIBRATION, States.YAW_SCALE_ERROR):
+                self._P[frozen, :] = 0.0
+                self._P[:, frozen] = 0.0
         if (
             np.all(np.isfinite(self._x))
             and np.all(np.isfinite(self._P))
@@ -847,8 +873,9 @@ class Filter:
     def restore(self, snap: dict[str, Any], off_s: float) -> None:
         """Resume from :meth:`snapshot` after the car was off ``off_s`` seconds.
 
-        Version 1 snapshots (five states, no receiver error) are migrated: position, heading
-        and calibration are kept, the receiver error starts at zero with its prior sigma.
+        Older snapshots are migrated (version 1: five states, no receiver error; version 2:
+        seven, no yaw-rate scale error): position, heading and calibration are kept, the
+        missing states start at zero with their prior sigmas.
         Every field is checked (:func:`validate_snapshot`); a bad one raises
         :class:`~whonetd.errors.SnapshotError` naming the fault, and the filter is left as
         it was. Position and heading uncertainty grow with ``off_s`` (a parked car stays
@@ -898,13 +925,21 @@ class Filter:
         self._good_P = self._P.copy()
 
 
-def _migrate_v1(x: np.ndarray, P: np.ndarray, cfg: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
-    """A version 1 state (five states) in this version's order, receiver error at its prior."""
+def _migrate(
+    x: np.ndarray, P: np.ndarray, version: int, cfg: FilterConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """An older version's state in this version's order (each version appended states):
+    the states it lacks start at their priors, uncorrelated, the receiver error at zero
+    (version 1) and the yaw-rate scale error at zero (versions 1 and 2)."""
+    n = len(x)
     x2 = np.zeros(N_STATES)
-    x2[:N_STATES_V1] = x
+    x2[:n] = x
     P2 = np.zeros((N_STATES, N_STATES))
-    P2[:N_STATES_V1, :N_STATES_V1] = P
-    P2[States.RECEIVER_M, States.RECEIVER_M] = cfg.gnss_sigma_m**2 * np.eye(2)
+    P2[:n, :n] = P
+    if version == 1:
+        P2[States.RECEIVER_M, States.RECEIVER_M] = cfg.gnss_sigma_m**2 * np.eye(2)
+    if cfg.calibrate:
+        P2[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = cfg.yaw_scale_sigma0**2
     return x2, P2
 
 
@@ -913,19 +948,20 @@ def validate_snapshot(snap: object, cfg: FilterConfig) -> tuple[np.ndarray, np.n
     version; :class:`~whonetd.errors.SnapshotError` naming the first bad field otherwise.
 
     x: finite, position within 10,000 km, track in [0, 2 pi], wheel scale in [0.5, 1.5],
-    bias within 10 deg/s, receiver error within 1 km. P: finite, symmetric, and positive
-    definite on the states it does not hold exactly (zero row and column: an uncalibrated
-    filter's calibration) - those must be zero.
+    bias within 10 deg/s, receiver error within 1 km, yaw-rate scale error within 20 %.
+    P: finite, symmetric, and positive definite on the states it does not hold exactly (zero
+    row and column: an uncalibrated filter's calibration) - those must be zero.
     """
     if not isinstance(snap, dict):
         raise SnapshotError("filter snapshot: not an object")
     version = snap.get("version", 1)
-    if isinstance(version, bool) or version not in (1, SNAPSHOT_VERSION):
+    sizes = {1: N_STATES_V1, 2: N_STATES_V2, SNAPSHOT_VERSION: N_STATES}
+    if isinstance(version, bool) or version not in sizes:
         raise SnapshotError(
-            f"filter snapshot: version {version!r} unknown (this filter reads 1 and "
+            f"filter snapshot: version {version!r} unknown (this filter reads 1 to "
             f"{SNAPSHOT_VERSION})"
         )
-    n = N_STATES_V1 if version == 1 else N_STATES
+    n = sizes[version]
     try:
         x = np.array(snap["x"], dtype=float)
         P = np.array(snap["P"], dtype=float)
@@ -944,14 +980,15 @@ def validate_snapshot(snap: object, cfg: FilterConfig) -> tuple[np.ndarray, np.n
         raise SnapshotError("filter snapshot: x holds a non-finite value")
     if not np.all(np.isfinite(P)):
         raise SnapshotError("filter snapshot: P holds a non-finite value")
-    if version == 1:
-        x, P = _migrate_v1(x, P, cfg)
+    if version != SNAPSHOT_VERSION:
+        x, P = _migrate(x, P, version, cfg)
     checks = (
         ("position", bool(np.all(np.abs(x[States.POSITION_M]) <= MAX_POSITION_M))),
         ("track", 0.0 <= x[States.TRACK_RAD] <= 2.0 * math.pi),
         ("wheel scale", WHEEL_SCALE_RANGE[0] <= x[States.WHEEL_SCALE] <= WHEEL_SCALE_RANGE[1]),
         ("yaw-rate bias", abs(x[States.YAW_BIAS_RAD_S]) <= MAX_YAW_BIAS_RAD_S),
         ("receiver error", bool(np.all(np.abs(x[States.RECEIVER_M]) <= MAX_RECEIVER_ERROR_M))),
+        ("yaw-rate scale error", abs(x[States.YAW_SCALE_ERROR]) <= MAX_YAW_SCALE_ERROR),
     )
     for name, ok in checks:
         if not ok:
