@@ -106,9 +106,12 @@ class FilterConfig:
     along_track_var_m2_per_m: float = 2e-4  # m^2/m: 1 km of driving adds 0.45 m (1-sigma)
     cross_track_var_m2_per_m: float = 1e-3  # m^2/m: lateral slip
     gyro_arw_rad_sqrt_s: float = 3e-4  # rad/sqrt(s): gyro angle random walk (0.017 deg/sqrt(s))
-    # rad^2 per rad turned: a heading source's scale error (gyro sensitivity, track width) of
+    # rad^2 per rad turned: the wheels' heading's scale error (track width, tyre radii) of
     # ~1 % errs 0.9 deg over a 90 deg corner; 1.6e-4 rad^2/rad gives that variance per corner.
     turn_var_rad2_per_rad: float = 1.6e-4
+    # ... and what the gyro's turns have beside its sensitivity, which is a state of its own
+    # (nonlinearity, mounting tilt): 0.3 % of a corner, a tenth of the variance above
+    gyro_turn_var_rad2_per_rad: float = 1.6e-5
     wheel_heading_var_rad2_per_m: float = 1e-5  # rad^2/m: heading from the wheel speed difference
     position_var_m2_per_s: float = 0.01  # m^2/s while moving: unmodelled error grows with time
     wheel_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): tyre radius drift (warm-up, pressure)
@@ -484,7 +487,8 @@ class Filter:
             dtrack = -scale * dpsi_rad
             dtrack_dscale, dtrack_dbias, dtrack_dyaw_scale = -dpsi_rad, 0.0, 0.0
             heading_var = cfg.wheel_heading_var_rad2_per_m * abs(scale * ds_m)
-        heading_var += cfg.turn_var_rad2_per_rad * abs(dpsi_rad)
+        turn_var = cfg.gyro_turn_var_rad2_per_rad if gyro else cfg.turn_var_rad2_per_rad
+        heading_var += turn_var * abs(dpsi_rad)
         mid = x[States.TRACK_RAD] + 0.5 * dtrack
         sin_m, cos_m = math.sin(mid), math.cos(mid)
         step = scale * ds_m
