@@ -474,11 +474,14 @@ def run(seeds: Sequence[int], variants: Sequence[str], out: Path) -> dict[str, A
         runs.append(study_run(variant, seed, out, dbc))
     summ = summary(runs)
     checks = {}
-    for name, s in summ.items():
+    for name in summ:
+        # on the unrounded medians: 3.0045 m is not within 3 m, though it prints as 3.00
+        dr = statistics.median(r.dr_m for r in runs if r.variant == name)
         if name == "harsh":
-            checks[name] = s["dr_median_m"] <= FLOOR_FACTOR * s["floor_dr_median_m"]
+            floor = statistics.median(r.floor_dr_m for r in runs if r.variant == name)
+            checks[name] = dr <= FLOOR_FACTOR * floor
         else:
-            checks[name] = s["dr_median_m"] <= DR_TARGET_M
+            checks[name] = dr <= DR_TARGET_M
     return {
         "scenario": SCENARIO,
         "gnss_start_s": GNSS_START_S,
