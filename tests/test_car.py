@@ -194,18 +194,24 @@ def test_state_calibration_dropped_position_kept_when_the_car_changed(tmp_path: 
     scale = snap["filter"]["x"][States.WHEEL_SCALE]
     state.save_state(path, {STATE_KEY: snap, "car": saver.fingerprint}, now_unix=1e9)
 
+    yaw_scale = snap["filter"]["x"][States.YAW_SCALE_ERROR]
+    assert yaw_scale != 0.0
+
     def restored(cfg) -> tuple[bool, float, float]:
         daemon = Daemon(cfg, options, env={})
         ok = daemon.restore_state(path)
-        return ok, daemon.pipeline.filter.wheel_scale, daemon.pipeline.filter.east_m
+        flt = daemon.pipeline.filter
+        restored.yaw_scale = flt.yaw_scale_error  # type: ignore[attr-defined]
+        return ok, flt.wheel_scale, flt.east_m
 
     ok, kept_scale, east = restored(config)
-    assert ok and kept_scale == scale
+    assert ok and kept_scale == scale and restored.yaw_scale == yaw_scale
     retyred = car_config(tmp_path, "antenna_forward_m = 1.2\nwheel_radius_m = 0.33", name="r.toml")
     ok, dropped_scale, east_after = restored(retyred)
     assert ok and dropped_scale == 1.0 and east_after == east  # position kept
     flipped = config.with_changes(units=dataclasses.replace(config.units, yaw_rate_sign=-1))
     assert restored(flipped)[1] == 1.0
+    assert restored.yaw_scale == 0.0  # another yaw-rate mapping: its sensitivity goes too
     shipped_model_for(tmp_path, {})
     with_model = car_config(tmp_path, "antenna_forward_m = 1.2", model='"car.onnx"', name="m.toml")
     assert restored(with_model)[1] == 1.0

@@ -740,6 +740,21 @@ def test_bad_snapshot_fields_raise_the_state_error_and_leave_the_filter(change, 
     assert not flt.initialised
 
 
+def test_a_tyre_reset_keeps_the_gyros_sensitivity_and_a_new_car_drops_it():
+    """?CALIBRATION reset (new tyres) resets wheel scale and bias only; a state file of another
+    car (``yaw_scale=True``) drops the sensitivity as well, back to its prior."""
+    flt = Filter(config())
+    run(flt, _with_yaw_scale_error(make_drive(300.0, 31), 0.01))
+    learnt = flt.yaw_scale_error
+    assert learnt > 0.005
+    flt.reset_calibration()
+    assert flt.wheel_scale == 1.0 and flt.yaw_bias_rad_s == 0.0
+    assert flt.yaw_scale_error == learnt
+    flt.reset_calibration(yaw_scale=True)
+    assert flt.yaw_scale_error == 0.0
+    assert flt.P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] == config().yaw_scale_sigma0 ** 2
+
+
 def test_a_yaw_rate_scale_error_beyond_20_percent_is_refused():
     from whonetd.errors import SnapshotError
 

@@ -914,17 +914,24 @@ class Filter:
         self._good_P = self._P.copy()
         self._finish()
 
-    def reset_calibration(self) -> None:
+    def reset_calibration(self, *, yaw_scale: bool = False) -> None:
         """Wheel scale back to 1 and yaw-rate bias to 0 with their initial uncertainty (after a
-        tyre change); their correlations with position and heading are dropped."""
+        tyre change), and with ``yaw_scale`` the gyro's sensitivity error to 0 too (another
+        sensor or car); their correlations with position and heading are dropped."""
+        cfg = self.config
         cal = States.CALIBRATION
         self._x[cal] = (1.0, 0.0)
         self._P[cal, :] = 0.0
         self._P[:, cal] = 0.0
-        if self.config.calibrate:
-            cfg = self.config
+        if yaw_scale:
+            self._x[States.YAW_SCALE_ERROR] = 0.0
+            self._P[States.YAW_SCALE_ERROR, :] = 0.0
+            self._P[:, States.YAW_SCALE_ERROR] = 0.0
+        if cfg.calibrate:
             self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] = cfg.wheel_scale_sigma0**2
             self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = cfg.yaw_bias_sigma0_rad_s**2
+            if yaw_scale:
+                self._P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = cfg.yaw_scale_sigma0**2
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
 

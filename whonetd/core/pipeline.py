@@ -316,10 +316,11 @@ class Pipeline:
             snap["gnss_age_s"] = max(0.0, self.latest.t - since)
         return snap
 
-    def reset_calibration(self) -> None:
-        """Wheel scale and yaw-rate bias back to their priors (``?CALIBRATION={"reset":true};``)."""
+    def reset_calibration(self, *, yaw_scale: bool = False) -> None:
+        """Wheel scale and yaw-rate bias back to their priors (``?CALIBRATION={"reset":true};``),
+        with ``yaw_scale`` the gyro's sensitivity too (the state file was another car's)."""
         self._flush()
-        self.filter.reset_calibration()
+        self.filter.reset_calibration(yaw_scale=yaw_scale)
 
     def restore(self, snap: dict[str, Any], off_s: float, resume_t: float = 0.0) -> None:
         """Resume from :meth:`snapshot` after ``off_s`` seconds off, at ``t = resume_t``.

@@ -345,7 +345,7 @@ class Daemon:
             return False
         gone = car.changed(data.get("car"), self.fingerprint)
         if gone:
-            self.pipeline.reset_calibration()
+            self.pipeline.reset_calibration(yaw_scale=True)
             LOG.warning(
                 "state %s was saved with another %s: its calibration is dropped, its position kept",
                 path,
