@@ -82,6 +82,7 @@ class States:
     YAW_SCALE_ERROR = 7  # 1, the yaw-rate sensor's sensitivity error: it reads (1 + this) x
     POSITION_M = slice(0, 2)  # m, east and north
     CALIBRATION = slice(3, 5)  # wheel scale and yaw-rate bias
+    LEARNT = (WHEEL_SCALE, YAW_BIAS_RAD_S, YAW_SCALE_ERROR)  # frozen at priors uncalibrated
     RECEIVER_M = slice(5, 7)  # m, the receiver's slow error, east and north
 
 
@@ -172,20 +173,30 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
+    """Each learnt state's prior (value, variance): where the filter starts, where a reset
+    returns, and, with calibration off (variance 0), where the state is held."""
+    on = cfg.calibrate
+    return {
+        States.WHEEL_SCALE: (1.0, cfg.wheel_scale_sigma0**2 if on else 0.0),
+        States.YAW_BIAS_RAD_S: (0.0, cfg.yaw_bias_sigma0_rad_s**2 if on else 0.0),
+        States.YAW_SCALE_ERROR: (0.0, cfg.yaw_scale_sigma0**2 if on else 0.0),
+    }
+
+
 class Filter:
     """The EKF: state x (see :class:`States`), covariance P, plus initialisation bookkeeping."""
 
     def __init__(self, config: FilterConfig) -> None:
         """Start uninitialised at the origin, track 0, scale 1, bias 0."""
         self.config = config
-        self._x = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+        self._priors = calibration_priors(config)
+        self._x = np.zeros(N_STATES)
         self._P = np.zeros((N_STATES, N_STATES))
+        for i, (value, var) in self._priors.items():
+            self._x[i], self._P[i, i] = value, var
         self._P[States.TRACK_RAD, States.TRACK_RAD] = math.pi**2
         self._P[States.RECEIVER_M, States.RECEIVER_M] = config.gnss_sigma_m**2 * np.eye(2)
-        if config.calibrate:
-            self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] = config.wheel_scale_sigma0**2
-            self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = config.yaw_bias_sigma0_rad_s**2
-            self._P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = config.yaw_scale_sigma0**2
         self._initialised = False
         self._heading_known = False
         self._t_s = 0.0  # s, sum of predict() dt_s: the filter's own clock
@@ -435,15 +446,20 @@ class Filter:
         self._propagate(ds_m, 0.0, 0.0, gyro=True)
         self._finish()
 
-    def _zero_rate_gate(self, rate_rad_s: float, dt_s: float) -> bool:
-        """Whether a standing gyro reading (its mean over ``dt_s``) is the bias plus noise;
-        outside the gate it is a turn the still wheels cannot see."""
+    def _zero_rate_innovation(self, rate_rad_s: float, dt_s: float) -> tuple[float, float, float]:
+        """A standing gyro reading (its mean over ``dt_s``) as a bias measurement: the
+        innovation, its noise variance R and the bias drift q over ``dt_s``."""
         cfg = self.config
         q_bias = cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
         R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
-        y = rate_rad_s - self._x[States.YAW_BIAS_RAD_S]
+        return rate_rad_s - self._x[States.YAW_BIAS_RAD_S], R, q_bias
+
+    def _zero_rate_gate(self, rate_rad_s: float, dt_s: float) -> bool:
+        """Whether a standing gyro reading is the bias plus noise; outside the gate it is a
+        turn the still wheels cannot see."""
+        y, R, q_bias = self._zero_rate_innovation(rate_rad_s, dt_s)
         S = self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] + q_bias + R
-        return y * y / S <= cfg.zaru_gate_chi2
+        return y * y / S <= self.config.zaru_gate_chi2
 
     def _flush_zero_rate(self) -> None:
         """Fuse the standing readings held since the last zero-rate update as their mean
@@ -459,9 +475,7 @@ class Filter:
         """Standing still: fuse the gyro's mean reading over ``dt_s`` as the bias plus white
         noise (a zero angular-rate update)."""
         cfg = self.config
-        q_bias = cfg.yaw_bias_rw_rad_s_per_sqrt_s**2 * dt_s
-        R = cfg.gyro_arw_rad_sqrt_s**2 / dt_s
-        y = rate_rad_s - self._x[States.YAW_BIAS_RAD_S]
+        y, R, q_bias = self._zero_rate_innovation(rate_rad_s, dt_s)
         self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += q_bias
         self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] += cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
         H = np.zeros((1, N_STATES))
@@ -525,8 +539,7 @@ class Filter:
                 cfg.yaw_scale_rw_per_sqrt_s**2 * dt_s
             )
         else:
-            F[:, States.CALIBRATION] = 0.0
-            F[:, States.YAW_SCALE_ERROR] = 0.0
+            F[:, States.LEARNT] = 0.0
 
         x[States.EAST_M] += step * sin_m
         x[States.NORTH_M] += step * cos_m
@@ -830,8 +843,7 @@ class Filter:
         S = H @ P @ H.T + R
         K = np.linalg.solve(S, H @ P).T
         if not self.config.calibrate:
-            K[States.CALIBRATION, :] = 0.0
-            K[States.YAW_SCALE_ERROR, :] = 0.0
+            K[States.LEARNT, :] = 0.0
         self._x = self._x + K @ y
         self._x[States.TRACK_RAD] %= 2.0 * math.pi
         A = np.eye(N_STATES) - K @ H
@@ -842,12 +854,10 @@ class Filter:
         """Keep P symmetric, calibration frozen if asked; fall back to the last good state."""
         self._P = 0.5 * (self._P + self._P.T)
         if not self.config.calibrate:
-            self._x[States.WHEEL_SCALE] = 1.0
-            self._x[States.YAW_BIAS_RAD_S] = 0.0
-            self._x[States.YAW_SCALE_ERROR] = 0.0
-            for frozen in (States.CALIBRATION, States.YAW_SCALE_ERROR):
-                self._P[frozen, :] = 0.0
-                self._P[:, frozen] = 0.0
+            for i, (value, _) in self._priors.items():
+                self._x[i] = value
+            self._P[States.LEARNT, :] = 0.0
+            self._P[:, States.LEARNT] = 0.0
         if (
             np.all(np.isfinite(self._x))
             and np.all(np.isfinite(self._P))
@@ -918,20 +928,15 @@ class Filter:
         """Wheel scale back to 1 and yaw-rate bias to 0 with their initial uncertainty (after a
         tyre change), and with ``yaw_scale`` the gyro's sensitivity error to 0 too (another
         sensor or car); their correlations with position and heading are dropped."""
-        cfg = self.config
-        cal = States.CALIBRATION
-        self._x[cal] = (1.0, 0.0)
-        self._P[cal, :] = 0.0
-        self._P[:, cal] = 0.0
+        reset = [States.WHEEL_SCALE, States.YAW_BIAS_RAD_S]
         if yaw_scale:
-            self._x[States.YAW_SCALE_ERROR] = 0.0
-            self._P[States.YAW_SCALE_ERROR, :] = 0.0
-            self._P[:, States.YAW_SCALE_ERROR] = 0.0
-        if cfg.calibrate:
-            self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] = cfg.wheel_scale_sigma0**2
-            self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] = cfg.yaw_bias_sigma0_rad_s**2
-            if yaw_scale:
-                self._P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = cfg.yaw_scale_sigma0**2
+            reset.append(States.YAW_SCALE_ERROR)
+        for i in reset:
+            value, var = self._priors[i]
+            self._x[i] = value
+            self._P[i, :] = 0.0
+            self._P[:, i] = 0.0
+            self._P[i, i] = var
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
 
@@ -949,8 +954,9 @@ def _migrate(
     P2[:n, :n] = P
     if version == 1:
         P2[States.RECEIVER_M, States.RECEIVER_M] = cfg.gnss_sigma_m**2 * np.eye(2)
-    if cfg.calibrate:
-        P2[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = cfg.yaw_scale_sigma0**2
+    x2[States.YAW_SCALE_ERROR], P2[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = (
+        calibration_priors(cfg)[States.YAW_SCALE_ERROR]
+    )
     return x2, P2
 
 

@@ -67,18 +67,14 @@ def decode_dbc(raw: bytes) -> str:
 def parse_dbc(text: str, path: Path) -> cantools.database.can.Database:
     """Parse DBC text: strictly first, then leniently (real DBCs often overlap signals)."""
     try:
-        return can_database(
-            cantools.database.load_string(text, database_format="dbc", strict=True), path
-        )
-    except DbcError:
-        raise
+        db = cantools.database.load_string(text, database_format="dbc", strict=True)
     except Exception as strict_err:  # noqa: BLE001 - cantools raises many kinds; we retry
         try:
             db = cantools.database.load_string(text, database_format="dbc", strict=False)
         except Exception as err:  # noqa: BLE001 - any parse failure is a bad DBC
             raise DbcError(f"{path}: not a valid DBC file: {_one_line(err)}") from None
         LOG.warning("%s: loaded without strict checks (%s)", path, _one_line(strict_err))
-        return can_database(db, path)
+    return can_database(db, path)
 
 
 def can_database(db: object, path: Path) -> cantools.database.can.Database:
