@@ -197,21 +197,21 @@ def test_state_calibration_dropped_position_kept_when_the_car_changed(tmp_path: 
     yaw_scale = snap["filter"]["x"][States.YAW_SCALE_ERROR]
     assert yaw_scale != 0.0
 
-    def restored(cfg) -> tuple[bool, float, float]:
+    def restored(cfg) -> tuple[bool, float, float, float]:
         daemon = Daemon(cfg, options, env={})
         ok = daemon.restore_state(path)
         flt = daemon.pipeline.filter
-        restored.yaw_scale = flt.yaw_scale_error  # type: ignore[attr-defined]
-        return ok, flt.wheel_scale, flt.east_m
+        return ok, flt.wheel_scale, flt.east_m, flt.yaw_scale_error
 
-    ok, kept_scale, east = restored(config)
-    assert ok and kept_scale == scale and restored.yaw_scale == yaw_scale
+    ok, kept_scale, east, kept_yaw_scale = restored(config)
+    assert ok and kept_scale == scale and kept_yaw_scale == yaw_scale
     retyred = car_config(tmp_path, "antenna_forward_m = 1.2\nwheel_radius_m = 0.33", name="r.toml")
-    ok, dropped_scale, east_after = restored(retyred)
+    ok, dropped_scale, east_after, _ = restored(retyred)
     assert ok and dropped_scale == 1.0 and east_after == east  # position kept
     flipped = config.with_changes(units=dataclasses.replace(config.units, yaw_rate_sign=-1))
-    assert restored(flipped)[1] == 1.0
-    assert restored.yaw_scale == 0.0  # another yaw-rate mapping: its sensitivity goes too
+    _, flipped_scale, _, flipped_yaw_scale = restored(flipped)
+    assert flipped_scale == 1.0
+    assert flipped_yaw_scale == 0.0  # another yaw-rate mapping: its sensitivity goes too
     shipped_model_for(tmp_path, {})
     with_model = car_config(tmp_path, "antenna_forward_m = 1.2", model='"car.onnx"', name="m.toml")
     assert restored(with_model)[1] == 1.0
