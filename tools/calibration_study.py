@@ -499,10 +499,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line: run the study, print the tables, write JSON and the plot."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("calibration-study"))
-    parser.add_argument("--seeds", type=int, default=20, help="seeds per variant (1..N)")
+    parser.add_argument("--seeds", type=int, default=20, help="seeds per variant")
+    parser.add_argument(
+        "--first-seed", type=int, default=1, help="seeds run from this one (fresh drives: 21)"
+    )
     parser.add_argument("--variant", action="append", choices=list(VARIANTS))
     args = parser.parse_args(argv)
-    report = run(range(1, args.seeds + 1), args.variant or list(VARIANTS), args.out)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    report = run(seeds, args.variant or list(VARIANTS), args.out)
     (args.out / "calibration_study.json").write_text(json.dumps(report, indent=2) + "\n")
     plot(report["summary"], args.out / "convergence.png")
     print(markdown(report["summary"]))
