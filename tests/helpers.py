@@ -24,6 +24,15 @@ REFERENCE_DBC = REPO / "whonetd" / "data" / "dbc" / "whonet.dbc"
 SHARED = REPO.parent / "shared"
 FORD_DBC = SHARED / "dbc" / "ford_lincoln_base_pt.dbc"
 T0 = 1765533600.0  # 2025-12-12 10:00:00 UTC
+#: The calibration object of ?STATUS and the state file: each learnt state with its 1-sigma.
+CALIBRATION_KEYS = {
+    "wheel_scale",
+    "wheel_scale_sigma",
+    "yaw_bias_deg_s",
+    "yaw_bias_sigma_deg_s",
+    "yaw_scale_error",
+    "yaw_scale_error_sigma",
+}
 #: gpsd lives in /usr/sbin, which a non-root PATH may lack.
 SBIN_PATH = os.environ.get("PATH", "") + ":/usr/sbin:/sbin"
 

@@ -92,7 +92,13 @@ def test_reset_calibration_over_the_unix_socket_refused_on_tcp(tmp_path: Path) -
 
     before, after, refused, bad = asyncio.run(main())
     assert before["class"] == after["class"] == "STATUS"
-    assert after["calibration"] == {"wheel_scale": 1.0, "yaw_bias_deg_s": 0.0}
+    # The tyre's and the gyro bias's states are back at their priors, sigmas included; the
+    # gyro's sensitivity (the sensor's, not the tyre's) keeps what it had learnt.
+    reset = after["calibration"]
+    assert (reset["wheel_scale"], reset["wheel_scale_sigma"]) == (1.0, 0.03)
+    assert (reset["yaw_bias_deg_s"], reset["yaw_bias_sigma_deg_s"]) == (0.0, 1.0)
+    assert before["calibration"]["wheel_scale_sigma"] < 0.03
+    assert reset["yaw_scale_error_sigma"] <= before["calibration"]["yaw_scale_error_sigma"]
     assert refused == {
         "class": "ERROR",
         "message": "Invalid CALIBRATION: refused on TCP: use the Unix socket",

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import REFERENCE_DBC, reference_config
+from helpers import CALIBRATION_KEYS, REFERENCE_DBC, reference_config
 
 from whonetd.run.cli import main
 
@@ -253,7 +253,7 @@ def test_stop_signal_saves_state_and_exits_0_with_ready_and_watchdog(
     saved = json.loads((short_dir / "state" / "state.json").read_text())
     assert saved["class"] == "WHONETD_STATE"
     assert saved["data"]["pipeline"]["filter"]["initialised"] is True
-    assert set(saved["data"]["calibration"]) == {"wheel_scale", "yaw_bias_deg_s"}
+    assert set(saved["data"]["calibration"]) == CALIBRATION_KEYS
     assert not sock.exists()  # the server removed its socket
 
 

@@ -194,6 +194,35 @@ def test_calibrates_from_positions_alone(seed):
     assert results[UpdateResult.REJECTED] == 0
 
 
+def test_calibration_report_shows_how_far_the_calibration_has_come():
+    """The report starts at the priors' sigmas, which shrink with fixes; uncalibrated they
+    are exactly 0 (nothing is being learnt)."""
+    fresh = Filter(config()).calibration()
+    assert fresh == {
+        "wheel_scale": 1.0,
+        "wheel_scale_sigma": 0.03,
+        "yaw_bias_deg_s": 0.0,
+        "yaw_bias_sigma_deg_s": 1.0,
+        "yaw_scale_error": 0.0,
+        "yaw_scale_error_sigma": 0.02,
+    }
+    drive = make_drive(120.0, 5)
+    flt = Filter(config())
+    run(flt, drive, course=False)
+    learnt = flt.calibration()
+    assert learnt["wheel_scale"] == pytest.approx(TRUE_SCALE, abs=0.003)
+    assert learnt["wheel_scale_sigma"] < 0.01
+    assert learnt["yaw_bias_deg_s"] == pytest.approx(BIAS_DEG_S, abs=0.1)
+    assert learnt["yaw_bias_sigma_deg_s"] < 0.1
+    frozen = Filter(config(calibrate=False))
+    run(frozen, drive, course=False)
+    assert {k: v for k, v in frozen.calibration().items() if "sigma" in k} == {
+        "wheel_scale_sigma": 0.0,
+        "yaw_bias_sigma_deg_s": 0.0,
+        "yaw_scale_error_sigma": 0.0,
+    }
+
+
 @pytest.mark.parametrize("seed", [3, 4])
 def test_calibrates_in_minutes_with_doppler(seed):
     """Fixes with course and speed: scale within 0.2 % and bias within 0.05 deg/s in 3 min."""

@@ -33,7 +33,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from helpers import free_port, gpsfake, reference_config
+from helpers import CALIBRATION_KEYS, free_port, gpsfake, reference_config
 
 from whonetd.config import CanConfig, load_config
 from whonetd.core.pipeline import Outage
@@ -424,7 +424,7 @@ def test_live_drive_on_virtual_bus_tracks_the_ground_truth(short_dir: Path, chan
     assert status["interface"] == "virtual" and status["channel"] == channel
     assert status["model"] == "none" and status["gnss"] == "can"
     assert status["clients"] == 1 and status["restored"] is False
-    assert set(status["calibration"]) == {"wheel_scale", "yaw_bias_deg_s"}
+    assert set(status["calibration"]) == CALIBRATION_KEYS
     assert 0.0 <= status["last_wheel_age_s"] < 10.0
     assert status["bus_errors"] == 0 and status["bus_dropped"] == 0
     assert status["fixes"] >= len(tpvs)

@@ -279,6 +279,20 @@ class Filter:
         """The gyro's sensitivity error: it reads (1 + this) times the turn (0 uncalibrated)."""
         return float(self._x[States.YAW_SCALE_ERROR])
 
+    def calibration(self) -> dict[str, float]:
+        """The learnt sensor states with their 1-sigma, in a user's units: how far the
+        calibration has come (a sigma near its prior's has learnt nothing yet)."""
+        sigma = np.sqrt(np.maximum(np.diag(self._P), 0.0))
+        deg = math.degrees(1.0)
+        return {
+            "wheel_scale": round(self.wheel_scale, 5),
+            "wheel_scale_sigma": round(float(sigma[States.WHEEL_SCALE]), 5),
+            "yaw_bias_deg_s": round(self.yaw_bias_rad_s * deg, 4),
+            "yaw_bias_sigma_deg_s": round(float(sigma[States.YAW_BIAS_RAD_S]) * deg, 4),
+            "yaw_scale_error": round(self.yaw_scale_error, 5),
+            "yaw_scale_error_sigma": round(float(sigma[States.YAW_SCALE_ERROR]), 5),
+        }
+
     @property
     def speed_mps(self) -> float:
         """Signed rear-axle speed of the last prediction (or the coasting speed), m/s."""

@@ -249,10 +249,7 @@ def status_of(
         "model": pipeline.model_name,
         "fixes": pipeline.counters.fixes,
         "pipeline": pipeline.counts(),
-        "calibration": {
-            "wheel_scale": round(flt.wheel_scale, 5),
-            "yaw_bias_deg_s": round(flt.yaw_bias_rad_s * 57.29577951308232, 4),
-        },
+        "calibration": flt.calibration(),
         **{key: value for key, value in asdict(sources).items() if key not in ("mode", "bus")},
         "restored": state.restored,
         "state": asdict(state),

@@ -376,10 +376,7 @@ class Daemon:
         flt = self.pipeline.filter
         return {
             STATE_KEY: snap,
-            "calibration": {
-                "wheel_scale": flt.wheel_scale,
-                "yaw_bias_deg_s": flt.yaw_bias_rad_s * DEG_PER_RAD,
-            },
+            "calibration": flt.calibration(),
             "release": __version__,
             "car": self.fingerprint,
         }
