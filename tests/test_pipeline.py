@@ -214,9 +214,6 @@ class _PlusOne:
     def correct(self, steps: object) -> float:
         return 0.01
 
-    def correct_batch(self, x: object) -> object:
-        raise NotImplementedError
-
 
 def test_corrector_is_whonet_only_once_a_second_was_corrected(tmp_path: Path) -> None:
     fixes = _run(_pipeline(tmp_path, corrector=_PlusOne()), straight_drive(4.0))

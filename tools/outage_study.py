@@ -185,10 +185,6 @@ class ExactDistance(Observer):
         """The metres that make the second's distance exact."""
         return self._next
 
-    def correct_batch(self, x: np.ndarray) -> np.ndarray:
-        """Not used in a replay."""
-        raise NotImplementedError
-
 
 def replay_exact(
     log: Path, jsonl: Path, config: Path, starts: Sequence[float], truth: dict[str, np.ndarray]

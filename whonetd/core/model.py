@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -289,6 +290,11 @@ class Corrector(Protocol):
         """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (0 if all zero)."""
         ...
 
+
+class BatchCorrector(Corrector, Protocol):
+    """A corrector that also takes many windows at once (the evaluator and trainer score a
+    whole log in a few calls; the pipeline only ever corrects one second)."""
+
     def correct_batch(self, x: np.ndarray) -> np.ndarray:
         """``x`` ``[B, seq_len, 40]`` raw rad/s -> ``[B]`` metres to add."""
         ...
@@ -548,7 +554,7 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
 
 
-class NumpyNet:
+class NumpyNet(ABC):
     """A WhONet network in float64 numpy from torch-named weights; ``forward`` takes normalised x.
 
     Weight names are those of :mod:`whonetd.learn.nets` (``rnn.weight_ih_l0``, ..., ``head.weight``,
@@ -561,9 +567,9 @@ class NumpyNet:
         """Keep float64 copies of the weights."""
         self.w = {k: np.asarray(v, dtype=np.float64) for k, v in weights.items()}
 
+    @abstractmethod
     def hidden(self, x: np.ndarray) -> np.ndarray:
         """``x [B, T, F]`` -> last hidden state ``[B, H]``."""
-        raise NotImplementedError
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """``x [B, T, F]`` normalised -> ``[B]`` metres (the linear head on the last state)."""

@@ -10,6 +10,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from whonetd.core.model import BatchCorrector
 from whonetd.core.window import correctable
 from whonetd.evaluation import metrics
 from whonetd.evaluation.metrics import CHALLENGING_GROUPS, LONG_OUTAGES_S
@@ -26,7 +27,7 @@ LONG_GROUP_ORDER: Final = ("town", "country", "mixed")
 HEADING_MODES: Final = ("debiased", "raw")
 
 
-def whonet_corrections(log: EvalLog, corrector: Any) -> np.ndarray:
+def whonet_corrections(log: EvalLog, corrector: BatchCorrector) -> np.ndarray:
     """The model's correction of each second (m); 0 without ``seq_len`` valid seconds of history.
 
     A second is corrected when :func:`whonetd.core.window.correctable` says so (it and the

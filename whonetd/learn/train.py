@@ -29,6 +29,7 @@ from whonetd.core.model import (
     ARCHITECTURES,
     EXTRA_FEATURES,
     TARGETS,
+    BatchCorrector,
     Sidecar,
     sidecar_path,
 )
@@ -90,7 +91,11 @@ def _summary(drives: Sequence[Drive]) -> dict[str, Any]:
 
 
 def _metrics(
-    corrector: Any, data: TrainingSet, nominal_radius_m: float, radius_m: float, split: str
+    corrector: BatchCorrector,
+    data: TrainingSet,
+    nominal_radius_m: float,
+    radius_m: float,
+    split: str,
 ) -> dict[str, Any]:
     """MAE/RMSE of the exported model's label prediction vs the physics-only residual."""
     if len(data.y) == 0:
