@@ -14,6 +14,10 @@ seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
   receiver's true error covariance from the simulator, dead-reckoned from the fit;
 - the filter's yaw-rate bias and wheel scale after 5, 10, 20, 40 and 60 s of GNSS (the
   same Pipeline.feed the daemon runs, GNSS not cut) against the truth;
+- ``eph_ratio``, ``beyond_eph`` and ``outage_eph_ratio``: whether ``eph`` is honest over the
+  drive's fixes with a position, up to the outage's end (issue 8: at most 10 % of fixes
+  farther from the truth than their ``eph``, median ``eph`` over median error below 4):
+  that ratio, the share beyond, and the ratio over the outage's fixes alone;
 - ``dr_late`` and ``dr_late_epoch``: the dead-reckoning error when each fix arrives
   50-150 ms after its epoch, as from gpsd or an NMEA receiver (Pipeline.feed_gnss), fused
   at its arrival (no receiver time) or at its own epoch (the receiver's UTC given).
@@ -99,6 +103,9 @@ class Run:
     dr_m: float
     floor_dr_m: float
     end_eph_m: float | None
+    eph_ratio: float  # median eph / median error over the fixes with a position
+    beyond_eph: float  # share of those fixes farther from the truth than their eph
+    outage_eph_ratio: float  # median eph / median error over the outage's fixes
     dr_late_m: float
     dr_late_epoch_m: float
     bias_error_deg_s: list[float]  # |estimate - truth| after each CONVERGENCE_S
@@ -158,8 +165,8 @@ def slow_error_at(drive: Drive, t: float) -> np.ndarray:
     return np.array([np.interp(t, g.t_s, g.error.slow_m[i]) for i in range(2)])
 
 
-def end_to_end(log: Path, config: Path, out: Path) -> dict[str, Any]:
-    """The command line's last fix inside the outage."""
+def end_to_end(log: Path, config: Path, out: Path) -> list[dict[str, Any]]:
+    """The command line's fixes with a position, up to the outage's last."""
     argv = ["--config", str(config), "--replay", str(log), "--fast", "--model", "none"]
     argv += ["--outage", f"0:{GNSS_START_S:g}"]
     argv += ["--outage", f"{GNSS_START_S + GNSS_S:g}:{OUTAGE_S:g}"]
@@ -171,8 +178,23 @@ def end_to_end(log: Path, config: Path, out: Path) -> dict[str, Any]:
         raise RuntimeError(f"whonetd {' '.join(argv)} exited {status}: {stderr.getvalue()}")
     end_t = GNSS_START_S + GNSS_S + OUTAGE_S
     fixes = [json.loads(line) for line in out.read_text().splitlines()]
-    inside = [f for f in fixes if f["t"] < end_t - 1e-6 and f.get("lat") is not None]
-    return inside[-1]
+    return [f for f in fixes if f["t"] < end_t - 1e-6 and f.get("lat") is not None]
+
+
+def honesty(drive: Drive, fixes: list[dict[str, Any]]) -> tuple[float, float, float]:
+    """(median eph / median error, share of fixes beyond their eph, the ratio over the
+    outage's fixes alone) of the fixes against the truth."""
+    east, north = to_plane(drive).transform([f["lon"] for f in fixes], [f["lat"] for f in fixes])
+    t = np.array([f["t"] for f in fixes])
+    m = drive.motion
+    err = np.hypot(east - np.interp(t, m.t_s, m.east_m), north - np.interp(t, m.t_s, m.north_m))
+    eph = np.array([f["eph"] for f in fixes])
+    out = t >= GNSS_START_S + GNSS_S
+    return (
+        float(np.median(eph) / np.median(err)),
+        float(np.mean(err > eph)),
+        float(np.median(eph[out]) / np.median(err[out])),
+    )
 
 
 def convergence(log: Path, config: Path) -> list[tuple[float, float, float, float]]:
@@ -308,7 +330,9 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     config.write_text(config_text(dbc, NOMINAL_RADIUS_M * (1.0 + scale_err), spec.course))
     end_t = GNSS_START_S + GNSS_S + OUTAGE_S
     # End to end through the command line.
-    last = end_to_end(log, config, stem.with_suffix(".jsonl"))
+    fixes = end_to_end(log, config, stem.with_suffix(".jsonl"))
+    last = fixes[-1]
+    eph_ratio, beyond_eph, outage_eph_ratio = honesty(drive, fixes)
     east, north = to_plane(drive).transform(last["lon"], last["lat"])
     err = np.array([east, north]) - true_at(drive, last["t"])
     slow = slow_error_at(drive, GNSS_START_S + GNSS_S)
@@ -341,6 +365,9 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
         dr_m=round(float(np.hypot(*(err - slow))), 3),
         floor_dr_m=round(float(np.hypot(*floor_err)), 3),
         end_eph_m=last.get("eph"),
+        eph_ratio=round(eph_ratio, 3),
+        beyond_eph=round(beyond_eph, 4),
+        outage_eph_ratio=round(outage_eph_ratio, 3),
         dr_late_m=round(float(np.hypot(*late[False])), 3),
         dr_late_epoch_m=round(float(np.hypot(*late[True])), 3),
         bias_error_deg_s=[round(abs(math.degrees(b) - true_bias), 4) for _, b, _, _ in conv],
@@ -379,6 +406,11 @@ def summary(runs: list[Run]) -> dict[str, dict[str, Any]]:
             "dr_late_p90_m": round(p90(late), 2),
             "dr_late_epoch_median_m": round(statistics.median(late_epoch), 2),
             "dr_late_epoch_p90_m": round(p90(late_epoch), 2),
+            "eph_ratio_median": round(statistics.median(r.eph_ratio for r in rs), 2),
+            "eph_ratio_max": round(max(r.eph_ratio for r in rs), 2),
+            "outage_eph_ratio_median": round(statistics.median(r.outage_eph_ratio for r in rs), 2),
+            "beyond_eph_share": round(statistics.mean(r.beyond_eph for r in rs), 3),
+            "beyond_eph_max": round(max(r.beyond_eph for r in rs), 3),
             "bias_error_median_deg_s": [
                 round(statistics.median(r.bias_error_deg_s[i] for r in rs), 3)
                 for i in range(len(CONVERGENCE_S))
@@ -424,6 +456,18 @@ def markdown(summ: dict[str, dict[str, Any]]) -> str:
             f"| {name} | {s['dr_median_m']:.2f} ({s['dr_p90_m']:.2f}) "
             f"| {s['dr_late_median_m']:.2f} ({s['dr_late_p90_m']:.2f}) "
             f"| {s['dr_late_epoch_median_m']:.2f} ({s['dr_late_epoch_p90_m']:.2f}) |"
+        )
+    lines += [
+        "",
+        "| variant | median eph / median error, per drive: median (max) | the outage's fixes "
+        "alone | fixes beyond their eph: all drives (worst drive) |",
+        "|---|---|---|---|",
+    ]
+    for name, s in summ.items():
+        lines.append(
+            f"| {name} | {s['eph_ratio_median']:.2f} ({s['eph_ratio_max']:.2f}) "
+            f"| {s['outage_eph_ratio_median']:.2f} "
+            f"| {100 * s['beyond_eph_share']:.1f} % ({100 * s['beyond_eph_max']:.1f} %) |"
         )
     head = " | ".join(f"{s:g} s" for s in CONVERGENCE_S)
     lines += [

@@ -1,0 +1,68 @@
+"""tools/calibration_study.py: the honesty of ``eph`` it reports, and one drive end to end.
+
+The study itself (20 seeds per receiver) is a benchmark, not a test; this checks that its
+arithmetic means what its tables say, on one drive.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+from helpers import REPO
+
+from whonetd.sim import simulate
+
+
+def calibration_study() -> ModuleType:
+    """tools/calibration_study.py as a module (tools/ is not a package)."""
+    path = REPO / "tools" / "calibration_study.py"
+    spec = importlib.util.spec_from_file_location("calibration_study", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_honesty_compares_each_fix_with_its_own_eph() -> None:
+    """Fixes 1 m east of the truth: an eph of 2 m is twice the error and never beaten; an
+    eph of 0.5 m is beaten by every fix; the outage's fixes are scored on their own."""
+    study = calibration_study()
+    drive = simulate(study.SCENARIO, 80.0, 3, gnss_receiver="consumer")
+    t = np.arange(20.0, 79.0, 0.5)
+    m = drive.motion
+    east = np.interp(t, m.t_s, m.east_m) + 1.0
+    north = np.interp(t, m.t_s, m.north_m)
+    lon, lat = study.to_plane(drive).transform(east, north, direction="INVERSE")
+    outage = t >= study.GNSS_START_S + study.GNSS_S
+    eph = np.where(outage, 8.0, 2.0)
+    fixes = [
+        {"t": float(a), "lon": float(b), "lat": float(c), "eph": float(e)}
+        for a, b, c, e in zip(t, lon, lat, eph, strict=True)
+    ]
+    ratio, beyond, outage_ratio = study.honesty(drive, fixes)
+    assert ratio == pytest.approx(np.median(eph), rel=1e-3)
+    assert beyond == 0.0
+    assert outage_ratio == pytest.approx(8.0, rel=1e-3)
+    for fix in fixes:
+        fix["eph"] = 0.5
+    assert study.honesty(drive, fixes)[1] == 1.0
+
+
+def test_one_drive_reports_errors_and_honesty(tmp_path: Path) -> None:
+    study = calibration_study()
+    report = study.run([1], ["positions"], tmp_path)
+    (run,) = report["runs"]
+    assert 0.0 < run["dr_m"] < 20.0
+    assert run["end_eph_m"] > 0.0
+    # eph covers the error on this drive, and is not a bound of no use either
+    assert run["beyond_eph"] <= 0.1
+    assert 1.0 < run["eph_ratio"] < 50.0 and 1.0 < run["outage_eph_ratio"] < 50.0
+    s = report["summary"]["positions"]
+    assert s["eph_ratio_median"] == pytest.approx(run["eph_ratio"], abs=0.01)
+    assert "fixes beyond their eph" in study.markdown(report["summary"])
