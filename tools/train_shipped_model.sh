@@ -15,7 +15,7 @@
 #    over 5 s;
 # 3. the pair is written to SCRATCH_DIR first and copied into whonetd/data/models/ (the
 #    target of the models/ symlink) only when training succeeded.
-# Needs the train extra: pip install -e '.[train]'. Takes a few minutes on 2 cores.
+# Needs the train extra: pip install -e '.[train]'. Takes about 10 minutes on 2 cores (9 min measured, corpus included).
 set -euo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
