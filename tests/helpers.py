@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -12,6 +13,7 @@ import socket
 import subprocess
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import can
@@ -37,6 +39,19 @@ CALIBRATION_KEYS = {
 SBIN_PATH = os.environ.get("PATH", "") + ":/usr/sbin:/sbin"
 
 _DB = cantools.database.load_file(REFERENCE_DBC)
+
+
+def tool(name: str) -> ModuleType:
+    """``tools/NAME.py`` as a module (tools/ is not a package), registered in sys.modules so
+    that its dataclasses resolve their own annotations."""
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def encode(name: str, t: float, **signals: float) -> can.Message:

@@ -6,27 +6,19 @@ arithmetic means what its tables say, on one drive.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
-from helpers import REPO
+from helpers import tool
 
 from whonetd.sim import simulate
 
 
 def calibration_study() -> ModuleType:
-    """tools/calibration_study.py as a module (tools/ is not a package)."""
-    path = REPO / "tools" / "calibration_study.py"
-    spec = importlib.util.spec_from_file_location("calibration_study", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    """tools/calibration_study.py as a module."""
+    return tool("calibration_study")
 
 
 def test_honesty_compares_each_fix_with_its_own_eph() -> None:

@@ -14,12 +14,12 @@ behaviour: 1e-7 deg is about 1 cm.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 from typing import Any, Final
 
 import pytest
+from helpers import tool
 
 REPO: Final = Path(__file__).resolve().parents[1]
 TOLERANCE: Final = {  # field: (abs, rel)
@@ -36,13 +36,7 @@ IGNORE: Final = frozenset[str]()
 
 def _regen() -> Any:
     """The regeneration script as a module (its cases and its replay)."""
-    spec = importlib.util.spec_from_file_location(
-        "regen_golden", REPO / "tools" / "regen_golden.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return tool("regen_golden")
 
 
 REGEN: Final = _regen()

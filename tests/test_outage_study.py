@@ -10,15 +10,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
-from helpers import PACKAGED_CONFIG, REPO
+from helpers import PACKAGED_CONFIG, REPO, tool
 
 from whonetd.config import load_config
 from whonetd.run.app import build_pipeline
@@ -27,14 +25,8 @@ from whonetd.sim import simulate, write_drive
 
 
 def outage_study() -> ModuleType:
-    """tools/outage_study.py as a module (tools/ is not a package)."""
-    path = REPO / "tools" / "outage_study.py"
-    spec = importlib.util.spec_from_file_location("outage_study", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    """tools/outage_study.py as a module."""
+    return tool("outage_study")
 
 
 def test_120_s_outage_end_error_is_10x_below_uncalibrated(tmp_path: Path) -> None:
