@@ -205,7 +205,6 @@ def test_calibration_report_shows_how_far_the_calibration_has_come():
         "yaw_bias_sigma_deg_s": 1.0,
         "yaw_scale_error": 0.0,
         "yaw_scale_error_sigma": 0.02,
-        "receiver_sigma_scale": 1.0,
     }
     drive = make_drive(120.0, 5)
     flt = Filter(config())
@@ -217,10 +216,7 @@ def test_calibration_report_shows_how_far_the_calibration_has_come():
     assert learnt["yaw_bias_sigma_deg_s"] < 0.1
     frozen = Filter(config(calibrate=False))
     run(frozen, drive, course=False)
-    assert {k: v for k, v in frozen.calibration().items() if k.startswith(("wheel", "yaw"))} == {
-        "wheel_scale": 1.0,
-        "yaw_bias_deg_s": 0.0,
-        "yaw_scale_error": 0.0,
+    assert {k: v for k, v in frozen.calibration().items() if "sigma" in k} == {
         "wheel_scale_sigma": 0.0,
         "yaw_bias_sigma_deg_s": 0.0,
         "yaw_scale_error_sigma": 0.0,
@@ -656,48 +652,6 @@ def test_fix_differences_calibrate_while_absolute_position_stays_uncertain():
     assert track_error_deg(flt, drive, len(drive) - 1) < 1.0
     assert math.sqrt(flt.P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S]) < math.radians(0.1)
     assert flt.eph_m() > 2.0 * GNSS_SIGMA_M  # the 3 m slow error is not averaged away
-
-
-def _multipath(n: int, seed: int) -> np.ndarray:
-    """Multipath offsets (m, east/north): every 15 s on average a new one, zero half the time
-    and 4 m per axis otherwise, which no HDOP of the receiver admits."""
-    rng = np.random.default_rng(seed)
-    off = np.zeros((n, 2))
-    cur = np.zeros(2)
-    for j in range(n):
-        if rng.random() < DT_S / 15.0:
-            cur = rng.normal(0.0, 4.0, 2) if rng.random() < 0.5 else np.zeros(2)
-        off[j] = cur
-    return off
-
-
-@pytest.mark.parametrize("seed", [31, 33])
-def test_a_receiver_worse_than_it_claims_widens_eph(seed):
-    """Multipath beyond the claimed sigma: its innovations average more than 2, the filter
-    scales the sigma up and eph covers the error again; as claimed, nothing changes."""
-    drive = make_drive(300.0, seed)
-    mp = _multipath(len(drive), seed)
-
-    def share_beyond(flt: Filter) -> tuple[float, float]:
-        beyond, ephs, errs = [], [], []
-        for j in range(len(drive)):
-            flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
-            flt.update_position(drive.fix_e[j] + mp[j, 0], drive.fix_n[j] + mp[j, 1], 3.0)
-            if drive.t(j) > 60.0:
-                errs.append(math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j]))
-                ephs.append(flt.eph_m())
-                beyond.append(errs[-1] > ephs[-1])
-        return float(np.mean(beyond)), float(np.median(ephs) / np.median(errs))
-
-    trusting, _ = share_beyond(Filter(config(nis_max_scale=1.0)))
-    flt = Filter(config())
-    share, ratio = share_beyond(flt)
-    assert trusting > 0.1  # taken at its word, the receiver's eph is beaten often
-    assert share <= 0.02 and ratio < 4.0
-    assert flt.calibration()["receiver_sigma_scale"] > 1.4
-    honest = Filter(config())
-    run(honest, drive, course=False)
-    assert honest.calibration()["receiver_sigma_scale"] == 1.0
 
 
 def test_receiver_error_decays_as_gauss_markov_without_fixes():

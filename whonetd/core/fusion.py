@@ -17,13 +17,6 @@ position then stays as uncertain as the receiver is, while the differences betwe
 calibrate within seconds, not minutes. Course and speed over ground (Doppler, nearly white)
 are fused beside them with a 1 s correlation time.
 
-A receiver worse than it claims (urban multipath beyond what its HDOP says) shows in the
-fixes' innovations: their normalised square averages more than its expected 2. The filter
-keeps a faded mean of it (``nis_tau_s``) and scales the claimed sigma up by the square root
-of its excess (covariance matching; never down, at most ``nis_max_scale``), so `eph` widens
-for that receiver and is untouched for one as good as it says. (Uncalibrated, the odometry's
-own errors show in the innovations too, and the scale takes them for the receiver's.)
-
 What observes what: the wheel scale comes from the distance between fixes and, much faster,
 from the GNSS speed; the yaw-rate bias from the track's curvature against the gyro (or the
 GNSS course), and directly at every standstill (zero angular-rate update); the yaw-rate
@@ -141,10 +134,6 @@ class FilterConfig:
     gnss_white_m: float = 0.25  # m, 1-sigma per axis of a fix's white (fast) error, at least ...
     gnss_white_density_m2s: float = 0.05  # ... this m^2 s over the interval since the last fix
     heading_init_sigma_m: float = 0.5  # m, error of a fix difference for the two-fix heading
-    # A receiver worse than it claims: the fixes' mean normalised innovation (2 expected),
-    # faded over this long, scales the claimed sigma up (never down), at most this much.
-    nis_tau_s: float = 60.0
-    nis_max_scale: float = 3.0
     reinit_rejections: int = 5  # consecutive rejected fixes ...
     reinit_after_s: float = 5.0  # ... spanning at least this long re-initialise the position
     reinit_repeat_s: float = 30.0  # s, a second re-initialisation this soon drops the heading too
@@ -228,8 +217,7 @@ class Filter:
         self._reject_since_t_s = 0.0
         self._course_reject_since_t_s: float | None = None
         self._last_reinit_t_s: float | None = None
-        self._gnss_sigma_m = config.gnss_sigma_m  # the last fix's slow-error sigma, as used
-        self._nis_mean = 2.0  # faded mean of the fixes' squared Mahalanobis distance
+        self._gnss_sigma_m = config.gnss_sigma_m  # the last fix's claimed slow-error sigma
         self._coasting = False  # no wheel data: coast() moves the state, not predict()
         self._coast_v = np.zeros(2)  # m/s east, north: the coasting velocity
         self._last_fix: tuple[float, np.ndarray] | None = None  # (t, antenna fix) while coasting
@@ -303,7 +291,6 @@ class Filter:
             "yaw_bias_sigma_deg_s": round(float(sigma[States.YAW_BIAS_RAD_S]) * deg, 4),
             "yaw_scale_error": round(self.yaw_scale_error, 5),
             "yaw_scale_error_sigma": round(float(sigma[States.YAW_SCALE_ERROR]), 5),
-            "receiver_sigma_scale": round(self._receiver_scale(), 3),
         }
 
     @property
@@ -595,7 +582,7 @@ class Filter:
         if not _finite(east_m, north_m, sigma_m) or not 0.0 <= sigma_m <= MAX_GNSS_SIGMA_M:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
-        sigma = max(sigma_m, MIN_GNSS_SIGMA_M) * self._receiver_scale()
+        sigma = max(sigma_m, MIN_GNSS_SIGMA_M)
         self._gnss_sigma_m = sigma
         z = np.array([east_m, north_m])
         if not self._initialised:
@@ -618,25 +605,11 @@ class Filter:
         y = z - h
         R = self._white_var() * np.eye(2)
         d2 = float(y @ np.linalg.solve(H @ self._P @ H.T + R, y))
-        self._track_nis(d2)
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma)
         self._kalman(y, H, R)
         self._after_fused_fix(z)
         return UpdateResult.ACCEPTED
-
-    def _receiver_scale(self) -> float:
-        """How much worse than it claims the receiver has shown itself (1 at most as bad)."""
-        return min(math.sqrt(max(self._nis_mean / 2.0, 1.0)), self.config.nis_max_scale)
-
-    def _track_nis(self, d2: float) -> None:
-        """Fold a fix's squared Mahalanobis distance (capped at the gate) into the faded mean."""
-        if not math.isfinite(d2):
-            return
-        last = self._last_fused_fix_t_s
-        interval = 1.0 if last is None else max(self._t_s - last, MIN_FUSE_INTERVAL_S)
-        w = min(1.0, interval / self.config.nis_tau_s)
-        self._nis_mean += w * (min(d2, self.config.gate_chi2) - self._nis_mean)
 
     @staticmethod
     def _fix_jacobian() -> np.ndarray:
