@@ -246,6 +246,22 @@ def live_status(directory: Path) -> dict[str, Any]:
     return {"class": "STATUS", **_clean(daemon.status()), "clients": 0, "server": server.stats()}
 
 
+def test_the_systemctl_status_line_says_how_sure_the_calibration_is() -> None:
+    """``systemctl status`` shows each calibration with its 1-sigma: at the prior's before
+    GNSS has taught anything, smaller once it has."""
+    config = load_config(PACKAGED_CONFIG).with_changes(model=None)
+    daemon = Daemon(config, DaemonOptions(), clock=lambda: T0 + 10.0, env={})
+    assert daemon.status_line().endswith(
+        "no fix yet, scale 1.0000 +- 0.0300, yaw bias 0.000 +- 1.000 deg/s"
+    )
+    for msg in straight_drive(60.0):
+        daemon._on_frame(msg)
+    cal = daemon.pipeline.filter.calibration()
+    line = daemon.status_line()
+    assert f"scale {cal['wheel_scale']:.4f} +- {cal['wheel_scale_sigma']:.4f}," in line
+    assert cal["wheel_scale_sigma"] < 0.03 and "mode 2" in line
+
+
 def key_shape(obj: Any, prefix: str = "") -> set[str]:
     """Every key path of a nested dict (lists of strings are leaves)."""
     if not isinstance(obj, dict):

@@ -20,7 +20,6 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import math
 import os
 import signal
 import time
@@ -68,7 +67,6 @@ PENDING_GNSS: Final = 100  # external fixes waiting for the frames to catch up
 STATE_KEY: Final = "pipeline"
 #: A frame stamped this much before the previous one means the clock was set back (s).
 CLOCK_STEP_S: Final = 1.0
-DEG_PER_RAD: Final = 180.0 / math.pi
 #: Signals that stop the daemon cleanly (state saved, socket removed, exit 0). SIGHUP
 #: reloads nothing yet: it stops like SIGTERM, so systemd or a closed terminal never
 #: leaves the socket behind or loses the last state.
@@ -312,10 +310,11 @@ class Daemon:
         """One line for ``systemctl status`` (sd_notify STATUS=)."""
         latest = self.pipeline.latest
         where = "no fix yet" if latest is None else latest.summary()
-        flt = self.pipeline.filter
+        cal = self.pipeline.filter.calibration()
         return (
             f"bus {self.bus.state}, {self.pipeline.decoder.counters.frames} frames, {where}, "
-            f"scale {flt.wheel_scale:.4f}, yaw bias {flt.yaw_bias_rad_s * DEG_PER_RAD:.3f} deg/s"
+            f"scale {cal['wheel_scale']:.4f} +- {cal['wheel_scale_sigma']:.4f}, "
+            f"yaw bias {cal['yaw_bias_deg_s']:.3f} +- {cal['yaw_bias_sigma_deg_s']:.3f} deg/s"
         )
 
     # --- state file --------------------------------------------------------------------
