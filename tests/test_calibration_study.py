@@ -30,20 +30,21 @@ def test_honesty_compares_each_fix_with_its_own_eph() -> None:
     m = drive.motion
     east = np.interp(t, m.t_s, m.east_m) + 1.0
     north = np.interp(t, m.t_s, m.north_m)
-    lon, lat = study.to_plane(drive).transform(east, north, direction="INVERSE")
+    plane = study.to_plane(drive)
+    lon, lat = plane.transform(east, north, direction="INVERSE")
     outage = t >= study.GNSS_START_S + study.GNSS_S
     eph = np.where(outage, 8.0, 2.0)
     fixes = [
         {"t": float(a), "lon": float(b), "lat": float(c), "eph": float(e)}
         for a, b, c, e in zip(t, lon, lat, eph, strict=True)
     ]
-    ratio, beyond, outage_ratio = study.honesty(drive, fixes)
+    ratio, beyond, outage_ratio = study.honesty(drive, plane, fixes)
     assert ratio == pytest.approx(np.median(eph), rel=1e-3)
     assert beyond == 0.0
     assert outage_ratio == pytest.approx(8.0, rel=1e-3)
     for fix in fixes:
         fix["eph"] = 0.5
-    assert study.honesty(drive, fixes)[1] == 1.0
+    assert study.honesty(drive, plane, fixes)[1] == 1.0
 
 
 def test_one_drive_reports_errors_and_honesty(tmp_path: Path) -> None:

@@ -181,10 +181,12 @@ def end_to_end(log: Path, config: Path, out: Path) -> list[dict[str, Any]]:
     return [f for f in fixes if f["t"] < end_t - 1e-6 and f.get("lat") is not None]
 
 
-def honesty(drive: Drive, fixes: list[dict[str, Any]]) -> tuple[float, float, float]:
+def honesty(
+    drive: Drive, plane: Transformer, fixes: list[dict[str, Any]]
+) -> tuple[float, float, float]:
     """(median eph / median error, share of fixes beyond their eph, the ratio over the
-    outage's fixes alone) of the fixes against the truth."""
-    east, north = to_plane(drive).transform([f["lon"] for f in fixes], [f["lat"] for f in fixes])
+    outage's fixes alone) of the fixes against the truth; ``plane`` is :func:`to_plane`'s."""
+    east, north = plane.transform([f["lon"] for f in fixes], [f["lat"] for f in fixes])
     t = np.array([f["t"] for f in fixes])
     m = drive.motion
     err = np.hypot(east - np.interp(t, m.t_s, m.east_m), north - np.interp(t, m.t_s, m.north_m))
@@ -332,8 +334,9 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     # End to end through the command line.
     fixes = end_to_end(log, config, stem.with_suffix(".jsonl"))
     last = fixes[-1]
-    eph_ratio, beyond_eph, outage_eph_ratio = honesty(drive, fixes)
-    east, north = to_plane(drive).transform(last["lon"], last["lat"])
+    plane = to_plane(drive)
+    eph_ratio, beyond_eph, outage_eph_ratio = honesty(drive, plane, fixes)
+    east, north = plane.transform(last["lon"], last["lat"])
     err = np.array([east, north]) - true_at(drive, last["t"])
     slow = slow_error_at(drive, GNSS_START_S + GNSS_S)
     # The floor.
@@ -352,7 +355,7 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     late = {}
     for epoch in (False, True):
         t_late, lat, lon = late_gnss_end(log, config, seed, epoch=epoch)
-        e_late, n_late = to_plane(drive).transform(lon, lat)
+        e_late, n_late = plane.transform(lon, lat)
         late[epoch] = np.array([e_late, n_late]) - true_at(drive, t_late) - slow
     return Run(
         variant=variant,

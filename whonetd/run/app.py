@@ -229,7 +229,6 @@ def status_of(
     and its own counts under ``server``). Ages count from ``clock_now`` (live: the clock)
     or from the last frame (replay); None values are omitted on the wire."""
     dec = pipeline.decoder.counters
-    flt = pipeline.filter
     ref = clock_now if clock_now is not None else pipeline.last_frame_t
 
     def age(t: float | None) -> float | None:
@@ -249,7 +248,7 @@ def status_of(
         "model": pipeline.model_name,
         "fixes": pipeline.counters.fixes,
         "pipeline": pipeline.counts(),
-        "calibration": flt.calibration(),
+        "calibration": pipeline.filter.calibration(),
         **{key: value for key, value in asdict(sources).items() if key not in ("mode", "bus")},
         "restored": state.restored,
         "state": asdict(state),

@@ -372,10 +372,9 @@ class Daemon:
         snap = self.pipeline.snapshot()
         if snap is None or self.pipeline.decoder.counters.frames == self._frames_at_save:
             return None
-        flt = self.pipeline.filter
         return {
             STATE_KEY: snap,
-            "calibration": flt.calibration(),
+            "calibration": self.pipeline.filter.calibration(),
             "release": __version__,
             "car": self.fingerprint,
         }
