@@ -510,3 +510,34 @@ def test_receiver_option_sets_the_gnss_of_one_drive(tmp_path, receiver, rate_hz)
 def test_receiver_option_reaches_every_file_of_a_corpus(tmp_path, capsys):
     manifest = tiny_corpus(tmp_path / "c", "--receiver", "consumer_5hz")
     assert {f["gnss_receiver"] for f in manifest["files"]} == {"consumer_5hz"}
+
+
+def test_texture_off_removes_only_the_fast_random_slip():
+    base = simulate("country", 60.0, seed=5, surface="gravel")
+    smooth = simulate("country", 60.0, seed=5, surface="gravel", texture=False)
+    np.testing.assert_array_equal(base.motion.v_mps, smooth.motion.v_mps)
+    np.testing.assert_array_equal(base.gnss.east_m, smooth.gnss.east_m)  # other streams unchanged
+    fast = base.motion.slip - smooth.motion.slip
+    moving = np.abs(base.motion.v_mps) > 1.0
+    assert 0.004 < float(np.std(fast[:, moving])) < 0.012  # gravel's 0.8 % RMS
+    assert smooth.info["texture"] is False and base.info["texture"] is True
+
+
+def test_ideal_wheel_sensors_report_the_exact_mean_angular_speed():
+    kw = {"ideal_tyres": True, "slip": False}
+    real = simulate("town", 120.0, seed=3, **kw)
+    ideal = simulate("town", 120.0, seed=3, ideal_wheel_sensors=True, **kw)
+    db = sim_asc.load_reference_dbc()
+    wheel = db.get_message_by_name("WHEEL_SPEEDS").frame_id
+
+    def rear_distance(drive):
+        f = drive.frames
+        rows = [db.decode_message(wheel, bytes(d)) for d in f.data[f.ids == wheel]]
+        w = [(r["WHEEL_SPEED_RL"] + r["WHEEL_SPEED_RR"]) / 2 for r in rows]
+        return float(np.sum(np.abs(w)) * sensors.WHEEL_PERIOD_S * vehicle.NOMINAL_RADIUS_M)
+
+    true = float(np.sum(np.abs(np.diff(ideal.truth["distance_m"]))))
+    # town stops: the tone ring reads 0 below walking pace and loses distance; exact does not
+    assert abs(rear_distance(ideal) - true) < 0.0005 * true
+    assert rear_distance(real) < rear_distance(ideal) - 0.001 * true
+    assert ideal.info["ideal_wheel_sensors"] is True

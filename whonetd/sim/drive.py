@@ -40,7 +40,9 @@ class DriveParams:
     ``pressure_class`` A-E (see :data:`vehicle.PRESSURE_CLASSES`); ``tread_mm`` front and
     rear tread depth; ``ideal_tyres`` makes every rolling radius exactly nominal (0.300 m)
     with no speed or load effect; ``radius_effects`` switches speed growth and load transfer;
-    ``slip`` switches all longitudinal slip (traction, braking, ABS, surface texture);
+    ``slip`` switches all longitudinal slip (traction, braking, ABS, surface texture),
+    ``texture`` the surface texture's random slip alone; ``ideal_wheel_sensors`` replaces
+    the tone-ring sensors by each wheel's exact mean angular speed per frame;
     ``surface`` forces one surface for the whole drive (else the weather decides: ``wet``
     is the base surface of a wet drive, loose patches appear on country roads);
     ``gnss_receiver`` names a receiver of :data:`sensors.RECEIVERS` (``legacy``: the
@@ -57,10 +59,12 @@ class DriveParams:
     ideal_tyres: bool = False
     radius_effects: bool = True
     slip: bool = True
+    texture: bool = True
     surface: str | None = None
     wet: bool = False
     friction: dict[str, float] = field(default_factory=dict)
     sensor_noise: bool = True
+    ideal_wheel_sensors: bool = False
     yaw_bias_deg_s: float = 0.0
     yaw_scale_error: float = 0.0
     dropout_speed_mps: float = 0.7
@@ -221,6 +225,7 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         radius_effects=params.radius_effects,
         car=car,
         payload_kg=params.payload_kg,
+        texture=params.texture,
     )
     sp = sensors.SensorParams(
         dropout_speed_mps=params.dropout_speed_mps,
@@ -229,6 +234,7 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         antenna_forward_m=params.antenna_forward_m,
         gnss_sigma_m=params.gnss_sigma_m,
         noise=params.sensor_noise,
+        ideal_wheels=params.ideal_wheel_sensors,
         teeth=car.teeth,
         radius_m=car.nominal_radius_m,
     )
@@ -361,6 +367,8 @@ def _info(
         "ideal_tyres": p.ideal_tyres,
         "radius_effects": p.radius_effects,
         "slip": p.slip,
+        "texture": p.texture,
+        "ideal_wheel_sensors": p.ideal_wheel_sensors,
         "static_radius_m": [round(float(x), 6) for x in static],
         "rear_radius_m": round(float(np.mean(static[2:])), 6),
         "nominal_radius_m": car.nominal_radius_m,

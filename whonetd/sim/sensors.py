@@ -37,6 +37,7 @@ class SensorParams:
     antenna_forward_m: float = 1.2
     jitter_s: float = 0.0003
     noise: bool = True
+    ideal_wheels: bool = False
     teeth: int = TEETH
     radius_m: float = NOMINAL_RADIUS_M  # the car's nominal radius, for the drop-out timeout
 
@@ -70,8 +71,11 @@ def wheel_readings(
     Teeth are not evenly spaced (pitch error ``tooth_pitch_sd`` of a pitch, fixed per
     wheel), which adds a ripple at the wheel's rotation frequency. The sign is the wheel's
     sense of rotation at its last edge. CAN quantisation (0.01 rad/s) is applied by the
-    frame encoder.
+    frame encoder. ``ideal_wheels`` reports instead each wheel's exact mean angular speed
+    over the frame period (no teeth, no drop-out): the reference for what the sensor adds.
     """
+    if p.ideal_wheels:
+        return _mean_speeds(motion, times_s)
     teeth = p.teeth
     pitch = 2 * np.pi / teeth
     timeout = pitch * p.radius_m / p.dropout_speed_mps
@@ -107,6 +111,18 @@ def wheel_readings(
         sense = np.sign(np.interp(edge_t[jj], t, om))
         out[w] = speed * np.where(sense == 0, 1.0, sense)
     return out
+
+
+def _mean_speeds(motion: Motion, times_s: np.ndarray) -> np.ndarray:
+    """Each wheel's exact signed mean angular speed (rad/s) over the frame period to each time."""
+    t = motion.t_s
+    om = motion.omega_rad_s
+    steps = np.cumsum(0.5 * (om[:, 1:] + om[:, :-1]), axis=1) * (t[1] - t[0])
+    angle = np.concatenate([np.zeros((4, 1)), steps], axis=1)
+    start = times_s - WHEEL_PERIOD_S
+    return np.stack(
+        [(np.interp(times_s, t, a) - np.interp(start, t, a)) / WHEEL_PERIOD_S for a in angle]
+    )
 
 
 def yaw_readings(

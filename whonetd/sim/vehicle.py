@@ -382,6 +382,7 @@ def simulate_motion(
     radius_effects: bool = True,
     car: Car = HATCHBACK,
     payload_kg: float = 0.0,
+    texture: bool = True,
 ) -> Motion:
     """Integrate the body and derive every wheel's true angular speed from ``prof``.
 
@@ -400,8 +401,9 @@ def simulate_motion(
     - surface texture: a fast Gauss-Markov slip (tau 0.15 s) of 0.15 % RMS on dry asphalt,
       0.2 % wet, 0.8 % gravel, 1 % dirt (:data:`SURFACE_SLIP_NOISE`), not learnable.
 
-    ``slip=False`` removes all three and the tyre-curve slip; ``radius_effects=False``
-    freezes the rolling radius at rest and static load.
+    ``slip=False`` removes all three and the tyre-curve slip; ``texture=False`` only the
+    texture (its random draw is still made, so the rest of the drive is unchanged);
+    ``radius_effects=False`` freezes the rolling radius at rest and static load.
     """
     t, v, k = prof.t_s, prof.v_mps, prof.kappa_1pm
     r = v * k
@@ -446,7 +448,9 @@ def simulate_motion(
         spin = (util > 0.95) & (forces > 0)
         tcs = s_peak * (1.0 + 0.8 * _triangle(3.0 * t[None, :] + rng.uniform(0, 1, (4, 1))))
         s = np.where(spin, tcs, s)
-        s = s + noise_sd[None, :] * gauss_markov(rng, (4, len(t)), 1.0, 0.15, DT_S)
+        fast = gauss_markov(rng, (4, len(t)), 1.0, 0.15, DT_S)
+        if texture:
+            s = s + noise_sd[None, :] * fast
         s = np.where(np.abs(v)[None, :] > 0.05, s, 0.0)
     else:
         s = np.zeros((4, len(t)))
