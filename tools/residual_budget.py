@@ -70,6 +70,16 @@ FAST_MPS = 2.0  # m/s: fewer than one edge per 20 ms frame below it (48 teeth, 0
 SHARES = (0.5, 0.75, 0.9)  # shares of the deterministic part removed, for the f-curve
 SEQUENCE_S = 180
 WINDOW_S = 5  # the shipped model's seq_len: the seconds a correction may look at
+# The regressors' layout (:func:`windows`): the high-passed samples, then the 10 terms, 4 zero
+# shares, 4 jitters, 4 + 4 jitter products, accel x speed, braking x speed, pulling x speed,
+# braking, braking squared.
+_TERMS = 40 * WINDOW_S
+_BRAKING = [_TERMS + 27, _TERMS + 29, _TERMS + 30]
+COLUMNS = {  # subsets of the regressors the table also fits on alone
+    "the 10 speed, acceleration, turn and axle terms": np.arange(_TERMS, _TERMS + 10),
+    "those and the 3 braking terms": np.r_[_TERMS : _TERMS + 10, _BRAKING],
+}
+BEST = "those and the 3 braking terms"
 
 
 def _terms(features: np.ndarray, radius_m: float) -> np.ndarray:
@@ -160,14 +170,19 @@ def windows(
 
 
 def linear_fit(
-    drives: list[dict[str, Any]], part: str, min_speed_mps: float = 0.0
+    drives: list[dict[str, Any]],
+    part: str,
+    min_speed_mps: float = 0.0,
+    columns: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Each drive's ``part`` less the ridge fit made on the other drives, on the seconds
-    with a window whose every wheel sample is at least ``min_speed_mps`` (the rest kept)."""
+    with a window whose every wheel sample is at least ``min_speed_mps`` (the rest kept),
+    on ``columns`` of the regressors (all by default)."""
 
     def rows(d: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         fast = d["slowest"] >= min_speed_mps
-        return d["x"][fast], np.flatnonzero(d["ok"])[fast]
+        x = d["x"][fast] if columns is None else d["x"][fast][:, columns]
+        return x, np.flatnonzero(d["ok"])[fast]
 
     out = []
     for i, d in enumerate(drives):
@@ -232,6 +247,9 @@ def budget(
         rows[f"fit {part}"] = _row(drives, linear_fit(drives, part))
         rows[f"fit {part} before"] = _row(drives, [d["parts"][part] for d in drives])
     rows["fit all, fast windows"] = _row(drives, linear_fit(drives, "all", FAST_MPS))
+    fits = {name: linear_fit(drives, "all", FAST_MPS, cols) for name, cols in COLUMNS.items()}
+    for name, fit in fits.items():
+        rows[f"fit all, fast windows, {name}"] = _row(drives, fit)
     slow = np.concatenate([d["slowest"] < FAST_MPS for d in drives])
     base = rows["run all"]["crse_180_m"]
     for row in rows.values():
@@ -241,7 +259,14 @@ def budget(
         sel = [d for d in drives if d["scenario"] == sc]
         full = _row(sel, [d["res"]["all"] for d in sel])["crse_180_m"]
         blind = _row(sel, [d["res"]["all"] - d["res"]["texture+sensors"] for d in sel])
-        by_scenario[sc] = {"crse_180_m": full, "bound_ratio": blind["crse_180_m"] / full}
+        best = _row(
+            sel, [f for d, f in zip(drives, fits[BEST], strict=True) if d["scenario"] == sc]
+        )
+        by_scenario[sc] = {
+            "crse_180_m": full,
+            "bound_ratio": blind["crse_180_m"] / full,
+            "linear_ratio": best["crse_180_m"] / full,
+        }
     return {
         "seeds": list(seeds),
         "minutes": minutes,
@@ -294,13 +319,18 @@ def markdown(result: dict[str, Any]) -> str:
     share = 1.0 - result["slow_share"]
     label = f"all, fitted and applied only where every sample >= {FAST_MPS:g} m/s ({share:.0%})"
     out.append(f"| {label} | 1.00 | {rows['fit all, fast windows']['crse_ratio']:.2f} |")
+    for name in COLUMNS:
+        ratio = rows[f"fit all, fast windows, {name}"]["crse_ratio"]
+        out.append(f"| ... on {name} alone | 1.00 | {ratio:.2f} |")
     out += [
         "",
-        "| scenario | mean CRSE at 180 s | exact on the deterministic part, blind to the rest |",
-        "|---|---|---|",
+        "| scenario | mean CRSE at 180 s | exact on the deterministic part, blind to the rest "
+        "| best linear fit, 2 m/s and up, terms and braking |",
+        "|---|---|---|---|",
     ]
     for sc, r in result["by_scenario"].items():
-        out.append(f"| {sc} | {r['crse_180_m']:.2f} m | {r['bound_ratio']:.2f} |")
+        cells = f"{r['crse_180_m']:.2f} m | {r['bound_ratio']:.2f} | {r['linear_ratio']:.2f}"
+        out.append(f"| {sc} | {cells} |")
     return "\n".join(out)
 
 
