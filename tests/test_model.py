@@ -139,6 +139,40 @@ def test_standing_still_gets_no_correction(tmp_path, arch):
     assert onnx_corr.correct(creeping) != 0.0
 
 
+@pytest.mark.parametrize("arch", ["rnn", "gru"])
+def test_a_window_slower_than_the_model_serves_is_not_corrected(tmp_path, arch):
+    """min_speed_mps 2: a wheel sample below 2 m/s anywhere in the window and the model
+    leaves the second alone (NaN: not applied, in the daemon; 0 in a batch)."""
+    side = sidecar_dict(2, arch)
+    side["min_speed_mps"] = 2.0
+    path, weights = write_pair(tmp_path, arch, side=side)
+    onnx_corr = load_model(path, wheel_radius_m=0.30)
+    numpy_corr = NumpyCorrector(NUMPY_NETS[arch](weights), Sidecar.from_dict(side, "test"))
+    fast = np.full((2, FEATURES), 20.0, np.float32)  # 6 m/s on every wheel
+    slow = fast.copy()
+    slow[0, 25] = 6.0  # one old rear bin at 1.8 m/s
+    edge = fast.copy()
+    edge[0, 25] = 6.7  # 2.01 m/s: served
+    for corr in (onnx_corr, numpy_corr):
+        assert np.isfinite(corr.correct(fast)) and corr.correct(fast) != 0.0
+        assert np.isnan(corr.correct(slow))
+        assert np.isfinite(corr.correct(edge))
+        out = corr.correct_batch(np.stack([fast, slow, edge]))
+        assert out[1] == 0.0 and out[0] != 0.0 and out[2] != 0.0
+        assert corr.correct(np.zeros((2, FEATURES), np.float32)) == 0.0  # still, as before
+    plain = load_model(write_pair(tmp_path, arch, name="plain")[0], wheel_radius_m=0.30)
+    assert np.isfinite(plain.correct(slow))  # without the key: every speed is served
+
+
+def test_refuses_a_negative_min_speed(tmp_path):
+    assert refusal(tmp_path, min_speed_mps=-1) == (
+        f"{tmp_path / 'm.json'}: min_speed_mps must be a number >= 0, got -1"
+    )
+    assert refusal(tmp_path, min_speed_mps="2") == (
+        f'{tmp_path / "m.json"}: min_speed_mps must be a number >= 0, got "2"'
+    )
+
+
 def test_physics_only_corrects_nothing():
     corr = PhysicsOnly()
     assert corr.name == "physics" and corr.radius_m is None
@@ -289,6 +323,10 @@ def test_sidecar_round_trips():
     again = Sidecar.from_dict(json.loads(json.dumps(side.to_dict())), "test")
     assert again.to_dict() == side.to_dict()
     assert side.seq_len == 2 and side.feature_max.dtype == np.float32
+    assert side.min_speed_mps == 0.0 and side.to_dict()["min_speed_mps"] == 0.0
+    faster = Sidecar.from_dict({**sidecar_dict(), "min_speed_mps": 2}, "test")
+    assert Sidecar.from_dict(faster.to_dict(), "test").min_speed_mps == 2.0
+    assert "min_speed_mps" not in faster.extra
 
 
 SHIPPED = Path(__file__).resolve().parents[1] / "whonetd" / "data" / "models" / "whonet.onnx"

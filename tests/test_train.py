@@ -149,6 +149,20 @@ def test_labels_are_gnss_minus_physics_and_windows_need_valid_history():
     np.testing.assert_array_equal(data.x[:, 0], seconds.features[np.array(expected_ends) - 1])
 
 
+def test_windows_slower_than_min_speed_are_left_out_of_training():
+    """A wheel sample below the speed anywhere in a window drops that window only."""
+    seconds = synthetic_drive(30, seed=1)
+    seconds.features[:] = np.abs(seconds.features) + 10.0  # every wheel above 3 m/s
+    seconds.features[12, 25] = 2.0  # one rear bin of second 12 at 0.6 m/s
+    drive = drive_from_arrays("d", seconds)
+    everything = build_training_set([drive], 2, 0.3)
+    fast = build_training_set([drive], 2, 0.3, min_speed_mps=1.0)
+    ends = set(everything.end.tolist())
+    assert {12, 13} <= ends
+    assert set(fast.end.tolist()) == ends - {12, 13}  # the windows ending on 12 and on 13
+    assert build_training_set([drive], 2, 0.3, min_speed_mps=0.5).end.tolist() == sorted(ends)
+
+
 def test_drive_scales_take_each_drives_tyres_out_of_the_label():
     from dataclasses import replace
 
@@ -405,9 +419,10 @@ def test_whonet_train_features_and_label_seconds_are_in_the_sidecar(tmp_path, ca
     argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--no-progress"]
     flags = ["--epochs", "1", "--force", "--hidden", "8", "--seq-len", "2"]
     named = ["--features", "side_diff_rad_s, axle_diff_rad_s", "--label-seconds", "3"]
-    assert main([*argv, *flags, *named]) == 0
+    assert main([*argv, *flags, *named, "--min-speed", "1.5"]) == 0
     side = json.loads(out.with_suffix(".json").read_text())
     assert side["trained_on"]["label_seconds"] == 3
+    assert side["min_speed_mps"] == 1.5
     assert side["features"] == ["side_diff_rad_s", "axle_diff_rad_s"]
     assert len(side["min"]) == len(side["max"]) == FEATURES + 2
     assert side["parameters"] == parameter_count("rnn", 8, 2, FEATURES + 2)

@@ -34,6 +34,7 @@ from whonetd.sim.routes import SCENARIOS
 
 FEATURES = ["--features", ",".join(EXTRA_FEATURES)]
 ONE_S = ["--label-seconds", "1"]  # per-second labels, the paper's (the default before)
+FAST = ["--min-speed", "2"]  # leave the seconds near walking pace (residual_budget.py)
 SUM5 = ["--label-seconds", "5"]  # the default, named so the rows say what they measure
 
 #: name -> (whonet-train options beyond the protocol, what the row shows)
@@ -60,6 +61,22 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "gnss_sum5_features": (
         ["--labels", "gnss", *SUM5, *FEATURES],
         "GNSS labels summed over 5 s, plus the named features",
+    ),
+    "gnss_sum5_fast": (
+        ["--labels", "gnss", *SUM5, *FAST],
+        "GNSS labels summed over 5 s, no correction where a wheel is below 2 m/s",
+    ),
+    "truth_fast": (
+        ["--labels", "truth", *ONE_S, *FAST],
+        "true distances as labels, no correction where a wheel is below 2 m/s (its ceiling)",
+    ),
+    "gnss_sum5_features_fast": (
+        ["--labels", "gnss", *SUM5, *FEATURES, *FAST],
+        "GNSS labels summed over 5 s, the named features, none below 2 m/s",
+    ),
+    "truth_features_fast": (
+        ["--labels", "truth", *ONE_S, *FEATURES, *FAST],
+        "true distances as labels, the named features, none below 2 m/s (their ceiling)",
     ),
 }
 GROUPS = SCENARIOS  # the challenging six (10 s), then town, country, mixed (180 s)

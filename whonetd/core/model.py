@@ -112,7 +112,8 @@ class Sidecar:
     """The contents of ``MODEL.json`` (contract section 6), validated for what the pipeline serves.
 
     ``feature_min`` and ``feature_max`` are the sidecar's ``min`` and ``max`` (40 in rad/s,
-    then one per name in ``features``); ``radius_m`` is the rolling radius the labels used.
+    then one per name in ``features``); ``radius_m`` is the rolling radius the labels used;
+    ``min_speed_mps`` (0: none) the wheel speed below which the model makes no correction.
     """
 
     seq_len: int
@@ -131,6 +132,7 @@ class Sidecar:
     created: str | None = None
     target: str = "physics"
     features: tuple[str, ...] = ()
+    min_speed_mps: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -209,8 +211,14 @@ class Sidecar:
             raise ModelError(
                 f"{source}: target must be one of {', '.join(TARGETS)}, got {_describe(target)}"
             )
+        min_speed = data.get("min_speed_mps", 0.0)
+        if not _is_number(min_speed) or min_speed < 0:
+            raise ModelError(
+                f"{source}: min_speed_mps must be a number >= 0, got {_describe(min_speed)}"
+            )
         known = {
             *_REQUIRED_KEYS,
+            "min_speed_mps",
             "target",
             "features",
             "architecture",
@@ -233,6 +241,7 @@ class Sidecar:
             created=data.get("created"),
             target=target,
             features=tuple(features),
+            min_speed_mps=float(min_speed),
             extra={k: v for k, v in data.items() if k not in known},
         )
 
@@ -255,6 +264,7 @@ class Sidecar:
             "created": self.created,
             "target": self.target,
             "features": list(self.features),
+            "min_speed_mps": self.min_speed_mps,
         }
         data.update(self.extra)
         return data
@@ -287,7 +297,8 @@ class Corrector(Protocol):
     target: str  # one of TARGETS: what the output adds to
 
     def correct(self, steps: np.ndarray) -> float:
-        """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (0 if all zero)."""
+        """``steps`` float32 ``[seq_len, 40]`` raw rad/s -> metres to add (0 if all zero;
+        NaN, not applied, where the model does not serve the window)."""
         ...
 
 
@@ -369,6 +380,8 @@ class OnnxCorrector:
         _check_steps(steps, self.seq_len)
         if not steps.any():
             return 0.0  # standing still: no correction (module docstring)
+        if too_slow(steps[None], self.sidecar)[0]:
+            return math.nan  # slower than the model serves: not applied
         self._normalise(self.sidecar.inputs(steps), out=self._input[0])
         self._session.run_with_iobinding(self._binding)
         return float(self._output[0, 0])
@@ -381,13 +394,30 @@ class OnnxCorrector:
             return np.zeros(0, dtype=np.float32)
         inputs = self._normalise(self.sidecar.inputs(x))
         y = self._session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
-        return _still_is_zero(x, np.asarray(y, dtype=np.float32).reshape(-1))
+        return _still_is_zero(x, np.asarray(y, dtype=np.float32).reshape(-1), self.sidecar)
 
 
-def _still_is_zero(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Zero the corrections of windows whose wheel speeds are all exactly zero."""
-    y[~x.reshape(len(x), -1).any(axis=1)] = 0.0
+def _still_is_zero(x: np.ndarray, y: np.ndarray, sidecar: Sidecar) -> np.ndarray:
+    """Zero the corrections of windows standing still or slower than the model serves."""
+    y[~x.reshape(len(x), -1).any(axis=1) | too_slow(x, sidecar)] = 0.0
     return y
+
+
+def too_slow(x: np.ndarray, sidecar: Sidecar) -> np.ndarray:
+    """Per window of ``[B, seq_len, >=40]`` raw inputs: slower than the model serves?"""
+    return slow_windows(x, sidecar.radius_m, sidecar.min_speed_mps)
+
+
+def slow_windows(x: np.ndarray, radius_m: float, min_speed_mps: float) -> np.ndarray:
+    """Per window: has any wheel sample of any step a speed below ``min_speed_mps``?
+
+    Near walking pace tone-ring sensors read zero and time their edges coarsely; a model
+    trained without those windows (``whonet-train --min-speed``) makes no correction there.
+    """
+    if min_speed_mps <= 0.0:
+        return np.zeros(len(x), dtype=bool)
+    slowest = np.abs(x[..., :FEATURES]).reshape(len(x), -1).min(axis=1)
+    return slowest * radius_m < min_speed_mps
 
 
 def _check_signature(session: Any, seq_len: int, width: int, source: str) -> None:
@@ -677,12 +707,14 @@ class NumpyCorrector:
         _check_steps(steps, self.seq_len)
         if not steps.any():
             return 0.0
+        if too_slow(steps[None], self.sidecar)[0]:
+            return math.nan
         return float(self.net.forward(self._normalise(self.sidecar.inputs(steps))[None])[0])
 
     def correct_batch(self, x: np.ndarray) -> np.ndarray:
         """``[B, seq_len, 40]`` raw -> ``[B]`` metres."""
         y = self.net.forward(self._normalise(self.sidecar.inputs(x)))
-        return _still_is_zero(x, y.astype(np.float32))
+        return _still_is_zero(x, y.astype(np.float32), self.sidecar)
 
 
 def parameter_count(

@@ -180,6 +180,14 @@ def _parser() -> argparse.ArgumentParser:
         f"({LABEL_SECONDS}; 1: every second alone, the paper's): a sum of GNSS labels has "
         "the error of one label",
     )
+    p.add_argument(
+        "--min-speed",
+        type=float,
+        default=MIN_SPEED_MPS,
+        metavar="M/S",
+        help="train and correct only windows whose every wheel sample is at least this fast "
+        f"({MIN_SPEED_MPS:g}: all): near walking pace the sensors, not the tyres, make the error",
+    )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
         "--seq-len", type=int, default=SEQ_LEN, help=f"seconds per input window ({SEQ_LEN})"
@@ -224,6 +232,8 @@ LABEL_SOURCES: Final = ("rts", "gnss", "truth")
 #: ``--label-seconds`` when not given: won the held-out gate on both simulated cars and cut the
 #: van's along-track error twice as much as 1 (docs/whonet.md).
 LABEL_SECONDS: Final = 5
+#: ``--min-speed`` when not given (docs/whonet.md, "What the residual is made of").
+MIN_SPEED_MPS: Final = 0.0
 #: ``--features`` when not given (docs/whonet.md measures each choice).
 DEFAULT_FEATURES: Final[tuple[str, ...]] = ()
 
@@ -341,7 +351,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.arch == "paper":
         args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
         args.target, args.labels, args.drive_scale = "physics", "gnss", False
-        args.features, args.label_seconds = (), 1
+        args.features, args.label_seconds, args.min_speed = (), 1, 0.0
     drives = _read_drives(
         args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
@@ -359,8 +369,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise WhonetError("no wheel rotation in the training seconds: cannot fit a radius")
     train_scales = drive_scales(train_drives, radius) if args.drive_scale else None
     val_scales = drive_scales(val_drives, radius) if args.drive_scale else None
-    train_set = build_training_set(train_drives, args.seq_len, radius, train_scales, args.target)
-    val_set = build_training_set(val_drives, args.seq_len, radius, val_scales, args.target)
+    if args.min_speed < 0:
+        raise WhonetError(f"--min-speed must be >= 0, got {args.min_speed}")
+    train_set = build_training_set(
+        train_drives, args.seq_len, radius, train_scales, args.target, args.min_speed
+    )
+    val_set = build_training_set(
+        val_drives, args.seq_len, radius, val_scales, args.target, args.min_speed
+    )
     if len(train_set.y) == 0:
         raise WhonetError(f"no training window of {args.seq_len} valid seconds in the logs")
     lo, hi = feature_range(train_drives, args.features)
@@ -417,6 +433,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         created=utc_now_iso(),
         target=args.target,
         features=args.features,
+        min_speed_mps=float(args.min_speed),
         extra={"car": car.identity(config, [d.wheel_scale for d in train_drives])},
     )
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:

@@ -12,6 +12,7 @@ import numpy as np
 
 from whonetd.core.features import extend
 from whonetd.core.layout import FEATURES
+from whonetd.core.model import slow_windows
 from whonetd.core.window import correctable
 from whonetd.learn.labels import Drive
 
@@ -38,6 +39,7 @@ def build_training_set(
     radius_m: float,
     scales: np.ndarray | None = None,
     target: str = "physics",
+    min_speed_mps: float = 0.0,
 ) -> TrainingSet:
     """Windows of ``seq_len`` consecutive valid seconds ending on a usable one, with labels.
 
@@ -45,7 +47,8 @@ def build_training_set(
     ``gnss / scale - radius_m * theta`` (the daemon multiplies physics + output by the
     filter's scale), for ``calibrated`` ``gnss - scale * radius_m * theta`` (the residual
     after the calibration, added to the calibrated distance as it is). ``physics_m`` is
-    the displacement the label is relative to.
+    the displacement the label is relative to. Windows with a wheel sample below
+    ``min_speed_mps`` are left out, as the model will leave them (:func:`slow_windows`).
     """
     xs, ys, phys, gnss, idx, last = [], [], [], [], [], []
     seconds = 0
@@ -56,9 +59,12 @@ def build_training_set(
             continue
         history_ok = correctable(drive.valid, seq_len, drive.contiguous)
         ends = np.flatnonzero(drive.usable & history_ok)
+        offsets = np.arange(-seq_len + 1, 1)
+        if len(ends):
+            windows = drive.features[ends[:, None] + offsets[None, :]]
+            ends = ends[~slow_windows(windows, radius_m, min_speed_mps)]
         if len(ends) == 0:
             continue
-        offsets = np.arange(-seq_len + 1, 1)
         xs.append(drive.features[ends[:, None] + offsets[None, :]])
         k = 1.0 if scales is None else float(scales[d])
         p = radius_m * drive.rear_rad[ends]
