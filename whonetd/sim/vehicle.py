@@ -399,7 +399,8 @@ def simulate_motion(
     - traction control, where a front wheel's demand exceeds 95 % of its grip: slip cycles
       between 1 and 1.8 times the peak slip at 3 Hz;
     - surface texture: a fast Gauss-Markov slip (tau 0.15 s) of 0.15 % RMS on dry asphalt,
-      0.2 % wet, 0.8 % gravel, 1 % dirt (:data:`SURFACE_SLIP_NOISE`), not learnable.
+      0.2 % wet, 0.8 % gravel, 1 % dirt (:data:`SURFACE_SLIP_NOISE`), not learnable (its best
+      linear fit from the wheel samples leaves 0.27 of its 0.28 share: tools/residual_budget.py).
 
     ``slip=False`` removes all three and the tyre-curve slip; ``texture=False`` only the
     texture (its random draw is still made, so the rest of the drive is unchanged);
