@@ -59,13 +59,14 @@ def build_training_set(
             continue
         history_ok = correctable(drive.valid, seq_len, drive.contiguous)
         ends = np.flatnonzero(drive.usable & history_ok)
-        offsets = np.arange(-seq_len + 1, 1)
-        if len(ends):
-            windows = drive.features[ends[:, None] + offsets[None, :]]
-            ends = ends[~slow_windows(windows, radius_m, min_speed_mps)]
         if len(ends) == 0:
             continue
-        xs.append(drive.features[ends[:, None] + offsets[None, :]])
+        x = drive.features[ends[:, None] + np.arange(-seq_len + 1, 1)[None, :]]
+        served = ~slow_windows(x, radius_m, min_speed_mps)
+        ends, x = ends[served], x[served]
+        if len(ends) == 0:
+            continue
+        xs.append(x)
         k = 1.0 if scales is None else float(scales[d])
         p = radius_m * drive.rear_rad[ends]
         g = drive.gnss_m[ends]
