@@ -378,10 +378,9 @@ class OnnxCorrector:
     def correct(self, steps: np.ndarray) -> float:
         """Normalise into the bound input buffer, run once, return metres to add."""
         _check_steps(steps, self.seq_len)
-        if not steps.any():
-            return 0.0  # standing still: no correction (module docstring)
-        if too_slow(steps[None], self.sidecar)[0]:
-            return math.nan  # slower than the model serves: not applied
+        unserved = _unserved(steps, self.sidecar)
+        if unserved is not None:
+            return unserved
         self._normalise(self.sidecar.inputs(steps), out=self._input[0])
         self._session.run_with_iobinding(self._binding)
         return float(self._output[0, 0])
@@ -394,11 +393,22 @@ class OnnxCorrector:
             return np.zeros(0, dtype=np.float32)
         inputs = self._normalise(self.sidecar.inputs(x))
         y = self._session.run([OUTPUT_NAME], {INPUT_NAME: inputs})[0]
-        return _still_is_zero(x, np.asarray(y, dtype=np.float32).reshape(-1), self.sidecar)
+        return _zero_unserved(x, np.asarray(y, dtype=np.float32).reshape(-1), self.sidecar)
 
 
-def _still_is_zero(x: np.ndarray, y: np.ndarray, sidecar: Sidecar) -> np.ndarray:
-    """Zero the corrections of windows standing still or slower than the model serves."""
+def _unserved(steps: np.ndarray, sidecar: Sidecar) -> float | None:
+    """One window's output without the network: 0 standing still (module docstring), NaN
+    (not applied) slower than the model serves; None where the network decides."""
+    if not steps.any():
+        return 0.0
+    if too_slow(steps[None], sidecar)[0]:
+        return math.nan
+    return None
+
+
+def _zero_unserved(x: np.ndarray, y: np.ndarray, sidecar: Sidecar) -> np.ndarray:
+    """Zero the corrections of windows standing still or slower than the model serves (the
+    batch form of :func:`_unserved`)."""
     y[~x.reshape(len(x), -1).any(axis=1) | too_slow(x, sidecar)] = 0.0
     return y
 
@@ -705,16 +715,15 @@ class NumpyCorrector:
     def correct(self, steps: np.ndarray) -> float:
         """Metres to add for one ``[seq_len, 40]`` raw window."""
         _check_steps(steps, self.seq_len)
-        if not steps.any():
-            return 0.0
-        if too_slow(steps[None], self.sidecar)[0]:
-            return math.nan
+        unserved = _unserved(steps, self.sidecar)
+        if unserved is not None:
+            return unserved
         return float(self.net.forward(self._normalise(self.sidecar.inputs(steps))[None])[0])
 
     def correct_batch(self, x: np.ndarray) -> np.ndarray:
         """``[B, seq_len, 40]`` raw -> ``[B]`` metres."""
         y = self.net.forward(self._normalise(self.sidecar.inputs(x)))
-        return _still_is_zero(x, y.astype(np.float32), self.sidecar)
+        return _zero_unserved(x, y.astype(np.float32), self.sidecar)
 
 
 def parameter_count(
