@@ -341,6 +341,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise WhonetError(f"--seq-len must be >= 1, got {args.seq_len}")
     if args.label_seconds < 1:
         raise WhonetError(f"--label-seconds must be >= 1, got {args.label_seconds}")
+    if args.min_speed < 0:
+        raise WhonetError(f"--min-speed must be >= 0, got {args.min_speed}")
     if not 0 <= args.val_fraction < 1:
         raise WhonetError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     require_train_extra()
@@ -369,8 +371,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise WhonetError("no wheel rotation in the training seconds: cannot fit a radius")
     train_scales = drive_scales(train_drives, radius) if args.drive_scale else None
     val_scales = drive_scales(val_drives, radius) if args.drive_scale else None
-    if args.min_speed < 0:
-        raise WhonetError(f"--min-speed must be >= 0, got {args.min_speed}")
     train_set = build_training_set(
         train_drives, args.seq_len, radius, train_scales, args.target, args.min_speed
     )
