@@ -36,6 +36,7 @@ drive in turn, with the truth as its label.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import sys
@@ -43,6 +44,7 @@ import tempfile
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -82,15 +84,21 @@ COLUMNS = {  # subsets of the regressors the table also fits on alone
 BEST = "those and the 3 braking terms"
 
 
-def _terms(features: np.ndarray, radius_m: float) -> np.ndarray:
-    """label_error's simple functions of one second's 40 wheel samples (its sibling tool)."""
+@functools.cache
+def _label_error() -> ModuleType:
+    """The sibling tool ``label_error.py`` (tools/ is not a package), loaded once."""
     spec = importlib.util.spec_from_file_location(
         "label_error", Path(__file__).with_name("label_error.py")
     )
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.wheel_terms(features, radius_m)
+    return module
+
+
+def _terms(features: np.ndarray, radius_m: float) -> np.ndarray:
+    """label_error's simple functions of one second's 40 wheel samples."""
+    return _label_error().wheel_terms(features, radius_m)
 
 
 def residuals(scenario: str, seed: int, minutes: float, run: str) -> dict[str, Any]:
