@@ -56,3 +56,25 @@ def test_unknown_names_are_reported_and_a_wrong_width_is_an_error():
     assert unknown(["axle_diff_rad_s", "yaw_rate_rad_s"]) == ["yaw_rate_rad_s"]
     with pytest.raises(ValueError, match="expected 40 wheel samples"):
         extend(np.zeros((2, 41), np.float32), NAMES)
+
+
+def test_braking_terms_are_zero_under_traction_and_grow_with_deceleration():
+    speed_up = 30.0 + 2.0 * np.arange(10) * 0.1
+    f = named(second(speed_up, speed_up, speed_up, speed_up))
+    assert f["braking_rad_s2"] == f["braking_sq"] == f["braking_x_speed"] == 0.0
+    assert f["accel_abs_x_speed"] == pytest.approx(2.0 * f["speed_rad_s"], rel=1e-5)
+    slow_down = 30.0 - 4.0 * np.arange(10) * 0.1
+    f = named(second(slow_down, slow_down, slow_down, slow_down))
+    assert f["braking_rad_s2"] == pytest.approx(-4.0, rel=1e-5)
+    assert f["braking_sq"] == pytest.approx(16.0, rel=1e-5)
+    assert f["speed_rad_s"] == pytest.approx(30.0 - 4.0 * 0.45, rel=1e-5)
+    assert f["braking_x_speed"] == pytest.approx(-4.0 * f["speed_rad_s"], rel=1e-5)
+    assert f["speed_sq"] == pytest.approx(f["speed_rad_s"] ** 2, rel=1e-5)
+
+
+def test_the_turn_terms_are_the_same_either_way():
+    left, right = named(second(40.0, 42.0, 40.0, 42.0)), named(second(42.0, 40.0, 42.0, 40.0))
+    assert left["side_diff_rad_s"] == -right["side_diff_rad_s"] == pytest.approx(2.0)
+    for name in ("turn_abs_rad_s", "turn_abs_x_speed"):
+        assert left[name] == right[name] > 0.0
+    assert left["turn_abs_x_speed"] == pytest.approx(2.0 * 41.0, rel=1e-5)

@@ -401,22 +401,27 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert np.isfinite(corr.correct(np.full((5, FEATURES), 48.0, np.float32)))
 
 
-def test_whonet_train_features_and_label_seconds_are_in_the_sidecar(tmp_path, capsys):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    import json
-
+def two_short_drives(tmp_path: Path) -> list[str]:
+    """``--config`` and two 30 s straight logs, as whonet-train arguments."""
     from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
-
-    from whonetd.learn.train import main
 
     config = write_config(tmp_path / "c.toml", REFERENCE_CONFIG)
     logs = [
         write_asc(tmp_path / "a.asc", straight_drive(30, speed_mps=15.0)),
         write_asc(tmp_path / "b.asc", straight_drive(30, speed_mps=12.0)),
     ]
+    return ["--config", str(config), *map(str, logs)]
+
+
+def test_whonet_train_features_and_label_seconds_are_in_the_sidecar(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    from whonetd.learn.train import main
+
     out = tmp_path / "m.onnx"
-    argv = ["--config", str(config), "-o", str(out), *map(str, logs), "--no-progress"]
+    argv = ["-o", str(out), *two_short_drives(tmp_path), "--no-progress"]
     flags = ["--epochs", "1", "--force", "--hidden", "8", "--seq-len", "2"]
     named = ["--features", "side_diff_rad_s, axle_diff_rad_s", "--label-seconds", "3"]
     assert main([*argv, *flags, *named, "--min-speed", "1.5"]) == 0
@@ -542,3 +547,27 @@ def test_arch_paper_is_the_seed_configuration_and_reproducible(tmp_path, capsys)
     assert side["parameters"] == 8281 and len(side["min"]) == 40
     assert side["trained_on"]["label"] == "GNSS path length of the second - radius_m x rear angle"
     assert outs[0].read_bytes() == outs[1].read_bytes()  # same seed, same weights, same bytes
+
+
+def test_whonet_train_linear_fits_the_named_features_first(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    from whonetd.learn.train import main
+
+    out = tmp_path / "m.onnx"
+    argv = ["-o", str(out), *two_short_drives(tmp_path), "--no-progress"]
+    flags = ["--epochs", "0", "--force", "--hidden", "8", "--seq-len", "2", "--label-seconds", "1"]
+    named = ["--features", "speed_rad_s,speed_sq", "--linear"]
+    assert main([*argv, *flags, *named]) == 0
+    side = json.loads(out.with_suffix(".json").read_text())
+    linear = side["trained_on"]["linear"]
+    assert linear["train_mae_after_m"] <= linear["train_mae_before_m"]
+    assert side["parameters"] == parameter_count("rnn", 8, 2, FEATURES + 2, skip=True)
+    assert side["metrics"]["best_epoch"] == 0  # no epoch: the model is the linear part
+    corr = load_model(out, wheel_radius_m=0.30)
+    assert np.isfinite(corr.correct(np.full((2, FEATURES), 48.0, np.float32)))
+    capsys.readouterr()
+    assert main([*argv, *flags, "--linear", "--features", "none"]) == 2
+    assert "--linear fits the named features" in capsys.readouterr().err

@@ -27,14 +27,16 @@ from pathlib import Path
 from typing import Any
 
 from whonetd.config import packaged_config_path
-from whonetd.core.model import EXTRA_FEATURES
+from whonetd.core.features import DIFFERENCES, NAMES
 from whonetd.evaluation.evaluate import main as whonet_eval
 from whonetd.learn.train import main as whonet_train
 from whonetd.sim.routes import SCENARIOS
 
-FEATURES = ["--features", ",".join(EXTRA_FEATURES)]
+FEATURES = ["--features", ",".join(DIFFERENCES)]  # the three the rows call "named features"
+TERMS = ["--features", ",".join(NAMES)]  # and the tyre terms of the linear part
 ONE_S = ["--label-seconds", "1"]  # per-second labels, the paper's (the default before)
 FAST = ["--min-speed", "2"]  # leave the seconds near walking pace (residual_budget.py)
+LINEAR = ["--linear", *TERMS, *FAST]
 SUM5 = ["--label-seconds", "5"]  # the default, named so the rows say what they measure
 
 #: name -> (whonet-train options beyond the protocol, what the row shows)
@@ -77,6 +79,18 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "truth_features_fast": (
         ["--labels", "truth", *ONE_S, *FEATURES, *FAST],
         "true distances as labels, the named features, none below 2 m/s (their ceiling)",
+    ),
+    "gnss_sum5_linear": (
+        ["--labels", "gnss", *SUM5, *LINEAR],
+        "GNSS labels summed over 5 s, the linear part on every named feature, none below 2 m/s",
+    ),
+    "gnss_linear": (
+        ["--labels", "gnss", *ONE_S, *LINEAR],
+        "GNSS labels per second, the linear part on every named feature, none below 2 m/s",
+    ),
+    "truth_linear": (
+        ["--labels", "truth", *ONE_S, *LINEAR],
+        "true distances as labels, the linear part, none below 2 m/s (its ceiling)",
     ),
 }
 GROUPS = SCENARIOS  # the challenging six (10 s), then town, country, mixed (180 s)

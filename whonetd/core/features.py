@@ -45,13 +45,68 @@ def _side_diff(x: np.ndarray) -> np.ndarray:
     return (w[..., 1] + w[..., 3] - w[..., 0] - w[..., 2]) / 2.0
 
 
-#: Every name a sidecar's ``features`` may hold, with the function computing it.
+def _speed(x: np.ndarray) -> np.ndarray:
+    """The four wheels' mean angular speed over the second (rad/s)."""
+    return _wheels(x).mean(axis=(-2, -1))
+
+
+def _braking(x: np.ndarray) -> np.ndarray:
+    """The deceleration alone (rad/s^2, 0 or negative): braking slip is one-sided, and the
+    tyre curve makes it grow faster than the braking force."""
+    return np.minimum(_accel(x), 0.0)
+
+
+def _speed_sq(x: np.ndarray) -> np.ndarray:
+    """Speed squared: the rolling radius grows with it (centrifugal growth of the tyre)."""
+    return _speed(x) ** 2
+
+
+def _braking_sq(x: np.ndarray) -> np.ndarray:
+    """Deceleration squared: the braking slip's curvature."""
+    return _braking(x) ** 2
+
+
+def _braking_x_speed(x: np.ndarray) -> np.ndarray:
+    """Deceleration times speed: slip is a share of the speed, so its metres grow with both."""
+    return _braking(x) * _speed(x)
+
+
+def _accel_abs_x_speed(x: np.ndarray) -> np.ndarray:
+    """Size of the acceleration times speed: traction or braking slip in metres a second."""
+    return np.abs(_accel(x)) * _speed(x)
+
+
+def _turn_abs(x: np.ndarray) -> np.ndarray:
+    """Size of the side difference: a turn either way lengthens the outer wheels' path."""
+    return np.abs(_side_diff(x))
+
+
+def _turn_abs_x_speed(x: np.ndarray) -> np.ndarray:
+    """Size of the side difference times speed: cornering slip and load transfer."""
+    return _turn_abs(x) * _speed(x)
+
+
+#: Every name a sidecar's ``features`` may hold, with the function computing it. The first
+#: three are differences the raw samples hide; the rest are the nonlinear terms of the tyres'
+#: slip and radius (docs/whonet.md, "The linear part"): the radius grows with speed squared,
+#: slip with the traction or braking force and more than linearly under braking, a turn's
+#: path difference with its size at speed.
 EXTRA: Final[dict[str, Callable[[np.ndarray], np.ndarray]]] = {
     "accel_rad_s2": _accel,
     "axle_diff_rad_s": _axle_diff,
     "side_diff_rad_s": _side_diff,
+    "speed_rad_s": _speed,
+    "speed_sq": _speed_sq,
+    "braking_rad_s2": _braking,
+    "braking_sq": _braking_sq,
+    "braking_x_speed": _braking_x_speed,
+    "accel_abs_x_speed": _accel_abs_x_speed,
+    "turn_abs_rad_s": _turn_abs,
+    "turn_abs_x_speed": _turn_abs_x_speed,
 }
 NAMES: Final[tuple[str, ...]] = tuple(EXTRA)
+#: The differences alone (the ``--features`` the variants table calls "the named features").
+DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 
 
 def unknown(names: Sequence[str]) -> list[str]:

@@ -612,9 +612,13 @@ class NumpyNet(ABC):
         """``x [B, T, F]`` -> last hidden state ``[B, H]``."""
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        """``x [B, T, F]`` normalised -> ``[B]`` metres (the linear head on the last state)."""
-        h = self.hidden(np.asarray(x, dtype=np.float64))
-        return h @ self.w["head.weight"].T[:, 0] + self.w["head.bias"][0]
+        """``x [B, T, F]`` normalised -> ``[B]`` metres (the linear head on the last state,
+        plus the linear skip on the last step's inputs where the weights have one)."""
+        x = np.asarray(x, dtype=np.float64)
+        out = self.hidden(x) @ self.w["head.weight"].T[:, 0] + self.w["head.bias"][0]
+        if "skip.weight" in self.w:
+            out = out + x[:, -1] @ self.w["skip.weight"][0]
+        return out
 
 
 class NumpyRnn(NumpyNet):
@@ -727,17 +731,22 @@ class NumpyCorrector:
 
 
 def parameter_count(
-    architecture: str, hidden_units: int, seq_len: int = 1, inputs: int = FEATURES
+    architecture: str,
+    hidden_units: int,
+    seq_len: int = 1,
+    inputs: int = FEATURES,
+    skip: bool = False,
 ) -> int:
     """Trainable parameters as torch counts them (two bias vectors per recurrent gate).
 
     Keras' Table 2 counts one bias per gate (``reset_after=False`` GRU), so for the recurrent
     nets torch has ``gates * hidden_units`` more: RNN 1 gate, GRU 3, LSTM 4; IDNN (a
     ``seq_len*40``-input MLP) has none extra and matches Table 2 at ``seq_len = 1``.
-    ``inputs`` per step: 40, plus the sidecar's named features.
+    ``inputs`` per step: 40, plus the sidecar's named features; ``skip``: the linear skip's
+    one weight per input.
     """
     h = hidden_units
-    head = h + 1
+    head = h + 1 + (inputs if skip else 0)
     gates = {"rnn": 1, "gru": 3, "lstm": 4}
     if architecture in gates:
         return gates[architecture] * (inputs * h + h * h + 2 * h) + head

@@ -38,7 +38,8 @@ def _reorder(w: np.ndarray, order: Sequence[int]) -> np.ndarray:
 def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len: int) -> bytes:
     """Self-contained ONNX: float32 ``wheels [batch, seq_len, F]`` -> ``correction [batch, 1]``.
 
-    F, the inputs per step (40 wheel samples and any named features), is the weights' own.
+    F, the inputs per step (40 wheel samples and any named features), is the weights' own;
+    a ``skip.weight`` adds its linear term of the last step's inputs to the head.
     """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -97,14 +98,24 @@ def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len:
         nodes.append(
             helper.make_node("Squeeze", ["h_last", init("axis0", np.array([0], np.int64))], ["h"])
         )
+    head_out = OUTPUT_NAME if "skip.weight" not in w else "head"
     nodes.append(
         helper.make_node(
             "Gemm",
             ["h", init("head_W", w["head.weight"]), init("head_B", w["head.bias"])],
-            [OUTPUT_NAME],
+            [head_out],
             transB=1,
         )
     )
+    if "skip.weight" in w:  # the linear part on the last step's inputs, added to the head
+        last = init("last_step", np.array([seq_len - 1], np.int64))
+        nodes.append(helper.make_node("Gather", [INPUT_NAME, last], ["last3"], axis=1))
+        axis1 = init("axis1", np.array([1], np.int64))
+        nodes.append(helper.make_node("Squeeze", ["last3", axis1], ["last"]))
+        nodes.append(
+            helper.make_node("MatMul", ["last", init("skip_W", w["skip.weight"].T)], ["lin"])
+        )
+        nodes.append(helper.make_node("Add", ["head", "lin"], [OUTPUT_NAME]))
     graph = helper.make_graph(
         nodes,
         f"whonet_{architecture}",

@@ -8,6 +8,8 @@ from typing import Final
 
 import numpy as np
 
+from whonetd.learn.linear import LinearFit
+
 LEARNING_RATE: Final = 0.0007  # Adamax, Table 3
 BATCH_SIZE: Final = 128  # Table 3
 DROPOUT: Final = 0.05  # Table 3
@@ -44,12 +46,16 @@ def train_model(
     progress: bool = True,
     train_groups: np.ndarray | None = None,
     val_groups: np.ndarray | None = None,
+    linear: LinearFit | None = None,
 ) -> TrainResult:
     """Adamax on MAE over normalised windows ``[M, seq_len, F]``; early stop on val MAE.
 
     With ``train_groups`` (``(G, K)`` window indices, :func:`whonetd.learn.windows.label_groups`)
     the loss is on each group's summed output against its summed label, and so is the
     validation score with ``val_groups``; the MAEs reported are per group then.
+    With ``linear`` the network has that fit as a frozen skip and starts from it alone (head
+    weights zero, its bias the fit's): epoch 0 is the linear part, and an epoch is kept only
+    where the network's addition to it scores better.
     Deterministic for a seed: seeded init and shuffling, deterministic algorithms, one thread.
     Returns the weights of the epoch with the best validation MAE (training MAE without val).
     """
@@ -62,8 +68,21 @@ def train_model(
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(1)
     seq_len = x_train.shape[1]
-    net = WhoNet(architecture, hidden_units, seq_len, dropout, inputs=x_train.shape[-1])
-    opt = torch.optim.Adamax(net.parameters(), lr=learning_rate)
+    net = WhoNet(
+        architecture,
+        hidden_units,
+        seq_len,
+        dropout,
+        inputs=x_train.shape[-1],
+        skip=linear is not None,
+    )
+    if linear is not None and net.skip is not None:
+        with torch.no_grad():
+            net.skip.weight.copy_(torch.from_numpy(linear.weight.reshape(1, -1)))
+            net.head.weight.zero_()
+            net.head.bias.fill_(linear.bias)
+        net.skip.weight.requires_grad_(False)
+    opt = torch.optim.Adamax([p for p in net.parameters() if p.requires_grad], lr=learning_rate)
     xt = torch.from_numpy(np.ascontiguousarray(x_train, dtype=np.float32))
     yt = torch.from_numpy(np.ascontiguousarray(y_train, dtype=np.float32)).reshape(-1, 1)
     has_val = x_val is not None and y_val is not None and len(x_val) > 0
@@ -99,6 +118,12 @@ def train_model(
         return value
 
     best = math.inf
+    if linear is not None:  # the linear part alone is the score to beat
+        best = (
+            mae(xv, yv, vg)
+            if xv is not None and yv is not None and vg is not None
+            else mae(xt, yt, tg)
+        )
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     best_epoch = 0
     history: list[tuple[float, float | None]] = []

@@ -3,7 +3,9 @@
 One recurrent layer (``nn.RNN`` tanh, ``nn.GRU`` or ``nn.LSTM``) or, for the IDNN, one tanh
 layer on the flattened ``seq_len*40`` window; dropout 0.05 on the hidden output; a linear
 head to one output (metres, linear as in contract section 6, not the paper's sigmoid).
-Parameter names match :class:`whonetd.core.model.NumpyNet` (``rnn.*``, ``hidden.*``, ``head.*``).
+With ``skip``, a linear term of the last step's inputs is added to the head (the linear
+part, :mod:`whonetd.learn.linear`). Parameter names match
+:class:`whonetd.core.model.NumpyNet` (``rnn.*``, ``hidden.*``, ``head.*``, ``skip.*``).
 """
 
 from __future__ import annotations
@@ -39,8 +41,10 @@ class WhoNet(nn.Module):
         seq_len: int = 2,
         dropout: float = DEFAULT_DROPOUT,
         inputs: int = FEATURES,
+        skip: bool = False,
     ) -> None:
-        """Build one hidden layer of ``hidden_units`` on ``inputs`` per step, and the head."""
+        """Build one hidden layer of ``hidden_units`` on ``inputs`` per step, the head, and
+        with ``skip`` a bias-free linear term of the last step's inputs."""
         super().__init__()
         if architecture not in ARCHITECTURES:
             raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {architecture!r}")
@@ -57,19 +61,23 @@ class WhoNet(nn.Module):
             self.rnn = _RECURRENT[architecture](inputs, hidden_units, batch_first=True)
         self.dropout = nn.Dropout(dropout)
         self.head = nn.Linear(hidden_units, 1)
+        self.skip = nn.Linear(inputs, 1, bias=False) if skip else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The last step's hidden state through dropout and the head."""
+        """The last step's hidden state through dropout and the head, plus the skip."""
         if self.architecture == "idnn":
             h = torch.tanh(self.hidden(x.reshape(x.shape[0], -1)))
         else:
             out, _ = self.rnn(x)
             h = out[:, -1]
-        return self.head(self.dropout(h))
+        out = self.head(self.dropout(h))
+        if self.skip is not None:
+            out = out + self.skip(x[:, -1])
+        return out
 
     def parameter_count(self) -> int:
-        """Trainable parameters as torch counts them."""
-        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+        """Parameters as torch counts them, the fitted (frozen) skip included."""
+        return sum(p.numel() for p in self.parameters())
 
     def numpy_weights(self) -> dict[str, np.ndarray]:
         """The weights as float32 numpy arrays under their torch names."""

@@ -44,6 +44,7 @@ from whonetd.learn.labels import (
     drive_scales,
     fit_radius,
 )
+from whonetd.learn.linear import fit_linear
 from whonetd.learn.loop import HIDDEN_UNITS, train_model
 from whonetd.learn.parallel import map_logs
 from whonetd.learn.windows import (
@@ -188,6 +189,14 @@ def _parser() -> argparse.ArgumentParser:
         help="train and correct only windows whose every wheel sample is at least this fast "
         f"({MIN_SPEED_MPS:g}: all): near walking pace the sensors, not the tyres, make the error",
     )
+    p.add_argument(
+        "--linear",
+        action=argparse.BooleanOptionalAction,
+        default=LINEAR,
+        help="fit the labels' linear part on the named features by least squares first, and "
+        "train the network on what it leaves, as its skip "
+        f'({"on" if LINEAR else "off"}; needs --features; docs/whonet.md, "The linear part")',
+    )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
         "--seq-len", type=int, default=SEQ_LEN, help=f"seconds per input window ({SEQ_LEN})"
@@ -234,6 +243,8 @@ LABEL_SOURCES: Final = ("rts", "gnss", "truth")
 LABEL_SECONDS: Final = 5
 #: ``--min-speed`` when not given (docs/whonet.md, "What the residual is made of").
 MIN_SPEED_MPS: Final = 0.0
+#: ``--linear`` when not given (docs/whonet.md, "The linear part").
+LINEAR: Final = False
 #: ``--features`` when not given (docs/whonet.md measures each choice).
 DEFAULT_FEATURES: Final[tuple[str, ...]] = ()
 
@@ -354,6 +365,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
         args.target, args.labels, args.drive_scale = "physics", "gnss", False
         args.features, args.label_seconds, args.min_speed = (), 1, 0.0
+        args.linear = False
+    if args.linear and not args.features:
+        raise WhonetError("--linear fits the named features: give --features, or --no-linear")
     drives = _read_drives(
         args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
@@ -384,8 +398,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     def groups(data: TrainingSet) -> np.ndarray | None:
         return None if args.label_seconds == 1 else label_groups(data, args.label_seconds)
 
+    x_train = normalise(extend(train_set.x, args.features), lo, hi)
+    linear = fit_linear(x_train, train_set.y, groups(train_set)) if args.linear else None
     result = train_model(
-        normalise(extend(train_set.x, args.features), lo, hi),
+        x_train,
         train_set.y,
         normalise(extend(val_set.x, args.features), lo, hi) if len(val_set.y) else None,
         val_set.y if len(val_set.y) else None,
@@ -397,6 +413,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         progress=progress,
         train_groups=groups(train_set),
         val_groups=groups(val_set) if len(val_set.y) else None,
+        linear=linear,
     )
     out: Path = args.output
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -409,6 +426,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "labels": args.labels,
         "label_seconds": args.label_seconds,
     }
+    if linear is not None:
+        trained_on["linear"] = {
+            "train_mae_before_m": round(linear.mae_before_m, 5),
+            "train_mae_after_m": round(linear.mae_after_m, 5),
+        }
     if train_scales is not None:
         trained_on["drive_scale_range"] = [
             round(float(train_scales.min()), 5),

@@ -1,0 +1,60 @@
+"""The linear part of the learned correction: a ridge fit of the labels on the named features.
+
+Labels from GNSS are noisy (about 5 cm a second) beside the residual they teach (about 3 cm),
+and a network trained on them by MAE learns little of it. The part of the residual that
+the tyres' slip and radius make is close to linear in a few terms of the last second's
+wheel speeds (:mod:`whonetd.core.features`), and least squares averages the label noise out
+in one solve. The network then starts from this fit and learns only what it leaves
+(:func:`whonetd.learn.loop.train_model`); the fit is its linear skip (docs/whonet.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from whonetd.core.layout import FEATURES
+
+RIDGE: Final = 1e-3  # penalty per training row on standardised columns: barely more than none
+
+
+@dataclass(frozen=True)
+class LinearFit:
+    """``y = weight . x_last + bias`` on the normalised inputs of a window's last step."""
+
+    weight: np.ndarray  # (F,) float32: zeros on the 40 wheel samples, fitted on the names
+    bias: float
+    mae_before_m: float  # the training labels' mean absolute, per group
+    mae_after_m: float  # what the fit leaves of it
+
+
+def fit_linear(
+    x: np.ndarray, y: np.ndarray, groups: np.ndarray | None = None, ridge: float = RIDGE
+) -> LinearFit:
+    """Ridge fit of ``y`` on the named features of the last step of normalised windows
+    ``x [M, seq_len, F]`` (F > 40); with ``groups`` (``(G, K)`` window indices) the summed
+    label of each group on its summed features, as the network is trained."""
+    if x.ndim != 3 or x.shape[2] <= FEATURES:
+        raise ValueError(f"a linear part needs named features after the 40 samples, got {x.shape}")
+    last = np.asarray(x[:, -1, FEATURES:], dtype=np.float64)
+    target = np.asarray(y, dtype=np.float64)
+    count = 1
+    if groups is not None:
+        last, target, count = last[groups].sum(axis=1), target[groups].sum(axis=1), groups.shape[1]
+    mean, spread = last.mean(axis=0), last.std(axis=0)
+    used = spread > 0
+    z = (last[:, used] - mean[used]) / spread[used]
+    gram = z.T @ z + ridge * len(z) * np.eye(z.shape[1])
+    coef = np.linalg.solve(gram, z.T @ (target - target.mean()))
+    weight = np.zeros(x.shape[2], dtype=np.float64)
+    weight[FEATURES:][used] = coef / spread[used]
+    bias = (target.mean() - weight[FEATURES:] @ mean) / count
+    left = target - last @ weight[FEATURES:] - bias * count
+    return LinearFit(
+        weight=weight.astype(np.float32),
+        bias=float(bias),
+        mae_before_m=float(np.mean(np.abs(target))),
+        mae_after_m=float(np.mean(np.abs(left))),
+    )
