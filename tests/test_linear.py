@@ -97,3 +97,16 @@ def test_training_starts_from_the_linear_part_and_keeps_it_unless_beaten():
     trained = train(epochs=3, progress=False)
     np.testing.assert_array_equal(trained.weights["skip.weight"][0], fit.weight)  # frozen
     assert trained.val_mae_m <= result.val_mae_m + 1e-6  # an epoch is kept only if better
+
+
+def test_the_fit_leaves_out_the_windows_it_is_told_to():
+    x = windows(4_000, seed=6)
+    y = x[:, -1, FEATURES:] @ np.array([0.03, 0.01, -0.02])
+    slow = np.zeros(4_000, dtype=bool)
+    slow[::4] = True
+    y[slow] += 5.0  # walking-pace seconds: large, and nothing the named features explain
+    fit = fit_linear(x, y, fit_on=~slow, ridge=0.0)
+    np.testing.assert_allclose(fit.weight[FEATURES:], [0.03, 0.01, -0.02], atol=1e-6)
+    groups = np.arange(4_000).reshape(-1, 4)  # every group holds one slow window
+    with pytest.raises(ValueError, match="no window to fit"):
+        fit_linear(x, y, groups, fit_on=~slow)

@@ -36,7 +36,7 @@ FEATURES = ["--features", ",".join(DIFFERENCES)]  # the three the rows call "nam
 TERMS = ["--features", ",".join(NAMES)]  # and the tyre terms of the linear part
 ONE_S = ["--label-seconds", "1"]  # per-second labels, the paper's (the default before)
 FAST = ["--min-speed", "2"]  # leave the seconds near walking pace (residual_budget.py)
-LINEAR = ["--linear", *TERMS, *FAST]
+LINEAR = ["--linear", *TERMS]
 SUM5 = ["--label-seconds", "5"]  # the default, named so the rows say what they measure
 
 #: name -> (whonet-train options beyond the protocol, what the row shows)
@@ -82,14 +82,19 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     ),
     "gnss_sum5_linear": (
         ["--labels", "gnss", *SUM5, *LINEAR],
-        "GNSS labels summed over 5 s, the linear part on every named feature, none below 2 m/s",
+        "GNSS labels summed over 5 s, the linear part on every named feature (fitted at 2 m/s "
+        "and up), the network on every window",
     ),
-    "gnss_linear": (
-        ["--labels", "gnss", *ONE_S, *LINEAR],
-        "GNSS labels per second, the linear part on every named feature, none below 2 m/s",
+    "gnss_sum5_linear_fast": (
+        ["--labels", "gnss", *SUM5, *LINEAR, *FAST],
+        "the same, none below 2 m/s",
+    ),
+    "gnss_sum5_linear_only": (
+        ["--labels", "gnss", *SUM5, *LINEAR, *FAST, "--epochs", "0"],
+        "the same, the linear part alone (no epoch of the network)",
     ),
     "truth_linear": (
-        ["--labels", "truth", *ONE_S, *LINEAR],
+        ["--labels", "truth", *ONE_S, *LINEAR, *FAST],
         "true distances as labels, the linear part, none below 2 m/s (its ceiling)",
     ),
 }
@@ -116,9 +121,10 @@ def measure(name: str, corpus: Path, out: Path, args: argparse.Namespace) -> dic
     options, _ = VARIANTS[name]
     model = out / name / "whonet.onnx"
     config = str(args.config)
-    train = ["--config", config, "-o", str(model), "--force", "--no-progress", *options]
+    train = ["--config", config, "-o", str(model), "--force", "--no-progress"]
     train += ["--epochs", str(args.epochs), "--patience", str(args.patience), "--seed", "0"]
     train += ["--workers", str(args.jobs), "--manifest", str(corpus / "manifest.json")]
+    train += options  # last, so that a variant may override the protocol (--epochs 0)
     run_quiet(whonet_train, [*train, *split(corpus, "train")])
     report = out / name / "eval"
     evaluate = ["--config", config, "--model", str(model), "--out", str(report)]

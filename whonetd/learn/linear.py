@@ -31,18 +31,30 @@ class LinearFit:
 
 
 def fit_linear(
-    x: np.ndarray, y: np.ndarray, groups: np.ndarray | None = None, ridge: float = RIDGE
+    x: np.ndarray,
+    y: np.ndarray,
+    groups: np.ndarray | None = None,
+    fit_on: np.ndarray | None = None,
+    ridge: float = RIDGE,
 ) -> LinearFit:
     """Ridge fit of ``y`` on the named features of the last step of normalised windows
     ``x [M, seq_len, F]`` (F > 40); with ``groups`` (``(G, K)`` window indices) the summed
-    label of each group on its summed features, as the network is trained."""
+    label of each group on its summed features, as the network is trained. ``fit_on``
+    (``[M]`` bool) keeps the windows to fit on (a group only where all of its are kept): the
+    seconds near walking pace, where the sensors and not the tyres make the error, are
+    heavy-tailed and would spoil the fit of the rest; the network learns them."""
     if x.ndim != 3 or x.shape[2] <= FEATURES:
         raise ValueError(f"a linear part needs named features after the 40 samples, got {x.shape}")
     last = np.asarray(x[:, -1, FEATURES:], dtype=np.float64)
     target = np.asarray(y, dtype=np.float64)
+    keep = np.ones(len(x), dtype=bool) if fit_on is None else np.asarray(fit_on, dtype=bool)
     count = 1
     if groups is not None:
         last, target, count = last[groups].sum(axis=1), target[groups].sum(axis=1), groups.shape[1]
+        keep = keep[groups].all(axis=1)
+    if not keep.any():
+        raise ValueError("no window to fit the linear part on")
+    last, target = last[keep], target[keep]
     mean, spread = last.mean(axis=0), last.std(axis=0)
     used = spread > 0
     z = (last[:, used] - mean[used]) / spread[used]

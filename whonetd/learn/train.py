@@ -32,6 +32,7 @@ from whonetd.core.model import (
     BatchCorrector,
     Sidecar,
     sidecar_path,
+    slow_windows,
 )
 from whonetd.errors import WhonetError
 from whonetd.learn import cluster, holdout
@@ -197,6 +198,14 @@ def _parser() -> argparse.ArgumentParser:
         "train the network on what it leaves, as its skip "
         f'({"on" if LINEAR else "off"}; needs --features; docs/whonet.md, "The linear part")',
     )
+    p.add_argument(
+        "--linear-min-speed",
+        type=float,
+        default=LINEAR_MIN_SPEED_MPS,
+        metavar="M/S",
+        help="fit the linear part only on windows whose every wheel sample is at least this "
+        f"fast ({LINEAR_MIN_SPEED_MPS:g}); the network serves the slower ones",
+    )
     p.add_argument("--hidden", type=int, default=HIDDEN_UNITS, help="hidden units (72)")
     p.add_argument(
         "--seq-len", type=int, default=SEQ_LEN, help=f"seconds per input window ({SEQ_LEN})"
@@ -245,6 +254,9 @@ LABEL_SECONDS: Final = 5
 MIN_SPEED_MPS: Final = 0.0
 #: ``--linear`` when not given (docs/whonet.md, "The linear part").
 LINEAR: Final = False
+#: ``--linear-min-speed`` when not given: a 48-tooth sensor on a 0.3 m wheel gives fewer than one
+#: edge per 20 ms frame below it (tools/residual_budget.py).
+LINEAR_MIN_SPEED_MPS: Final = 2.0
 #: ``--features`` when not given (docs/whonet.md measures each choice).
 DEFAULT_FEATURES: Final[tuple[str, ...]] = ()
 
@@ -354,6 +366,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise WhonetError(f"--label-seconds must be >= 1, got {args.label_seconds}")
     if args.min_speed < 0:
         raise WhonetError(f"--min-speed must be >= 0, got {args.min_speed}")
+    if args.linear_min_speed < 0:
+        raise WhonetError(f"--linear-min-speed must be >= 0, got {args.linear_min_speed}")
     if not 0 <= args.val_fraction < 1:
         raise WhonetError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     require_train_extra()
@@ -399,7 +413,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         return None if args.label_seconds == 1 else label_groups(data, args.label_seconds)
 
     x_train = normalise(extend(train_set.x, args.features), lo, hi)
-    linear = fit_linear(x_train, train_set.y, groups(train_set)) if args.linear else None
+    linear = None
+    if args.linear:
+        fast = ~slow_windows(train_set.x, radius, args.linear_min_speed)
+        if not fast.any():
+            raise WhonetError(
+                f"--linear: no training window at or above --linear-min-speed "
+                f"{args.linear_min_speed:g} m/s"
+            )
+        linear = fit_linear(x_train, train_set.y, groups(train_set), fast)
     result = train_model(
         x_train,
         train_set.y,
