@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from whonetd.core.features import NAMES
 from whonetd.core.geodesy import WGS84
 from whonetd.core.layout import FEATURES
 from whonetd.core.model import NUMPY_NETS, parameter_count
@@ -390,7 +391,10 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert main([*argv, *flags]) == 0
     assert "whonet-train: wrote" in capsys.readouterr().err
     side = json.loads(out.with_suffix(".json").read_text())
-    assert side["parameters"] == 8281 and side["seq_len"] == 5 and side["architecture"] == "rnn"
+    assert side["features"] == list(NAMES) and "linear" in side["trained_on"]  # the defaults
+    width = FEATURES + len(NAMES)
+    assert side["parameters"] == parameter_count("rnn", 72, 5, width, skip=True)
+    assert side["seq_len"] == 5 and side["architecture"] == "rnn"
     assert side["radius_m"] == pytest.approx(0.31, rel=2e-3)  # wheels say v/0.31, GNSS says v
     assert side["trained_on"]["what"] == "two straight drives"
     assert side["trained_on"]["drives"] + side["trained_on"]["validation"]["drives"] == 2
@@ -430,7 +434,7 @@ def test_whonet_train_features_and_label_seconds_are_in_the_sidecar(tmp_path, ca
     assert side["min_speed_mps"] == 1.5
     assert side["features"] == ["side_diff_rad_s", "axle_diff_rad_s"]
     assert len(side["min"]) == len(side["max"]) == FEATURES + 2
-    assert side["parameters"] == parameter_count("rnn", 8, 2, FEATURES + 2)
+    assert side["parameters"] == parameter_count("rnn", 8, 2, FEATURES + 2, skip=True)
     corr = load_model(out, wheel_radius_m=0.30)
     assert np.isfinite(corr.correct(np.full((2, FEATURES), 48.0, np.float32)))
     capsys.readouterr()
@@ -478,6 +482,7 @@ def _gated_run(tmp_path: Path, *flags: str, urls: bool = False) -> tuple[int, Pa
             logs[i] = url
     out = tmp_path / "out" / "m.onnx"
     argv = ["--config", str(config), "-o", str(out), *logs, "--epochs", "0"]
+    argv += ["--features", "none"]  # an untrained net alone, not the linear part's fit
     argv += ["--val-fraction", "0.5", "--holdout-warmup", "20", "--holdout-outage", "20"]
     status = main([*argv, "--no-progress", *flags])
     return status, out

@@ -58,7 +58,7 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     ),
     "gnss_sum5": (
         ["--labels", "gnss", *SUM5],
-        "GNSS labels summed over 5 s (--label-seconds 5; the default)",
+        "GNSS labels summed over 5 s (--label-seconds 5; the default before the linear part)",
     ),
     "gnss_sum5_features": (
         ["--labels", "gnss", *SUM5, *FEATURES],
@@ -124,6 +124,7 @@ def measure(name: str, corpus: Path, out: Path, args: argparse.Namespace) -> dic
     train = ["--config", config, "-o", str(model), "--force", "--no-progress"]
     train += ["--epochs", str(args.epochs), "--patience", str(args.patience), "--seed", "0"]
     train += ["--workers", str(args.jobs), "--manifest", str(corpus / "manifest.json")]
+    train += ["--features", "none", "--no-linear"]  # what the rows without them measured
     train += options  # last, so that a variant may override the protocol (--epochs 0)
     run_quiet(whonet_train, [*train, *split(corpus, "train")])
     report = out / name / "eval"

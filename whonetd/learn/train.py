@@ -23,6 +23,7 @@ from typing import Any, Final
 import numpy as np
 
 from whonetd.core import car
+from whonetd.core.features import NAMES as FEATURE_NAMES
 from whonetd.core.features import extend, unknown
 from whonetd.core.layout import BINS_PER_SECOND, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
@@ -193,10 +194,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--linear",
         action=argparse.BooleanOptionalAction,
-        default=LINEAR,
+        default=None,
         help="fit the labels' linear part on the named features by least squares first, and "
-        "train the network on what it leaves, as its skip "
-        f'({"on" if LINEAR else "off"}; needs --features; docs/whonet.md, "The linear part")',
+        "train the network on what it leaves, as its skip (on where --features names any; "
+        'docs/whonet.md, "The linear part")',
     )
     p.add_argument(
         "--linear-min-speed",
@@ -252,13 +253,12 @@ LABEL_SOURCES: Final = ("rts", "gnss", "truth")
 LABEL_SECONDS: Final = 5
 #: ``--min-speed`` when not given (docs/whonet.md, "What the residual is made of").
 MIN_SPEED_MPS: Final = 0.0
-#: ``--linear`` when not given (docs/whonet.md, "The linear part").
-LINEAR: Final = False
 #: ``--linear-min-speed`` when not given: a 48-tooth sensor on a 0.3 m wheel gives fewer than one
 #: edge per 20 ms frame below it (tools/residual_budget.py).
 LINEAR_MIN_SPEED_MPS: Final = 2.0
-#: ``--features`` when not given (docs/whonet.md measures each choice).
-DEFAULT_FEATURES: Final[tuple[str, ...]] = ()
+#: ``--features`` when not given: every name, the terms of the linear part (docs/whonet.md, "The
+#: linear part", measures each choice).
+DEFAULT_FEATURES: Final[tuple[str, ...]] = FEATURE_NAMES
 
 
 def _feature_names(text: str) -> tuple[str, ...]:
@@ -382,6 +382,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.linear = False
     if args.linear and not args.features:
         raise WhonetError("--linear fits the named features: give --features, or --no-linear")
+    if args.linear is None:
+        args.linear = bool(args.features)
     drives = _read_drives(
         args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
