@@ -336,8 +336,10 @@ SHIPPED = Path(__file__).resolve().parents[1] / "whonetd" / "data" / "models" / 
 def test_shipped_model_loads_and_corrects():
     corr = load_model(SHIPPED, wheel_radius_m=0.30)
     side = json.loads(SHIPPED.with_suffix(".json").read_text())
+    width = FEATURES + len(side["features"])
+    skip = "linear" in side["trained_on"]  # the linear part, fitted before the network
     assert side["parameters"] == parameter_count(
-        side["architecture"], side["hidden_units"], side["seq_len"]
+        side["architecture"], side["hidden_units"], side["seq_len"], width, skip=skip
     )
     assert SHIPPED.stat().st_size < 200_000
     steps = np.full((corr.seq_len, FEATURES), 30.0, np.float32)
