@@ -63,13 +63,17 @@ def test_linear_fit_is_made_on_the_other_drives(budget: ModuleType) -> None:
     for d, left in zip(drives, budget.linear_fit(drives, "noisy"), strict=True):
         assert 0.07 < float(np.std(left)) < 0.13
         assert float(np.std(left)) < 0.2 * float(np.std(d["parts"]["noisy"]))
+    for d, left in zip(drives, budget.linear_fit(drives, "lin", label="noisy"), strict=True):
+        assert np.max(np.abs(left)) < 0.05 * np.max(np.abs(d["parts"]["lin"]))  # noise averaged
 
 
 def test_one_drive_without_texture_and_sensors_has_a_smaller_residual(budget: ModuleType) -> None:
     """Through the trainer's own path: ideal sensors and no texture slip leave less to learn
     (0.012 m against 0.026 m a second on this drive)."""
     runs = {run: budget.residuals("town", 2, 2.0, run) for run in ("all", "texture+sensors")}
-    key, res, feats = budget._align(runs)
-    assert len(key) > 90 and feats.shape == (len(key), 40)
+    key, res, feats, gnss = budget._align(runs)
+    assert len(key) > 90 and feats.shape == (len(key), 40) and gnss.shape == key.shape
+    label_error = float(np.mean(np.abs(gnss - res["all"])))
+    assert 0.01 < label_error < 0.1  # GNSS labels: a few centimetres a second off the truth
     tyres_alone = float(np.mean(np.abs(res["texture+sensors"])))
     assert tyres_alone < 0.8 * float(np.mean(np.abs(res["all"])))

@@ -82,6 +82,8 @@ COLUMNS = {  # subsets of the regressors the table also fits on alone
     "those and the 3 braking terms": np.r_[_TERMS : _TERMS + 10, _BRAKING],
 }
 BEST = "those and the 3 braking terms"
+PARTS = ("all", "texture", "dropout", "without dropout", "deterministic")  # fitted on themselves
+GNSS_ROW = f"fit all, fast windows, {BEST}, GNSS labels"
 
 
 @functools.cache
@@ -110,12 +112,15 @@ def residuals(scenario: str, seed: int, minutes: float, run: str) -> dict[str, A
         asc, _ = write_drive(drive, Path(tmp) / f"{scenario}_{seed}.asc")
         seconds = log_seconds(asc, config)
         truth = labelled_drive(asc, seconds, config, "truth")
+        gnss = labelled_drive(asc, seconds, config, "gnss")
     scale = float(drive_scales([truth], radius)[0])
-    keep = truth.usable
+    keep = truth.usable  # within the GNSS label's usable seconds (labelled_drive)
     residual = truth.gnss_m - radius * scale * truth.rear_rad
+    gnss_scale = float(drive_scales([gnss], radius)[0])
     return {
         "key": np.round(np.asarray(seconds.t_end, dtype=np.float64)[keep] * 10).astype(np.int64),
         "residual": residual[keep],
+        "gnss_residual": (gnss.gnss_m - radius * gnss_scale * gnss.rear_rad)[keep],
         "features": truth.features[keep].astype(np.float64),
         "scale": scale,
     }
@@ -126,8 +131,11 @@ def _job(args: tuple[str, int, float, str]) -> tuple[tuple[str, int, str], dict[
     return (scenario, seed, run), residuals(scenario, seed, minutes, run)
 
 
-def _align(runs: dict[str, dict[str, Any]]) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
-    """The seconds every run labelled: keys, each run's residual, the all-effects samples."""
+def _align(
+    runs: dict[str, dict[str, Any]],
+) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """The seconds every run labelled: keys, each run's residual, the all-effects samples
+    and the all-effects residual as GNSS labels tell it."""
     common = runs["all"]["key"]
     for r in runs.values():
         common = np.intersect1d(common, r["key"])
@@ -135,8 +143,8 @@ def _align(runs: dict[str, dict[str, Any]]) -> tuple[np.ndarray, dict[str, np.nd
     for name, r in runs.items():
         idx = np.searchsorted(r["key"], common)
         out[name] = r["residual"][idx]
-    feats = runs["all"]["features"][np.searchsorted(runs["all"]["key"], common)]
-    return common, out, feats
+    idx = np.searchsorted(runs["all"]["key"], common)
+    return common, out, runs["all"]["features"][idx], runs["all"]["gnss_residual"][idx]
 
 
 def crse(key: np.ndarray, residual: np.ndarray) -> np.ndarray:
@@ -182,10 +190,12 @@ def linear_fit(
     part: str,
     min_speed_mps: float = 0.0,
     columns: np.ndarray | None = None,
+    label: str | None = None,
 ) -> list[np.ndarray]:
     """Each drive's ``part`` less the ridge fit made on the other drives, on the seconds
     with a window whose every wheel sample is at least ``min_speed_mps`` (the rest kept),
-    on ``columns`` of the regressors (all by default)."""
+    on ``columns`` of the regressors (all by default), fitted to ``label`` (another part,
+    as a trainer would see it) instead of ``part`` itself where given."""
 
     def rows(d: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         fast = d["slowest"] >= min_speed_mps
@@ -194,7 +204,8 @@ def linear_fit(
 
     out = []
     for i, d in enumerate(drives):
-        others = [(*rows(o), o["parts"][part]) for j, o in enumerate(drives) if j != i]
+        fit_to = label or part
+        others = [(*rows(o), o["parts"][fit_to]) for j, o in enumerate(drives) if j != i]
         x = np.vstack([xo for xo, _, _ in others])
         y = np.concatenate([po[io] for _, io, po in others])
         mu, sd = x.mean(axis=0), x.std(axis=0)
@@ -230,9 +241,9 @@ def budget(
     drives = []
     for sc in SCENARIOS:
         for sd in seeds:
-            key, res, feats = _align({run: done[(sc, sd, run)] for run in RUNS})
+            key, res, feats, gnss = _align({run: done[(sc, sd, run)] for run in RUNS})
             x, ok, slowest = windows(key, feats, radius)
-            drive = {"name": f"{sc}_{sd}", "scenario": sc, "key": key, "res": res}
+            drive = {"name": f"{sc}_{sd}", "scenario": sc, "key": key, "res": res, "gnss": gnss}
             drives.append({**drive, "x": x, "ok": ok, "slowest": slowest})
     rows: dict[str, dict[str, float]] = {}
     for run in RUNS:
@@ -250,14 +261,17 @@ def budget(
             "dropout": d["res"]["all"] - d["res"]["dropout"],
             "without dropout": d["res"]["dropout"],
             "deterministic": d["res"]["texture+sensors"],
+            "gnss": d["gnss"],
         }
-    for part in drives[0]["parts"]:
+    for part in PARTS:
         rows[f"fit {part}"] = _row(drives, linear_fit(drives, part))
         rows[f"fit {part} before"] = _row(drives, [d["parts"][part] for d in drives])
     rows["fit all, fast windows"] = _row(drives, linear_fit(drives, "all", FAST_MPS))
     fits = {name: linear_fit(drives, "all", FAST_MPS, cols) for name, cols in COLUMNS.items()}
     for name, fit in fits.items():
         rows[f"fit all, fast windows, {name}"] = _row(drives, fit)
+    gnss_fit = linear_fit(drives, "all", FAST_MPS, COLUMNS[BEST], label="gnss")
+    rows[GNSS_ROW] = _row(drives, gnss_fit)
     slow = np.concatenate([d["slowest"] < FAST_MPS for d in drives])
     base = rows["run all"]["crse_180_m"]
     for row in rows.values():
@@ -270,10 +284,14 @@ def budget(
         best = _row(
             sel, [f for d, f in zip(drives, fits[BEST], strict=True) if d["scenario"] == sc]
         )
+        with_gnss = _row(
+            sel, [f for d, f in zip(drives, gnss_fit, strict=True) if d["scenario"] == sc]
+        )
         by_scenario[sc] = {
             "crse_180_m": full,
             "bound_ratio": blind["crse_180_m"] / full,
             "linear_ratio": best["crse_180_m"] / full,
+            "linear_gnss_ratio": with_gnss["crse_180_m"] / full,
         }
     return {
         "seeds": list(seeds),
@@ -321,7 +339,7 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     out.append(line("... all of it, blind to texture and sensors", "part texture+sensors"))
     out += ["", "| best linear fit (truth labels) of | before | after |", "|---|---|---|"]
-    for part in ("all", "texture", "dropout", "without dropout", "deterministic"):
+    for part in PARTS:
         b, a = rows[f"fit {part} before"], rows[f"fit {part}"]
         out.append(f"| {part} | {b['crse_ratio']:.2f} | {a['crse_ratio']:.2f} |")
     share = 1.0 - result["slow_share"]
@@ -330,14 +348,16 @@ def markdown(result: dict[str, Any]) -> str:
     for name in COLUMNS:
         ratio = rows[f"fit all, fast windows, {name}"]["crse_ratio"]
         out.append(f"| ... on {name} alone | 1.00 | {ratio:.2f} |")
+    out.append(f"| ... that, fitted to GNSS labels | 1.00 | {rows[GNSS_ROW]['crse_ratio']:.2f} |")
     out += [
         "",
         "| scenario | mean CRSE at 180 s | exact on the deterministic part, blind to the rest "
-        "| best linear fit, 2 m/s and up, terms and braking |",
-        "|---|---|---|---|",
+        "| best linear fit, 2 m/s and up, terms and braking | the same fitted to GNSS labels |",
+        "|---|---|---|---|---|",
     ]
     for sc, r in result["by_scenario"].items():
         cells = f"{r['crse_180_m']:.2f} m | {r['bound_ratio']:.2f} | {r['linear_ratio']:.2f}"
+        cells += f" | {r['linear_gnss_ratio']:.2f}"
         out.append(f"| {sc} | {cells} |")
     return "\n".join(out)
 
