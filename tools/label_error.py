@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from whonetd.config import Config, load_config, packaged_config_path
-from whonetd.core.features import EXTRA
+from whonetd.core.features import feature
 from whonetd.core.model import Corrector
 from whonetd.learn.dataset import log_seconds
 from whonetd.learn.labels import drive_scales
@@ -56,9 +56,9 @@ def wheel_terms(features: np.ndarray, radius_m: float) -> np.ndarray:
     acceleration and the differences are the model's named features (m/s here)."""
     w = np.asarray(features, dtype=np.float64)
     speed = w.mean(axis=1) * radius_m
-    accel = EXTRA["accel_rad_s2"](w) * radius_m
-    turn = EXTRA["side_diff_rad_s"](w) * radius_m  # right minus left: positive turning left
-    axle = EXTRA["axle_diff_rad_s"](w) * radius_m
+    accel = feature("accel_rad_s2", w) * radius_m
+    turn = feature("side_diff_rad_s", w) * radius_m  # right minus left: positive turning left
+    axle = feature("axle_diff_rad_s", w) * radius_m
     return np.column_stack(
         [
             np.ones(len(w)),

@@ -10,7 +10,8 @@ so the daemon, the trainer and the evaluator compute them from the very same win
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import functools
+from collections.abc import Sequence
 from typing import Final
 
 import numpy as np
@@ -21,97 +22,80 @@ _EDGE_BINS: Final = 2  # bins averaged at each end of the second for the acceler
 _ACCEL_SPAN_S: Final = (BINS_PER_SECOND - _EDGE_BINS) * BIN_S  # centre to centre of the ends
 
 
-def _wheels(x: np.ndarray) -> np.ndarray:
-    """``[..., 40]`` -> ``[..., 4, 10]`` (wheel, bin), float64."""
-    return np.asarray(x, dtype=np.float64).reshape(*x.shape[:-1], len(WHEEL_ORDER), -1)
+def _linear_map() -> np.ndarray:
+    """``[40, 4]``: the 40 samples (wheel-major fl, fr, rl, rr x 10 bins) to speed (the four
+    wheels' mean), acceleration (the mean's change from the first two bins to the last two),
+    axle difference (front minus rear) and side difference (right minus left), all rad/s or
+    rad/s^2. All four are linear in the samples, so one product gives them."""
+    wheels, bins = len(WHEEL_ORDER), BINS_PER_SECOND
+    m = np.zeros((wheels, bins, 4))
+    m[:, :, 0] = 1.0 / (wheels * bins)
+    m[:, -_EDGE_BINS:, 1] = 1.0 / (wheels * _EDGE_BINS * _ACCEL_SPAN_S)
+    m[:, :_EDGE_BINS, 1] = -1.0 / (wheels * _EDGE_BINS * _ACCEL_SPAN_S)
+    m[:, :, 2] = np.array([1.0, 1.0, -1.0, -1.0])[:, None] / (2 * bins)
+    m[:, :, 3] = np.array([-1.0, 1.0, -1.0, 1.0])[:, None] / (2 * bins)
+    return m.reshape(FEATURES, 4)
 
 
-def _accel(x: np.ndarray) -> np.ndarray:
-    """Change of the four wheels' mean angular speed across the second (rad/s^2)."""
-    w = _wheels(x).mean(axis=-2)
-    return (w[..., -_EDGE_BINS:].mean(axis=-1) - w[..., :_EDGE_BINS].mean(axis=-1)) / _ACCEL_SPAN_S
+_LINEAR: Final = _linear_map()
+# The base terms every feature is a product of two of: 1, speed, acceleration, axle and side
+# differences, braking (the deceleration alone, 0 or negative), |acceleration|, |side|.
+_ONE, _SPEED, _ACCEL, _AXLE, _SIDE, _BRAKING, _ACCEL_ABS, _SIDE_ABS = range(8)
 
-
-def _axle_diff(x: np.ndarray) -> np.ndarray:
-    """Front axle's mean minus the rear axle's over the second (rad/s): slip of the driven
-    axle under traction or braking, and the front's longer path in a turn."""
-    w = _wheels(x).mean(axis=-1)
-    return (w[..., 0] + w[..., 1] - w[..., 2] - w[..., 3]) / 2.0
-
-
-def _side_diff(x: np.ndarray) -> np.ndarray:
-    """Right wheels' mean minus the left's over the second (rad/s): the turn, positive left."""
-    w = _wheels(x).mean(axis=-1)
-    return (w[..., 1] + w[..., 3] - w[..., 0] - w[..., 2]) / 2.0
-
-
-def _speed(x: np.ndarray) -> np.ndarray:
-    """The four wheels' mean angular speed over the second (rad/s)."""
-    return _wheels(x).mean(axis=(-2, -1))
-
-
-def _braking(x: np.ndarray) -> np.ndarray:
-    """The deceleration alone (rad/s^2, 0 or negative): braking slip is one-sided, and the
-    tyre curve makes it grow faster than the braking force."""
-    return np.minimum(_accel(x), 0.0)
-
-
-def _speed_sq(x: np.ndarray) -> np.ndarray:
-    """Speed squared: the rolling radius grows with it (centrifugal growth of the tyre)."""
-    return _speed(x) ** 2
-
-
-def _braking_sq(x: np.ndarray) -> np.ndarray:
-    """Deceleration squared: the braking slip's curvature."""
-    return _braking(x) ** 2
-
-
-def _braking_x_speed(x: np.ndarray) -> np.ndarray:
-    """Deceleration times speed: slip is a share of the speed, so its metres grow with both."""
-    return _braking(x) * _speed(x)
-
-
-def _accel_abs_x_speed(x: np.ndarray) -> np.ndarray:
-    """Size of the acceleration times speed: traction or braking slip in metres a second."""
-    return np.abs(_accel(x)) * _speed(x)
-
-
-def _turn_abs(x: np.ndarray) -> np.ndarray:
-    """Size of the side difference: a turn either way lengthens the outer wheels' path."""
-    return np.abs(_side_diff(x))
-
-
-def _turn_abs_x_speed(x: np.ndarray) -> np.ndarray:
-    """Size of the side difference times speed: cornering slip and load transfer."""
-    return _turn_abs(x) * _speed(x)
-
-
-#: Every name a sidecar's ``features`` may hold, with the function computing it. The first
-#: three are differences the raw samples hide; the rest are the nonlinear terms of the tyres'
-#: slip and radius (docs/whonet.md, "The linear part"): the radius grows with speed squared,
-#: slip with the traction or braking force and more than linearly under braking, a turn's
-#: path difference with its size at speed.
-EXTRA: Final[dict[str, Callable[[np.ndarray], np.ndarray]]] = {
-    "accel_rad_s2": _accel,
-    "axle_diff_rad_s": _axle_diff,
-    "side_diff_rad_s": _side_diff,
-    "speed_rad_s": _speed,
-    "speed_sq": _speed_sq,
-    "braking_rad_s2": _braking,
-    "braking_sq": _braking_sq,
-    "braking_x_speed": _braking_x_speed,
-    "accel_abs_x_speed": _accel_abs_x_speed,
-    "turn_abs_rad_s": _turn_abs,
-    "turn_abs_x_speed": _turn_abs_x_speed,
+#: Every name a sidecar's ``features`` may hold, as the two base terms whose product it is.
+#: The first three are differences the raw samples hide; the rest are the nonlinear terms of
+#: the tyres' slip and radius (docs/whonet.md, "The linear part"): the radius grows with speed
+#: squared; slip with the traction or braking force, one-sided and more than linearly under
+#: braking, and as a share of the speed; a turn either way lengthens the outer wheels' path.
+_PRODUCTS: Final[dict[str, tuple[int, int]]] = {
+    "accel_rad_s2": (_ACCEL, _ONE),
+    "axle_diff_rad_s": (_AXLE, _ONE),
+    "side_diff_rad_s": (_SIDE, _ONE),
+    "speed_rad_s": (_SPEED, _ONE),
+    "speed_sq": (_SPEED, _SPEED),
+    "braking_rad_s2": (_BRAKING, _ONE),
+    "braking_sq": (_BRAKING, _BRAKING),
+    "braking_x_speed": (_BRAKING, _SPEED),
+    "accel_abs_x_speed": (_ACCEL_ABS, _SPEED),
+    "turn_abs_rad_s": (_SIDE_ABS, _ONE),
+    "turn_abs_x_speed": (_SIDE_ABS, _SPEED),
 }
-NAMES: Final[tuple[str, ...]] = tuple(EXTRA)
+NAMES: Final[tuple[str, ...]] = tuple(_PRODUCTS)
 #: The differences alone (the ``--features`` the variants table calls "the named features").
 DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 
 
+def _base(x: np.ndarray) -> np.ndarray:
+    """``[..., 40]`` samples -> ``[..., 8]`` base terms (float64), in a handful of operations:
+    the daemon computes them for every step of every window it corrects."""
+    lin = np.asarray(x, dtype=np.float64) @ _LINEAR
+    one = np.ones((*lin.shape[:-1], 1))
+    braking = np.minimum(lin[..., 1:2], 0.0)
+    return np.concatenate([one, lin, braking, np.abs(lin[..., 1::2])], axis=-1)
+
+
+def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """``[..., 40]`` samples -> ``[..., len(names)]`` named features (float64)."""
+    left, right = _pairs(tuple(names))
+    base = _base(x)
+    return base[..., left] * base[..., right]
+
+
+@functools.cache
+def _pairs(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The base-term indices of each name's two factors."""
+    pairs = np.array([_PRODUCTS[n] for n in names], dtype=np.intp).reshape(-1, 2)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def feature(name: str, x: np.ndarray) -> np.ndarray:
+    """One named feature of ``[..., 40]`` samples: ``[...]`` (float64)."""
+    return _named(x, (name,))[..., 0]
+
+
 def unknown(names: Sequence[str]) -> list[str]:
     """The names in ``names`` that this module does not compute."""
-    return [n for n in names if n not in EXTRA]
+    return [n for n in names if n not in _PRODUCTS]
 
 
 def extend(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
@@ -120,5 +104,7 @@ def extend(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
         raise ValueError(f"expected {FEATURES} wheel samples on the last axis, got {x.shape}")
     if not names:
         return np.asarray(x, dtype=np.float32)
-    extra = [EXTRA[n](x)[..., None] for n in names]
-    return np.concatenate([np.asarray(x, dtype=np.float64), *extra], axis=-1).astype(np.float32)
+    out = np.empty((*x.shape[:-1], FEATURES + len(names)), dtype=np.float32)
+    out[..., :FEATURES] = x
+    out[..., FEATURES:] = _named(x, names)
+    return out
