@@ -737,7 +737,7 @@ def parameter_count(
     inputs: int = FEATURES,
     skip: bool = False,
 ) -> int:
-    """Trainable parameters as torch counts them (two bias vectors per recurrent gate).
+    """Parameters as torch counts them (two bias vectors per recurrent gate).
 
     Keras' Table 2 counts one bias per gate (``reset_after=False`` GRU), so for the recurrent
     nets torch has ``gates * hidden_units`` more: RNN 1 gate, GRU 3, LSTM 4; IDNN (a
