@@ -576,3 +576,14 @@ def test_whonet_train_linear_fits_the_named_features_first(tmp_path, capsys):
     capsys.readouterr()
     assert main([*argv, *flags, "--linear", "--features", "none"]) == 2
     assert "--linear fits the named features" in capsys.readouterr().err
+
+
+def test_whonet_train_linear_without_a_fast_window_fails_with_one_line(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from whonetd.learn.train import main
+
+    argv = ["-o", str(tmp_path / "m.onnx"), *two_short_drives(tmp_path), "--no-progress"]
+    assert main([*argv, "--epochs", "0", "--linear-min-speed", "100"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("whonet-train: --linear: no training window") and err.count("\n") == 1
+    assert "--linear-min-speed 100 m/s" in err

@@ -418,12 +418,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     linear = None
     if args.linear:
         fast = ~slow_windows(train_set.x, radius, args.linear_min_speed)
-        if not fast.any():
+        try:
+            linear = fit_linear(x_train, train_set.y, groups(train_set), fast)
+        except ValueError:  # every window (or every group of --label-seconds) has a slow one
             raise WhonetError(
                 f"--linear: no training window at or above --linear-min-speed "
-                f"{args.linear_min_speed:g} m/s"
-            )
-        linear = fit_linear(x_train, train_set.y, groups(train_set), fast)
+                f"{args.linear_min_speed:g} m/s to fit on (lower it, or --no-linear)"
+            ) from None
     result = train_model(
         x_train,
         train_set.y,
