@@ -98,7 +98,8 @@ def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len:
         nodes.append(
             helper.make_node("Squeeze", ["h_last", init("axis0", np.array([0], np.int64))], ["h"])
         )
-    head_out = OUTPUT_NAME if "skip.weight" not in w else "head"
+    skip = "skip.weight" in w
+    head_out = "head" if skip else OUTPUT_NAME
     nodes.append(
         helper.make_node(
             "Gemm",
@@ -107,7 +108,7 @@ def onnx_model_bytes(weights: dict[str, np.ndarray], architecture: str, seq_len:
             transB=1,
         )
     )
-    if "skip.weight" in w:  # the linear part on the last step's inputs, added to the head
+    if skip:  # the linear part on the last step's inputs, added to the head
         last = init("last_step", np.array([seq_len - 1], np.int64))
         nodes.append(helper.make_node("Gather", [INPUT_NAME, last], ["last3"], axis=1))
         axis1 = init("axis1", np.array([1], np.int64))
