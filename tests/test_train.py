@@ -391,7 +391,10 @@ def test_whonet_train_command_writes_a_loadable_pair(tmp_path, capsys):
     assert main([*argv, *flags]) == 0
     assert "whonet-train: wrote" in capsys.readouterr().err
     side = json.loads(out.with_suffix(".json").read_text())
-    assert side["features"] == list(NAMES) and "linear" in side["trained_on"]  # the defaults
+    choice = side["metrics"]["choice"]  # the defaults: two models, the better one kept
+    assert [c["name"] for c in choice["candidates"]] == ["linear part + network", "network alone"]
+    assert choice["kept"] == "linear part + network" and choice["by"] == "validation MAE"
+    assert side["features"] == list(NAMES) and "linear" in side["trained_on"]
     width = FEATURES + len(NAMES)
     assert side["parameters"] == parameter_count("rnn", 72, 5, width, skip=True)
     assert side["seq_len"] == 5 and side["architecture"] == "rnn"
@@ -460,9 +463,12 @@ def test_whonet_train_without_gnss_fails_with_one_line(tmp_path, capsys):
     assert not out.exists()
 
 
-def _gated_run(tmp_path: Path, *flags: str, urls: bool = False) -> tuple[int, Path]:
+def _gated_run(
+    tmp_path: Path, *flags: str, urls: bool = False, features: tuple[str, ...] = ("none",)
+) -> tuple[int, Path]:
     """whonet-train, untrained (--epochs 0), on two straight 60 s drives, 20 s outages;
-    ``urls``: the logs are read from an fsspec memory:// store instead of paths."""
+    ``urls``: the logs are read from an fsspec memory:// store instead of paths;
+    ``features``: the --features option, by default none (an untrained net alone)."""
     from helpers import REFERENCE_CONFIG, straight_drive, write_asc, write_config
 
     from whonetd.learn.train import main
@@ -482,7 +488,7 @@ def _gated_run(tmp_path: Path, *flags: str, urls: bool = False) -> tuple[int, Pa
             logs[i] = url
     out = tmp_path / "out" / "m.onnx"
     argv = ["--config", str(config), "-o", str(out), *logs, "--epochs", "0"]
-    argv += ["--features", "none"]  # an untrained net alone, not the linear part's fit
+    argv += [f"--features={name}" for name in features]
     argv += ["--val-fraction", "0.5", "--holdout-warmup", "20", "--holdout-outage", "20"]
     status = main([*argv, "--no-progress", *flags])
     return status, out
@@ -583,7 +589,72 @@ def test_whonet_train_linear_without_a_fast_window_fails_with_one_line(tmp_path,
     from whonetd.learn.train import main
 
     argv = ["-o", str(tmp_path / "m.onnx"), *two_short_drives(tmp_path), "--no-progress"]
-    assert main([*argv, "--epochs", "0", "--linear-min-speed", "100"]) == 2
+    assert main([*argv, "--epochs", "0", "--linear-min-speed", "100", "--linear"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("whonet-train: --linear: no training window") and err.count("\n") == 1
     assert "--linear-min-speed 100 m/s" in err
+
+
+def test_by_default_a_car_too_slow_for_the_linear_part_gets_the_network_alone(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    from whonetd.learn.train import main
+
+    out = tmp_path / "m.onnx"
+    argv = ["-o", str(out), *two_short_drives(tmp_path), "--no-progress", "--force"]
+    assert main([*argv, "--epochs", "0", "--hidden", "8", "--linear-min-speed", "100"]) == 0
+    side = json.loads(out.with_suffix(".json").read_text())
+    choice = side["metrics"]["choice"]
+    assert choice["kept"] == "network alone" and side["features"] == []
+    linear, alone = choice["candidates"]
+    assert linear["skipped"].startswith("--linear: no training window") and "score_m" not in linear
+    assert alone["score_m"] == side["metrics"]["mae_m"]  # gated by validation MAE: no outage
+    assert "kept network alone by validation MAE: linear part + network not trained" in (
+        capsys.readouterr().err
+    )
+
+
+def test_by_default_both_models_are_trained_and_the_held_out_drives_choose(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    status, out = _gated_run(tmp_path, "--force", features=())
+    assert status == 0, capsys.readouterr().err
+    side = json.loads(out.with_suffix(".json").read_text())
+    choice = side["metrics"]["choice"]
+    assert choice["by"] == "holdout"
+    linear, alone = choice["candidates"]
+    assert (linear["linear"], linear["features"]) == (True, list(NAMES))
+    assert (alone["linear"], alone["features"]) == (False, [])
+    # untrained (--epochs 0): the linear part's fit against a randomly initialised network
+    assert alone["worse"] and linear["score_m"] < alone["score_m"]
+    assert choice["kept"] == linear["name"] and side["features"] == list(NAMES)
+    e = side["metrics"]["holdout"]["mean_end_error_2d_m"]
+    assert linear["score_m"] == pytest.approx(e["model"], abs=1e-5)  # the kept one's own figures
+    assert "linear" in side["trained_on"] and linear["best_epoch"] == 0
+    assert "kept linear part + network by holdout: linear part + network" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("scores", "worse", "kept"),
+    [
+        ((1.0, 2.0), (False, False), 0),
+        ((2.0, 1.0), (False, False), 1),
+        ((1.0, 1.0), (False, False), 0),  # a tie keeps the first, the linear part
+        ((1.0, 2.0), (True, False), 1),  # not worse than the filter beats a lower score
+        ((3.0, 2.0), (True, True), 1),  # both worse: the better, written only with --force
+    ],
+)
+def test_choose_keeps_the_best_model_not_worse_than_the_filter(scores, worse, kept):
+    from types import SimpleNamespace
+
+    from whonetd.learn.train import choose
+
+    fitted = [
+        SimpleNamespace(metrics={"mae_m": m, "gate": {"worse": w}})
+        for m, w in zip(scores, worse, strict=True)
+    ]
+    assert choose(fitted) == kept  # type: ignore[arg-type]

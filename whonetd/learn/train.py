@@ -15,7 +15,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, Final
@@ -169,10 +169,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--features",
         type=_feature_names,
-        default=DEFAULT_FEATURES,
+        default=None,
         metavar="NAME,...",
         help="named inputs after the 40 wheel samples, comma-separated, or none (default: "
-        f"{','.join(DEFAULT_FEATURES) or 'none'}; known: {', '.join(EXTRA_FEATURES)})",
+        "with neither --features nor --linear, two models are trained, every name with the "
+        "linear part and the network alone, and the one better on the held-out drives is "
+        f"kept; known: {', '.join(EXTRA_FEATURES)})",
     )
     p.add_argument(
         "--label-seconds",
@@ -197,7 +199,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="fit the labels' linear part on the named features by least squares first, and "
         "train the network on what it leaves, as its skip (on where --features names any; "
-        'docs/whonet.md, "The linear part")',
+        'without either option, see --features; docs/whonet.md, "The linear part")',
     )
     p.add_argument(
         "--linear-min-speed",
@@ -256,9 +258,39 @@ MIN_SPEED_MPS: Final = 0.0
 #: ``--linear-min-speed`` when not given: a 48-tooth sensor on a 0.3 m wheel gives fewer than one
 #: edge per 20 ms frame below it (tools/residual_budget.py).
 LINEAR_MIN_SPEED_MPS: Final = 2.0
-#: ``--features`` when not given: every name, the terms of the linear part (docs/whonet.md, "The
-#: linear part", measures each choice).
+#: The features of the linear part when neither ``--features`` nor ``--linear`` is given: every
+#: name (docs/whonet.md, "The linear part", measures each choice).
 DEFAULT_FEATURES: Final[tuple[str, ...]] = FEATURE_NAMES
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One model the trainer fits: its named inputs and whether a linear part comes first."""
+
+    name: str
+    features: tuple[str, ...]
+    linear: bool
+
+
+#: Trained side by side when neither ``--features`` nor ``--linear`` is given; the held-out
+#: drives choose. On the hatchback the linear part wins, on the van the network alone
+#: (docs/whonet.md, "Which model a car gets").
+DEFAULT_CANDIDATES: Final = (
+    Candidate("linear part + network", DEFAULT_FEATURES, True),
+    Candidate("network alone", (), False),
+)
+
+
+def candidates(args: argparse.Namespace) -> tuple[Candidate, ...]:
+    """The models to train for these options: the two defaults, or the one asked for."""
+    if args.features is None and args.linear is None:
+        return DEFAULT_CANDIDATES
+    features = DEFAULT_FEATURES if args.features is None else args.features
+    linear = bool(features) if args.linear is None else args.linear
+    if linear and not features:
+        raise WhonetError("--linear fits the named features: give --features, or --no-linear")
+    name = "linear part + network" if linear else "network"
+    return (Candidate(name, features, linear),)
 
 
 def _feature_names(text: str) -> tuple[str, ...]:
@@ -355,35 +387,23 @@ def require_train_extra() -> None:
             ) from None
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Train and write the model pair; return the sidecar as written."""
-    from whonetd.config import default_config_path, load_config
+@dataclass(frozen=True)
+class _Data:
+    """The labelled drives, split, with the radius fitted on the training ones."""
+
+    train_drives: Sequence[Drive]
+    val_drives: Sequence[Drive]
+    paths: dict[int, Log]
+    radius: float
+    train_scales: np.ndarray | None
+    train_set: TrainingSet
+    val_set: TrainingSet
+
+
+def _prepare(args: argparse.Namespace, config: Any, progress: bool) -> _Data:
+    """Read and label the logs, split whole drives, fit the radius, cut the windows."""
     from whonetd.learn import dataset
 
-    if args.seq_len < 1:
-        raise WhonetError(f"--seq-len must be >= 1, got {args.seq_len}")
-    if args.label_seconds < 1:
-        raise WhonetError(f"--label-seconds must be >= 1, got {args.label_seconds}")
-    if args.min_speed < 0:
-        raise WhonetError(f"--min-speed must be >= 0, got {args.min_speed}")
-    if args.linear_min_speed < 0:
-        raise WhonetError(f"--linear-min-speed must be >= 0, got {args.linear_min_speed}")
-    if not 0 <= args.val_fraction < 1:
-        raise WhonetError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
-    require_train_extra()
-    config_path = args.config or default_config_path()
-    config = load_config(config_path)
-    progress = not args.no_progress
-    started = time.monotonic()
-    if args.arch == "paper":
-        args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
-        args.target, args.labels, args.drive_scale = "physics", "gnss", False
-        args.features, args.label_seconds, args.min_speed = (), 1, 0.0
-        args.linear = False
-    if args.linear and not args.features:
-        raise WhonetError("--linear fits the named features: give --features, or --no-linear")
-    if args.linear is None:
-        args.linear = bool(args.features)
     drives = _read_drives(
         args.logs, config, progress, dataset.log_seconds, args.workers, args.labels, args.scheduler
     )
@@ -409,27 +429,38 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     if len(train_set.y) == 0:
         raise WhonetError(f"no training window of {args.seq_len} valid seconds in the logs")
-    lo, hi = feature_range(train_drives, args.features)
+    return _Data(train_drives, val_drives, paths, radius, train_scales, train_set, val_set)
 
-    def groups(data: TrainingSet) -> np.ndarray | None:
-        return None if args.label_seconds == 1 else label_groups(data, args.label_seconds)
 
-    x_train = normalise(extend(train_set.x, args.features), lo, hi)
+def _fit(
+    cand: Candidate, args: argparse.Namespace, config: Any, data: _Data, candidate: Path
+) -> Sidecar:
+    """Train one candidate, write its pair to ``candidate`` and score it on held-out drives."""
+    progress = not args.no_progress
+    started = time.monotonic()
+    train_set, val_set, radius = data.train_set, data.val_set, data.radius
+    lo, hi = feature_range(data.train_drives, cand.features)
+    has_val = len(val_set.y) > 0
+
+    def groups(windows: TrainingSet) -> np.ndarray | None:
+        return None if args.label_seconds == 1 else label_groups(windows, args.label_seconds)
+
+    x_train = normalise(extend(train_set.x, cand.features), lo, hi)
     linear = None
-    if args.linear:
+    if cand.linear:
         fast = ~slow_windows(train_set.x, radius, args.linear_min_speed)
         try:
             linear = fit_linear(x_train, train_set.y, groups(train_set), fast)
         except ValueError:  # every window (or every group of --label-seconds) has a slow one
-            raise WhonetError(
+            raise NoFastWindow(
                 f"--linear: no training window at or above --linear-min-speed "
                 f"{args.linear_min_speed:g} m/s to fit on (lower it, or --no-linear)"
             ) from None
     result = train_model(
         x_train,
         train_set.y,
-        normalise(extend(val_set.x, args.features), lo, hi) if len(val_set.y) else None,
-        val_set.y if len(val_set.y) else None,
+        normalise(extend(val_set.x, cand.features), lo, hi) if has_val else None,
+        val_set.y if has_val else None,
         architecture=args.arch,
         hidden_units=args.hidden,
         epochs=args.epochs,
@@ -437,15 +468,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         seed=args.seed,
         progress=progress,
         train_groups=groups(train_set),
-        val_groups=groups(val_set) if len(val_set.y) else None,
+        val_groups=groups(val_set) if has_val else None,
         linear=linear,
     )
-    out: Path = args.output
-    out.parent.mkdir(parents=True, exist_ok=True)
     trained_on: dict[str, Any] = {
         "what": args.what or "CAN logs with GNSS",
-        **_summary(train_drives),
-        "validation": _summary(val_drives),
+        **_summary(data.train_drives),
+        "validation": _summary(data.val_drives),
         "seed": args.seed,
         "label": LABEL_TEXT[(args.target, bool(args.drive_scale))].format(LABEL_NAMES[args.labels]),
         "labels": args.labels,
@@ -456,10 +485,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "train_mae_before_m": round(linear.mae_before_m, 5),
             "train_mae_after_m": round(linear.mae_after_m, 5),
         }
-    if train_scales is not None:
+    if data.train_scales is not None:
         trained_on["drive_scale_range"] = [
-            round(float(train_scales.min()), 5),
-            round(float(train_scales.max()), 5),
+            round(float(data.train_scales.min()), 5),
+            round(float(data.train_scales.max()), 5),
         ]
     if args.manifest:
         trained_on.update(_describe_manifest(args.manifest, args.logs))
@@ -479,41 +508,137 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics={},
         created=utc_now_iso(),
         target=args.target,
-        features=args.features,
+        features=cand.features,
         min_speed_mps=float(args.min_speed),
-        extra={"car": car.identity(config, [d.wheel_scale for d in train_drives])},
+        extra={"car": car.identity(config, [d.wheel_scale for d in data.train_drives])},
     )
+    export_onnx(result.weights, candidate, architecture=args.arch, seq_len=args.seq_len)
+    write_sidecar(candidate, sidecar)
+    # metrics come from the exported file itself, through the run-time loader
+    corrector = load_model(candidate, wheel_radius_m=config.vehicle.wheel_radius_m)
+    held = val_set if has_val else train_set
+    metrics = _metrics(
+        corrector,
+        held,
+        config.vehicle.wheel_radius_m,
+        radius,
+        "validation" if has_val else "train",
+    )
+    metrics["train_mae_m"] = round(result.train_mae_m, 5)
+    metrics["best_epoch"] = result.best_epoch
+    metrics["epochs_run"] = result.epochs_run
+    metrics["holdout"] = _holdout(
+        [
+            (data.paths[id(d)], float(len(d.features)))
+            for d in data.val_drives
+            if id(d) in data.paths
+        ],
+        config,
+        corrector,
+        (args.holdout_outage, args.holdout_warmup),
+        progress,
+    )
+    metrics["training_s"] = round(time.monotonic() - started, 1)
+    metrics["gate"] = gate(metrics)
+    final = replace(sidecar, metrics=metrics)
+    write_sidecar(candidate, final)
+    return final
+
+
+class NoFastWindow(WhonetError):
+    """No training window is fast enough to fit the linear part on."""
+
+
+def score(metrics: dict[str, Any]) -> float:
+    """What the gate measured, in metres (lower is better): the held-out end error with the
+    model, or without outage windows the MAE it was gated by (inf without either)."""
+    h = metrics.get("holdout") or {}
+    if h.get("windows"):
+        return float(h["mean_end_error_2d_m"]["model"])
+    mae = metrics.get("mae_m")
+    return float("inf") if mae is None else float(mae)
+
+
+def choose(fitted: Sequence[Sidecar]) -> int:
+    """Index of the model to keep: the best score among those not worse than the filter
+    alone, else the best score (written only with --force); the first on a tie."""
+    passing = [i for i, side in enumerate(fitted) if not side.metrics["gate"]["worse"]]
+    pool = passing or list(range(len(fitted)))
+    return min(pool, key=lambda i: score(fitted[i].metrics))
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Train the candidate models, keep the one the held-out drives prefer, and write its
+    pair; return its sidecar as written."""
+    from whonetd.config import default_config_path, load_config
+
+    if args.seq_len < 1:
+        raise WhonetError(f"--seq-len must be >= 1, got {args.seq_len}")
+    if args.label_seconds < 1:
+        raise WhonetError(f"--label-seconds must be >= 1, got {args.label_seconds}")
+    if args.min_speed < 0:
+        raise WhonetError(f"--min-speed must be >= 0, got {args.min_speed}")
+    if args.linear_min_speed < 0:
+        raise WhonetError(f"--linear-min-speed must be >= 0, got {args.linear_min_speed}")
+    if not 0 <= args.val_fraction < 1:
+        raise WhonetError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
+    require_train_extra()
+    config_path = args.config or default_config_path()
+    config = load_config(config_path)
+    progress = not args.no_progress
+    started = time.monotonic()
+    if args.arch == "paper":
+        args.arch, args.hidden, args.seq_len = "rnn", PAPER_HIDDEN, PAPER_SEQ_LEN
+        args.target, args.labels, args.drive_scale = "physics", "gnss", False
+        args.features, args.label_seconds, args.min_speed = (), 1, 0.0
+        args.linear = False
+    todo = candidates(args)
+    data = _prepare(args, config, progress)
+    out: Path = args.output
+    out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:
-        candidate = Path(tmp) / out.name
-        size = export_onnx(result.weights, candidate, architecture=args.arch, seq_len=args.seq_len)
-        write_sidecar(candidate, sidecar)
-        # metrics come from the exported file itself, through the run-time loader
-        corrector = load_model(candidate, wheel_radius_m=config.vehicle.wheel_radius_m)
-        nominal = config.vehicle.wheel_radius_m
-        held = val_set if len(val_set.y) else train_set
-        metrics = _metrics(
-            corrector, held, nominal, radius, "validation" if held is val_set else "train"
-        )
-        metrics["train_mae_m"] = round(result.train_mae_m, 5)
-        metrics["best_epoch"] = result.best_epoch
-        metrics["epochs_run"] = result.epochs_run
-        metrics["holdout"] = _holdout(
-            [(paths[id(d)], float(len(d.features))) for d in val_drives if id(d) in paths],
-            config,
-            corrector,
-            (args.holdout_outage, args.holdout_warmup),
-            progress,
-        )
-        metrics["training_s"] = round(time.monotonic() - started, 1)
-        verdict = gate(metrics)
-        metrics["gate"] = verdict
-        final = replace(sidecar, metrics=metrics)
-        if verdict["worse"] and not args.force:
+        files = [Path(tmp) / str(i) / out.name for i in range(len(todo))]
+        fitted: list[Sidecar] = []
+        kept: list[int] = []  # index into todo of each fitted model
+        report: list[dict[str, Any]] = []
+        for i, (cand, file) in enumerate(zip(todo, files, strict=True)):
+            if progress and len(todo) > 1:
+                print(f"whonet-train: model {i + 1} of {len(todo)}: {cand.name}", file=sys.stderr)
+            file.parent.mkdir()
+            entry: dict[str, Any] = {
+                "name": cand.name,
+                "features": list(cand.features),
+                "linear": cand.linear,
+            }
+            report.append(entry)
+            try:
+                side = _fit(cand, args, config, data, file)
+            except NoFastWindow as err:
+                if len(todo) == 1:
+                    raise
+                entry["skipped"] = str(err)
+                continue
+            fitted.append(side)
+            kept.append(i)
+            entry.update(
+                score_m=round(score(side.metrics), 5),
+                worse=side.metrics["gate"]["worse"],
+                best_epoch=side.metrics["best_epoch"],
+                training_s=side.metrics["training_s"],
+            )
+        best = choose(fitted)
+        metrics = {**fitted[best].metrics, "training_s": round(time.monotonic() - started, 1)}
+        if len(todo) > 1:
+            name = todo[kept[best]].name
+            metrics["choice"] = {"by": metrics["gate"]["by"], "kept": name, "candidates": report}
+        final = replace(fitted[best], metrics=metrics)
+        if metrics["gate"]["worse"] and not args.force:
             raise ModelWorse(final.to_dict())
-        write_sidecar(candidate, final)
-        os.replace(candidate, out)
-        os.replace(sidecar_path(candidate), sidecar_path(out))
-    LOG.info("wrote %s (%d bytes) and %s", out, size, sidecar_path(out))
+        file = files[kept[best]]
+        write_sidecar(file, final)
+        os.replace(file, out)
+        os.replace(sidecar_path(file), sidecar_path(out))
+    LOG.info("wrote %s (%d bytes) and %s", out, out.stat().st_size, sidecar_path(out))
     return final.to_dict()
 
 
@@ -594,6 +719,18 @@ def gate(metrics: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def describe_choice(choice: dict[str, Any]) -> str:
+    """One line: which candidate was kept, and each one's score."""
+    parts = []
+    for c in choice["candidates"]:
+        if "score_m" not in c:
+            parts.append(f"{c['name']} not trained ({c['skipped']})")
+            continue
+        worse = ", worse than the filter alone" if c["worse"] else ""
+        parts.append(f"{c['name']} {c['score_m']:.3f} m{worse}")
+    return f"kept {choice['kept']} by {choice['by']}: {'; '.join(parts)}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: exit 0 on success, 2 with one line on a setup error."""
     args = _parser().parse_args(argv)
@@ -611,6 +748,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"whonet-train: {err}", file=sys.stderr)
         return 2
     m = side["metrics"]
+    if "choice" in m:
+        print(f"whonet-train: {describe_choice(m['choice'])}", file=sys.stderr)
     if m["gate"]["worse"]:
         print(
             f"whonet-train: WARNING: written with --force although worse: {m['gate']['reason']}",
