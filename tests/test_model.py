@@ -449,3 +449,34 @@ def test_refuses_a_feature_name_the_pipeline_does_not_compute(tmp_path):
     side["features"] = []
     path, _ = write_pair(tmp_path, side=side)
     assert load_model(path, wheel_radius_m=0.30).sidecar.to_dict()["features"] == []
+
+
+@pytest.mark.parametrize("names", [(), ("speed_sq",), ("turn_abs_x_speed", "accel_rad_s2")])
+def test_step_inputs_equal_the_normalised_inputs_of_every_window(names):
+    from whonetd.core.features import NAMES
+    from whonetd.core.model import Normaliser, StepInputs
+
+    rng = np.random.default_rng(7)
+    for chosen in (names, NAMES):
+        width = FEATURES + len(chosen)
+        side = Sidecar.from_dict(
+            {
+                **sidecar_dict(seq_len=3),
+                "features": list(chosen),
+                "min": list(rng.uniform(-50, 0, width)),
+                "max": list(rng.uniform(1, 1e4, width)),
+                "parameters": parameter_count("rnn", HIDDEN, 3, width),
+            },
+            "test",
+        )
+        step, norm = StepInputs(side), Normaliser(side.feature_min, side.feature_max)
+        out = np.full((3, width), np.nan, np.float32)
+        windows = [
+            rng.normal(0.0, 60.0, (3, FEATURES)),  # either sign: reversing, braking, turns
+            np.zeros((3, FEATURES)),
+            np.full((3, FEATURES), 110.0),  # the top of the speed range, squared
+        ]
+        for window in windows:
+            x = window.astype(np.float32)
+            expected = norm(side.inputs(x))
+            np.testing.assert_allclose(step(x, out), expected, rtol=1e-5, atol=1e-5)

@@ -108,3 +108,28 @@ def extend(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     out[..., :FEATURES] = x
     out[..., FEATURES:] = _named(x, names)
     return out
+
+
+#: Width of the augmented step ``[40 samples, 1, |accel|, |side|]``: every named feature is a
+#: product of two linear functions of it (braking = (accel - |accel|) / 2).
+AUGMENTED: Final = FEATURES + 3
+
+
+def abs_map() -> np.ndarray:
+    """``[40, 2]``: the samples to the acceleration and side difference, whose absolute
+    values complete the augmented step."""
+    return _LINEAR[:, [_ACCEL - 1, _SIDE - 1]].copy()
+
+
+def factor_maps(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """``[AUGMENTED, len(names)]`` each: the augmented step to each name's two factors, so
+    that the features are ``(z @ left) * (z @ right)`` (one product for the daemon's step)."""
+    rows = np.zeros((8, AUGMENTED))
+    rows[_ONE, FEATURES] = 1.0
+    rows[_SPEED : _SIDE + 1, :FEATURES] = _LINEAR.T
+    rows[_BRAKING, :FEATURES] = 0.5 * _LINEAR[:, _ACCEL - 1]
+    rows[_BRAKING, FEATURES + 1] = -0.5
+    rows[_ACCEL_ABS, FEATURES + 1] = 1.0
+    rows[_SIDE_ABS, FEATURES + 2] = 1.0
+    left, right = _pairs(tuple(names))
+    return rows[left].T.copy(), rows[right].T.copy()

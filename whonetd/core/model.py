@@ -288,6 +288,52 @@ class Normaliser:
         return out
 
 
+class StepInputs:
+    """One ``[seq_len, 40]`` window's normalised model inputs, written into a buffer.
+
+    The daemon does this once a second, and at that size numpy's per-call cost is the time:
+    the 40 samples' normalisation and every named feature's two factors, normalisation
+    folded in, come out of one matrix product of the augmented step
+    (:func:`whonetd.core.features.factor_maps`), in seven numpy calls where separate passes
+    took a dozen more. float32, as the model's input; equal to :class:`Normaliser` of
+    :meth:`Sidecar.inputs` to float32 rounding (``tests/test_model.py``).
+    """
+
+    def __init__(self, sidecar: Sidecar) -> None:
+        """Fold the sidecar's normalisation into the step's matrices; buffers for one window."""
+        norm = Normaliser(sidecar.feature_min, sidecar.feature_max)
+        lo, scale = norm.offset.astype(np.float64), norm.scale.astype(np.float64)
+        count = len(sidecar.features)
+        left, right = extra_features.factor_maps(sidecar.features)
+        matrix = np.zeros((extra_features.AUGMENTED, FEATURES + 2 * count))
+        matrix[:FEATURES, :FEATURES] = np.diag(scale[:FEATURES])
+        matrix[FEATURES, :FEATURES] = -lo[:FEATURES] * scale[:FEATURES]
+        matrix[:, FEATURES : FEATURES + count] = left
+        matrix[:, FEATURES + count :] = right * scale[FEATURES:]
+        self._matrix = matrix.astype(np.float32)
+        self._offset = (lo[FEATURES:] * scale[FEATURES:]).astype(np.float32)
+        self._abs_map = extra_features.abs_map().astype(np.float32)
+        rows = sidecar.seq_len
+        self._step = np.zeros((rows, extra_features.AUGMENTED), np.float32)
+        self._step[:, FEATURES] = 1.0
+        self._abs = np.empty((rows, 2), np.float32)
+        self._terms = np.empty((rows, FEATURES + 2 * count), np.float32)
+        self._count = count
+
+    def __call__(self, steps: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Raw ``steps`` ``[seq_len, 40]`` -> normalised inputs in ``out`` ``[seq_len, width]``."""
+        step, terms, k = self._step, self._terms, self._count
+        np.copyto(step[:, :FEATURES], steps)
+        np.matmul(steps, self._abs_map, out=self._abs)
+        np.abs(self._abs, out=step[:, FEATURES + 1 :])
+        np.matmul(step, self._matrix, out=terms)
+        out[:, :FEATURES] = terms[:, :FEATURES]
+        named = out[:, FEATURES:]
+        np.multiply(terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k :], out=named)
+        np.subtract(named, self._offset, out=named)
+        return out
+
+
 class Corrector(Protocol):
     """One WhONet step: the metres to add to the physics displacement of the last second."""
 
@@ -367,6 +413,7 @@ class OnnxCorrector:
         self.radius_m: float | None = sidecar.radius_m
         self.target = sidecar.target
         self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
+        self._step_inputs = StepInputs(sidecar)
         self._input = np.zeros((1, self.seq_len, sidecar.width), dtype=np.float32)
         self._output = np.zeros((1, 1), dtype=np.float32)
         self._binding = self._session.io_binding()
@@ -381,7 +428,7 @@ class OnnxCorrector:
         unserved = _unserved(steps, self.sidecar)
         if unserved is not None:
             return unserved
-        self._normalise(self.sidecar.inputs(steps), out=self._input[0])
+        self._step_inputs(steps, out=self._input[0])
         self._session.run_with_iobinding(self._binding)
         return float(self._output[0, 0])
 
@@ -399,9 +446,9 @@ class OnnxCorrector:
 def _unserved(steps: np.ndarray, sidecar: Sidecar) -> float | None:
     """One window's output without the network: 0 standing still (module docstring), NaN
     (not applied) slower than the model serves; None where the network decides."""
-    if not steps.any():
+    if np.count_nonzero(steps) == 0:  # a third of any()'s time on one window
         return 0.0
-    if too_slow(steps[None], sidecar)[0]:
+    if sidecar.min_speed_mps > 0.0 and too_slow(steps[None], sidecar)[0]:
         return math.nan
     return None
 
