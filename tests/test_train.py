@@ -638,6 +638,18 @@ def test_by_default_both_models_are_trained_and_the_held_out_drives_choose(tmp_p
     assert "kept linear part + network by holdout: linear part + network" in capsys.readouterr().err
 
 
+def test_by_default_neither_model_better_than_the_filter_writes_nothing(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+
+    # the linear part refused (no window fast enough to fit it), the untrained net worse
+    status, out = _gated_run(tmp_path, "--linear-min-speed", "100", features=())
+    err = capsys.readouterr().err
+    assert status == 1 and list(out.parent.iterdir()) == []
+    assert "kept network alone by holdout: linear part + network not trained" in err
+    assert "not written: the model is worse than the filter alone" in err
+
+
 @pytest.mark.parametrize(
     ("scores", "worse", "kept"),
     [

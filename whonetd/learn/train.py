@@ -433,9 +433,9 @@ def _prepare(args: argparse.Namespace, config: Any, progress: bool) -> _Data:
 
 
 def _fit(
-    cand: Candidate, args: argparse.Namespace, config: Any, data: _Data, candidate: Path
+    cand: Candidate, args: argparse.Namespace, config: Any, data: _Data, file: Path
 ) -> Sidecar:
-    """Train one candidate, write its pair to ``candidate`` and score it on held-out drives."""
+    """Train one candidate, write its pair as ``file`` and score it on held-out drives."""
     progress = not args.no_progress
     started = time.monotonic()
     train_set, val_set, radius = data.train_set, data.val_set, data.radius
@@ -512,10 +512,10 @@ def _fit(
         min_speed_mps=float(args.min_speed),
         extra={"car": car.identity(config, [d.wheel_scale for d in data.train_drives])},
     )
-    export_onnx(result.weights, candidate, architecture=args.arch, seq_len=args.seq_len)
-    write_sidecar(candidate, sidecar)
+    export_onnx(result.weights, file, architecture=args.arch, seq_len=args.seq_len)
+    write_sidecar(file, sidecar)
     # metrics come from the exported file itself, through the run-time loader
-    corrector = load_model(candidate, wheel_radius_m=config.vehicle.wheel_radius_m)
+    corrector = load_model(file, wheel_radius_m=config.vehicle.wheel_radius_m)
     held = val_set if has_val else train_set
     metrics = _metrics(
         corrector,
@@ -541,7 +541,7 @@ def _fit(
     metrics["training_s"] = round(time.monotonic() - started, 1)
     metrics["gate"] = gate(metrics)
     final = replace(sidecar, metrics=metrics)
-    write_sidecar(candidate, final)
+    write_sidecar(file, final)
     return final
 
 
@@ -738,6 +738,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         side = run(args)
     except ModelWorse as err:
+        if "choice" in err.sidecar["metrics"]:
+            print(
+                f"whonet-train: {describe_choice(err.sidecar['metrics']['choice'])}",
+                file=sys.stderr,
+            )
         print(
             f"whonet-train: not written: the model is worse than the filter alone: {err} "
             "(--force writes it anyway)",
