@@ -157,13 +157,16 @@ def test_missing_model_is_one_line_and_status_2(tmp_path):
     assert bench.main(["--model", str(missing), "--tiny"]) == 2
 
 
-@pytest.mark.parametrize("arch", ["rnn", "gru", "lstm", "idnn"])
-def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
+@pytest.mark.parametrize(
+    ("arch", "names"),
+    [("rnn", ()), ("gru", ()), ("lstm", ()), ("idnn", ()), ("rnn", ("speed_sq", "braking_sq"))],
+)
+def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch, names):
     pytest.importorskip("onnx")
     from whonetd.learn.export import onnx_model_bytes, write_sidecar
 
     rng = np.random.default_rng(3)
-    hidden, seq_len = 8, 2
+    hidden, seq_len, width = 8, 2, FEATURES + len(names)
     gates = {"rnn": 1, "gru": 3, "lstm": 4}
     if arch == "idnn":
         weights = {
@@ -173,22 +176,25 @@ def test_numpy_twin_read_back_from_onnx_matches_onnxruntime(tmp_path, arch):
     else:
         g = gates[arch]
         weights = {
-            "rnn.weight_ih_l0": rng.normal(0, 0.3, (g * hidden, FEATURES)),
+            "rnn.weight_ih_l0": rng.normal(0, 0.3, (g * hidden, width)),
             "rnn.weight_hh_l0": rng.normal(0, 0.3, (g * hidden, hidden)),
             "rnn.bias_ih_l0": rng.normal(0, 0.3, g * hidden),
             "rnn.bias_hh_l0": rng.normal(0, 0.3, g * hidden),
         }
     weights["head.weight"] = rng.normal(0, 0.3, (1, hidden))
     weights["head.bias"] = rng.normal(0, 0.3, 1)
+    if names:  # the linear part's skip, as whonet-train writes it
+        weights["skip.weight"] = rng.normal(0, 0.3, (1, width))
     path = tmp_path / "m.onnx"
     path.write_bytes(onnx_model_bytes(weights, arch, seq_len))
     sidecar = Sidecar(
         seq_len=seq_len,
         radius_m=0.3,
-        feature_min=np.zeros(FEATURES, np.float32),
-        feature_max=np.full(FEATURES, 100.0, np.float32),
+        feature_min=np.zeros(width, np.float32),
+        feature_max=np.full(width, 100.0, np.float32),
         architecture=arch,
         hidden_units=hidden,
+        features=names,
     )
     write_sidecar(path, sidecar)
     onnx_corrector = load_model(path, wheel_radius_m=0.3)

@@ -121,6 +121,8 @@ def numpy_twin(model_path: Path, sidecar: Sidecar) -> NumpyCorrector:
         weights["rnn.weight_hh_l0"] = torch_order(init["R"][0])
         weights["rnn.bias_ih_l0"] = torch_order(bias[:half])
         weights["rnn.bias_hh_l0"] = torch_order(bias[half:])
+    if "skip_W" in init:  # the linear part (whonetd.learn.export)
+        weights["skip.weight"] = init["skip_W"].T
     return NumpyCorrector(NUMPY_NETS[arch](weights), sidecar)
 
 
