@@ -12,7 +12,9 @@
 #    holds out whole drives of it, replayed end to end with 120 s outages: a model worse
 #    than the filter alone is not written and the script stops; the test split is left to
 #    whonet-eval) with the shipped config, seed 0, target calibrated, GNSS labels summed
-#    over 5 s, every named feature, the linear part fitted first (docs/whonet.md);
+#    over 5 s, and the trainer's default pair of models: the linear part on every named
+#    feature with the network, and the network alone; the held-out drives keep the first
+#    (docs/whonet.md, "Which model a car gets");
 # 3. the pair is written to SCRATCH_DIR first and copied into whonetd/data/models/ (the
 #    target of the models/ symlink) only when training succeeded.
 # Needs the train extra: pip install -e '.[train]'. Takes about 10 minutes on 2 cores (9 min measured, corpus included).
@@ -50,7 +52,7 @@ if [[ ${#logs[@]} -eq 0 ]]; then
 fi
 
 whonet-train --config "$config" -o "$scratch/whonet.onnx" \
-    --arch rnn --hidden 72 --seq-len 5 --target calibrated --labels gnss --label-seconds 5 --linear \
+    --arch rnn --hidden 72 --seq-len 5 --target calibrated --labels gnss --label-seconds 5 \
     --epochs 80 --patience 10 --seed "$train_seed" --workers 2 \
     --manifest "$scratch/corpus/manifest.json" \
     --what "simulated drives of the reference car (whonet-sim --corpus, seed $corpus_seed, train split)" \
