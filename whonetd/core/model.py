@@ -295,13 +295,14 @@ class StepInputs:
     the 40 samples' normalisation and every named feature's two factors, normalisation
     folded in, come out of one matrix product of the augmented step
     (:func:`whonetd.core.features.factor_maps`), in seven numpy calls where separate passes
-    took a dozen more. float32, as the model's input; equal to :class:`Normaliser` of
-    :meth:`Sidecar.inputs` to float32 rounding (``tests/test_model.py``).
+    took a dozen more (without named features, the two of :class:`Normaliser`). float32, as
+    the model's input; equal to :class:`Normaliser` of :meth:`Sidecar.inputs` to float32
+    rounding (``tests/test_model.py``).
     """
 
     def __init__(self, sidecar: Sidecar) -> None:
         """Fold the sidecar's normalisation into the step's matrices; buffers for one window."""
-        norm = Normaliser(sidecar.feature_min, sidecar.feature_max)
+        norm = self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
         lo, scale = norm.offset.astype(np.float64), norm.scale.astype(np.float64)
         count = len(sidecar.features)
         left, right = extra_features.factor_maps(sidecar.features)
@@ -323,10 +324,12 @@ class StepInputs:
     def __call__(self, steps: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Raw ``steps`` ``[seq_len, 40]`` -> normalised inputs in ``out`` ``[seq_len, width]``."""
         step, terms, k = self._step, self._terms, self._count
+        if k == 0:  # the 40 samples alone: two calls
+            return self._normalise(steps, out)
         np.copyto(step[:, :FEATURES], steps)
-        np.matmul(steps, self._abs_map, out=self._abs)
+        np.dot(steps, self._abs_map, out=self._abs)  # np.dot: a third faster than matmul here
         np.abs(self._abs, out=step[:, FEATURES + 1 :])
-        np.matmul(step, self._matrix, out=terms)
+        np.dot(step, self._matrix, out=terms)
         out[:, :FEATURES] = terms[:, :FEATURES]
         named = out[:, FEATURES:]
         np.multiply(terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k :], out=named)
