@@ -17,7 +17,7 @@
 #    (docs/whonet.md, "Which model a car gets");
 # 3. the pair is written to SCRATCH_DIR first and copied into whonetd/data/models/ (the
 #    target of the models/ symlink) only when training succeeded.
-# Needs the train extra: pip install -e '.[train]'. Takes about 10 minutes on 2 cores (9 min measured, corpus included).
+# Needs the train extra: pip install -e '.[train]'. Takes about 12 minutes on 2 cores (11.4 min measured, corpus included).
 set -euo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
