@@ -78,3 +78,17 @@ def test_the_turn_terms_are_the_same_either_way():
     for name in ("turn_abs_rad_s", "turn_abs_x_speed"):
         assert left[name] == right[name] > 0.0
     assert left["turn_abs_x_speed"] == pytest.approx(2.0 * 41.0, rel=1e-5)
+
+
+def test_the_dropout_terms_count_starts_and_the_share_of_zeros_of_a_partly_zero_second():
+    from whonetd.core.features import DROPOUT, dropout_terms
+
+    moving = second(5.0, 5.0, 5.0, 5.0)
+    start = np.r_[np.zeros(4), np.full(6, 2.4)]  # every wheel reads 0, then moves
+    starting = second(start, start, start, start)
+    crawl = second(np.r_[2.4, 0.0, 2.4, np.zeros(7)], 2.4, 2.4, 2.4)  # one wheel drops out
+    rest = second(0.0, 0.0, 0.0, 0.0)
+    terms = dropout_terms(np.stack([moving, starting, crawl, rest]), DROPOUT)
+    np.testing.assert_allclose(terms[:, 0], [0.0, 1.0, 0.25, 0.0])  # starts per wheel
+    np.testing.assert_allclose(terms[:, 1], [0.0, 0.4, 8 / 40, 0.0])  # a stop is not partly 0
+    assert named(starting)["dropout_starts"] == pytest.approx(1.0)

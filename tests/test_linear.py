@@ -110,3 +110,19 @@ def test_the_fit_leaves_out_the_windows_it_is_told_to():
     groups = np.arange(4_000).reshape(-1, 4)  # every group holds one slow window
     with pytest.raises(ValueError, match="no window to fit"):
         fit_linear(x, y, groups, fit_on=~slow)
+
+
+def test_the_dropout_terms_are_fitted_on_every_window_to_what_the_first_fit_leaves():
+    rng = np.random.default_rng(4)
+    x = windows(20_000, seed=4)
+    fast = rng.random(len(x)) < 0.7
+    origin = np.array([0.1])
+    x[fast, -1, FEATURES + 2] = origin[0]  # the drop-out term at raw 0 wherever it is fast
+    lost = 0.3 * (x[:, -1, FEATURES + 2] - origin[0])  # metres the sensors miss when slow
+    y = 0.02 * x[:, -1, FEATURES] + 0.004 + lost + rng.normal(0.0, 0.01, len(x))
+    y[~fast] += rng.standard_t(2, (~fast).sum()) * 0.01  # heavy-tailed near walking pace
+    fit = fit_linear(x, y, fit_on=fast, everywhere=[2], origin=origin)
+    np.testing.assert_allclose(fit.weight[FEATURES:], [0.02, 0.0, 0.3], atol=3e-3)
+    assert fit.bias == pytest.approx(0.004 - 0.3 * origin[0], abs=3e-3)
+    plain = fit_linear(x, y, fit_on=fast)  # without: the term is constant where it is fitted
+    assert plain.weight[FEATURES + 2] == 0.0

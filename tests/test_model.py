@@ -451,7 +451,16 @@ def test_refuses_a_feature_name_the_pipeline_does_not_compute(tmp_path):
     assert load_model(path, wheel_radius_m=0.30).sidecar.to_dict()["features"] == []
 
 
-@pytest.mark.parametrize("names", [(), ("speed_sq",), ("turn_abs_x_speed", "accel_rad_s2")])
+@pytest.mark.parametrize(
+    "names",
+    [
+        (),
+        ("speed_sq",),
+        ("turn_abs_x_speed", "accel_rad_s2"),
+        ("zero_share",),
+        ("dropout_starts", "speed_sq"),  # a drop-out term first: the general path
+    ],
+)
 def test_step_inputs_equal_the_normalised_inputs_of_every_window(names):
     from whonetd.core.features import NAMES
     from whonetd.core.model import Normaliser, StepInputs
@@ -475,6 +484,7 @@ def test_step_inputs_equal_the_normalised_inputs_of_every_window(names):
             rng.normal(0.0, 60.0, (3, FEATURES)),  # either sign: reversing, braking, turns
             np.zeros((3, FEATURES)),
             np.full((3, FEATURES), 110.0),  # the top of the speed range, squared
+            np.where(rng.random((3, FEATURES)) < 0.3, 0.0, 2.5),  # near walking pace
         ]
         for window in windows:
             x = window.astype(np.float32)

@@ -27,13 +27,14 @@ from pathlib import Path
 from typing import Any
 
 from whonetd.config import packaged_config_path
-from whonetd.core.features import DIFFERENCES, NAMES
+from whonetd.core.features import DIFFERENCES, NAMES, PRODUCTS
 from whonetd.evaluation.evaluate import main as whonet_eval
 from whonetd.learn.train import main as whonet_train
 from whonetd.sim.routes import SCENARIOS
 
 FEATURES = ["--features", ",".join(DIFFERENCES)]  # the three the rows call "named features"
-TERMS = ["--features", ",".join(NAMES)]  # and the tyre terms of the linear part
+TERMS = ["--features", ",".join(PRODUCTS)]  # and the tyre terms of the linear part
+EVERY = ["--features", ",".join(NAMES)]  # and the sensors' drop-out terms
 ONE_S = ["--label-seconds", "1"]  # per-second labels, the paper's (the default before)
 FAST = ["--min-speed", "2"]  # leave the seconds near walking pace (residual_budget.py)
 LINEAR = ["--linear", *TERMS]
@@ -92,6 +93,11 @@ VARIANTS: dict[str, tuple[list[str], str]] = {
     "gnss_sum5_linear_only": (
         ["--labels", "gnss", *SUM5, *LINEAR, *FAST, "--epochs", "0"],
         "the same, the linear part alone (no epoch of the network)",
+    ),
+    "gnss_sum5_linear_dropout": (
+        ["--labels", "gnss", *SUM5, "--linear", *EVERY],
+        "GNSS labels summed over 5 s, the linear part on the tyre terms (at 2 m/s and up) and "
+        "on the sensors' drop-out terms (on every window), the network on every window",
     ),
     "truth_linear": (
         ["--labels", "truth", *ONE_S, *LINEAR, *FAST],

@@ -60,7 +60,15 @@ _PRODUCTS: Final[dict[str, tuple[int, int]]] = {
     "turn_abs_rad_s": (_SIDE_ABS, _ONE),
     "turn_abs_x_speed": (_SIDE_ABS, _SPEED),
 }
-NAMES: Final[tuple[str, ...]] = tuple(_PRODUCTS)
+#: The tone-ring sensors' drop-out near walking pace (docs/whonet.md, "The sensors' drop-out"):
+#: a wheel slower than about 0.5-1 m/s reads 0, so the odometry misses the metres of every
+#: start from rest and of the seconds a wheel spends reading 0 while it turns. Counted on
+#: the step's own bins: the starts (a 0 bin followed by a moving one), per wheel, and the
+#: share of zero samples in a second that is only partly zero.
+DROPOUT: Final[tuple[str, ...]] = ("dropout_starts", "zero_share")
+#: The tyre terms (products of two base terms), then the drop-out terms.
+PRODUCTS: Final[tuple[str, ...]] = tuple(_PRODUCTS)
+NAMES: Final[tuple[str, ...]] = (*PRODUCTS, *DROPOUT)
 #: The differences alone (the ``--features`` the variants table calls "the named features").
 DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 
@@ -76,9 +84,29 @@ def _base(x: np.ndarray) -> np.ndarray:
 
 def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """``[..., 40]`` samples -> ``[..., len(names)]`` named features (float64)."""
-    left, right = _pairs(tuple(names))
-    base = _base(x)
-    return base[..., left] * base[..., right]
+    products = [i for i, n in enumerate(names) if n in _PRODUCTS]
+    out = np.empty((*np.shape(x)[:-1], len(names)))
+    if products:
+        left, right = _pairs(tuple(names[i] for i in products))
+        base = _base(x)
+        out[..., products] = base[..., left] * base[..., right]
+    dropout = [i for i, n in enumerate(names) if n in DROPOUT]
+    if dropout:
+        out[..., dropout] = dropout_terms(x, tuple(names[i] for i in dropout))
+    return out
+
+
+def dropout_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`DROPOUT`'s terms (float64);
+    all 0 on a second with no zero sample, the seconds a model mostly corrects."""
+    zero = np.asarray(x).reshape(*np.shape(x)[:-1], len(WHEEL_ORDER), BINS_PER_SECOND) == 0
+    terms = {
+        "dropout_starts": lambda: (zero[..., :-1] & ~zero[..., 1:]).sum(axis=-1).mean(axis=-1),
+        "zero_share": lambda: np.where(
+            zero.all(axis=(-1, -2)), 0.0, zero.mean(axis=(-1, -2), dtype=np.float64)
+        ),
+    }
+    return np.stack([terms[n]() for n in names], axis=-1).astype(np.float64)
 
 
 @functools.cache
@@ -95,7 +123,7 @@ def feature(name: str, x: np.ndarray) -> np.ndarray:
 
 def unknown(names: Sequence[str]) -> list[str]:
     """The names in ``names`` that this module does not compute."""
-    return [n for n in names if n not in _PRODUCTS]
+    return [n for n in names if n not in _PRODUCTS and n not in DROPOUT]
 
 
 def extend(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
@@ -123,7 +151,8 @@ def abs_map() -> np.ndarray:
 
 def factor_maps(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """``[AUGMENTED, len(names)]`` each: the augmented step to each name's two factors, so
-    that the features are ``(z @ left) * (z @ right)`` (one product for the daemon's step)."""
+    that the features are ``(z @ left) * (z @ right)`` (one product for the daemon's step);
+    product names only (not :data:`DROPOUT`'s)."""
     rows = np.zeros((8, AUGMENTED))
     rows[_ONE, FEATURES] = 1.0
     rows[_SPEED : _SIDE + 1, :FEATURES] = _LINEAR.T

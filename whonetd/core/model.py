@@ -292,27 +292,36 @@ class StepInputs:
     """One ``[seq_len, 40]`` window's normalised model inputs, written into a buffer.
 
     The daemon does this once a second, and at that size numpy's per-call cost is the time:
-    the 40 samples' normalisation and every named feature's two factors, normalisation
+    the 40 samples' normalisation and every product feature's two factors, normalisation
     folded in, come out of one matrix product of the augmented step
     (:func:`whonetd.core.features.factor_maps`), in seven numpy calls where separate passes
-    took a dozen more (without named features, the two of :class:`Normaliser`). float32, as
-    the model's input; equal to :class:`Normaliser` of :meth:`Sidecar.inputs` to float32
-    rounding (``tests/test_model.py``).
+    took a dozen more (without named features, the two of :class:`Normaliser`). The sensor
+    drop-out terms after them are constants on a window with no zero sample, computed only
+    on the others. Names in another order take the general path. float32, as the model's
+    input; equal to :class:`Normaliser` of :meth:`Sidecar.inputs` to float32 rounding
+    (``tests/test_model.py``).
     """
 
     def __init__(self, sidecar: Sidecar) -> None:
         """Fold the sidecar's normalisation into the step's matrices; buffers for one window."""
         norm = self._normalise = Normaliser(sidecar.feature_min, sidecar.feature_max)
+        self._sidecar = sidecar
         lo, scale = norm.offset.astype(np.float64), norm.scale.astype(np.float64)
-        count = len(sidecar.features)
-        left, right = extra_features.factor_maps(sidecar.features)
+        names = sidecar.features
+        count = sum(1 for n in names if n not in extra_features.DROPOUT)
+        self._fast = all(n not in extra_features.DROPOUT for n in names[:count])
+        self._dropout = tuple(names[count:])
+        left, right = extra_features.factor_maps(names[:count] if self._fast else ())
         matrix = np.zeros((extra_features.AUGMENTED, FEATURES + 2 * count))
         matrix[:FEATURES, :FEATURES] = np.diag(scale[:FEATURES])
         matrix[FEATURES, :FEATURES] = -lo[:FEATURES] * scale[:FEATURES]
-        matrix[:, FEATURES : FEATURES + count] = left
-        matrix[:, FEATURES + count :] = right * scale[FEATURES:]
+        if self._fast:
+            matrix[:, FEATURES : FEATURES + count] = left
+            matrix[:, FEATURES + count :] = right * scale[FEATURES : FEATURES + count]
         self._matrix = matrix.astype(np.float32)
         self._offset = (lo[FEATURES:] * scale[FEATURES:]).astype(np.float32)
+        self._scale = scale[FEATURES:].astype(np.float32)
+        self._dropout_zero = -self._offset[count:]  # the drop-out terms' value at 0, normalised
         self._abs_map = extra_features.abs_map().astype(np.float32)
         rows = sidecar.seq_len
         self._step = np.zeros((rows, extra_features.AUGMENTED), np.float32)
@@ -323,17 +332,26 @@ class StepInputs:
 
     def __call__(self, steps: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Raw ``steps`` ``[seq_len, 40]`` -> normalised inputs in ``out`` ``[seq_len, width]``."""
+        if not self._fast:
+            return self._normalise(self._sidecar.inputs(steps), out)
         step, terms, k = self._step, self._terms, self._count
-        if k == 0:  # the 40 samples alone: two calls
+        if k == 0 and not self._dropout:  # the 40 samples alone: two calls
             return self._normalise(steps, out)
         np.copyto(step[:, :FEATURES], steps)
         np.dot(steps, self._abs_map, out=self._abs)  # np.dot: a third faster than matmul here
         np.abs(self._abs, out=step[:, FEATURES + 1 :])
         np.dot(step, self._matrix, out=terms)
         out[:, :FEATURES] = terms[:, :FEATURES]
-        named = out[:, FEATURES:]
+        named = out[:, FEATURES : FEATURES + k]
         np.multiply(terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k :], out=named)
-        np.subtract(named, self._offset, out=named)
+        np.subtract(named, self._offset[:k], out=named)
+        if self._dropout:
+            tail = out[:, FEATURES + k :]
+            if np.count_nonzero(steps) == steps.size:  # no zero sample: every term is 0
+                tail[...] = self._dropout_zero
+            else:
+                raw = extra_features.dropout_terms(steps, self._dropout)
+                np.multiply(raw - self._offset[k:] / self._scale[k:], self._scale[k:], out=tail)
         return out
 
 

@@ -10,6 +10,7 @@ in one solve. The network then starts from this fit and learns only what it leav
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -36,34 +37,52 @@ def fit_linear(
     groups: np.ndarray | None = None,
     fit_on: np.ndarray | None = None,
     ridge: float = RIDGE,
+    everywhere: Sequence[int] = (),
+    origin: np.ndarray | None = None,
 ) -> LinearFit:
     """Ridge fit of ``y`` on the named features of the last step of normalised windows
     ``x [M, seq_len, F]`` (F > 40); with ``groups`` (``(G, K)`` window indices) the summed
     label of each group on its summed features, as the network is trained. ``fit_on``
     (``[M]`` bool) keeps the windows to fit on (a group only where all of its are kept): the
     seconds near walking pace, where the sensors and not the tyres make the error, are
-    heavy-tailed and would spoil the fit of the rest; the network learns them."""
+    heavy-tailed and would spoil the fit of the rest; the network learns them.
+
+    ``everywhere`` (indices among the named features) are left out of that fit and fitted
+    afterwards, on every window, to what it leaves, through ``origin`` (their normalised
+    values at raw 0, default 0): the sensors' drop-out terms, which are 0 on every window the
+    first fit is made on and explain what the slow ones miss."""
     if x.ndim != 3 or x.shape[2] <= FEATURES:
         raise ValueError(f"a linear part needs named features after the 40 samples, got {x.shape}")
-    last = np.asarray(x[:, -1, FEATURES:], dtype=np.float64)
-    target = np.asarray(y, dtype=np.float64)
+    every = np.asarray(x[:, -1, FEATURES:], dtype=np.float64)
+    every_target = np.asarray(y, dtype=np.float64)
     keep = np.ones(len(x), dtype=bool) if fit_on is None else np.asarray(fit_on, dtype=bool)
     count = 1
     if groups is not None:
-        last, target, count = last[groups].sum(axis=1), target[groups].sum(axis=1), groups.shape[1]
+        every, every_target = every[groups].sum(axis=1), every_target[groups].sum(axis=1)
+        count = groups.shape[1]
         keep = keep[groups].all(axis=1)
     if not keep.any():
         raise ValueError("no window to fit the linear part on")
-    last, target = last[keep], target[keep]
+    last, target = every[keep], every_target[keep]
     mean, spread = last.mean(axis=0), last.std(axis=0)
     used = spread > 0
+    used[list(everywhere)] = False
     z = (last[:, used] - mean[used]) / spread[used]
     gram = z.T @ z + ridge * len(z) * np.eye(z.shape[1])
     coef = np.linalg.solve(gram, z.T @ (target - target.mean()))
     weight = np.zeros(x.shape[2], dtype=np.float64)
-    weight[FEATURES:][used] = coef / spread[used]
-    bias = (target.mean() - weight[FEATURES:] @ mean) / count
-    left = target - last @ weight[FEATURES:] - bias * count
+    named = weight[FEATURES:]
+    named[used] = coef / spread[used]
+    bias = (target.mean() - named @ mean) / count
+    left = target - last @ named - bias * count
+    if len(everywhere):
+        cols = list(everywhere)
+        zero = np.zeros(len(cols)) if origin is None else np.asarray(origin, dtype=np.float64)
+        terms = every[:, cols] - zero * count
+        rest = every_target - every @ named - bias * count
+        gram = terms.T @ terms + ridge * len(terms) * np.eye(len(cols)) * terms.var(axis=0)
+        named[cols] = np.linalg.lstsq(gram, terms.T @ rest, rcond=None)[0]
+        bias -= float(named[cols] @ zero)
     return LinearFit(
         weight=weight.astype(np.float32),
         bias=float(bias),

@@ -23,9 +23,9 @@ from typing import Any, Final
 import numpy as np
 
 from whonetd.core import car
+from whonetd.core.features import DROPOUT, extend, unknown
 from whonetd.core.features import NAMES as FEATURE_NAMES
-from whonetd.core.features import extend, unknown
-from whonetd.core.layout import BINS_PER_SECOND, WHEEL_ORDER, WINDOW_S
+from whonetd.core.layout import BINS_PER_SECOND, FEATURES, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
     EXTRA_FEATURES,
@@ -450,7 +450,16 @@ def _fit(
     if cand.linear:
         fast = ~slow_windows(train_set.x, radius, args.linear_min_speed)
         try:
-            linear = fit_linear(x_train, train_set.y, groups(train_set), fast)
+            everywhere = [i for i, n in enumerate(cand.features) if n in DROPOUT]
+            zero = normalise(np.zeros((1, FEATURES + len(cand.features)), np.float32), lo, hi)
+            linear = fit_linear(
+                x_train,
+                train_set.y,
+                groups(train_set),
+                fast,
+                everywhere=everywhere,
+                origin=zero[0, FEATURES:][everywhere],
+            )
         except ValueError:  # every window (or every group of --label-seconds) has a slow one
             raise NoFastWindow(
                 f"--linear: no training window at or above --linear-min-speed "
