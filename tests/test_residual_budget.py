@@ -77,3 +77,21 @@ def test_one_drive_without_texture_and_sensors_has_a_smaller_residual(budget: Mo
     assert 0.01 < label_error < 0.1  # GNSS labels: a few centimetres a second off the truth
     tyres_alone = float(np.mean(np.abs(res["texture+sensors"])))
     assert tyres_alone < 0.8 * float(np.mean(np.abs(res["all"])))
+
+
+def test_the_second_stage_fits_the_dropout_terms_through_zero(budget: ModuleType) -> None:
+    """What the first fit left, where it is a multiple of the drop-out terms, is removed out
+    of sample; a window whose terms are 0 keeps its residual."""
+    rng = np.random.default_rng(1)
+    drives = []
+    for _ in range(3):
+        terms = np.where(rng.random((300, 2)) < 0.2, rng.random((300, 2)), 0.0)
+        x = np.hstack([rng.normal(size=(300, 5)), terms])
+        noise = rng.normal(scale=0.002, size=300)
+        left = terms @ np.array([0.15, 0.2]) + noise
+        drives.append({"x": x, "ok": np.ones(300, dtype=bool), "left": left, "noise": noise})
+    lefts = [d["left"] for d in drives]
+    for d, rest in zip(drives, budget.second_stage(drives, lefts, lefts), strict=True):
+        quiet = ~d["x"][:, -2:].any(axis=1)
+        np.testing.assert_array_equal(rest[quiet], d["left"][quiet])
+        assert np.max(np.abs(rest[~quiet] - d["noise"][~quiet])) < 0.005

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from whonetd.config import load_config, packaged_config_path
+from whonetd.core.features import DROPOUT, dropout_terms
 from whonetd.learn.dataset import log_seconds
 from whonetd.learn.labels import drive_scales
 from whonetd.learn.train import labelled_drive
@@ -82,8 +83,10 @@ COLUMNS = {  # subsets of the regressors the table also fits on alone
     "those and the 3 braking terms": np.r_[_TERMS : _TERMS + 10, _BRAKING],
 }
 BEST = "those and the 3 braking terms"
+DROPOUT_COLUMNS = np.arange(-len(DROPOUT), 0)  # the product's drop-out terms, last
 PARTS = ("all", "texture", "dropout", "without dropout", "deterministic")  # fitted on themselves
 GNSS_ROW = f"fit all, fast windows, {BEST}, GNSS labels"
+DROPOUT_ROW = f"{GNSS_ROW}, then the drop-out terms on every window"
 
 
 @functools.cache
@@ -182,6 +185,7 @@ def windows(
     braking, pulling = np.minimum(accel, 0.0), np.maximum(accel, 0.0)
     extra = [zeros, jitter, jitter * accel, jitter * np.abs(accel), accel * speed]
     extra += [braking * speed, pulling * speed, braking, braking**2]
+    extra += [dropout_terms(now, DROPOUT)]  # last: DROPOUT_COLUMNS
     return np.hstack([high, terms, *extra]), ok, np.abs(win).min(axis=(1, 2))
 
 
@@ -217,6 +221,25 @@ def linear_fit(
         left = d["parts"][part].copy()
         left[idx] -= (xi - mu) / sd @ coef + y.mean()
         out.append(left)
+    return out
+
+
+def second_stage(
+    drives: list[dict[str, Any]], left: list[np.ndarray], label_left: list[np.ndarray]
+) -> list[np.ndarray]:
+    """``left`` less a fit of the drop-out terms on every window, made on the other drives'
+    ``label_left`` (what the first fit left of the labels) through 0, as whonet-train's
+    linear part does (:func:`whonetd.learn.linear.fit_linear`, ``everywhere``)."""
+    out = []
+    for i, d in enumerate(drives):
+        others = [j for j in range(len(drives)) if j != i]
+        x = np.vstack([drives[j]["x"][:, DROPOUT_COLUMNS] for j in others])
+        y = np.concatenate([label_left[j][np.flatnonzero(drives[j]["ok"])] for j in others])
+        gram = x.T @ x + RIDGE * len(x) * np.diag(x.var(axis=0))
+        coef = np.linalg.lstsq(gram, x.T @ y, rcond=None)[0]
+        rest = left[i].copy()
+        rest[np.flatnonzero(d["ok"])] -= d["x"][:, DROPOUT_COLUMNS] @ coef
+        out.append(rest)
     return out
 
 
@@ -272,6 +295,9 @@ def budget(
         rows[f"fit all, fast windows, {name}"] = _row(drives, fit)
     gnss_fit = linear_fit(drives, "all", FAST_MPS, COLUMNS[BEST], label="gnss")
     rows[GNSS_ROW] = _row(drives, gnss_fit)
+    gnss_left = linear_fit(drives, "gnss", FAST_MPS, COLUMNS[BEST], label="gnss")
+    dropout_fit = second_stage(drives, gnss_fit, gnss_left)
+    rows[DROPOUT_ROW] = _row(drives, dropout_fit)
     slow = np.concatenate([d["slowest"] < FAST_MPS for d in drives])
     base = rows["run all"]["crse_180_m"]
     for row in rows.values():
@@ -287,11 +313,15 @@ def budget(
         with_gnss = _row(
             sel, [f for d, f in zip(drives, gnss_fit, strict=True) if d["scenario"] == sc]
         )
+        with_dropout = _row(
+            sel, [f for d, f in zip(drives, dropout_fit, strict=True) if d["scenario"] == sc]
+        )
         by_scenario[sc] = {
             "crse_180_m": full,
             "bound_ratio": blind["crse_180_m"] / full,
             "linear_ratio": best["crse_180_m"] / full,
             "linear_gnss_ratio": with_gnss["crse_180_m"] / full,
+            "dropout_gnss_ratio": with_dropout["crse_180_m"] / full,
         }
     return {
         "seeds": list(seeds),
@@ -349,15 +379,19 @@ def markdown(result: dict[str, Any]) -> str:
         ratio = rows[f"fit all, fast windows, {name}"]["crse_ratio"]
         out.append(f"| ... on {name} alone | 1.00 | {ratio:.2f} |")
     out.append(f"| ... that, fitted to GNSS labels | 1.00 | {rows[GNSS_ROW]['crse_ratio']:.2f} |")
+    ratio = rows[DROPOUT_ROW]["crse_ratio"]
+    label = "... then the drop-out terms on every window, as whonet-train"
+    out.append(f"| {label} | 1.00 | {ratio:.2f} |")
     out += [
         "",
         "| scenario | mean CRSE at 180 s | exact on the deterministic part, blind to the rest "
-        "| best linear fit, 2 m/s and up, terms and braking | the same fitted to GNSS labels |",
-        "|---|---|---|---|---|",
+        "| best linear fit, 2 m/s and up, terms and braking | the same fitted to GNSS labels "
+        "| then the drop-out terms |",
+        "|---|---|---|---|---|---|",
     ]
     for sc, r in result["by_scenario"].items():
         cells = f"{r['crse_180_m']:.2f} m | {r['bound_ratio']:.2f} | {r['linear_ratio']:.2f}"
-        cells += f" | {r['linear_gnss_ratio']:.2f}"
+        cells += f" | {r['linear_gnss_ratio']:.2f} | {r['dropout_gnss_ratio']:.2f}"
         out.append(f"| {sc} | {cells} |")
     return "\n".join(out)
 
