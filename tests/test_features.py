@@ -91,4 +91,5 @@ def test_the_dropout_terms_count_starts_and_the_share_of_zeros_of_a_partly_zero_
     terms = dropout_terms(np.stack([moving, starting, crawl, rest]), DROPOUT)
     np.testing.assert_allclose(terms[:, 0], [0.0, 1.0, 0.25, 0.0])  # starts per wheel
     np.testing.assert_allclose(terms[:, 1], [0.0, 0.4, 8 / 40, 0.0])  # a stop is not partly 0
-    assert named(starting)["dropout_starts"] == pytest.approx(1.0)
+    one = named(starting)  # a single step, not a batch
+    assert one["dropout_starts"] == pytest.approx(1.0) and one["zero_share"] == pytest.approx(0.4)

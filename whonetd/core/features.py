@@ -99,14 +99,17 @@ def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
 def dropout_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`DROPOUT`'s terms (float64);
     all 0 on a second with no zero sample, the seconds a model mostly corrects."""
-    zero = np.asarray(x).reshape(*np.shape(x)[:-1], len(WHEEL_ORDER), BINS_PER_SECOND) == 0
-    terms = {
-        "dropout_starts": lambda: (zero[..., :-1] & ~zero[..., 1:]).sum(axis=-1).mean(axis=-1),
-        "zero_share": lambda: np.where(
-            zero.all(axis=(-1, -2)), 0.0, zero.mean(axis=(-1, -2), dtype=np.float64)
-        ),
-    }
-    return np.stack([terms[n]() for n in names], axis=-1).astype(np.float64)
+    wheels = len(WHEEL_ORDER)
+    zero = np.asarray(x).reshape(*np.shape(x)[:-1], wheels, BINS_PER_SECOND) == 0
+    out = np.empty((*zero.shape[:-2], len(names)))
+    for i, name in enumerate(names):
+        if name == "dropout_starts":  # a zero bin, then a moving one
+            starts = np.count_nonzero(zero[..., :-1] > zero[..., 1:], axis=(-1, -2))
+            out[..., i] = starts / wheels
+        else:  # zero_share
+            zeros = np.count_nonzero(zero, axis=(-1, -2))
+            out[..., i] = np.where(zeros == FEATURES, 0.0, zeros / FEATURES)
+    return out
 
 
 @functools.cache
