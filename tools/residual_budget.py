@@ -295,7 +295,8 @@ def budget(
         rows[f"fit all, fast windows, {name}"] = _row(drives, fit)
     gnss_fit = linear_fit(drives, "all", FAST_MPS, COLUMNS[BEST], label="gnss")
     rows[GNSS_ROW] = _row(drives, gnss_fit)
-    gnss_left = linear_fit(drives, "gnss", FAST_MPS, COLUMNS[BEST], label="gnss")
+    # the same fit's residual of the GNSS labels themselves: label - (truth - what it left)
+    gnss_left = [d["gnss"] - d["res"]["all"] + f for d, f in zip(drives, gnss_fit, strict=True)]
     dropout_fit = second_stage(drives, gnss_fit, gnss_left)
     rows[DROPOUT_ROW] = _row(drives, dropout_fit)
     slow = np.concatenate([d["slowest"] < FAST_MPS for d in drives])

@@ -126,7 +126,7 @@ def feature(name: str, x: np.ndarray) -> np.ndarray:
 
 def unknown(names: Sequence[str]) -> list[str]:
     """The names in ``names`` that this module does not compute."""
-    return [n for n in names if n not in _PRODUCTS and n not in DROPOUT]
+    return [n for n in names if n not in NAMES]
 
 
 def extend(x: np.ndarray, names: Sequence[str]) -> np.ndarray:

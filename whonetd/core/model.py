@@ -320,7 +320,6 @@ class StepInputs:
             matrix[:, FEATURES + count :] = right * scale[FEATURES : FEATURES + count]
         self._matrix = matrix.astype(np.float32)
         self._offset = (lo[FEATURES:] * scale[FEATURES:]).astype(np.float32)
-        self._scale = scale[FEATURES:].astype(np.float32)
         self._dropout_zero = -self._offset[count:]  # the drop-out terms' value at 0, normalised
         self._abs_map = extra_features.abs_map().astype(np.float32)
         rows = sidecar.seq_len
@@ -334,7 +333,7 @@ class StepInputs:
         """Raw ``steps`` ``[seq_len, 40]`` -> normalised inputs in ``out`` ``[seq_len, width]``."""
         if not self._fast:
             return self._normalise(self._sidecar.inputs(steps), out)
-        step, terms, k = self._step, self._terms, self._count
+        step, terms, k, norm = self._step, self._terms, self._count, self._normalise
         if k == 0 and not self._dropout:  # the 40 samples alone: two calls
             return self._normalise(steps, out)
         np.copyto(step[:, :FEATURES], steps)
@@ -351,7 +350,9 @@ class StepInputs:
                 tail[...] = self._dropout_zero
             else:
                 raw = extra_features.dropout_terms(steps, self._dropout)
-                np.multiply(raw - self._offset[k:] / self._scale[k:], self._scale[k:], out=tail)
+                tail_lo, tail_scale = norm.offset[FEATURES + k :], norm.scale[FEATURES + k :]
+                np.subtract(raw, tail_lo, out=tail, casting="same_kind")
+                np.multiply(tail, tail_scale, out=tail)
         return out
 
 

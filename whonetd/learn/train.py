@@ -449,9 +449,9 @@ def _fit(
     linear = None
     if cand.linear:
         fast = ~slow_windows(train_set.x, radius, args.linear_min_speed)
+        everywhere = [i for i, n in enumerate(cand.features) if n in DROPOUT]
+        zero = normalise(np.zeros((1, FEATURES + len(cand.features)), np.float32), lo, hi)
         try:
-            everywhere = [i for i, n in enumerate(cand.features) if n in DROPOUT]
-            zero = normalise(np.zeros((1, FEATURES + len(cand.features)), np.float32), lo, hi)
             linear = fit_linear(
                 x_train,
                 train_set.y,
