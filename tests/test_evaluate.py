@@ -296,3 +296,42 @@ def test_whonet_calibrated_is_the_correction_on_the_calibrated_odometry(target):
     late = [r for r in results if r.start_s >= 300]
     assert late and all(abs(r.crse["whonet_calibrated"]) < 1e-6 for r in late)
     assert all(r.crse["calibrated"] > 0.01 * r.outage_s for r in late)
+
+
+def test_the_learned_ratio_without_the_sequences_that_have_no_calibration_window():
+    from pathlib import Path
+
+    from whonetd.evaluation.scoring import acceptance, aggregate, evaluate_log
+
+    n = 60  # six 10 s sequences; the first has nothing before it to calibrate on
+    rear = np.full(n, 30.0)
+    residual = np.where(np.arange(n) % 3 == 0, 0.04, -0.02)  # zero mean: not a scale
+    ref = 1.02 * 0.30 * rear + residual  # tyres 2 % large, uncalibrated in the first 10 s
+    log = EvalLog(
+        path=Path("x.asc"),
+        group="hard_brake",
+        reference="truth",
+        first_s=1,
+        features=np.zeros((n, 40), np.float32),
+        rear_rad=rear,
+        dpsi_rad=np.zeros(n),
+        present=np.ones(n, bool),
+        valid=np.ones(n, bool),
+        ref_m=ref,
+        ref_lat=52.4 + np.arange(n + 1) * 9.2 / 111_000.0,
+        ref_lon=np.full(n + 1, -1.5),
+        ref_heading_deg=np.zeros(n + 1),
+    )
+    results, _ = evaluate_log(log, 0.30, 0.5 * residual, target="calibrated")
+    assert [r.calibrated for r in results] == [False] + [True] * 5
+    methods = ["physics", "calibrated", "whonet", "whonet_calibrated"]
+    windowed = aggregate([r for r in results if r.calibrated], methods[1::2])
+    learned = acceptance(aggregate(results, methods), windowed)["whonet_calibrated_vs_calibrated"]
+    row = learned["hard_brake"]
+    # over every sequence the uncalibrated first one (2 % of 90 m) sets both maxima
+    assert row["ratio"] == pytest.approx(1.0, abs=0.05) and not row["pass"]
+    later = row["after_calibration"]
+    assert later["sequences"] == 5
+    # with a window, calibration leaves the residual and the model removes half of it
+    assert later["ratio"] == pytest.approx(0.5, abs=0.05)
+    assert later["calibrated_crse"] == pytest.approx(np.sum(np.abs(residual[10:20])), rel=0.1)

@@ -184,7 +184,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         results += seqs
         summaries.append(summary)
     rows = aggregate(results, methods)
-    accept = acceptance(rows) if corrector is not None else {}
+    accept: dict[str, Any] = {}
+    if corrector is not None:
+        windowed = [r for r in results if r.calibrated]
+        accept = acceptance(rows, aggregate(windowed, ["calibrated", "whonet_calibrated"]))
     references = sorted({s.reference for s in summaries})
     meta: dict[str, Any] = {
         "command": " ".join(["whonet-eval", *argv]),

@@ -141,17 +141,26 @@ def _acceptance_lines(accept: dict[str, Any]) -> list[str]:
         "WhONet on the calibrated odometry over the calibration alone, as the daemon runs "
         "(mean CRSE at 180 s, max CRSE at 10 s; pass when the ratio is at most "
         f"{CALIBRATED_TARGET_RATIO:g}, the model removing at least "
-        f"{100 * (1 - CALIBRATED_TARGET_RATIO):.0f} % of what calibration leaves):",
+        f"{100 * (1 - CALIBRATED_TARGET_RATIO):.0f} % of what calibration leaves). A log's "
+        "first sequence has no calibration window (both methods run on the physics radius); "
+        "the last columns leave those sequences out:",
         "",
         "| Group | Outage (s) | Statistic | Sequences | CRSE WhONet+cal | CRSE Calibrated "
-        "| Ratio | Pass |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Ratio | Pass | Sequences with a window | CRSE WhONet+cal | CRSE Calibrated | Ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for group, a in accept.get("whonet_calibrated_vs_calibrated", {}).items():
+        w = a.get("after_calibration")
+        later = (
+            f"{w['sequences']} | {_f(w['whonet_calibrated_crse'])} "
+            f"| {_f(w['calibrated_crse'])} | {_f(w['ratio'])}"
+            if w
+            else "0 | | |"
+        )
         lines.append(
             f"| {group} | {a['outage_s']} | {a['stat']} | {a['sequences']} "
             f"| {_f(a['whonet_calibrated_crse'])} | {_f(a['calibrated_crse'])} "
-            f"| {_f(a['ratio'])} | {'yes' if a['pass'] else 'no'} |"
+            f"| {_f(a['ratio'])} | {'yes' if a['pass'] else 'no'} | {later} |"
         )
     lines += [
         "",

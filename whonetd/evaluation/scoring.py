@@ -62,6 +62,7 @@ class SequenceResult:
     predicted_m: dict[str, np.ndarray]
     radius_m: dict[str, float]
     distance_m: float = 0.0
+    calibrated: bool = False  # the calibration window had enough wheel rotation for a fit
     crse: dict[str, float] = field(default_factory=dict)
     cte: dict[str, float] = field(default_factory=dict)
     end_error_m: dict[str, float] = field(default_factory=dict)
@@ -197,6 +198,7 @@ def _score(
         predicted_m=predicted,
         radius_m=radii,
         distance_m=float(np.sum(np.abs(ref))),
+        calibrated=radius is not None,
     )
     for method in predicted:
         e = result.errors(method)
@@ -239,11 +241,15 @@ def aggregate(results: Sequence[SequenceResult], methods: Sequence[str]) -> list
     return rows
 
 
-def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def acceptance(
+    rows: Sequence[dict[str, Any]], calibrated_rows: Sequence[dict[str, Any]] = ()
+) -> dict[str, Any]:
     """How much the model helps, when there are whonet rows.
 
     Per group with 180 s sequences: WhONet's mean CRSE over physics' (pass at most 0.3); per
-    challenging group: WhONet's max CRSE against physics' (pass when lower).
+    challenging group: WhONet's max CRSE against physics' (pass when lower). ``calibrated_rows``
+    (:func:`aggregate` of the sequences that had a calibration window) add the learned
+    correction's ratio where the calibration exists, beside the one over every sequence.
     """
     table = {(r["group"], r["outage_s"], r["method"]): r for r in rows}
     long_groups: dict[str, Any] = {}
@@ -280,7 +286,9 @@ def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return {
         "mean_crse_180s_ratio": long_groups,
         "challenging_max_crse": challenging,
-        "whonet_calibrated_vs_calibrated": learned_vs_calibrated(table),
+        "whonet_calibrated_vs_calibrated": learned_vs_calibrated(
+            table, {(r["group"], r["outage_s"], r["method"]): r for r in calibrated_rows}
+        ),
     }
 
 
@@ -288,9 +296,19 @@ def acceptance(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
 CALIBRATED_TARGET_RATIO: Final = 0.7
 
 
-def learned_vs_calibrated(table: dict[tuple[str, int, str], dict[str, Any]]) -> dict[str, Any]:
+def learned_vs_calibrated(
+    table: dict[tuple[str, int, str], dict[str, Any]],
+    calibrated_table: dict[tuple[str, int, str], dict[str, Any]] | None = None,
+) -> dict[str, Any]:
     """``whonet_calibrated`` over ``calibrated``: mean CRSE at 180 s per long group, max CRSE
-    per challenging group (10 s); each passes at <= 0.7."""
+    per challenging group (10 s); each passes at <= 0.7.
+
+    A log's first sequence has no calibration window, so there both methods run on the
+    physics radius and the statistic measures the tyres' uncalibrated error, not the model.
+    ``calibrated_table`` (rows of the sequences with a window) gives the same ratio without
+    them as ``after_calibration``; ``pass`` stays the ratio over every sequence.
+    """
+    windowed = calibrated_table or {}
     out: dict[str, Any] = {}
     for (group, outage, method), row in table.items():
         if method != "whonet_calibrated":
@@ -312,4 +330,17 @@ def learned_vs_calibrated(table: dict[tuple[str, int, str], dict[str, Any]]) -> 
             "ratio": ratio,
             "pass": ratio is not None and ratio <= CALIBRATED_TARGET_RATIO,
         }
+        later = windowed.get((group, outage, "whonet_calibrated"))
+        if later is not None:
+            cal_later = windowed[(group, outage, "calibrated")]
+            out[group]["after_calibration"] = {
+                "sequences": later["sequences"],
+                "whonet_calibrated_crse": later["crse"][stat],
+                "calibrated_crse": cal_later["crse"][stat],
+                "ratio": (
+                    later["crse"][stat] / cal_later["crse"][stat]
+                    if cal_later["crse"][stat]
+                    else None
+                ),
+            }
     return out
