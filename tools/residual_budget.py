@@ -150,15 +150,15 @@ def _align(
     return common, out, runs["all"]["features"][idx], runs["all"]["gnss_residual"][idx]
 
 
-def crse(key: np.ndarray, residual: np.ndarray) -> np.ndarray:
-    """CRSE of each whole run of ``SEQUENCE_S`` consecutive seconds (non-overlapping)."""
+def crse(key: np.ndarray, residual: np.ndarray, length_s: int = SEQUENCE_S) -> np.ndarray:
+    """CRSE of each whole run of ``length_s`` consecutive seconds (non-overlapping)."""
     out = []
     start = 0
-    while start + SEQUENCE_S <= len(key):
-        chunk = key[start : start + SEQUENCE_S]
-        if chunk[-1] - chunk[0] == 10 * (SEQUENCE_S - 1):
-            out.append(float(np.sum(np.abs(residual[start : start + SEQUENCE_S]))))
-            start += SEQUENCE_S
+    while start + length_s <= len(key):
+        chunk = key[start : start + length_s]
+        if chunk[-1] - chunk[0] == 10 * (length_s - 1):
+            out.append(float(np.sum(np.abs(residual[start : start + length_s]))))
+            start += length_s
         else:
             start += int(np.argmax(np.diff(chunk) != 10)) + 1
     return np.array(out)
