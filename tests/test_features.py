@@ -93,3 +93,25 @@ def test_the_dropout_terms_count_starts_and_the_share_of_zeros_of_a_partly_zero_
     np.testing.assert_allclose(terms[:, 1], [0.0, 0.4, 8 / 40, 0.0])  # a stop is not partly 0
     one = named(starting)  # a single step, not a batch
     assert one["dropout_starts"] == pytest.approx(1.0) and one["zero_share"] == pytest.approx(0.4)
+
+
+def test_the_wheel_jerk_is_zero_on_smooth_speeds_and_measures_cycling():
+    """A steady or steadily braking wheel has no second difference; one cycling as under
+    ABS (every other bin 1 rad/s low) has 2 rad/s on each of its 8 interior bins."""
+    ramp = 30.0 - 4.0 * np.arange(10) * 0.1
+    for smooth in (second(30.0, 31.0, 29.0, 30.5), second(ramp, ramp, ramp, ramp)):
+        f = named(smooth)
+        assert f["wheel_jerk_rad_s"] == pytest.approx(0.0, abs=1e-4)
+        assert f["wheel_jerk_x_speed"] == pytest.approx(0.0, abs=1e-2)
+    cycling = ramp - np.where(np.arange(10) % 2 == 1, 1.0, 0.0)
+    f = named(second(ramp, ramp, cycling, ramp))  # the one wheel cycles
+    assert f["wheel_jerk_rad_s"] == pytest.approx(2.0 / 4, rel=1e-4)
+    assert f["wheel_jerk_x_speed"] == pytest.approx(
+        f["wheel_jerk_rad_s"] * f["speed_rad_s"], rel=1e-4
+    )
+    assert f["wheel_jerk_x_braking"] == pytest.approx(
+        f["wheel_jerk_rad_s"] * f["braking_rad_s2"], rel=1e-4
+    )
+    assert f["braking_rad_s2"] < 0.0
+    speed_up = named(second(*[30.0 + np.where(np.arange(10) % 2, 1.0, 0.0) + np.arange(10)] * 4))
+    assert speed_up["wheel_jerk_rad_s"] > 0.0 and speed_up["wheel_jerk_x_braking"] == 0.0

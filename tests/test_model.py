@@ -459,6 +459,8 @@ def test_refuses_a_feature_name_the_pipeline_does_not_compute(tmp_path):
         ("turn_abs_x_speed", "accel_rad_s2"),
         ("zero_share",),
         ("dropout_starts", "speed_sq"),  # a drop-out term first: the general path
+        ("wheel_jerk_x_braking", "zero_share"),  # jerk without products, then a drop-out term
+        ("speed_sq", "wheel_jerk_rad_s"),
     ],
 )
 def test_step_inputs_equal_the_normalised_inputs_of_every_window(names):

@@ -66,9 +66,16 @@ _PRODUCTS: Final[dict[str, tuple[int, int]]] = {
 #: the step's own bins: the starts (a 0 bin followed by a moving one), per wheel, and the
 #: share of zero samples in a second that is only partly zero.
 DROPOUT: Final[tuple[str, ...]] = ("dropout_starts", "zero_share")
-#: The tyre terms (products of two base terms), then the drop-out terms.
+#: Wheel speeds cycling within the second, as under ABS and traction control, whose slip is
+#: a different function of the deceleration than the tyre curve's (docs/whonet.md, "ABS"):
+#: the mean over the four wheels and the second's interior bins of |second difference| of
+#: each wheel's bins (rad/s), and its products with the speed and with the braking.
+JERK: Final[tuple[str, ...]] = ("wheel_jerk_rad_s", "wheel_jerk_x_speed", "wheel_jerk_x_braking")
+#: The tyre terms (products of two base terms), the wheel-jerk terms, the drop-out terms.
 PRODUCTS: Final[tuple[str, ...]] = tuple(_PRODUCTS)
-NAMES: Final[tuple[str, ...]] = (*PRODUCTS, *DROPOUT)
+NAMES: Final[tuple[str, ...]] = (*PRODUCTS, *JERK, *DROPOUT)
+#: Named features that are not products of two base terms, computed on their own.
+SPECIAL: Final[tuple[str, ...]] = (*JERK, *DROPOUT)
 #: The differences alone (the ``--features`` the variants table calls "the named features").
 DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 
@@ -90,8 +97,52 @@ def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
         left, right = _pairs(tuple(names[i] for i in products))
         base = _base(x)
         out[..., products] = base[..., left] * base[..., right]
+    special = [i for i, n in enumerate(names) if n in SPECIAL]
+    if special:
+        out[..., special] = special_terms(x, tuple(names[i] for i in special))
+    return out
+
+
+def _jerk_map() -> np.ndarray:
+    """``[40, 8 x 4 + 2]``: the samples to every wheel's second differences over its interior
+    bins, then the four wheels' mean speed and acceleration (as :func:`_linear_map`)."""
+    wheels, bins = len(WHEEL_ORDER), BINS_PER_SECOND
+    m = np.zeros((wheels, bins, wheels, bins - 2))
+    for w in range(wheels):
+        for k in range(bins - 2):
+            m[w, k : k + 3, w, k] = (1.0, -2.0, 1.0)
+    return np.concatenate([m.reshape(FEATURES, -1), _LINEAR[:, :2]], axis=1)
+
+
+_JERK_MAP: Final = _jerk_map()
+_JERK_COLUMNS: Final = _JERK_MAP.shape[1] - 2
+
+
+def jerk_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`JERK`'s terms (float64), from
+    one matrix product: smooth speeds, however fast they change, give 0."""
+    lin = np.asarray(x, dtype=np.float64) @ _JERK_MAP
+    jerk = np.abs(lin[..., :_JERK_COLUMNS]).mean(axis=-1)
+    out = np.empty((*jerk.shape, len(names)))
+    for i, name in enumerate(names):
+        if name == "wheel_jerk_rad_s":
+            out[..., i] = jerk
+        elif name == "wheel_jerk_x_speed":
+            out[..., i] = jerk * lin[..., _JERK_COLUMNS]
+        else:  # wheel_jerk_x_braking
+            out[..., i] = jerk * np.minimum(lin[..., _JERK_COLUMNS + 1], 0.0)
+    return out
+
+
+def special_terms(x: np.ndarray, names: Sequence[str], zero_free: bool = False) -> np.ndarray:
+    """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`SPECIAL` names (float64);
+    ``zero_free`` (no sample of ``x`` is 0) skips the drop-out terms, which are 0 there."""
+    out = np.zeros((*np.shape(x)[:-1], len(names)))
+    jerk = [i for i, n in enumerate(names) if n in JERK]
+    if jerk:
+        out[..., jerk] = jerk_terms(x, tuple(names[i] for i in jerk))
     dropout = [i for i, n in enumerate(names) if n in DROPOUT]
-    if dropout:
+    if dropout and not zero_free:
         out[..., dropout] = dropout_terms(x, tuple(names[i] for i in dropout))
     return out
 
@@ -155,7 +206,7 @@ def abs_map() -> np.ndarray:
 def factor_maps(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """``[AUGMENTED, len(names)]`` each: the augmented step to each name's two factors, so
     that the features are ``(z @ left) * (z @ right)`` (one product for the daemon's step);
-    product names only (not :data:`DROPOUT`'s)."""
+    product names only (not :data:`SPECIAL`'s)."""
     rows = np.zeros((8, AUGMENTED))
     rows[_ONE, FEATURES] = 1.0
     rows[_SPEED : _SIDE + 1, :FEATURES] = _LINEAR.T

@@ -295,11 +295,11 @@ class StepInputs:
     the 40 samples' normalisation and every product feature's two factors, normalisation
     folded in, come out of one matrix product of the augmented step
     (:func:`whonetd.core.features.factor_maps`), in seven numpy calls where separate passes
-    took a dozen more (without named features, the two of :class:`Normaliser`). The sensor
-    drop-out terms after them are constants on a window with no zero sample, computed only
-    on the others. Names in another order take the general path. float32, as the model's
-    input; equal to :class:`Normaliser` of :meth:`Sidecar.inputs` to float32 rounding
-    (``tests/test_model.py``).
+    took a dozen more (without named features, the two of :class:`Normaliser`). The wheel-jerk
+    terms after them come from one more product; the sensor drop-out terms are constants on a
+    window with no zero sample, computed only on the others. Names in another order take the
+    general path. float32, as the model's input; equal to :class:`Normaliser` of
+    :meth:`Sidecar.inputs` to float32 rounding (``tests/test_model.py``).
     """
 
     def __init__(self, sidecar: Sidecar) -> None:
@@ -308,9 +308,11 @@ class StepInputs:
         self._sidecar = sidecar
         lo, scale = norm.offset.astype(np.float64), norm.scale.astype(np.float64)
         names = sidecar.features
-        count = sum(1 for n in names if n not in extra_features.DROPOUT)
-        self._fast = all(n not in extra_features.DROPOUT for n in names[:count])
-        self._dropout = tuple(names[count:])
+        special = extra_features.SPECIAL
+        count = sum(1 for n in names if n not in special)
+        self._fast = all(n not in special for n in names[:count])
+        self._tail = tuple(names[count:])
+        self._jerk = any(n in extra_features.JERK for n in self._tail)
         left, right = extra_features.factor_maps(names[:count] if self._fast else ())
         matrix = np.zeros((extra_features.AUGMENTED, FEATURES + 2 * count))
         matrix[:FEATURES, :FEATURES] = np.diag(scale[:FEATURES])
@@ -320,7 +322,7 @@ class StepInputs:
             matrix[:, FEATURES + count :] = right * scale[FEATURES : FEATURES + count]
         self._matrix = matrix.astype(np.float32)
         self._offset = (lo[FEATURES:] * scale[FEATURES:]).astype(np.float32)
-        self._dropout_zero = -self._offset[count:]  # the drop-out terms' value at 0, normalised
+        self._tail_zero = -self._offset[count:]  # the drop-out terms' value at 0, normalised
         self._abs_map = extra_features.abs_map().astype(np.float32)
         rows = sidecar.seq_len
         self._step = np.zeros((rows, extra_features.AUGMENTED), np.float32)
@@ -334,7 +336,7 @@ class StepInputs:
         if not self._fast:
             return self._normalise(self._sidecar.inputs(steps), out)
         step, terms, k, norm = self._step, self._terms, self._count, self._normalise
-        if k == 0 and not self._dropout:  # the 40 samples alone: two calls
+        if k == 0 and not self._tail:  # the 40 samples alone: two calls
             return self._normalise(steps, out)
         np.copyto(step[:, :FEATURES], steps)
         np.dot(steps, self._abs_map, out=self._abs)  # np.dot: a third faster than matmul here
@@ -344,12 +346,13 @@ class StepInputs:
         named = out[:, FEATURES : FEATURES + k]
         np.multiply(terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k :], out=named)
         np.subtract(named, self._offset[:k], out=named)
-        if self._dropout:
+        if self._tail:
             tail = out[:, FEATURES + k :]
-            if np.count_nonzero(steps) == steps.size:  # no zero sample: every term is 0
-                tail[...] = self._dropout_zero
+            zero_free = np.count_nonzero(steps) == steps.size  # drop-out terms all 0
+            if zero_free and not self._jerk:
+                tail[...] = self._tail_zero
             else:
-                raw = extra_features.dropout_terms(steps, self._dropout)
+                raw = extra_features.special_terms(steps, self._tail, zero_free)
                 tail_lo, tail_scale = norm.offset[FEATURES + k :], norm.scale[FEATURES + k :]
                 np.subtract(raw, tail_lo, out=tail, casting="same_kind")
                 np.multiply(tail, tail_scale, out=tail)
