@@ -103,9 +103,10 @@ def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     return out
 
 
-def _jerk_map() -> np.ndarray:
-    """``[40, 8 x 4 + 2]``: the samples to every wheel's second differences over its interior
-    bins, then the four wheels' mean speed and acceleration (as :func:`_linear_map`)."""
+def jerk_map() -> np.ndarray:
+    """``[40, JERK_COLUMNS + 2]``: the samples to every wheel's second differences over its
+    interior bins, then the four wheels' mean speed and acceleration (as :func:`_linear_map`):
+    the wheel-jerk terms are the mean absolute of the first, times 1 or one of the others."""
     wheels, bins = len(WHEEL_ORDER), BINS_PER_SECOND
     m = np.zeros((wheels, bins, wheels, bins - 2))
     for w in range(wheels):
@@ -114,23 +115,23 @@ def _jerk_map() -> np.ndarray:
     return np.concatenate([m.reshape(FEATURES, -1), _LINEAR[:, :2]], axis=1)
 
 
-_JERK_MAP: Final = _jerk_map()
-_JERK_COLUMNS: Final = _JERK_MAP.shape[1] - 2
+_JERK_MAP: Final = jerk_map()
+JERK_COLUMNS: Final = _JERK_MAP.shape[1] - 2  # the second differences, 8 bins x 4 wheels
 
 
 def jerk_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`JERK`'s terms (float64), from
     one matrix product: smooth speeds, however fast they change, give 0."""
     lin = np.asarray(x, dtype=np.float64) @ _JERK_MAP
-    jerk = np.abs(lin[..., :_JERK_COLUMNS]).mean(axis=-1)
+    jerk = np.abs(lin[..., :JERK_COLUMNS]).mean(axis=-1)
     out = np.empty((*jerk.shape, len(names)))
     for i, name in enumerate(names):
         if name == "wheel_jerk_rad_s":
             out[..., i] = jerk
         elif name == "wheel_jerk_x_speed":
-            out[..., i] = jerk * lin[..., _JERK_COLUMNS]
+            out[..., i] = jerk * lin[..., JERK_COLUMNS]
         else:  # wheel_jerk_x_braking
-            out[..., i] = jerk * np.minimum(lin[..., _JERK_COLUMNS + 1], 0.0)
+            out[..., i] = jerk * np.minimum(lin[..., JERK_COLUMNS + 1], 0.0)
     return out
 
 

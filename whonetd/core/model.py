@@ -296,8 +296,9 @@ class StepInputs:
     folded in, come out of one matrix product of the augmented step
     (:func:`whonetd.core.features.factor_maps`), in seven numpy calls where separate passes
     took a dozen more (without named features, the two of :class:`Normaliser`). The wheel-jerk
-    terms after them come from one more product; the sensor drop-out terms are constants on a
-    window with no zero sample, computed only on the others. Names in another order take the
+    terms' second differences are more columns of the same product, and six more calls make
+    the three terms; the sensor drop-out terms are constants on a window with no zero
+    sample, computed only on the others. Names in another order take the
     general path. float32, as the model's input; equal to :class:`Normaliser` of
     :meth:`Sidecar.inputs` to float32 rounding (``tests/test_model.py``).
     """
@@ -308,27 +309,50 @@ class StepInputs:
         self._sidecar = sidecar
         lo, scale = norm.offset.astype(np.float64), norm.scale.astype(np.float64)
         names = sidecar.features
-        special = extra_features.SPECIAL
+        special, jerk = extra_features.SPECIAL, extra_features.JERK
         count = sum(1 for n in names if n not in special)
-        self._fast = all(n not in special for n in names[:count])
-        self._tail = tuple(names[count:])
-        self._jerk = any(n in extra_features.JERK for n in self._tail)
+        tail = tuple(names[count:])
+        self._jerk = tail[: len(jerk)] == jerk
+        self._dropout = tail[len(jerk) :] if self._jerk else tail
+        # products first, then the jerk terms in their own order, then drop-out terms only
+        self._fast = all(n not in special for n in names[:count]) and all(
+            n in extra_features.DROPOUT for n in self._dropout
+        )
         left, right = extra_features.factor_maps(names[:count] if self._fast else ())
-        matrix = np.zeros((extra_features.AUGMENTED, FEATURES + 2 * count))
+        width = FEATURES + 2 * count
+        jerk_at = width  # the jerk terms' columns of the step's product, when there are any
+        if self._fast and self._jerk:
+            width += extra_features.JERK_COLUMNS + 2
+        matrix = np.zeros((extra_features.AUGMENTED, width))
         matrix[:FEATURES, :FEATURES] = np.diag(scale[:FEATURES])
         matrix[FEATURES, :FEATURES] = -lo[:FEATURES] * scale[:FEATURES]
+        rows = sidecar.seq_len
         if self._fast:
             matrix[:, FEATURES : FEATURES + count] = left
-            matrix[:, FEATURES + count :] = right * scale[FEATURES : FEATURES + count]
+            matrix[:, FEATURES + count : jerk_at] = right * scale[FEATURES : FEATURES + count]
+        if self._fast and self._jerk:
+            # each jerk term is the mean |second difference| times a factor, normalisation
+            # folded in: its own scale, speed x its scale, min(accel x its scale, 0)
+            s0, s1, s2 = scale[FEATURES + count : FEATURES + count + 3]
+            matrix[:FEATURES, jerk_at:] = (
+                extra_features.jerk_map() * np.r_[np.ones(extra_features.JERK_COLUMNS), s1, s2]
+            )
+            self._jerk_at = jerk_at
+            self._mean = np.full(extra_features.JERK_COLUMNS, 1.0 / extra_features.JERK_COLUMNS)
+            self._mean = self._mean.astype(np.float32)
+            self._second = np.empty((rows, extra_features.JERK_COLUMNS), np.float32)
+            self._size = np.empty(rows, np.float32)
+            self._factors = np.empty((rows, len(jerk)), np.float32)
+            self._factors[:, 0] = s0
         self._matrix = matrix.astype(np.float32)
         self._offset = (lo[FEATURES:] * scale[FEATURES:]).astype(np.float32)
-        self._tail_zero = -self._offset[count:]  # the drop-out terms' value at 0, normalised
+        self._dropout_from = FEATURES + len(names) - len(self._dropout)  # first drop-out column
+        self._dropout_zero = -self._offset[len(names) - len(self._dropout) :]  # terms at 0
         self._abs_map = extra_features.abs_map().astype(np.float32)
-        rows = sidecar.seq_len
         self._step = np.zeros((rows, extra_features.AUGMENTED), np.float32)
         self._step[:, FEATURES] = 1.0
         self._abs = np.empty((rows, 2), np.float32)
-        self._terms = np.empty((rows, FEATURES + 2 * count), np.float32)
+        self._terms = np.empty((rows, width), np.float32)
         self._count = count
 
     def __call__(self, steps: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -336,7 +360,7 @@ class StepInputs:
         if not self._fast:
             return self._normalise(self._sidecar.inputs(steps), out)
         step, terms, k, norm = self._step, self._terms, self._count, self._normalise
-        if k == 0 and not self._tail:  # the 40 samples alone: two calls
+        if k == 0 and not self._jerk and not self._dropout:  # the 40 samples alone: two calls
             return self._normalise(steps, out)
         np.copyto(step[:, :FEATURES], steps)
         np.dot(steps, self._abs_map, out=self._abs)  # np.dot: a third faster than matmul here
@@ -344,18 +368,29 @@ class StepInputs:
         np.dot(step, self._matrix, out=terms)
         out[:, :FEATURES] = terms[:, :FEATURES]
         named = out[:, FEATURES : FEATURES + k]
-        np.multiply(terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k :], out=named)
+        np.multiply(
+            terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k : 2 * k + FEATURES], out=named
+        )
         np.subtract(named, self._offset[:k], out=named)
-        if self._tail:
-            tail = out[:, FEATURES + k :]
-            zero_free = np.count_nonzero(steps) == steps.size  # drop-out terms all 0
-            if zero_free and not self._jerk:
-                tail[...] = self._tail_zero
+        if self._jerk:
+            at, columns = self._jerk_at, extra_features.JERK_COLUMNS
+            np.abs(terms[:, at : at + columns], out=self._second)
+            np.dot(self._second, self._mean, out=self._size)
+            factors = self._factors
+            factors[:, 1] = terms[:, at + columns]
+            np.minimum(terms[:, at + columns + 1], 0.0, out=factors[:, 2])
+            jerk = out[:, FEATURES + k : FEATURES + k + 3]
+            np.multiply(factors, self._size[:, None], out=jerk)
+            np.subtract(jerk, self._offset[k : k + 3], out=jerk)
+        if self._dropout:
+            tail = out[:, self._dropout_from :]
+            if np.count_nonzero(steps) == steps.size:  # no zero sample: every term is 0
+                tail[...] = self._dropout_zero
             else:
-                raw = extra_features.special_terms(steps, self._tail, zero_free)
-                tail_lo, tail_scale = norm.offset[FEATURES + k :], norm.scale[FEATURES + k :]
+                raw = extra_features.dropout_terms(steps, self._dropout)
+                tail_lo = norm.offset[self._dropout_from :]
                 np.subtract(raw, tail_lo, out=tail, casting="same_kind")
-                np.multiply(tail, tail_scale, out=tail)
+                np.multiply(tail, norm.scale[self._dropout_from :], out=tail)
         return out
 
 
