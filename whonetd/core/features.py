@@ -38,9 +38,24 @@ def _linear_map() -> np.ndarray:
 
 
 _LINEAR: Final = _linear_map()
+
+
+def _second_difference_map() -> np.ndarray:
+    """``[40, 32]``: the samples to every wheel's second differences over its 8 interior bins."""
+    wheels, bins = len(WHEEL_ORDER), BINS_PER_SECOND
+    m = np.zeros((wheels, bins, wheels, bins - 2))
+    for w in range(wheels):
+        for k in range(bins - 2):
+            m[w, k : k + 3, w, k] = (1.0, -2.0, 1.0)
+    return m.reshape(FEATURES, -1)
+
+
+_SECOND_DIFFERENCE: Final = _second_difference_map()
+_SECOND_COLUMNS: Final = _SECOND_DIFFERENCE.shape[1]
 # The base terms every feature is a product of two of: 1, speed, acceleration, axle and side
-# differences, braking (the deceleration alone, 0 or negative), |acceleration|, |side|.
-_ONE, _SPEED, _ACCEL, _AXLE, _SIDE, _BRAKING, _ACCEL_ABS, _SIDE_ABS = range(8)
+# differences, braking (the deceleration alone, 0 or negative), |acceleration|, |side|, and
+# the wheel jerk (the mean |second difference| of every wheel's bins).
+_ONE, _SPEED, _ACCEL, _AXLE, _SIDE, _BRAKING, _ACCEL_ABS, _SIDE_ABS, _JERK = range(9)
 
 #: Every name a sidecar's ``features`` may hold, as the two base terms whose product it is.
 #: The first three are differences the raw samples hide; the rest are the nonlinear terms of
@@ -59,6 +74,9 @@ _PRODUCTS: Final[dict[str, tuple[int, int]]] = {
     "accel_abs_x_speed": (_ACCEL_ABS, _SPEED),
     "turn_abs_rad_s": (_SIDE_ABS, _ONE),
     "turn_abs_x_speed": (_SIDE_ABS, _SPEED),
+    "wheel_jerk_rad_s": (_JERK, _ONE),
+    "wheel_jerk_x_speed": (_JERK, _SPEED),
+    "wheel_jerk_x_braking": (_JERK, _BRAKING),
 }
 #: The tone-ring sensors' drop-out near walking pace (docs/whonet.md, "The sensors' drop-out"):
 #: a wheel slower than about 0.5-1 m/s reads 0, so the odometry misses the metres of every
@@ -71,11 +89,9 @@ DROPOUT: Final[tuple[str, ...]] = ("dropout_starts", "zero_share")
 #: the mean over the four wheels and the second's interior bins of |second difference| of
 #: each wheel's bins (rad/s), and its products with the speed and with the braking.
 JERK: Final[tuple[str, ...]] = ("wheel_jerk_rad_s", "wheel_jerk_x_speed", "wheel_jerk_x_braking")
-#: The tyre terms (products of two base terms), the wheel-jerk terms, the drop-out terms.
-PRODUCTS: Final[tuple[str, ...]] = tuple(_PRODUCTS)
+#: The tyre terms; they and the wheel-jerk terms are products of two base terms.
+PRODUCTS: Final[tuple[str, ...]] = tuple(n for n in _PRODUCTS if n not in JERK)
 NAMES: Final[tuple[str, ...]] = (*PRODUCTS, *JERK, *DROPOUT)
-#: Named features that are not products of two base terms, computed on their own.
-SPECIAL: Final[tuple[str, ...]] = (*JERK, *DROPOUT)
 #: The differences alone (the ``--features`` the variants table calls "the named features").
 DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 
@@ -83,10 +99,12 @@ DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 def _base(x: np.ndarray) -> np.ndarray:
     """``[..., 40]`` samples -> ``[..., 8]`` base terms (float64), in a handful of operations:
     the daemon computes them for every step of every window it corrects."""
-    lin = np.asarray(x, dtype=np.float64) @ _LINEAR
+    x = np.asarray(x, dtype=np.float64)
+    lin = x @ _LINEAR
     one = np.ones((*lin.shape[:-1], 1))
     braking = np.minimum(lin[..., 1:2], 0.0)
-    return np.concatenate([one, lin, braking, np.abs(lin[..., 1::2])], axis=-1)
+    jerk = np.abs(x @ _SECOND_DIFFERENCE).mean(axis=-1, keepdims=True)
+    return np.concatenate([one, lin, braking, np.abs(lin[..., 1::2]), jerk], axis=-1)
 
 
 def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
@@ -97,53 +115,8 @@ def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
         left, right = _pairs(tuple(names[i] for i in products))
         base = _base(x)
         out[..., products] = base[..., left] * base[..., right]
-    special = [i for i, n in enumerate(names) if n in SPECIAL]
-    if special:
-        out[..., special] = special_terms(x, tuple(names[i] for i in special))
-    return out
-
-
-def jerk_map() -> np.ndarray:
-    """``[40, JERK_COLUMNS + 2]``: the samples to every wheel's second differences over its
-    interior bins, then the four wheels' mean speed and acceleration (as :func:`_linear_map`):
-    the wheel-jerk terms are the mean absolute of the first, times 1 or one of the others."""
-    wheels, bins = len(WHEEL_ORDER), BINS_PER_SECOND
-    m = np.zeros((wheels, bins, wheels, bins - 2))
-    for w in range(wheels):
-        for k in range(bins - 2):
-            m[w, k : k + 3, w, k] = (1.0, -2.0, 1.0)
-    return np.concatenate([m.reshape(FEATURES, -1), _LINEAR[:, :2]], axis=1)
-
-
-_JERK_MAP: Final = jerk_map()
-JERK_COLUMNS: Final = _JERK_MAP.shape[1] - 2  # the second differences, 8 bins x 4 wheels
-
-
-def jerk_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
-    """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`JERK`'s terms (float64), from
-    one matrix product: smooth speeds, however fast they change, give 0."""
-    lin = np.asarray(x, dtype=np.float64) @ _JERK_MAP
-    jerk = np.abs(lin[..., :JERK_COLUMNS]).mean(axis=-1)
-    out = np.empty((*jerk.shape, len(names)))
-    for i, name in enumerate(names):
-        if name == "wheel_jerk_rad_s":
-            out[..., i] = jerk
-        elif name == "wheel_jerk_x_speed":
-            out[..., i] = jerk * lin[..., JERK_COLUMNS]
-        else:  # wheel_jerk_x_braking
-            out[..., i] = jerk * np.minimum(lin[..., JERK_COLUMNS + 1], 0.0)
-    return out
-
-
-def special_terms(x: np.ndarray, names: Sequence[str], zero_free: bool = False) -> np.ndarray:
-    """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`SPECIAL` names (float64);
-    ``zero_free`` (no sample of ``x`` is 0) skips the drop-out terms, which are 0 there."""
-    out = np.zeros((*np.shape(x)[:-1], len(names)))
-    jerk = [i for i, n in enumerate(names) if n in JERK]
-    if jerk:
-        out[..., jerk] = jerk_terms(x, tuple(names[i] for i in jerk))
     dropout = [i for i, n in enumerate(names) if n in DROPOUT]
-    if dropout and not zero_free:
+    if dropout:
         out[..., dropout] = dropout_terms(x, tuple(names[i] for i in dropout))
     return out
 
@@ -193,27 +166,29 @@ def extend(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     return out
 
 
-#: Width of the augmented step ``[40 samples, 1, |accel|, |side|]``: every named feature is a
-#: product of two linear functions of it (braking = (accel - |accel|) / 2).
-AUGMENTED: Final = FEATURES + 3
+#: Width of the augmented step ``[40 samples, 1, |accel|, |side|, |second differences|]``:
+#: every named product is a product of two linear functions of it (braking = (accel -
+#: |accel|) / 2, the wheel jerk the mean of the last 32).
+AUGMENTED: Final = FEATURES + 3 + _SECOND_COLUMNS
 
 
 def abs_map() -> np.ndarray:
-    """``[40, 2]``: the samples to the acceleration and side difference, whose absolute
-    values complete the augmented step."""
-    return _LINEAR[:, [_ACCEL - 1, _SIDE - 1]].copy()
+    """``[40, AUGMENTED - 41]``: the samples to the acceleration, the side difference and the
+    wheels' second differences, whose absolute values complete the augmented step."""
+    return np.concatenate([_LINEAR[:, [_ACCEL - 1, _SIDE - 1]], _SECOND_DIFFERENCE], axis=1)
 
 
 def factor_maps(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """``[AUGMENTED, len(names)]`` each: the augmented step to each name's two factors, so
     that the features are ``(z @ left) * (z @ right)`` (one product for the daemon's step);
-    product names only (not :data:`SPECIAL`'s)."""
-    rows = np.zeros((8, AUGMENTED))
+    product names only (not :data:`DROPOUT`'s)."""
+    rows = np.zeros((_JERK + 1, AUGMENTED))
     rows[_ONE, FEATURES] = 1.0
     rows[_SPEED : _SIDE + 1, :FEATURES] = _LINEAR.T
     rows[_BRAKING, :FEATURES] = 0.5 * _LINEAR[:, _ACCEL - 1]
     rows[_BRAKING, FEATURES + 1] = -0.5
     rows[_ACCEL_ABS, FEATURES + 1] = 1.0
     rows[_SIDE_ABS, FEATURES + 2] = 1.0
+    rows[_JERK, FEATURES + 3 :] = 1.0 / _SECOND_COLUMNS
     left, right = _pairs(tuple(names))
     return rows[left].T.copy(), rows[right].T.copy()

@@ -294,13 +294,13 @@ class StepInputs:
     The daemon does this once a second, and at that size numpy's per-call cost is the time:
     the 40 samples' normalisation and every product feature's two factors, normalisation
     folded in, come out of one matrix product of the augmented step
-    (:func:`whonetd.core.features.factor_maps`), in seven numpy calls where separate passes
-    took a dozen more (without named features, the two of :class:`Normaliser`). The wheel-jerk
-    terms' second differences are more columns of the same product, and six more calls make
-    the three terms; the sensor drop-out terms are constants on a window with no zero
-    sample, computed only on the others. Names in another order take the
-    general path. float32, as the model's input; equal to :class:`Normaliser` of
-    :meth:`Sidecar.inputs` to float32 rounding (``tests/test_model.py``).
+    (:func:`whonetd.core.features.factor_maps`; the wheels' |second differences| in it make
+    the wheel-jerk terms products too), in seven numpy calls where separate passes took a
+    dozen more (without named features, the two of :class:`Normaliser`). The sensor
+    drop-out terms after them are constants on a window with no zero sample, computed only
+    on the others. Names in another order take the general path. float32, as the model's
+    input; equal to :class:`Normaliser` of :meth:`Sidecar.inputs` to float32 rounding
+    (``tests/test_model.py``).
     """
 
     def __init__(self, sidecar: Sidecar) -> None:
@@ -309,50 +309,25 @@ class StepInputs:
         self._sidecar = sidecar
         lo, scale = norm.offset.astype(np.float64), norm.scale.astype(np.float64)
         names = sidecar.features
-        special, jerk = extra_features.SPECIAL, extra_features.JERK
-        count = sum(1 for n in names if n not in special)
-        tail = tuple(names[count:])
-        self._jerk = tail[: len(jerk)] == jerk
-        self._dropout = tail[len(jerk) :] if self._jerk else tail
-        # products first, then the jerk terms in their own order, then drop-out terms only
-        self._fast = all(n not in special for n in names[:count]) and all(
-            n in extra_features.DROPOUT for n in self._dropout
-        )
+        count = sum(1 for n in names if n not in extra_features.DROPOUT)
+        self._fast = all(n not in extra_features.DROPOUT for n in names[:count])
+        self._dropout = tuple(names[count:])
         left, right = extra_features.factor_maps(names[:count] if self._fast else ())
-        width = FEATURES + 2 * count
-        jerk_at = width  # the jerk terms' columns of the step's product, when there are any
-        if self._fast and self._jerk:
-            width += extra_features.JERK_COLUMNS + 2
-        matrix = np.zeros((extra_features.AUGMENTED, width))
+        matrix = np.zeros((extra_features.AUGMENTED, FEATURES + 2 * count))
         matrix[:FEATURES, :FEATURES] = np.diag(scale[:FEATURES])
         matrix[FEATURES, :FEATURES] = -lo[:FEATURES] * scale[:FEATURES]
-        rows = sidecar.seq_len
         if self._fast:
             matrix[:, FEATURES : FEATURES + count] = left
-            matrix[:, FEATURES + count : jerk_at] = right * scale[FEATURES : FEATURES + count]
-        if self._fast and self._jerk:
-            # each jerk term is the mean |second difference| times a factor, normalisation
-            # folded in: its own scale, speed x its scale, min(accel x its scale, 0)
-            s0, s1, s2 = scale[FEATURES + count : FEATURES + count + 3]
-            matrix[:FEATURES, jerk_at:] = (
-                extra_features.jerk_map() * np.r_[np.ones(extra_features.JERK_COLUMNS), s1, s2]
-            )
-            self._jerk_at = jerk_at
-            self._mean = np.full(extra_features.JERK_COLUMNS, 1.0 / extra_features.JERK_COLUMNS)
-            self._mean = self._mean.astype(np.float32)
-            self._second = np.empty((rows, extra_features.JERK_COLUMNS), np.float32)
-            self._size = np.empty(rows, np.float32)
-            self._factors = np.empty((rows, len(jerk)), np.float32)
-            self._factors[:, 0] = s0
+            matrix[:, FEATURES + count :] = right * scale[FEATURES : FEATURES + count]
         self._matrix = matrix.astype(np.float32)
         self._offset = (lo[FEATURES:] * scale[FEATURES:]).astype(np.float32)
-        self._dropout_from = FEATURES + len(names) - len(self._dropout)  # first drop-out column
-        self._dropout_zero = -self._offset[len(names) - len(self._dropout) :]  # terms at 0
+        self._dropout_zero = -self._offset[count:]  # the drop-out terms' value at 0, normalised
         self._abs_map = extra_features.abs_map().astype(np.float32)
+        rows = sidecar.seq_len
         self._step = np.zeros((rows, extra_features.AUGMENTED), np.float32)
         self._step[:, FEATURES] = 1.0
-        self._abs = np.empty((rows, 2), np.float32)
-        self._terms = np.empty((rows, width), np.float32)
+        self._abs = np.empty((rows, extra_features.AUGMENTED - FEATURES - 1), np.float32)
+        self._terms = np.empty((rows, FEATURES + 2 * count), np.float32)
         self._count = count
 
     def __call__(self, steps: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -360,7 +335,7 @@ class StepInputs:
         if not self._fast:
             return self._normalise(self._sidecar.inputs(steps), out)
         step, terms, k, norm = self._step, self._terms, self._count, self._normalise
-        if k == 0 and not self._jerk and not self._dropout:  # the 40 samples alone: two calls
+        if k == 0 and not self._dropout:  # the 40 samples alone: two calls
             return self._normalise(steps, out)
         np.copyto(step[:, :FEATURES], steps)
         np.dot(steps, self._abs_map, out=self._abs)  # np.dot: a third faster than matmul here
@@ -368,29 +343,17 @@ class StepInputs:
         np.dot(step, self._matrix, out=terms)
         out[:, :FEATURES] = terms[:, :FEATURES]
         named = out[:, FEATURES : FEATURES + k]
-        np.multiply(
-            terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k : 2 * k + FEATURES], out=named
-        )
+        np.multiply(terms[:, FEATURES : FEATURES + k], terms[:, FEATURES + k :], out=named)
         np.subtract(named, self._offset[:k], out=named)
-        if self._jerk:
-            at, columns = self._jerk_at, extra_features.JERK_COLUMNS
-            np.abs(terms[:, at : at + columns], out=self._second)
-            np.dot(self._second, self._mean, out=self._size)
-            factors = self._factors
-            factors[:, 1] = terms[:, at + columns]
-            np.minimum(terms[:, at + columns + 1], 0.0, out=factors[:, 2])
-            jerk = out[:, FEATURES + k : FEATURES + k + 3]
-            np.multiply(factors, self._size[:, None], out=jerk)
-            np.subtract(jerk, self._offset[k : k + 3], out=jerk)
         if self._dropout:
-            tail = out[:, self._dropout_from :]
+            tail = out[:, FEATURES + k :]
             if np.count_nonzero(steps) == steps.size:  # no zero sample: every term is 0
                 tail[...] = self._dropout_zero
             else:
                 raw = extra_features.dropout_terms(steps, self._dropout)
-                tail_lo = norm.offset[self._dropout_from :]
+                tail_lo, tail_scale = norm.offset[FEATURES + k :], norm.scale[FEATURES + k :]
                 np.subtract(raw, tail_lo, out=tail, casting="same_kind")
-                np.multiply(tail, norm.scale[self._dropout_from :], out=tail)
+                np.multiply(tail, tail_scale, out=tail)
         return out
 
 
