@@ -262,9 +262,28 @@ def test_whonet_correction_needs_seq_len_valid_seconds_of_history():
     np.testing.assert_array_equal(out, [0, 0, 1, 1, 1, 0, 0, 0, 1, 1])
 
 
+def straight_log(group: str, rear: np.ndarray, ref: np.ndarray, step_m: float) -> EvalLog:
+    """A log of ``len(rear)`` seconds heading north, ``step_m`` a second, every second usable."""
+    n = len(rear)
+    return EvalLog(
+        path=Path("x.asc"),
+        group=group,
+        reference="truth",
+        first_s=1,
+        features=np.zeros((n, 40), np.float32),
+        rear_rad=rear,
+        dpsi_rad=np.zeros(n),
+        present=np.ones(n, bool),
+        valid=np.ones(n, bool),
+        ref_m=ref,
+        ref_lat=52.4 + np.arange(n + 1) * step_m / 111_000.0,
+        ref_lon=np.full(n + 1, -1.5),
+        ref_heading_deg=np.zeros(n + 1),
+    )
+
+
 @pytest.mark.parametrize("target", ["calibrated", "physics"])
 def test_whonet_calibrated_is_the_correction_on_the_calibrated_odometry(target):
-    from pathlib import Path
 
     from whonetd.evaluation.scoring import evaluate_log
 
@@ -276,22 +295,7 @@ def test_whonet_calibrated_is_the_correction_on_the_calibrated_odometry(target):
         ref = scale * 0.30 * rear + residual
     else:
         ref = scale * (0.30 * rear + residual)
-    lat = 52.4 + np.arange(n + 1) * 9.09 / 111_000.0
-    log = EvalLog(
-        path=Path("x.asc"),
-        group="town",
-        reference="truth",
-        first_s=1,
-        features=np.zeros((n, 40), np.float32),
-        rear_rad=rear,
-        dpsi_rad=np.zeros(n),
-        present=np.ones(n, bool),
-        valid=np.ones(n, bool),
-        ref_m=ref,
-        ref_lat=lat,
-        ref_lon=np.full(n + 1, -1.5),
-        ref_heading_deg=np.zeros(n + 1),
-    )
+    log = straight_log("town", rear, ref, 9.09)
     results, _ = evaluate_log(log, 0.30, residual, target=target)
     late = [r for r in results if r.start_s >= 300]
     assert late and all(abs(r.crse["whonet_calibrated"]) < 1e-6 for r in late)
@@ -299,7 +303,6 @@ def test_whonet_calibrated_is_the_correction_on_the_calibrated_odometry(target):
 
 
 def test_the_learned_ratio_without_the_sequences_that_have_no_calibration_window():
-    from pathlib import Path
 
     from whonetd.evaluation.scoring import acceptance, aggregate, evaluate_log
 
@@ -307,21 +310,7 @@ def test_the_learned_ratio_without_the_sequences_that_have_no_calibration_window
     rear = np.full(n, 30.0)
     residual = np.where(np.arange(n) % 3 == 0, 0.04, -0.02)  # zero mean: not a scale
     ref = 1.02 * 0.30 * rear + residual  # tyres 2 % large, uncalibrated in the first 10 s
-    log = EvalLog(
-        path=Path("x.asc"),
-        group="hard_brake",
-        reference="truth",
-        first_s=1,
-        features=np.zeros((n, 40), np.float32),
-        rear_rad=rear,
-        dpsi_rad=np.zeros(n),
-        present=np.ones(n, bool),
-        valid=np.ones(n, bool),
-        ref_m=ref,
-        ref_lat=52.4 + np.arange(n + 1) * 9.2 / 111_000.0,
-        ref_lon=np.full(n + 1, -1.5),
-        ref_heading_deg=np.zeros(n + 1),
-    )
+    log = straight_log("hard_brake", rear, ref, 9.2)
     results, _ = evaluate_log(log, 0.30, 0.5 * residual, target="calibrated")
     assert [r.calibrated for r in results] == [False] + [True] * 5
     methods = ["physics", "calibrated", "whonet", "whonet_calibrated"]
