@@ -121,18 +121,34 @@ def _named(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     return out
 
 
+def _step_map() -> np.ndarray:
+    """``[40, 37]``: a second's zero flags to each wheel's 9 bin-to-bin falls (1 where a zero
+    bin is followed by a moving one) before clipping, then to the count of zeros."""
+    wheels, bins = len(WHEEL_ORDER), BINS_PER_SECOND
+    m = np.zeros((wheels, bins, wheels * (bins - 1) + 1))
+    for w in range(wheels):
+        for k in range(bins - 1):
+            m[w, k, w * (bins - 1) + k] = 1.0
+            m[w, k + 1, w * (bins - 1) + k] = -1.0
+    m[:, :, -1] = 1.0
+    return m.reshape(FEATURES, -1)
+
+
+_STEP_MAP: Final = _step_map()
+
+
 def dropout_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`DROPOUT`'s terms (float64);
-    all 0 on a second with no zero sample, the seconds a model mostly corrects."""
-    wheels = len(WHEEL_ORDER)
-    zero = np.asarray(x).reshape(*np.shape(x)[:-1], wheels, BINS_PER_SECOND) == 0
-    out = np.empty((*zero.shape[:-2], len(names)))
+    all 0 on a second with no zero sample, the seconds a model mostly corrects. One matrix
+    product of the zero flags gives both (the daemon computes them on windows with zeros)."""
+    flags = (np.asarray(x) == 0).astype(np.float64)
+    falls = flags @ _STEP_MAP
+    zeros = falls[..., -1]
+    out = np.empty((*zeros.shape, len(names)))
     for i, name in enumerate(names):
         if name == "dropout_starts":  # a zero bin, then a moving one
-            starts = np.count_nonzero(zero[..., :-1] > zero[..., 1:], axis=(-1, -2))
-            out[..., i] = starts / wheels
+            out[..., i] = np.maximum(falls[..., :-1], 0.0).sum(axis=-1) / len(WHEEL_ORDER)
         else:  # zero_share
-            zeros = np.count_nonzero(zero, axis=(-1, -2))
             out[..., i] = np.where(zeros == FEATURES, 0.0, zeros / FEATURES)
     return out
 
