@@ -93,20 +93,6 @@ def test_the_dropout_terms_count_starts_and_the_share_of_zeros_of_a_partly_zero_
     np.testing.assert_allclose(terms[:, 1], [0.0, 0.4, 8 / 40, 0.0])  # a stop is not partly 0
     one = named(starting)  # a single step, not a batch
     assert one["dropout_starts"] == pytest.approx(1.0) and one["zero_share"] == pytest.approx(0.4)
-    assert one["dropout_stops"] == 0.0
-    assert one["dropout_starts_x_speed"] == pytest.approx(np.mean(starting), rel=1e-6)
-
-
-def test_a_wheel_stopping_counts_as_a_stop_and_the_counts_scale_with_the_speed():
-    stop = np.r_[np.full(6, 2.4), np.zeros(4)]  # every wheel moves, then reads 0
-    f = named(second(stop, stop, stop, stop))
-    assert f["dropout_stops"] == pytest.approx(1.0) and f["dropout_starts"] == 0.0
-    assert f["dropout_stops_x_speed"] == pytest.approx(0.6 * 2.4, rel=1e-6)
-    crawl = np.r_[2.4, 0.0, 2.4, np.zeros(7)]  # one wheel: stop, start, stop
-    f = named(second(crawl, 2.4, 2.4, 2.4))
-    assert f["dropout_stops"] == pytest.approx(2 / 4)
-    assert f["dropout_starts"] == pytest.approx(1 / 4)
-    assert named(second(5.0, 5.0, 5.0, 5.0))["dropout_stops_x_speed"] == 0.0
 
 
 def test_the_wheel_jerk_is_zero_on_smooth_speeds_and_measures_cycling():

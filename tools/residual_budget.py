@@ -83,9 +83,7 @@ COLUMNS = {  # subsets of the regressors the table also fits on alone
     "those and the 3 braking terms": np.r_[_TERMS : _TERMS + 10, _BRAKING],
 }
 BEST = "those and the 3 braking terms"
-# the two drop-out counts the budget's figures (docs/whonet.md) were measured with
-BUDGET_DROPOUT = DROPOUT[:2]
-DROPOUT_COLUMNS = np.arange(-len(BUDGET_DROPOUT), 0)  # the drop-out terms, last
+DROPOUT_COLUMNS = np.arange(-len(DROPOUT), 0)  # the product's drop-out terms, last
 PARTS = ("all", "texture", "dropout", "without dropout", "deterministic")  # fitted on themselves
 GNSS_ROW = f"fit all, fast windows, {BEST}, GNSS labels"
 DROPOUT_ROW = f"{GNSS_ROW}, then the drop-out terms on every window"
@@ -187,7 +185,7 @@ def windows(
     braking, pulling = np.minimum(accel, 0.0), np.maximum(accel, 0.0)
     extra = [zeros, jitter, jitter * accel, jitter * np.abs(accel), accel * speed]
     extra += [braking * speed, pulling * speed, braking, braking**2]
-    extra += [dropout_terms(now, BUDGET_DROPOUT)]  # last: DROPOUT_COLUMNS
+    extra += [dropout_terms(now, DROPOUT)]  # last: DROPOUT_COLUMNS
     return np.hstack([high, terms, *extra]), ok, np.abs(win).min(axis=(1, 2))
 
 

@@ -81,17 +81,9 @@ _PRODUCTS: Final[dict[str, tuple[int, int]]] = {
 #: The tone-ring sensors' drop-out near walking pace (docs/whonet.md, "The sensors' drop-out"):
 #: a wheel slower than about 0.5-1 m/s reads 0, so the odometry misses the metres of every
 #: start from rest and of the seconds a wheel spends reading 0 while it turns. Counted on
-#: the step's own bins: the starts (a 0 bin followed by a moving one), per wheel, the share
-#: of zero samples in a second that is only partly zero, the stops (a moving bin followed by
-#: a 0 one) per wheel, and the starts and stops times the speed (what a wheel misses while
-#: it reads 0 grows with the speed it passes the cut-off at).
-DROPOUT: Final[tuple[str, ...]] = (
-    "dropout_starts",
-    "zero_share",
-    "dropout_stops",
-    "dropout_starts_x_speed",
-    "dropout_stops_x_speed",
-)
+#: the step's own bins: the starts (a 0 bin followed by a moving one), per wheel, and the
+#: share of zero samples in a second that is only partly zero.
+DROPOUT: Final[tuple[str, ...]] = ("dropout_starts", "zero_share")
 #: Wheel speeds cycling within the second, as under ABS and traction control, whose slip is
 #: a different function of the deceleration than the tyre curve's (docs/whonet.md, "ABS"):
 #: the mean over the four wheels and the second's interior bins of |second difference| of
@@ -149,22 +141,16 @@ def dropout_terms(x: np.ndarray, names: Sequence[str]) -> np.ndarray:
     """``[..., 40]`` samples -> ``[..., len(names)]`` of :data:`DROPOUT`'s terms (float64);
     all 0 on a second with no zero sample, the seconds a model mostly corrects. One matrix
     product of the zero flags gives both (the daemon computes them on windows with zeros)."""
-    x = np.asarray(x)
-    flags = (x == 0).astype(np.float64)
+    flags = (np.asarray(x) == 0).astype(np.float64)
     falls = flags @ _STEP_MAP
     zeros = falls[..., -1]
-    wheels = len(WHEEL_ORDER)
-    starts = np.maximum(falls[..., :-1], 0.0).sum(axis=-1) / wheels  # a zero bin, then moving
-    stops = np.maximum(-falls[..., :-1], 0.0).sum(axis=-1) / wheels  # moving, then a zero bin
-    speed = x.mean(axis=-1, dtype=np.float64)
-    terms = {
-        "dropout_starts": starts,
-        "zero_share": np.where(zeros == FEATURES, 0.0, zeros / FEATURES),
-        "dropout_stops": stops,
-        "dropout_starts_x_speed": starts * speed,
-        "dropout_stops_x_speed": stops * speed,
-    }
-    return np.stack([terms[name] for name in names], axis=-1)
+    out = np.empty((*zeros.shape, len(names)))
+    for i, name in enumerate(names):
+        if name == "dropout_starts":  # a zero bin, then a moving one
+            out[..., i] = np.maximum(falls[..., :-1], 0.0).sum(axis=-1) / len(WHEEL_ORDER)
+        else:  # zero_share
+            out[..., i] = np.where(zeros == FEATURES, 0.0, zeros / FEATURES)
+    return out
 
 
 @functools.cache
