@@ -85,9 +85,10 @@ _PRODUCTS: Final[dict[str, tuple[int, int]]] = {
 #: share of zero samples in a second that is only partly zero.
 DROPOUT: Final[tuple[str, ...]] = ("dropout_starts", "zero_share")
 #: Wheel speeds cycling within the second, as under ABS and traction control, whose slip is
-#: a different function of the deceleration than the tyre curve's (docs/whonet.md, "ABS"):
-#: the mean over the four wheels and the second's interior bins of |second difference| of
-#: each wheel's bins (rad/s), and its products with the speed and with the braking.
+#: a different function of the deceleration than the tyre curve's (docs/whonet.md, "ABS and
+#: traction control"): the mean over the four wheels and the second's interior bins of
+#: |second difference| of each wheel's bins (rad/s), and its products with the speed and
+#: with the braking.
 JERK: Final[tuple[str, ...]] = ("wheel_jerk_rad_s", "wheel_jerk_x_speed", "wheel_jerk_x_braking")
 #: The tyre terms; they and the wheel-jerk terms are products of two base terms.
 PRODUCTS: Final[tuple[str, ...]] = tuple(n for n in _PRODUCTS if n not in JERK)
@@ -97,7 +98,7 @@ DIFFERENCES: Final[tuple[str, ...]] = NAMES[:3]
 
 
 def _base(x: np.ndarray) -> np.ndarray:
-    """``[..., 40]`` samples -> ``[..., 8]`` base terms (float64), in a handful of operations:
+    """``[..., 40]`` samples -> ``[..., 9]`` base terms (float64), in a handful of operations:
     the daemon computes them for every step of every window it corrects."""
     x = np.asarray(x, dtype=np.float64)
     lin = x @ _LINEAR
