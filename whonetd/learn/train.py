@@ -607,8 +607,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".whonet-train-") as tmp:
         files = [Path(tmp) / str(i) / out.name for i in range(len(todo))]
-        fitted: list[Sidecar] = []
-        kept: list[int] = []  # index into todo of each fitted model
+        fitted: list[tuple[int, Sidecar]] = []  # (index into todo, its sidecar) per model
         report: list[dict[str, Any]] = []
         for i, (cand, file) in enumerate(zip(todo, files, strict=True)):
             if progress and len(todo) > 1:
@@ -627,23 +626,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     raise
                 entry["skipped"] = str(err)
                 continue
-            fitted.append(side)
-            kept.append(i)
+            fitted.append((i, side))
             entry.update(
                 score_m=round(score(side.metrics), 5),
                 worse=side.metrics["gate"]["worse"],
                 best_epoch=side.metrics["best_epoch"],
                 training_s=side.metrics["training_s"],
             )
-        best = choose(fitted)
-        metrics = {**fitted[best].metrics, "training_s": round(time.monotonic() - started, 1)}
+        best, chosen = fitted[choose([side for _, side in fitted])]
+        metrics = {**chosen.metrics, "training_s": round(time.monotonic() - started, 1)}
         if len(todo) > 1:
-            name = todo[kept[best]].name
+            name = todo[best].name
             metrics["choice"] = {"by": metrics["gate"]["by"], "kept": name, "candidates": report}
-        final = replace(fitted[best], metrics=metrics)
+        final = replace(chosen, metrics=metrics)
         if metrics["gate"]["worse"] and not args.force:
             raise ModelWorse(final.to_dict())
-        file = files[kept[best]]
+        file = files[best]
         write_sidecar(file, final)
         os.replace(file, out)
         os.replace(sidecar_path(file), sidecar_path(out))
