@@ -103,22 +103,26 @@ def replay_windows(
     corrector: Corrector,
     outages: Sequence[Outage],
     truth: Reference | None = None,
-) -> tuple[list[WindowResult], str]:
+    filter_fixes: dict[int, Fix] | None = None,
+) -> tuple[list[WindowResult], str, dict[int, Fix]]:
     """Replay ``log`` with and without ``corrector`` under ``outages``; score each window.
 
     Without ``truth`` the reference is the log's own GNSS (decoded in the same pass),
     moved back from the antenna by ``antenna_forward_m`` along the filter run's track.
-    Returns the windows and the reference's kind.
+    ``filter_fixes``, the filter alone's last fix in each window from an earlier replay of
+    the same log, config and outages (the same for every candidate model), spares replaying
+    it again. Returns the windows, the reference's kind and the filter's fixes.
     """
     from whonetd.core.samples import GnssFix
     from whonetd.run.app import build_pipeline
     from whonetd.shell.loaders import load_decoder
 
-    runs = {
-        "filter": build_pipeline(config, corrector=PhysicsOnly(), outages=tuple(outages)),
-        "model": build_pipeline(config, corrector=corrector, outages=tuple(outages)),
-    }
+    runs = {"model": build_pipeline(config, corrector=corrector, outages=tuple(outages))}
+    if filter_fixes is None:
+        runs["filter"] = build_pipeline(config, corrector=PhysicsOnly(), outages=tuple(outages))
     last: dict[str, dict[int, Fix]] = {name: {} for name in runs}
+    if filter_fixes is not None:
+        last["filter"] = dict(filter_fixes)
     gnss_decoder = load_decoder(config) if truth is None else None
     gnss: list[tuple[float, float, float]] = []
     t0: float | None = None
@@ -157,10 +161,10 @@ def replay_windows(
         if ref is None:
             continue
         e2, along = {}, {}
-        for name in runs:
+        for name in ("filter", "model"):
             e2[name], along[name] = end_errors(last[name][k], ref)
         out.append(WindowResult(log.name, o.start_s, end.t, e2, along))
-    return out, "truth" if truth is not None else "gnss"
+    return out, "truth" if truth is not None else "gnss", last["filter"]
 
 
 def _gnss_at(

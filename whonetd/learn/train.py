@@ -15,7 +15,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, Final
@@ -25,6 +25,7 @@ import numpy as np
 from whonetd.core import car
 from whonetd.core.features import DROPOUT, extend, unknown
 from whonetd.core.features import NAMES as FEATURE_NAMES
+from whonetd.core.fix import Fix
 from whonetd.core.layout import BINS_PER_SECOND, FEATURES, WHEEL_ORDER, WINDOW_S
 from whonetd.core.model import (
     ARCHITECTURES,
@@ -398,6 +399,8 @@ class _Data:
     train_scales: np.ndarray | None
     train_set: TrainingSet
     val_set: TrainingSet
+    # each held-out log's filter-alone fixes, replayed once for every candidate model
+    filter_fixes: dict[str, dict[int, Fix]] = field(default_factory=dict)
 
 
 def _prepare(args: argparse.Namespace, config: Any, progress: bool) -> _Data:
@@ -546,6 +549,7 @@ def _fit(
         corrector,
         (args.holdout_outage, args.holdout_warmup),
         progress,
+        data.filter_fixes,
     )
     metrics["training_s"] = round(time.monotonic() - started, 1)
     metrics["gate"] = gate(metrics)
@@ -658,14 +662,14 @@ class ModelWorse(WhonetError):
 
 
 def _replay_held_out(
-    path: Path, *, config: Any, corrector: Any, outages: Any
-) -> tuple[list[holdout.WindowResult], str]:
+    path: Path, *, config: Any, corrector: Any, outages: Any, filter_fixes: Any
+) -> tuple[list[holdout.WindowResult], str, dict[int, Fix]]:
     """One held-out log's outage windows, against the simulator's truth beside it if any."""
     from whonetd.evaluation.reference import truth_path
 
     csv = truth_path(path)
     truth = holdout.truth_reference(csv) if csv is not None else None
-    return holdout.replay_windows(path, config, corrector, outages, truth)
+    return holdout.replay_windows(path, config, corrector, outages, truth, filter_fixes)
 
 
 def _holdout(
@@ -674,11 +678,13 @@ def _holdout(
     corrector: Any,
     timing: tuple[float, float],
     progress: bool,
+    filter_fixes: dict[str, dict[int, Fix]],
 ) -> dict[str, Any]:
     """Replay the held-out logs end to end with outages, filter alone vs filter + model.
 
     ``timing`` is (outage, warm-up) in seconds. A log given by URL is replayed from a local
-    copy, as it was read.
+    copy, as it was read. ``filter_fixes`` keeps each log's filter-alone fixes for the next
+    candidate (the key holds the timing), which then replays the model alone.
     """
     from tqdm import tqdm
 
@@ -689,8 +695,15 @@ def _holdout(
         outages = holdout.windows(duration, outage_s, warmup_s, holdout.GAP_S)
         if not outages:
             continue
-        replay = partial(_replay_held_out, config=config, corrector=corrector, outages=outages)
-        windows, kind = cluster.on_local_file(replay, log)
+        key = f"{log} {outage_s:g} {warmup_s:g}"
+        replay = partial(
+            _replay_held_out,
+            config=config,
+            corrector=corrector,
+            outages=outages,
+            filter_fixes=filter_fixes.get(key),
+        )
+        windows, kind, filter_fixes[key] = cluster.on_local_file(replay, log)
         results += windows
         kinds.add(kind)
     summary = holdout.summarise(results, len(logs), "+".join(sorted(kinds)) or "none")
