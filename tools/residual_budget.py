@@ -53,6 +53,7 @@ from whonetd.config import load_config, packaged_config_path
 from whonetd.core.features import DROPOUT, dropout_terms
 from whonetd.learn.dataset import log_seconds
 from whonetd.learn.labels import drive_scales
+from whonetd.learn.linear import ridge_through_origin
 from whonetd.learn.train import labelled_drive
 from whonetd.sim import simulate
 from whonetd.sim.drive import write_drive
@@ -235,8 +236,7 @@ def second_stage(
         others = [j for j in range(len(drives)) if j != i]
         x = np.vstack([drives[j]["x"][:, DROPOUT_COLUMNS] for j in others])
         y = np.concatenate([label_left[j][np.flatnonzero(drives[j]["ok"])] for j in others])
-        gram = x.T @ x + RIDGE * len(x) * np.diag(x.var(axis=0))
-        coef = np.linalg.lstsq(gram, x.T @ y, rcond=None)[0]
+        coef = ridge_through_origin(x, y, RIDGE)
         rest = left[i].copy()
         rest[np.flatnonzero(d["ok"])] -= d["x"][:, DROPOUT_COLUMNS] @ coef
         out.append(rest)

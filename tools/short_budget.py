@@ -25,6 +25,7 @@ Each figure over the all-effects one is the ratio such a correction would reach.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import sys
@@ -43,8 +44,9 @@ RUNS = ("all", "texture", "texture+sensors")
 FLOORS = {"blind to texture": "texture", "blind to texture and sensors": "texture+sensors"}
 
 
+@functools.cache
 def _budget() -> ModuleType:
-    """The sibling tool ``residual_budget.py`` (tools/ is not a package)."""
+    """The sibling tool ``residual_budget.py`` (tools/ is not a package), loaded once."""
     spec = importlib.util.spec_from_file_location(
         "residual_budget", Path(__file__).with_name("residual_budget.py")
     )

@@ -241,6 +241,11 @@ def aggregate(results: Sequence[SequenceResult], methods: Sequence[str]) -> list
     return rows
 
 
+def _ratio(value: float, baseline: float) -> float | None:
+    """``value`` over ``baseline``; None where the baseline is 0."""
+    return value / baseline if baseline else None
+
+
 def acceptance(
     rows: Sequence[dict[str, Any]], calibrated_rows: Sequence[dict[str, Any]] = ()
 ) -> dict[str, Any]:
@@ -259,7 +264,7 @@ def acceptance(
             continue
         phys = table[(group, outage, "physics")]
         if outage == max(LONG_OUTAGES_S) and group not in CHALLENGING_GROUPS:
-            ratio = row["crse"]["mean"] / phys["crse"]["mean"] if phys["crse"]["mean"] else None
+            ratio = _ratio(row["crse"]["mean"], phys["crse"]["mean"])
             long_groups[group] = {
                 "sequences": row["sequences"],
                 "whonet_mean_crse": row["crse"]["mean"],
@@ -320,7 +325,7 @@ def learned_vs_calibrated(
             stat = "mean"
         else:
             continue
-        ratio = row["crse"][stat] / cal["crse"][stat] if cal["crse"][stat] else None
+        ratio = _ratio(row["crse"][stat], cal["crse"][stat])
         out[group] = {
             "outage_s": outage,
             "stat": stat,
@@ -337,10 +342,6 @@ def learned_vs_calibrated(
                 "sequences": later["sequences"],
                 "whonet_calibrated_crse": later["crse"][stat],
                 "calibrated_crse": cal_later["crse"][stat],
-                "ratio": (
-                    later["crse"][stat] / cal_later["crse"][stat]
-                    if cal_later["crse"][stat]
-                    else None
-                ),
+                "ratio": _ratio(later["crse"][stat], cal_later["crse"][stat]),
             }
     return out

@@ -120,9 +120,7 @@ def replay_windows(
     runs = {"model": build_pipeline(config, corrector=corrector, outages=tuple(outages))}
     if filter_fixes is None:
         runs["filter"] = build_pipeline(config, corrector=PhysicsOnly(), outages=tuple(outages))
-    last: dict[str, dict[int, Fix]] = {name: {} for name in runs}
-    if filter_fixes is not None:
-        last["filter"] = dict(filter_fixes)
+    last: dict[str, dict[int, Fix]] = {"model": {}, "filter": dict(filter_fixes or {})}
     gnss_decoder = load_decoder(config) if truth is None else None
     gnss: list[tuple[float, float, float]] = []
     t0: float | None = None

@@ -31,6 +31,13 @@ class LinearFit:
     mae_after_m: float  # what the fit leaves of it
 
 
+def ridge_through_origin(x: np.ndarray, y: np.ndarray, ridge: float = RIDGE) -> np.ndarray:
+    """Coefficients of ``y`` on the columns of ``x`` with no intercept, each column's penalty
+    ``ridge`` per row times its variance: the linear part's second stage."""
+    gram = x.T @ x + ridge * len(x) * np.diag(x.var(axis=0))
+    return np.linalg.lstsq(gram, x.T @ y, rcond=None)[0]
+
+
 def fit_linear(
     x: np.ndarray,
     y: np.ndarray,
@@ -80,8 +87,7 @@ def fit_linear(
         zero = np.zeros(len(cols)) if origin is None else np.asarray(origin, dtype=np.float64)
         terms = every[:, cols] - zero * count
         rest = every_target - every @ named - bias * count
-        gram = terms.T @ terms + ridge * len(terms) * np.eye(len(cols)) * terms.var(axis=0)
-        named[cols] = np.linalg.lstsq(gram, terms.T @ rest, rcond=None)[0]
+        named[cols] = ridge_through_origin(terms, rest, ridge)
         bias -= float(named[cols] @ zero)
     return LinearFit(
         weight=weight.astype(np.float32),

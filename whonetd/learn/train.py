@@ -662,7 +662,7 @@ class ModelWorse(WhonetError):
 
 
 def _replay_held_out(
-    path: Path, *, config: Any, corrector: Any, outages: Any, filter_fixes: Any
+    path: Path, *, config: Any, corrector: Any, outages: Any, filter_fixes: dict[int, Fix] | None
 ) -> tuple[list[holdout.WindowResult], str, dict[int, Fix]]:
     """One held-out log's outage windows, against the simulator's truth beside it if any."""
     from whonetd.evaluation.reference import truth_path
