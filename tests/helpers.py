@@ -28,6 +28,7 @@ FORD_DBC = SHARED / "dbc" / "ford_lincoln_base_pt.dbc"
 T0 = 1765533600.0  # 2025-12-12 10:00:00 UTC
 #: The calibration object of ?STATUS and the state file: each learnt state with its 1-sigma.
 CALIBRATION_KEYS = {
+    "receiver_order",
     "wheel_scale",
     "wheel_scale_sigma",
     "yaw_bias_deg_s",

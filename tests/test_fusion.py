@@ -23,10 +23,12 @@ import pytest
 
 from whonetd.core.fusion import (
     N_STATES,
+    SNAPSHOT_VERSION,
     Filter,
     FilterConfig,
     States,
     UpdateResult,
+    receiver_transition,
 )
 
 DT_S = 0.1  # filter step, s
@@ -693,7 +695,8 @@ def test_version_1_snapshot_migrates_keeping_position_and_calibration():
     assert flt.P[States.RECEIVER_EAST_M, States.RECEIVER_EAST_M] == flt.config.gnss_sigma_m**2
     assert flt.yaw_scale_error == 0.0
     assert flt.P[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] == flt.config.yaw_scale_sigma0**2
-    assert flt.snapshot()["version"] == 3 and len(flt.snapshot()["x"]) == N_STATES
+    assert flt.snapshot()["version"] == SNAPSHOT_VERSION
+    assert len(flt.snapshot()["x"]) == N_STATES
 
 
 def test_version_2_snapshot_migrates_keeping_everything_it_holds():
@@ -720,6 +723,65 @@ def test_version_2_snapshot_migrates_keeping_everything_it_holds():
     frozen = Filter(config(calibrate=False))
     frozen.restore(json.loads(json.dumps(old)), 0.0)
     assert frozen.yaw_scale_error == 0.0 and frozen.P[States.YAW_SCALE_ERROR].sum() == 0.0
+
+
+def test_version_3_snapshot_migrates_and_each_order_takes_the_rate_it_carries():
+    """An upgrade from the eight-state filter keeps all it holds; the receiver error's rate
+    starts at zero, with its stationary variance at second order and held (zero) at first.
+    A second-order snapshot restored into a first-order filter drops the rate."""
+    flt = Filter(config())
+    run(flt, make_drive(30.0, 23))
+    snap = flt.snapshot()
+    old = {
+        "version": 3,
+        "states": 8,
+        "x": snap["x"][:8],
+        "P": [row[:8] for row in snap["P"][:8]],
+        "initialised": True,
+        "heading_known": True,
+    }
+    rate = States.RECEIVER_RATE_MPS
+    for order, var in ((1, 0.0), (2, (config().gnss_sigma_m / config().gnss_tau_s) ** 2)):
+        upgraded = Filter(config(gnss_order=order))
+        upgraded.restore(json.loads(json.dumps(old)), off_s=0.0)
+        np.testing.assert_array_equal(upgraded.x[:8], old["x"])
+        np.testing.assert_array_equal(upgraded.P[:2, 2:8], np.array(old["P"])[:2, 2:8])
+        assert not upgraded.x[rate].any()
+        np.testing.assert_array_equal(np.diag(upgraded.P)[rate], [var, var])
+    smooth = Filter(config(gnss_order=2))
+    run(smooth, make_drive(30.0, 23))
+    assert np.diag(smooth.P)[rate].min() > 0.0
+    rough = Filter(config())
+    rough.restore(json.loads(json.dumps(smooth.snapshot())), off_s=0.0)
+    assert not rough.x[rate].any() and not rough.P[rate].any()
+
+
+def test_second_order_receiver_error_decays_with_its_rate_and_keeps_its_variance():
+    """At second order a receiver error with no rate decays as (1 + u) e^-u over u time
+    constants (first order: e^-u); the transition keeps the stationary covariance."""
+    flt = Filter(config(gnss_order=2))
+    flt.update_position(0.0, 0.0, 2.0)
+    flt._x[States.RECEIVER_EAST_M] = 1.0
+    tau = flt.config.gnss_tau_s
+    for _ in range(100):
+        flt.predict(0.0, 0.0, tau / 100, gyro=False)
+    assert flt.receiver_error_m[0] == pytest.approx(2.0 * math.exp(-1.0), rel=1e-6)
+    for order, rate_var in ((1, 0.0), (2, (2.0 / 60.0) ** 2)):
+        phi, q = receiver_transition(order, 60.0, 2.0, 0.7)
+        stationary = np.diag([4.0, rate_var])
+        np.testing.assert_allclose(phi @ stationary @ phi.T + q, stationary, atol=1e-12)
+
+
+def test_second_order_receiver_differences_are_smaller_over_seconds():
+    """With the same sigma and time constant, the second-order receiver's error changes
+    less over 20 s (a third as much: 1 - (1 + u) e^-u against 1 - e^-u at u = 1/3), so the
+    track of 20 s of fixes calibrates more: its yaw-rate bias sigma ends lower."""
+    sigmas = {}
+    for order in (1, 2):
+        flt = Filter(config(gnss_order=order))
+        run(flt, make_drive(20.0, 24))
+        sigmas[order] = math.sqrt(flt.P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S])
+    assert sigmas[2] < 0.8 * sigmas[1]
 
 
 def _with_yaw_scale_error(drive: Drive, error: float) -> Drive:

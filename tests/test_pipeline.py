@@ -237,9 +237,10 @@ def test_target_says_whether_the_wheel_scale_multiplies_the_correction(
     pipeline = _pipeline(tmp_path, corrector=model())
     _run(pipeline, straight_drive(3.0))
     pipeline._flush()
-    pipeline.filter._x[3] = 1.02  # a tyre 2 % larger than nominal, as calibration found it
+    for flt in pipeline.filter.members + pipeline.filter.scorers:
+        flt._x[3] = 1.02  # a tyre 2 % larger than nominal, as calibration found it
+        flt._P[:] = 0.0
     before = pipeline.filter.x[:2].copy()
-    pipeline.filter._P[:] = 0.0
     steps = np.ones((2, 40), dtype=np.float32)
     pipeline._correct(ClosedSecond(4, steps[1], 1.0, True, steps))
     moved = float(np.hypot(*(pipeline.filter.x[:2] - before)))

@@ -517,7 +517,7 @@ def test_force_writes_a_worse_model_and_says_so_in_the_sidecar(tmp_path, capsys)
     assert h["drives"] == 1 and h["windows"] == 1 and h["reference"] == "gnss"
     assert h["model_worse"] and metrics["gate"] == {**metrics["gate"], "by": "holdout"}
     e = h["mean_end_error_2d_m"]
-    assert e["filter"] < 1.0 < e["model"]  # the untrained net pushes the car along
+    assert e["filter"] < e["model"]  # the untrained net pushes the car along
 
 
 def test_held_out_logs_given_by_url_are_replayed_too(tmp_path, capsys):

@@ -8,8 +8,12 @@ track is radians clockwise from true north, the direction the nose points.
 
 Receiver error as states: a receiver's position error is mostly slow (atmosphere, orbits,
 multipath that changes with the geometry: 1-3 m wandering over minutes), with a small fast
-part. The filter carries the slow part as two first-order Gauss-Markov states (east and
-north, sigma = the fix's claimed sigma, ``gnss_tau_s``) and treats the rest as white
+part. The filter carries the slow part as Gauss-Markov states (east and north, sigma = the
+fix's claimed sigma, ``gnss_tau_s``), of first order (``gnss_order`` 1: it wanders from fix
+to fix, as an urban receiver's multipath does) or of second order (2: with its rate as two
+more states, smooth from fix to fix, as a consumer receiver's own smoothing makes it; the
+same sigma and time constant, yet over 20 s its differences are a third of the first
+order's). :mod:`whonetd.core.bank` lets the fixes choose. The filter treats the rest as white
 (``gnss_white_m``, at least ``gnss_white_density_m2s`` over the interval since the last
 fix, so 10 Hz fixes are not counted as ten times the information of 1 Hz ones). Absolute
 position then stays as uncertain as the receiver is, while the differences between fixes
@@ -57,15 +61,17 @@ CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of
 CHI2_1DOF_999: Final = 10.828  # 99.9 % quantile of chi-square with 1 degree of freedom
 EPH_95_FACTOR: Final = 2.4477  # sqrt(-2 ln 0.05): 95 % radius of a circular 2-D Gaussian / sigma
 
-SNAPSHOT_VERSION: Final = 3
-N_STATES: Final = 8
+SNAPSHOT_VERSION: Final = 4
+N_STATES: Final = 10
 N_STATES_V1: Final = 5  # snapshot version 1: position, track, scale, bias (no receiver error)
 N_STATES_V2: Final = 7  # snapshot version 2: ... and the receiver error (no yaw-rate scale)
+N_STATES_V3: Final = 8  # snapshot version 3: ... and the yaw-rate scale (no receiver rate)
 # Ranges a restored state must lie in (beyond them the snapshot is not this filter's).
 MAX_POSITION_M: Final = 1e7
 WHEEL_SCALE_RANGE: Final = (0.5, 1.5)
 MAX_YAW_BIAS_RAD_S: Final = math.radians(10.0)
 MAX_RECEIVER_ERROR_M: Final = 1000.0
+MAX_RECEIVER_RATE_MPS: Final = 10.0
 MAX_YAW_SCALE_ERROR: Final = 0.2
 
 
@@ -80,10 +86,14 @@ class States:
     RECEIVER_EAST_M = 5  # m, the receiver's slow (Gauss-Markov) error, east
     RECEIVER_NORTH_M = 6  # m, ... north: a fix = antenna position + this + white noise
     YAW_SCALE_ERROR = 7  # 1, the yaw-rate sensor's sensitivity error: it reads (1 + this) x
+    RECEIVER_RATE_EAST_MPS = 8  # m/s, the receiver's slow error's rate, east (second order;
+    RECEIVER_RATE_NORTH_MPS = 9  # ... north; both held at zero with the first-order receiver)
     POSITION_M = slice(0, 2)  # m, east and north
     CALIBRATION = slice(3, 5)  # wheel scale and yaw-rate bias
     LEARNT = (WHEEL_SCALE, YAW_BIAS_RAD_S, YAW_SCALE_ERROR)  # frozen at priors uncalibrated
     RECEIVER_M = slice(5, 7)  # m, the receiver's slow error, east and north
+    RECEIVER_RATE_MPS = slice(8, 10)  # m/s, its rate, east and north
+    RECEIVER_ALL = (5, 6, 8, 9)  # the receiver's error east and north, and their rates
 
 
 class UpdateResult(enum.Enum):
@@ -131,6 +141,7 @@ class FilterConfig:
     # GNSS.
     gnss_sigma_m: float = 2.0  # m, 1-sigma per axis of the slow error when the source gives none
     gnss_tau_s: float = 60.0  # s, correlation time of the receiver's slow error
+    gnss_order: int = 1  # 1: first-order Gauss-Markov; 2: second order, smooth from fix to fix
     gnss_white_m: float = 0.25  # m, 1-sigma per axis of a fix's white (fast) error, at least ...
     gnss_white_density_m2s: float = 0.05  # ... this m^2 s over the interval since the last fix
     heading_init_sigma_m: float = 0.5  # m, error of a fix difference for the two-fix heading
@@ -184,6 +195,45 @@ def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
     }
 
 
+def receiver_transition(
+    order: int, tau_s: float, sigma_m: float, dt_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Transition and process noise (2x2, on one axis's error and rate) of the receiver's slow
+    error over ``dt_s`` with stationary sigma ``sigma_m``; both axes alike.
+
+    Second order: (error, rate) follows ``e'' = -2 e' / tau - e / tau^2 + w``, whose
+    covariance is ``s^2 (1 + u) e^-u`` at lag ``u tau``, and ``Q = P_inf - phi P_inf phi^T``.
+    First order: the error decays by ``e^-u`` and the rate is held at zero.
+    """
+    a, b, c, d, qee, qer, qrr = _receiver_step(order, tau_s, sigma_m, dt_s)
+    return np.array([[a, b], [c, d]]), np.array([[qee, qer], [qer, qrr]])
+
+
+def _receiver_step(
+    order: int, tau_s: float, sigma_m: float, dt_s: float
+) -> tuple[float, float, float, float, float, float, float]:
+    """:func:`receiver_transition` as plain numbers: phi's a, b, c, d (row by row), then Q's
+    error, cross and rate terms."""
+    lam = 1.0 / tau_s
+    u = dt_s * lam
+    decay = math.exp(-u)
+    s2 = sigma_m * sigma_m
+    if order != 2:
+        return decay, 0.0, 0.0, 0.0, s2 * (1.0 - decay * decay), 0.0, 0.0
+    a, b, c, d = decay * (1.0 + u), decay * dt_s, -decay * lam * u, decay * (1.0 - u)
+    r2 = lam * lam * s2  # the rate's stationary variance
+    qee = s2 - a * a * s2 - b * b * r2
+    qer = -(a * c * s2 + b * d * r2)
+    qrr = r2 - c * c * s2 - d * d * r2
+    return a, b, c, d, qee, qer, qrr
+
+
+def _receiver_variances(cfg: FilterConfig, sigma_m: float) -> tuple[float, float, float, float]:
+    """Stationary variances of the receiver's states (``States.RECEIVER_ALL`` order)."""
+    rate = (sigma_m / cfg.gnss_tau_s) ** 2 if cfg.gnss_order == 2 else 0.0
+    return sigma_m**2, sigma_m**2, rate, rate
+
+
 class Filter:
     """The EKF: state x (see :class:`States`), covariance P, plus initialisation bookkeeping."""
 
@@ -196,7 +246,7 @@ class Filter:
         for i, (value, var) in self._priors.items():
             self._x[i], self._P[i, i] = value, var
         self._P[States.TRACK_RAD, States.TRACK_RAD] = math.pi**2
-        self._P[States.RECEIVER_M, States.RECEIVER_M] = config.gnss_sigma_m**2 * np.eye(2)
+        self._set_receiver_prior(config.gnss_sigma_m)
         self._initialised = False
         self._heading_known = False
         self._t_s = 0.0  # s, sum of predict() dt_s: the filter's own clock
@@ -226,6 +276,10 @@ class Filter:
         self._good_P = self._P.copy()
         self.ignored_inputs = 0  # count of invalid predict/update inputs
         self.finite_resets = 0  # count of non-finite states replaced by the last good one
+        #: Log-likelihood of the last position fix under this filter's prediction (its
+        #: Mahalanobis distance capped at the gate, so one multipath jump cannot decide);
+        #: None when the fix initialised the position or was ignored. A bank weighs by it.
+        self.fix_log_likelihood: float | None = None
 
     # --- read-only views -----------------------------------------------------------------
 
@@ -438,15 +492,24 @@ class Filter:
 
     def _time_update(self, dt_s: float, position_var_m2_per_s: float) -> None:
         """What time does whatever the wheels say: the receiver's slow error decays towards
-        zero and is driven afresh (first-order Gauss-Markov), the position loosens."""
+        zero and is driven afresh (Gauss-Markov of ``gnss_order``), the position loosens."""
         if dt_s <= 0.0:
             return
-        phi = math.exp(-dt_s / self.config.gnss_tau_s)
-        rx = States.RECEIVER_M
-        self._x[rx] *= phi
-        self._P[rx, :] *= phi
-        self._P[:, rx] *= phi
-        self._P[rx, rx] += self._gnss_sigma_m**2 * (1.0 - phi * phi) * np.eye(2)
+        a, b, c, d, qee, qer, qrr = _receiver_step(
+            self.config.gnss_order, self.config.gnss_tau_s, self._gnss_sigma_m, dt_s
+        )
+        F = np.eye(N_STATES)  # phi on each axis's (error, rate), identity elsewhere
+        for i in (0, 1):  # east, north
+            ie, ir = States.RECEIVER_EAST_M + i, States.RECEIVER_RATE_EAST_MPS + i
+            F[ie, ie], F[ie, ir], F[ir, ie], F[ir, ir] = a, b, c, d
+        self._x = F @ self._x
+        P = self._P = F @ self._P @ F.T
+        for i in (0, 1):
+            ie, ir = States.RECEIVER_EAST_M + i, States.RECEIVER_RATE_EAST_MPS + i
+            P[ie, ie] += qee
+            P[ie, ir] += qer
+            P[ir, ie] += qer
+            P[ir, ir] += qrr
         if self._initialised and position_var_m2_per_s > 0.0:
             pos = States.POSITION_M
             self._P[pos, pos] += position_var_m2_per_s * dt_s * np.eye(2)
@@ -577,6 +640,7 @@ class Filter:
         which case the position is re-initialised there (INITIALISED). Non-finite input and
         sigmas outside [0, 1000] m are IGNORED (a sigma below 0.1 m is raised to 0.1 m).
         """
+        self.fix_log_likelihood = None
         if sigma_m is None:
             sigma_m = self.config.gnss_sigma_m
         if not _finite(east_m, north_m, sigma_m) or not 0.0 <= sigma_m <= MAX_GNSS_SIGMA_M:
@@ -604,12 +668,22 @@ class Filter:
         H[1, States.TRACK_RAD] = -a * sin_t
         y = z - h
         R = self._white_var() * np.eye(2)
-        d2 = float(y @ np.linalg.solve(H @ self._P @ H.T + R, y))
+        d2 = self._fix_distance(y, H @ self._P @ H.T + R)
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma)
         self._kalman(y, H, R)
         self._after_fused_fix(z)
         return UpdateResult.ACCEPTED
+
+    def _fix_distance(self, y: np.ndarray, S: np.ndarray) -> float:
+        """The squared Mahalanobis distance of a fix's innovation ``y`` (covariance ``S``);
+        sets :attr:`fix_log_likelihood` (2-D Gaussian, the distance capped at the gate)."""
+        d2 = float(y @ np.linalg.solve(S, y))
+        det = float(np.linalg.det(S))
+        if math.isfinite(d2) and det > 0.0:
+            capped = min(d2, self.config.gate_chi2)
+            self.fix_log_likelihood = -0.5 * (capped + math.log(det)) - math.log(2.0 * math.pi)
+        return d2
 
     @staticmethod
     def _fix_jacobian() -> np.ndarray:
@@ -635,7 +709,7 @@ class Filter:
         y = z - self._x[States.POSITION_M] - self._x[States.RECEIVER_M]
         H = self._fix_jacobian()
         R = var * np.eye(2)
-        d2 = float(y @ np.linalg.solve(H @ self._P @ H.T + R, y))
+        d2 = self._fix_distance(y, H @ self._P @ H.T + R)
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma)
         self._kalman(y, H, R)
@@ -694,13 +768,24 @@ class Filter:
         self._finish()
         return UpdateResult.INITIALISED
 
+    def _set_receiver_prior(self, sigma: float) -> None:
+        """The receiver's slow error at zero with its stationary covariance for ``sigma`` (m),
+        uncorrelated with the rest: the rate's is ``(sigma / tau)^2`` at second order, zero
+        (the rate held) at first."""
+        cfg = self.config
+        for i, var in zip(States.RECEIVER_ALL, _receiver_variances(cfg, sigma), strict=True):
+            self._x[i] = 0.0
+            self._P[i, :] = 0.0
+            self._P[:, i] = 0.0
+            self._P[i, i] = var
+
     def _init_position(self, z: np.ndarray, sigma: float) -> None:
         """Put the rear axle under the antenna fix ``z``, the receiver's slow error at zero
         with its prior sigma: the position is ``z`` minus that error, so the two are exactly
         anticorrelated. Clears the correlations with heading and calibration."""
         a = self.config.antenna_forward_m
-        pos, rx = States.POSITION_M, States.RECEIVER_M
-        for block in (pos, rx):
+        pos = States.POSITION_M
+        for block in (pos, States.RECEIVER_M, States.RECEIVER_RATE_MPS):
             self._P[block, :] = 0.0
             self._P[:, block] = 0.0
         var = sigma**2 + self._white_var()
@@ -711,9 +796,9 @@ class Filter:
             self._x[pos] = z
             var += a**2
             self._set_anchor(z)
-        self._x[rx] = 0.0
+        self._set_receiver_prior(sigma)
+        rx = States.RECEIVER_M
         self._P[pos, pos] = var * np.eye(2)
-        self._P[rx, rx] = sigma**2 * np.eye(2)
         self._P[pos, rx] = self._P[rx, pos] = -(sigma**2) * np.eye(2)
         self._dist_since_fix_m = 0.0
         self._reject_count = 0
@@ -873,9 +958,9 @@ class Filter:
             self._P[States.LEARNT, :] = 0.0
             self._P[:, States.LEARNT] = 0.0
         if (
-            np.all(np.isfinite(self._x))
-            and np.all(np.isfinite(self._P))
-            and np.all(np.diag(self._P) >= 0.0)
+            np.isfinite(self._x).all()
+            and np.isfinite(self._P).all()
+            and self._P.diagonal().min() >= 0.0
         ):
             self._good_x = self._x.copy()
             self._good_P = self._P.copy()
@@ -902,8 +987,10 @@ class Filter:
         """Resume from :meth:`snapshot` after the car was off ``off_s`` seconds.
 
         Older snapshots are migrated (version 1: five states, no receiver error; version 2:
-        seven, no yaw-rate scale error): position, heading and calibration are kept, the
-        missing states start at zero with their prior sigmas.
+        seven, no yaw-rate scale error; version 3: eight, no receiver error rate): position,
+        heading and calibration are kept, the missing states start at zero with their prior
+        sigmas. A rate this filter's order does not carry is dropped, one it lacks gets its
+        prior (a bank's filters restore from one snapshot).
         Every field is checked (:func:`validate_snapshot`); a bad one raises
         :class:`~whonetd.errors.SnapshotError` naming the fault, and the filter is left as
         it was. Position and heading uncertainty grow with ``off_s`` (a parked car stays
@@ -926,6 +1013,7 @@ class Filter:
         )
         self._P[States.POSITION_M, States.POSITION_M] += grow_pos**2 * np.eye(2)
         self._P[States.TRACK_RAD, States.TRACK_RAD] += grow_track**2
+        self._fit_receiver_rate()
         self._last_fused_fix_t_s = None
         self._last_fused_course_t_s = None
         self._last_fused_speed_t_s = None
@@ -937,6 +1025,18 @@ class Filter:
         self._good_x = self._x.copy()
         self._good_P = self._P.copy()
         self._finish()
+
+    def _fit_receiver_rate(self) -> None:
+        """A restored receiver rate as this filter's order has it: held at zero at first
+        order, its prior where a first-order filter saved none at second."""
+        rate = States.RECEIVER_RATE_MPS
+        if self.config.gnss_order != 2:
+            self._x[rate] = 0.0
+            self._P[rate, :] = 0.0
+            self._P[:, rate] = 0.0
+        elif not np.any(np.diag(self._P)[rate] > 0.0):
+            var = _receiver_variances(self.config, self._gnss_sigma_m)[2]
+            self._P[rate, rate] = var * np.eye(2)
 
     def reset_calibration(self, *, yaw_scale: bool = False) -> None:
         """Wheel scale back to 1 and yaw-rate bias to 0 with their initial uncertainty (after a
@@ -959,18 +1059,22 @@ def _migrate(
     x: np.ndarray, P: np.ndarray, version: int, cfg: FilterConfig
 ) -> tuple[np.ndarray, np.ndarray]:
     """An older version's state in this version's order (each version appended states):
-    the states it lacks start at their priors, uncorrelated, the receiver error at zero
-    (version 1) and the yaw-rate scale error at zero (versions 1 and 2)."""
+    the states it lacks start at their priors, uncorrelated: the receiver error at zero
+    (version 1), the yaw-rate scale error at zero (versions 1 and 2), the receiver error's
+    rate at zero (versions 1 to 3)."""
     n = len(x)
     x2 = np.zeros(N_STATES)
     x2[:n] = x
     P2 = np.zeros((N_STATES, N_STATES))
     P2[:n, :n] = P
+    variances = _receiver_variances(cfg, cfg.gnss_sigma_m)
     if version == 1:
-        P2[States.RECEIVER_M, States.RECEIVER_M] = cfg.gnss_sigma_m**2 * np.eye(2)
-    x2[States.YAW_SCALE_ERROR], P2[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = (
-        calibration_priors(cfg)[States.YAW_SCALE_ERROR]
-    )
+        P2[States.RECEIVER_M, States.RECEIVER_M] = variances[0] * np.eye(2)
+    if version <= 2:
+        x2[States.YAW_SCALE_ERROR], P2[States.YAW_SCALE_ERROR, States.YAW_SCALE_ERROR] = (
+            calibration_priors(cfg)[States.YAW_SCALE_ERROR]
+        )
+    P2[States.RECEIVER_RATE_MPS, States.RECEIVER_RATE_MPS] = variances[2] * np.eye(2)
     return x2, P2
 
 
@@ -979,14 +1083,15 @@ def validate_snapshot(snap: object, cfg: FilterConfig) -> tuple[np.ndarray, np.n
     version; :class:`~whonetd.errors.SnapshotError` naming the first bad field otherwise.
 
     x: finite, position within 10,000 km, track in [0, 2 pi], wheel scale in [0.5, 1.5],
-    bias within 10 deg/s, receiver error within 1 km, yaw-rate scale error within 20 %.
+    bias within 10 deg/s, receiver error within 1 km, yaw-rate scale error within 20 %,
+    receiver error rate within 10 m/s.
     P: finite, symmetric, and positive definite on the states it does not hold exactly (zero
     row and column: an uncalibrated filter's calibration) - those must be zero.
     """
     if not isinstance(snap, dict):
         raise SnapshotError("filter snapshot: not an object")
     version = snap.get("version", 1)
-    sizes = {1: N_STATES_V1, 2: N_STATES_V2, SNAPSHOT_VERSION: N_STATES}
+    sizes = {1: N_STATES_V1, 2: N_STATES_V2, 3: N_STATES_V3, SNAPSHOT_VERSION: N_STATES}
     if isinstance(version, bool) or version not in sizes:
         raise SnapshotError(
             f"filter snapshot: version {version!r} unknown (this filter reads 1 to "
@@ -1020,6 +1125,10 @@ def validate_snapshot(snap: object, cfg: FilterConfig) -> tuple[np.ndarray, np.n
         ("yaw-rate bias", abs(x[States.YAW_BIAS_RAD_S]) <= MAX_YAW_BIAS_RAD_S),
         ("receiver error", bool(np.all(np.abs(x[States.RECEIVER_M]) <= MAX_RECEIVER_ERROR_M))),
         ("yaw-rate scale error", abs(x[States.YAW_SCALE_ERROR]) <= MAX_YAW_SCALE_ERROR),
+        (
+            "receiver error rate",
+            bool(np.all(np.abs(x[States.RECEIVER_RATE_MPS]) <= MAX_RECEIVER_RATE_MPS)),
+        ),
     )
     for name, ok in checks:
         if not ok:

@@ -20,6 +20,7 @@ from typing import Any, Final
 
 from can import Message
 
+from whonetd.core.bank import FilterBank
 from whonetd.core.fix import Fix
 from whonetd.core.fusion import Filter, FilterConfig, UpdateResult
 from whonetd.core.geodesy import LocalFrame
@@ -152,7 +153,9 @@ class Pipeline:
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
         self.odometry = Odometry(radius, track_width_m, odometry_axle, wheelbase_m)
-        self.filter = Filter(FilterConfig(calibrate=calibrate, antenna_forward_m=antenna_forward_m))
+        self.filter = FilterBank(
+            FilterConfig(calibrate=calibrate, antenna_forward_m=antenna_forward_m)
+        )
         self.step_s = 1.0 / rate_hz
         self.outages = tuple(outages)
         self.origin_unix = origin_unix
@@ -384,10 +387,11 @@ class Pipeline:
             self._pending_end_t = None
 
     def _filter_with_pending(self) -> Filter:
-        """The filter as a flush would leave it, without flushing (the pipeline's is untouched)."""
+        """The leading filter as a flush would leave it, without flushing (the pipeline's
+        is untouched)."""
         if self._pending_dt <= 0.0:
-            return self.filter
-        flt = copy.deepcopy(self.filter)
+            return self.filter.leader
+        flt = copy.deepcopy(self.filter.leader)
         flt.predict(self._pending_ds, self._pending_dpsi, self._pending_dt, gyro=self._pending_gyro)
         return flt
 

@@ -1,0 +1,99 @@
+"""The filter bank: the fixes choose between a rough and a smooth receiver model.
+
+Short fixed-seed drives of ``test_fusion``'s synthetic car. The rough receiver is that file's
+(3 m first-order Gauss-Markov, tau 60 s, plus 0.3 m white); the smooth one is the
+simulator's consumer receiver (second order, 1-3 m wandering over minutes, decimetres from
+second to second).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from test_fusion import ANTENNA_M, DT_S, Drive, config, make_drive, run
+
+from whonetd.core.bank import FilterBank
+from whonetd.core.fusion import UpdateResult
+from whonetd.sim.sensors import RECEIVERS, receiver_error
+
+
+def smooth_receiver(drive: Drive, seed: int) -> Drive:
+    """The same drive with the consumer receiver's error in place of the rough one's."""
+    rx = dataclasses.replace(RECEIVERS["consumer"], period_s=DT_S)
+    err = receiver_error(np.random.default_rng(seed), len(drive), rx).total_m
+    fix_e = drive.east + ANTENNA_M * np.sin(drive.track) + err[0]
+    fix_n = drive.north + ANTENNA_M * np.cos(drive.track) + err[1]
+    return dataclasses.replace(drive, fix_e=fix_e, fix_n=fix_n, slow=err.T)
+
+
+@pytest.mark.parametrize("seed", [31, 32, 33])
+def test_a_rough_receiver_keeps_the_first_order_filter(seed):
+    bank = FilterBank(config())
+    _, _, results = run(bank, make_drive(180.0, seed), course=False)
+    assert bank.receiver_order == 1 and bank.switches == 0
+    assert results[UpdateResult.REJECTED] == 0
+
+
+@pytest.mark.parametrize("seed", [31, 32, 33])
+def test_a_smooth_receiver_elects_the_second_order_filter_within_seconds(seed):
+    drive = smooth_receiver(make_drive(60.0, seed), seed)
+    bank = FilterBank(config())
+    run(bank, drive, stop=round(15.0 / DT_S), course=False)
+    assert bank.receiver_order == 2
+    run(bank, drive, start=round(15.0 / DT_S), course=False)
+    assert bank.receiver_order == 2 and bank.switches == 1
+    leader = bank.members[1]
+    assert (bank.east_m, bank.north_m, bank.eph_m()) == (
+        leader.east_m,
+        leader.north_m,
+        leader.eph_m(),
+    )
+    assert bank.calibration()["receiver_order"] == 2
+
+
+def test_the_smooth_filter_is_the_more_certain_and_still_honest_on_a_smooth_receiver():
+    """Its yaw-rate bias sigma after 30 s of fixes is below the rough filter's, and the
+    dead reckoning of the next 40 s stays within its eph."""
+    drive = smooth_receiver(make_drive(70.0, 34), 34)
+    bank = FilterBank(config())
+    err, eph, _ = run(bank, drive, gnss_until_s=30.0, course=False)
+    rough, smooth = (math.sqrt(f.P[4, 4]) for f in bank.members)
+    assert bank.receiver_order == 2 and smooth < 0.8 * rough
+    assert np.all(err <= eph)
+
+
+def test_restore_gives_every_filter_the_snapshot_and_the_rough_one_the_lead():
+    drive = smooth_receiver(make_drive(40.0, 35), 35)
+    bank = FilterBank(config())
+    run(bank, drive, course=False)
+    assert bank.receiver_order == 2
+    snap = json.loads(json.dumps(bank.snapshot()))
+    restored = FilterBank(config())
+    restored.restore(snap, off_s=10.0)
+    assert restored.receiver_order == 1 and not restored.scores.any()
+    for f in restored.members + restored.scorers:
+        assert (f.east_m, f.north_m, f.wheel_scale) == (bank.east_m, bank.north_m, bank.wheel_scale)
+    rate = slice(8, 10)
+    assert not restored.members[0].P[rate].any() and restored.members[1].P[rate, rate].all()
+
+
+def test_the_scores_forget_so_a_receiver_that_turns_rough_is_followed():
+    """After two minutes of the smooth receiver, two minutes of the rough one hand the lead
+    back to the first-order filter."""
+    smooth = smooth_receiver(make_drive(240.0, 36), 36)
+    rough = make_drive(240.0, 36)
+    half = round(120.0 / DT_S)
+    mixed = dataclasses.replace(
+        smooth,
+        fix_e=np.concatenate([smooth.fix_e[:half], rough.fix_e[half:]]),
+        fix_n=np.concatenate([smooth.fix_n[:half], rough.fix_n[half:]]),
+    )
+    bank = FilterBank(config())
+    run(bank, mixed, stop=half, course=False)
+    assert bank.receiver_order == 2
+    run(bank, mixed, start=half, course=False)
+    assert bank.receiver_order == 1 and bank.switches == 2
