@@ -228,6 +228,16 @@ def _receiver_step(
     return a, b, c, d, qee, qer, qrr
 
 
+def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, float]:
+    """Inverse and determinant of a 2x2 (innovation) covariance, written out: a fix is
+    fused several times a second in each of a bank's filters, and ``np.linalg`` costs more
+    in its checks than in the arithmetic. The inverse is non-finite for a singular S."""
+    (a, b), (c, d) = S.tolist()
+    det = a * d - b * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.array([[d, -b], [-c, a]]) / det, det
+
+
 def _receiver_variances(cfg: FilterConfig, sigma_m: float) -> tuple[float, float, float, float]:
     """Stationary variances of the receiver's states (``States.RECEIVER_ALL`` order)."""
     rate = (sigma_m / cfg.gnss_tau_s) ** 2 if cfg.gnss_order == 2 else 0.0
@@ -678,8 +688,10 @@ class Filter:
     def _fix_distance(self, y: np.ndarray, S: np.ndarray) -> float:
         """The squared Mahalanobis distance of a fix's innovation ``y`` (covariance ``S``);
         sets :attr:`fix_log_likelihood` (2-D Gaussian, the distance capped at the gate)."""
-        d2 = float(y @ np.linalg.solve(S, y))
-        det = float(np.linalg.det(S))
+        inverse, det = _inverse_2x2(S)
+        d2 = float(y @ inverse @ y)
+        if not math.isfinite(d2):
+            return math.inf  # a singular S: nothing to weigh the fix by, so it is gated out
         if math.isfinite(d2) and det > 0.0:
             capped = min(d2, self.config.gate_chi2)
             self.fix_log_likelihood = -0.5 * (capped + math.log(det)) - math.log(2.0 * math.pi)
@@ -939,8 +951,9 @@ class Filter:
     def _kalman(self, y: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         """Joseph-form EKF update with innovation y, Jacobian H and measurement noise R."""
         P = self._P
-        S = H @ P @ H.T + R
-        K = np.linalg.solve(S, H @ P).T
+        PHt = P @ H.T
+        S = H @ PHt + R
+        K = PHt / S[0, 0] if len(S) == 1 else PHt @ _inverse_2x2(S)[0]
         if not self.config.calibrate:
             K[States.LEARNT, :] = 0.0
         self._x = self._x + K @ y
