@@ -59,3 +59,53 @@ def test_one_drive_reports_errors_and_honesty(tmp_path: Path) -> None:
     s = report["summary"]["positions"]
     assert s["eph_ratio_median"] == pytest.approx(run["eph_ratio"], abs=0.01)
     assert "fixes beyond their eph" in study.markdown(report["summary"])
+
+
+def _replay_fixes(study: ModuleType, log: Path, config: Path, orders: tuple[int, ...]) -> tuple:
+    """The study's fixes with a position through the pipeline whose bank holds ``orders``,
+    and the order leading at the outage's start."""
+    from whonetd.config import load_config
+    from whonetd.core.bank import FilterBank
+    from whonetd.run.app import build_pipeline
+    from whonetd.shell.replay import LogFrames
+
+    pipeline = build_pipeline(load_config(config), outages=study.outages_of_study())
+    pipeline.filter = FilterBank(pipeline.filter.members[0].config, orders)
+    outage_start = study.GNSS_START_S + study.GNSS_S
+    end_t = outage_start + study.OUTAGE_S
+    fixes, lead, t0 = [], None, None
+    for msg in LogFrames(log):
+        t0 = msg.timestamp if t0 is None else t0
+        if lead is None and msg.timestamp - t0 >= outage_start:
+            lead = pipeline.filter.receiver_order
+        fixes += pipeline.feed(msg)
+    placed = [
+        {"t": f.t, "lat": f.lat, "lon": f.lon, "eph": f.eph_m}
+        for f in fixes
+        if f.lat is not None and f.t < end_t - 1e-6  # fix times are from the first frame
+    ]
+    return placed, lead
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_consumer_receiver_gets_the_smooth_filter_and_a_narrower_eph_that_still_holds(
+    tmp_path: Path, seed: int
+) -> None:
+    """The study's positions-only drive (20 s of GNSS, a 40 s outage): the bank leads with
+    the second-order filter when the outage starts, and its eph, over every fix from the
+    first position to the outage's end, is narrower against the error than the first-order
+    filter's alone on the same drive, and still covers every fix."""
+    from whonetd.sim import write_drive
+
+    study = calibration_study()
+    drive = simulate(study.SCENARIO, 81.0, seed, yaw_bias_deg_s=0.4, gnss_receiver="consumer")
+    log, _ = write_drive(drive, tmp_path / "drive.asc")
+    config = tmp_path / "drive.toml"
+    config.write_text(study.config_text(study.packaged_dbc(), 0.3, course=False))
+    plane = study.to_plane(drive)
+    bank, lead = _replay_fixes(study, log, config, (1, 2))
+    rough, _ = _replay_fixes(study, log, config, (1,))
+    ratio, beyond, _ = study.honesty(drive, plane, bank)
+    assert lead == 2
+    assert ratio < study.honesty(drive, plane, rough)[0]
+    assert beyond == 0.0
