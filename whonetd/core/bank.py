@@ -12,8 +12,11 @@ to be second order (smooth) is over-confident on the rough one and gates out its
 
 The bank runs both on the same inputs. A twin of each, fed one fix a second (position,
 course and speed, with the odometry in between as one step), scores it by the
-log-likelihood of that fix under its prediction: one second is where the two models
-differ most (a first-order error moves by ``sigma sqrt(2 / tau)`` in a second, a
+log-likelihood of that fix under its prediction, counted only when every twin fused it: an
+outlier (a multipath jump), or a twin still rejecting fixes that another has already
+re-initialised on, says nothing of how smooth the receiver is (and a likelihood capped at
+the gate would favour the filter that claims the smaller covariance). One second is where
+the two models differ most (a first-order error moves by ``sigma sqrt(2 / tau)`` in a second, a
 second-order one hardly at all), while at 10 Hz both overstate a fix's white noise alike
 and the likelihood would tell nothing. Scores fade over ``forget_s`` (receivers change with
 the sky), and the filter ahead by more than ``switch_log_odds`` leads: its state is the one
@@ -126,11 +129,9 @@ class FilterBank:
             self._last_scored_t_s = self._t_s
             self._scoring = True
             self._flush_twins()
-            for f in self.scorers:
-                f.update_position(east_m, north_m, sigma_m)
-            lls = [f.fix_log_likelihood for f in self.scorers]
-            if all(ll is not None for ll in lls):
-                self.scores += np.array(lls, dtype=float)
+            scored = [f.update_position(east_m, north_m, sigma_m) for f in self.scorers]
+            if all(r is UpdateResult.ACCEPTED for r in scored):
+                self.scores += [f.fix_log_likelihood or 0.0 for f in self.scorers]
                 self._elect()
         return results[self.lead]
 

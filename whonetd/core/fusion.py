@@ -286,9 +286,9 @@ class Filter:
         self._good_P = self._P.copy()
         self.ignored_inputs = 0  # count of invalid predict/update inputs
         self.finite_resets = 0  # count of non-finite states replaced by the last good one
-        #: Log-likelihood of the last position fix under this filter's prediction (its
-        #: Mahalanobis distance capped at the gate, so one multipath jump cannot decide);
-        #: None when the fix initialised the position or was ignored. A bank weighs by it.
+        #: Log-likelihood of the last position fix under this filter's prediction (2-D
+        #: Gaussian); None when the fix initialised the position or was ignored. A bank
+        #: weighs its filters by it.
         self.fix_log_likelihood: float | None = None
 
     # --- read-only views -----------------------------------------------------------------
@@ -687,14 +687,12 @@ class Filter:
 
     def _fix_distance(self, y: np.ndarray, S: np.ndarray) -> float:
         """The squared Mahalanobis distance of a fix's innovation ``y`` (covariance ``S``);
-        sets :attr:`fix_log_likelihood` (2-D Gaussian, the distance capped at the gate)."""
+        sets :attr:`fix_log_likelihood`."""
         inverse, det = _inverse_2x2(S)
         d2 = float(y @ inverse @ y)
-        if not math.isfinite(d2):
+        if not math.isfinite(d2) or det <= 0.0:
             return math.inf  # a singular S: nothing to weigh the fix by, so it is gated out
-        if math.isfinite(d2) and det > 0.0:
-            capped = min(d2, self.config.gate_chi2)
-            self.fix_log_likelihood = -0.5 * (capped + math.log(det)) - math.log(2.0 * math.pi)
+        self.fix_log_likelihood = -0.5 * (d2 + math.log(det)) - math.log(2.0 * math.pi)
         return d2
 
     @staticmethod
