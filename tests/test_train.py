@@ -654,13 +654,16 @@ def test_by_default_neither_model_better_than_the_filter_writes_nothing(tmp_path
     ("scores", "worse", "kept"),
     [
         ((1.0, 2.0), (False, False), 0),
-        ((2.0, 1.0), (False, False), 1),
-        ((1.0, 1.0), (False, False), 0),  # a tie keeps the first, the linear part
+        (
+            (2.0, 1.0),
+            (False, False),
+            0,
+        ),  # both pass: the first, the linear part, whatever noise says
         ((1.0, 2.0), (True, False), 1),  # not worse than the filter beats a lower score
         ((3.0, 2.0), (True, True), 1),  # both worse: the better, written only with --force
     ],
 )
-def test_choose_keeps_the_best_model_not_worse_than_the_filter(scores, worse, kept):
+def test_choose_keeps_the_first_model_not_worse_than_the_filter(scores, worse, kept):
     from types import SimpleNamespace
 
     from whonetd.learn.train import choose

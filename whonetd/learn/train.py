@@ -273,8 +273,9 @@ class Candidate:
     linear: bool
 
 
-#: Trained side by side when neither ``--features`` nor ``--linear`` is given; the held-out
-#: drives choose. On the hatchback the linear part wins, on the van the network alone
+#: Trained side by side when neither ``--features`` nor ``--linear`` is given, in the order of
+#: preference: the first the held-out drives find not worse than the filter alone is kept
+#: (:func:`choose`). On the hatchback that is the linear part, on the van the network alone
 #: (docs/whonet.md, "Which model a car gets").
 DEFAULT_CANDIDATES: Final = (
     Candidate("linear part + network", DEFAULT_FEATURES, True),
@@ -573,11 +574,18 @@ def score(metrics: dict[str, Any]) -> float:
 
 
 def choose(fitted: Sequence[Sidecar]) -> int:
-    """Index of the model to keep: the best score among those not worse than the filter
-    alone, else the best score (written only with --force); the first on a tie."""
-    passing = [i for i, side in enumerate(fitted) if not side.metrics["gate"]["worse"]]
-    pool = passing or list(range(len(fitted)))
-    return min(pool, key=lambda i: score(fitted[i].metrics))
+    """Index of the model to keep: the first (in the candidates' order) not worse than the
+    filter alone, else the best score (written only with --force).
+
+    The held-out end error is a gate, not a ranking: it is mostly the heading's, which no
+    distance correction changes, so two models that both pass differ in it by noise (0.2 %
+    on the hatchback, the order flipping with the filter), where whonet-eval's CRSE, the
+    distance they correct, tells them apart by up to 40 % (docs/whonet.md, "Which model a
+    car gets"). The candidates come in the order of that measured preference."""
+    for i, side in enumerate(fitted):
+        if not side.metrics["gate"]["worse"]:
+            return i
+    return min(range(len(fitted)), key=lambda i: score(fitted[i].metrics))
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
