@@ -17,7 +17,8 @@
 #    (docs/whonet.md, "Which model a car gets");
 # 3. the pair is written to SCRATCH_DIR first and copied into whonetd/data/models/ (the
 #    target of the models/ symlink) only when training succeeded.
-# Needs the train extra: pip install -e '.[train]'. Takes about 12 minutes on 2 cores (11.4 min measured, corpus included).
+# Needs the train extra: pip install -e '.[train]'. Takes about 14 minutes on 2 cores (13.5 min measured
+# with the filter bank, corpus included).
 set -euo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
