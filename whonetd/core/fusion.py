@@ -195,6 +195,9 @@ def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
     }
 
 
+_EYE: Final = np.eye(N_STATES)  # read only: the Kalman update's identity
+
+
 def receiver_transition(
     order: int, tau_s: float, sigma_m: float, dt_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -956,25 +959,27 @@ class Filter:
             K[States.LEARNT, :] = 0.0
         self._x = self._x + K @ y
         self._x[States.TRACK_RAD] %= 2.0 * math.pi
-        A = np.eye(N_STATES) - K @ H
+        A = _EYE - K @ H
         self._P = A @ P @ A.T + K @ R @ K.T
         self._finish()
 
     def _finish(self) -> None:
         """Keep P symmetric, calibration frozen if asked; fall back to the last good state."""
-        self._P = 0.5 * (self._P + self._P.T)
+        P = self._P
+        P += P.T  # numpy buffers the overlapping transpose
+        P *= 0.5
         if not self.config.calibrate:
             for i, (value, _) in self._priors.items():
                 self._x[i] = value
             self._P[States.LEARNT, :] = 0.0
             self._P[:, States.LEARNT] = 0.0
+        # a sum is finite only if every term is (or one overflows, which is as bad)
         if (
-            np.isfinite(self._x).all()
-            and np.isfinite(self._P).all()
+            math.isfinite(float(self._x.sum()) + float(self._P.sum()))
             and self._P.diagonal().min() >= 0.0
         ):
-            self._good_x = self._x.copy()
-            self._good_P = self._P.copy()
+            np.copyto(self._good_x, self._x)
+            np.copyto(self._good_P, self._P)
         else:
             self.finite_resets += 1
             self._x = self._good_x.copy()
