@@ -67,7 +67,6 @@ class FilterBank:
         self.scores = np.zeros(len(self.members))  # faded sums of fix log-likelihoods
         self.lead = 0
         self.switches = 0  # count of changes of the leading filter
-        self._t_s = 0.0
         self._last_scored_t_s: float | None = None
         self._scoring = False  # the twins take the course and speed of the fix they scored
         self._pending: list[float] = [0.0, 0.0, 0.0]  # the twins' odometry: ds, dpsi, dt
@@ -88,7 +87,7 @@ class FilterBank:
     def predict(self, ds_m: float, dpsi_rad: float, dt_s: float, *, gyro: bool) -> None:
         """:meth:`Filter.predict` on the published filters; the twins sum the step into the
         one they take before their next fix. The scores fade with ``dt_s``."""
-        ignored = self.members[0].ignored_inputs
+        ignored, before = self.members[0].ignored_inputs, self.members[0].t_s
         for f in self.members:
             f.predict(ds_m, dpsi_rad, dt_s, gyro=gyro)
         self._scoring = False
@@ -103,14 +102,15 @@ class FilterBank:
         self._pending_gyro = gyro
         if pending[2] >= MAX_PREDICT_DT_S / 2.0:
             self._flush_twins()
-        self._fade(dt_s)
+        self._fade(self.members[0].t_s - before)
 
     def coast(self, dt_s: float) -> None:
         """:meth:`Filter.coast` on every filter; the scores fade with ``dt_s``."""
         self._flush_twins()
+        before = self.members[0].t_s
         for f in self._all():
             f.coast(dt_s)
-        self._fade(dt_s)
+        self._fade(self.members[0].t_s - before)
 
     def displace(self, ds_m: float) -> None:
         """:meth:`Filter.displace` on every filter."""
@@ -124,9 +124,9 @@ class FilterBank:
         """:meth:`Filter.update_position` on every filter; once a second the twins score
         theirs by the fix's likelihood. The leader's result is returned."""
         results = [f.update_position(east_m, north_m, sigma_m) for f in self.members]
-        last = self._last_scored_t_s
-        if last is None or self._t_s - last >= SCORE_INTERVAL_S - 1e-6:
-            self._last_scored_t_s = self._t_s
+        last, now = self._last_scored_t_s, self.members[0].t_s
+        if last is None or now - last >= SCORE_INTERVAL_S - 1e-6:
+            self._last_scored_t_s = now
             self._scoring = True
             self._flush_twins()
             scored = [f.update_position(east_m, north_m, sigma_m) for f in self.scorers]
@@ -280,9 +280,9 @@ class FilterBank:
         self._pending = [0.0, 0.0, 0.0]
 
     def _fade(self, dt_s: float) -> None:
-        """Scores forget with time constant ``forget_s``; only their differences matter."""
-        if math.isfinite(dt_s) and 0.0 < dt_s <= MAX_PREDICT_DT_S:  # what the filters take
-            self._t_s += dt_s
+        """Scores forget with time constant ``forget_s`` over the ``dt_s`` the filters took;
+        only their differences matter."""
+        if dt_s > 0.0:
             self.scores *= math.exp(-dt_s / self.forget_s)
 
     def _elect(self) -> None:

@@ -297,6 +297,11 @@ class Filter:
     # --- read-only views -----------------------------------------------------------------
 
     @property
+    def t_s(self) -> float:
+        """Seconds of prediction and coasting the filter has taken: its own clock."""
+        return self._t_s
+
+    @property
     def initialised(self) -> bool:
         """False until the first GNSS position (or a restore)."""
         return self._initialised
@@ -798,9 +803,8 @@ class Filter:
         anticorrelated. Clears the correlations with heading and calibration."""
         a = self.config.antenna_forward_m
         pos = States.POSITION_M
-        for block in (pos, States.RECEIVER_M, States.RECEIVER_RATE_MPS):
-            self._P[block, :] = 0.0
-            self._P[:, block] = 0.0
+        self._P[pos, :] = 0.0
+        self._P[:, pos] = 0.0
         var = sigma**2 + self._white_var()
         if self._heading_known:
             track = self._x[States.TRACK_RAD]
@@ -809,7 +813,7 @@ class Filter:
             self._x[pos] = z
             var += a**2
             self._set_anchor(z)
-        self._set_receiver_prior(sigma)
+        self._set_receiver_prior(sigma)  # clears the receiver's rows too
         rx = States.RECEIVER_M
         self._P[pos, pos] = var * np.eye(2)
         self._P[pos, rx] = self._P[rx, pos] = -(sigma**2) * np.eye(2)
