@@ -252,6 +252,54 @@ def test_rejects_a_100_m_jump_and_accepts_the_fixes_after_it():
     assert err.max() < 10.0
 
 
+def _stepped(flt: Filter, drive: Drive, step: tuple[float, float], start: int, stop: int):
+    """Feed steps [start, stop) with every fix moved by ``step`` (m east, north): a
+    reflection that comes at ``start`` and stays. Returns error, eph, results."""
+    err, eph, results = [], [], Counter()
+    for j in range(start, stop):
+        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        fix = (drive.fix_e[j] + step[0], drive.fix_n[j] + step[1])
+        results[flt.update_position(*fix, GNSS_SIGMA_M)] += 1
+        flt.update_course(drive.course[j], drive.speed[j])
+        err.append(math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j]))
+        eph.append(flt.eph_m())
+    return np.array(err), np.array(eph), results
+
+
+@pytest.mark.parametrize("seed", [5, 7])
+def test_a_step_in_the_fixes_is_split_within_a_second_and_eph_covers_it(seed):
+    """Fixes that step by 6.7 m for 20 s (multipath): after half a second the step is split
+    between position and receiver error instead of 5 s of rejections and a re-initialisation
+    onto it; the step back likewise; every fix stays within its eph, the bias kept."""
+    drive = make_drive(120.0, seed)
+    flt = Filter(config())
+    run(flt, drive, stop=600)
+    err, eph, results = _stepped(flt, drive, (6.0, -3.0), 600, 800)
+    assert results[UpdateResult.INITIALISED] == 1 and results[UpdateResult.REJECTED] == 5
+    after_err, after_eph, after = run(flt, drive, start=800)
+    assert after[UpdateResult.INITIALISED] == 1 and after[UpdateResult.REJECTED] <= 6
+    assert flt.steps_absorbed == 2
+    assert np.all(err <= eph) and np.all(after_err <= after_eph)
+    assert bias_error_deg_s(flt) < 0.05
+    old = Filter(config(step_rejections=0))  # without the split: rejections, then a reinit
+    run(old, drive, stop=600)
+    _, _, old_results = _stepped(old, drive, (6.0, -3.0), 600, 800)
+    assert old_results[UpdateResult.REJECTED] >= 50
+
+
+def test_scattered_outliers_are_no_step():
+    """Fixes 8 m off to alternate sides for a second are rejected, not split."""
+    drive = make_drive(120.0, 5)
+    flt = Filter(config())
+    run(flt, drive, stop=600)
+    for k, j in enumerate(range(600, 610)):
+        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        side = 8.0 if k % 2 else -8.0
+        r = flt.update_position(drive.fix_e[j] + side, drive.fix_n[j], GNSS_SIGMA_M)
+        assert r is UpdateResult.REJECTED
+    assert flt.steps_absorbed == 0
+
+
 def test_reinitialises_after_persistent_rejections():
     """A filter that really is off (GNSS 200 m away for seconds) re-initialises on the fixes."""
     drive = make_drive(120.0, 6)

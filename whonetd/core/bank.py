@@ -61,7 +61,9 @@ class FilterBank:
             raise ValueError("a filter bank needs at least one receiver order")
         configs = [dataclasses.replace(config, gnss_order=order) for order in orders]
         self.members = [Filter(c) for c in configs]
-        self.scorers = [Filter(c) for c in configs]
+        # A twin that split a step in the fixes would hide the fixes its model predicted
+        # worst from its score: the twins reject until they re-initialise.
+        self.scorers = [Filter(dataclasses.replace(c, step_rejections=0)) for c in configs]
         self.forget_s = forget_s
         self.switch_log_odds = switch_log_odds
         self.scores = np.zeros(len(self.members))  # faded sums of fix log-likelihoods

@@ -145,6 +145,14 @@ class FilterConfig:
     gnss_white_m: float = 0.25  # m, 1-sigma per axis of a fix's white (fast) error, at least ...
     gnss_white_density_m2s: float = 0.05  # ... this m^2 s over the interval since the last fix
     heading_init_sigma_m: float = 0.5  # m, error of a fix difference for the two-fix heading
+    # Consecutive rejected fixes that agree on one offset from the prediction, over at least
+    # this long, are a step in the fixes (a multipath reflection coming or going, or the
+    # filter's own position off): :meth:`Filter._absorb_step` splits it. Steps beyond so
+    # many of the receiver's claimed sigmas are glitches or a lost filter: the rejections
+    # and the re-initialisation below deal with those.
+    step_rejections: int = 3  # 0: never (every run of rejections ends as below)
+    step_after_s: float = 0.5
+    step_max_sigmas: float = 8.0
     reinit_rejections: int = 5  # consecutive rejected fixes ...
     reinit_after_s: float = 5.0  # ... spanning at least this long re-initialise the position
     reinit_repeat_s: float = 30.0  # s, a second re-initialisation this soon drops the heading too
@@ -278,6 +286,7 @@ class Filter:
         self._anchor_odo_m = np.zeros(2)  # odometry displacement since the anchor (state frame)
         self._reject_count = 0
         self._reject_since_t_s = 0.0
+        self._rejected_run: list[tuple[np.ndarray, np.ndarray]] = []  # (innovation, R) each
         self._course_reject_since_t_s: float | None = None
         self._last_reinit_t_s: float | None = None
         self._gnss_sigma_m = config.gnss_sigma_m  # the last fix's claimed slow-error sigma
@@ -289,6 +298,7 @@ class Filter:
         self._good_P = self._P.copy()
         self.ignored_inputs = 0  # count of invalid predict/update inputs
         self.finite_resets = 0  # count of non-finite states replaced by the last good one
+        self.steps_absorbed = 0  # count of steps in the fixes split by _absorb_step
         #: Log-likelihood of the last position fix under this filter's prediction (2-D
         #: Gaussian); None when the fix initialised the position or was ignored. A bank
         #: weighs its filters by it.
@@ -688,7 +698,7 @@ class Filter:
         R = self._white_var() * np.eye(2)
         d2 = self._fix_distance(y, H @ self._P @ H.T + R)
         if d2 > cfg.gate_chi2:
-            return self._rejected_fix(z, sigma)
+            return self._rejected_fix(z, sigma, (y, H, R))
         self._kalman(y, H, R)
         self._after_fused_fix(z)
         return UpdateResult.ACCEPTED
@@ -764,12 +774,66 @@ class Filter:
         )
         self._finish()
 
-    def _rejected_fix(self, z: np.ndarray, sigma: float) -> UpdateResult:
-        """Count a gated-out fix; re-initialise the position after a long run of them."""
+    def _is_step(self, sigma: float) -> bool:
+        """Whether the run of rejected fixes is a step: ``step_rejections`` or more of them
+        over ``step_after_s``, the last ``step_rejections`` within the gate of their mean
+        innovation by their white noise alone (scattered outliers are not, nor the growing
+        innovations of a filter whose heading is off), which is within ``step_max_sigmas`` of
+        the receiver's ``sigma`` (m)."""
+        cfg = self.config
+        run = self._rejected_run
+        if (
+            cfg.step_rejections <= 0
+            or len(run) < cfg.step_rejections
+            or self._t_s - self._reject_since_t_s < cfg.step_after_s
+        ):
+            return False
+        mean = sum(y for y, _ in run) / len(run)
+        if float(mean @ mean) > (cfg.step_max_sigmas * sigma) ** 2:
+            return False
+        for y, R in run:
+            d = y - mean
+            if not float(d @ _inverse_2x2(R)[0] @ d) <= cfg.gate_chi2:
+                return False
+        return True
+
+    def _absorb_step(self, z: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
+        """Fuse a fix that stepped by ``y`` from the prediction, as the fixes before it did.
+
+        The fixes do not say whether the receiver's error stepped (a reflection came or
+        went) or the filter's position was off by the step: each gets the step's size as
+        variance, and the fix splits it between them. Position and ``eph`` move part of the
+        way instead of all of it (a re-initialisation) or none (rejecting until the gate has
+        grown wide enough to let one fix pull the state, calibration and all).
+        """
+        var = 0.5 * float(y @ y)  # m^2 per axis
+        P = self._P
+        for i in (States.EAST_M, States.NORTH_M, States.RECEIVER_EAST_M, States.RECEIVER_NORTH_M):
+            P[i, i] += var
+        self.steps_absorbed += 1
+        self._kalman(y, H, R)
+        self._after_fused_fix(z)
+
+    def _rejected_fix(
+        self,
+        z: np.ndarray,
+        sigma: float,
+        update: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> UpdateResult:
+        """Count a gated-out fix; split a step in a run of them (``update`` is the fix's
+        innovation, H and R, when there is a heading to weigh it by), and
+        re-initialise the position after a long run that is not one."""
         cfg = self.config
         if self._reject_count == 0:
             self._reject_since_t_s = self._t_s
         self._reject_count += 1
+        if update is not None:
+            y, H, R = update
+            self._rejected_run.append((y, R))
+            del self._rejected_run[: -max(cfg.step_rejections, 1)]
+            if self._is_step(sigma):
+                self._absorb_step(z, y, H, R)
+                return UpdateResult.INITIALISED
         if (
             self._reject_count < cfg.reinit_rejections
             or self._t_s - self._reject_since_t_s < cfg.reinit_after_s
@@ -829,6 +893,7 @@ class Filter:
     def _after_fused_fix(self, z: np.ndarray) -> None:
         """Bookkeeping after a fused (or initialising) antenna fix ``z``."""
         self._reject_count = 0
+        self._rejected_run.clear()
         self._dist_since_fix_m = 0.0
         self._last_fused_fix_t_s = self._t_s
         self._coast_gap_s = 0.0
@@ -1038,6 +1103,7 @@ class Filter:
         self._last_fused_course_t_s = None
         self._last_fused_speed_t_s = None
         self._reject_count = 0
+        self._rejected_run.clear()
         self._anchor_m = None
         self._dist_since_fix_m = 0.0
         self._coasting = False
