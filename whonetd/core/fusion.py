@@ -189,7 +189,7 @@ def _wrap_pi(a: float) -> float:
 
 def _finite(*values: float) -> bool:
     """Whether every value is a finite number."""
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))
 
 
 def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
@@ -526,12 +526,12 @@ class Filter:
         a, b, c, d, qee, qer, qrr = _receiver_step(
             self.config.gnss_order, self.config.gnss_tau_s, self._gnss_sigma_m, dt_s
         )
-        F = np.eye(N_STATES)  # phi on each axis's (error, rate), identity elsewhere
+        F = _EYE.copy()  # phi on each axis's (error, rate), identity elsewhere
         for i in (0, 1):  # east, north
             ie, ir = States.RECEIVER_EAST_M + i, States.RECEIVER_RATE_EAST_MPS + i
             F[ie, ie], F[ie, ir], F[ir, ie], F[ir, ir] = a, b, c, d
-        self._x = F @ self._x
-        P = self._P = F @ self._P @ F.T
+        self._x = F.dot(self._x)
+        P = self._P = F.dot(self._P).dot(F.T)
         for i in (0, 1):
             ie, ir = States.RECEIVER_EAST_M + i, States.RECEIVER_RATE_EAST_MPS + i
             P[ie, ie] += qee
@@ -539,8 +539,9 @@ class Filter:
             P[ir, ie] += qer
             P[ir, ir] += qrr
         if self._initialised and position_var_m2_per_s > 0.0:
-            pos = States.POSITION_M
-            self._P[pos, pos] += position_var_m2_per_s * dt_s * np.eye(2)
+            var = position_var_m2_per_s * dt_s
+            P[States.EAST_M, States.EAST_M] += var
+            P[States.NORTH_M, States.NORTH_M] += var
 
     def displace(self, ds_m: float) -> None:
         """Add a displacement along the current heading, before the wheel scale (WhONet's
@@ -612,24 +613,39 @@ class Filter:
         sin_m, cos_m = math.sin(mid), math.cos(mid)
         step = scale * ds_m
 
-        F = np.eye(N_STATES)
+        # F and Q written entry by entry: each np.array, np.outer and slice assignment costs
+        # more in numpy's call overhead than in arithmetic on these few numbers; the
+        # entries are the same products as the vector forms (along = (sin, cos), right =
+        # (cos, -sin)), so F and Q are bit for bit what those gave.
+        F = _EYE.copy()
         Q = np.zeros((N_STATES, N_STATES))
-        pos = States.POSITION_M
         if self._heading_known:
-            along = np.array([sin_m, cos_m])
-            right = np.array([cos_m, -sin_m])
-            F[States.EAST_M, States.TRACK_RAD] = step * cos_m
-            F[States.NORTH_M, States.TRACK_RAD] = -step * sin_m
-            F[pos, States.WHEEL_SCALE] = ds_m * along + 0.5 * dtrack_dscale * step * right
-            F[pos, States.YAW_BIAS_RAD_S] = 0.5 * dtrack_dbias * step * right
-            F[pos, States.YAW_SCALE_ERROR] = 0.5 * dtrack_dyaw_scale * step * right
-            Q[pos, pos] = cfg.along_track_var_m2_per_m * abs(step) * np.outer(along, along)
-            Q[pos, pos] += cfg.cross_track_var_m2_per_m * abs(step) * np.outer(right, right)
+            e, n = States.EAST_M, States.NORTH_M
+            F[e, States.TRACK_RAD] = step * cos_m
+            F[n, States.TRACK_RAD] = -step * sin_m
+            half_scale = 0.5 * dtrack_dscale * step
+            F[e, States.WHEEL_SCALE] = ds_m * sin_m + half_scale * cos_m
+            F[n, States.WHEEL_SCALE] = ds_m * cos_m + half_scale * -sin_m
+            half_bias = 0.5 * dtrack_dbias * step
+            F[e, States.YAW_BIAS_RAD_S] = half_bias * cos_m
+            F[n, States.YAW_BIAS_RAD_S] = half_bias * -sin_m
+            half_yaw_scale = 0.5 * dtrack_dyaw_scale * step
+            F[e, States.YAW_SCALE_ERROR] = half_yaw_scale * cos_m
+            F[n, States.YAW_SCALE_ERROR] = half_yaw_scale * -sin_m
+            # along-track variance on (sin, cos)^2, cross-track on (cos, -sin)^2
+            q_along = cfg.along_track_var_m2_per_m * abs(step)
+            q_cross = cfg.cross_track_var_m2_per_m * abs(step)
+            ss, sc, cc = sin_m * sin_m, sin_m * cos_m, cos_m * cos_m
+            Q[e, e] = q_along * ss + q_cross * cc
+            Q[e, n] = Q[n, e] = q_along * sc + q_cross * -sc
+            Q[n, n] = q_along * cc + q_cross * ss
         else:
             # Direction unknown: the displacement since the last fix may point anywhere.
             d0 = self._dist_since_fix_m
             self._dist_since_fix_m = d0 + abs(step)
-            Q[pos, pos] = ((d0 + abs(step)) ** 2 - d0**2) * np.eye(2)
+            Q[States.EAST_M, States.EAST_M] = Q[States.NORTH_M, States.NORTH_M] = (
+                d0 + abs(step)
+            ) ** 2 - d0**2
             self._anchor_odo_m += step * np.array([sin_m, cos_m])
         F[States.TRACK_RAD, States.WHEEL_SCALE] = dtrack_dscale
         F[States.TRACK_RAD, States.YAW_BIAS_RAD_S] = dtrack_dbias
@@ -649,7 +665,8 @@ class Filter:
         x[States.EAST_M] += step * sin_m
         x[States.NORTH_M] += step * cos_m
         x[States.TRACK_RAD] = (x[States.TRACK_RAD] + dtrack) % (2.0 * math.pi)
-        self._P = F @ self._P @ F.T + Q
+        # ndarray.dot is the same BLAS product as @ without the ufunc machinery's overhead
+        self._P = F.dot(self._P).dot(F.T) + Q
         if dt_s > 0.0:
             self._track_rate_rad_s = dtrack / dt_s
 
