@@ -203,7 +203,11 @@ def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
     }
 
 
-_EYE: Final = np.eye(N_STATES)  # read only: the Kalman update's identity
+_EYE: Final = np.eye(N_STATES)  # read only: the Kalman update's identity, copied for F
+# read only: d(fix)/d(state) without the lever arm (rear axle plus the receiver's slow error)
+_FIX_JACOBIAN: Final = np.zeros((2, N_STATES))
+_FIX_JACOBIAN[0, States.EAST_M] = _FIX_JACOBIAN[1, States.NORTH_M] = 1.0
+_FIX_JACOBIAN[0, States.RECEIVER_EAST_M] = _FIX_JACOBIAN[1, States.RECEIVER_NORTH_M] = 1.0
 
 
 def receiver_transition(
@@ -245,8 +249,11 @@ def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, float]:
     in its checks than in the arithmetic. The inverse is non-finite for a singular S."""
     (a, b), (c, d) = S.tolist()
     det = a * d - b * c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.array([[d, -b], [-c, a]]) / det, det
+    if det == 0.0:  # numpy divides by zero to inf and nan where Python's floats would raise
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.array([[d, -b], [-c, a]]) / det, det
+    # the same correctly rounded quotients as the array's, without np.errstate's overhead
+    return np.array([[d / det, -b / det], [-c / det, a / det]]), det
 
 
 def _receiver_variances(cfg: FilterConfig, sigma_m: float) -> tuple[float, float, float, float]:
@@ -584,9 +591,7 @@ class Filter:
         y, R, q_bias = self._zero_rate_innovation(rate_rad_s, dt_s)
         self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += q_bias
         self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] += cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
-        H = np.zeros((1, N_STATES))
-        H[0, States.YAW_BIAS_RAD_S] = 1.0
-        self._kalman(np.array([y]), H, np.array([[R]]))
+        self._kalman_scalar(States.YAW_BIAS_RAD_S, 1.0, y, R)
         self._track_rate_rad_s = 0.0
 
     def _propagate(self, ds_m: float, dpsi_rad: float, dt_s: float, *, gyro: bool) -> None:
@@ -705,15 +710,19 @@ class Filter:
 
         cfg = self.config
         a = cfg.antenna_forward_m
-        track = self._x[States.TRACK_RAD]
+        x = self._x
+        track = x[States.TRACK_RAD]
         sin_t, cos_t = math.sin(track), math.cos(track)
-        h = self._x[States.POSITION_M] + a * np.array([sin_t, cos_t]) + self._x[States.RECEIVER_M]
+        # the predicted fix: rear axle + lever arm + the receiver's slow error, per axis
+        h_east = x[States.EAST_M] + a * sin_t + x[States.RECEIVER_EAST_M]
+        h_north = x[States.NORTH_M] + a * cos_t + x[States.RECEIVER_NORTH_M]
         H = self._fix_jacobian()
         H[0, States.TRACK_RAD] = a * cos_t
         H[1, States.TRACK_RAD] = -a * sin_t
-        y = z - h
-        R = self._white_var() * np.eye(2)
-        d2 = self._fix_distance(y, H @ self._P @ H.T + R)
+        y = np.array([east_m - h_east, north_m - h_north])
+        white = self._white_var()
+        R = np.array([[white, 0.0], [0.0, white]])
+        d2 = self._fix_distance(y, H.dot(self._P).dot(H.T) + R)
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma, (y, H, R))
         self._kalman(y, H, R)
@@ -724,7 +733,7 @@ class Filter:
         """The squared Mahalanobis distance of a fix's innovation ``y`` (covariance ``S``);
         sets :attr:`fix_log_likelihood`."""
         inverse, det = _inverse_2x2(S)
-        d2 = float(y @ inverse @ y)
+        d2 = float(y.dot(inverse).dot(y))
         if not math.isfinite(d2) or det <= 0.0:
             return math.inf  # a singular S: nothing to weigh the fix by, so it is gated out
         self.fix_log_likelihood = -0.5 * (d2 + math.log(det)) - math.log(2.0 * math.pi)
@@ -733,10 +742,7 @@ class Filter:
     @staticmethod
     def _fix_jacobian() -> np.ndarray:
         """d(fix)/d(state) without the lever arm: rear axle plus the receiver's slow error."""
-        H = np.zeros((2, N_STATES))
-        H[0, States.EAST_M] = H[1, States.NORTH_M] = 1.0
-        H[0, States.RECEIVER_EAST_M] = H[1, States.RECEIVER_NORTH_M] = 1.0
-        return H
+        return _FIX_JACOBIAN.copy()
 
     def _white_var(self) -> float:
         """Variance (m^2) of a fix's white error: ``gnss_white_m`` squared, or the white
@@ -753,8 +759,8 @@ class Filter:
         var = self._white_var() + cfg.antenna_forward_m**2  # the antenna may be anywhere
         y = z - self._x[States.POSITION_M] - self._x[States.RECEIVER_M]
         H = self._fix_jacobian()
-        R = var * np.eye(2)
-        d2 = self._fix_distance(y, H @ self._P @ H.T + R)
+        R = np.array([[var, 0.0], [0.0, var]])
+        d2 = self._fix_distance(y, H.dot(self._P).dot(H.T) + R)
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma)
         self._kalman(y, H, R)
@@ -975,10 +981,8 @@ class Filter:
                 return UpdateResult.INITIALISED
             return UpdateResult.REJECTED
         self._course_reject_since_t_s = None
-        H = np.zeros((1, N_STATES))
-        H[0, States.TRACK_RAD] = 1.0
         R = var * self._correlation_weight(cfg.course_corr_time_s, self._last_fused_course_t_s)
-        self._kalman(np.array([y]), H, np.array([[R]]))
+        self._kalman_scalar(States.TRACK_RAD, 1.0, y, R)
         self._last_fused_course_t_s = self._t_s
         return UpdateResult.ACCEPTED
 
@@ -1005,14 +1009,14 @@ class Filter:
             return UpdateResult.IGNORED
         scale = self._x[States.WHEEL_SCALE]
         h = math.hypot(scale * raw, cfg.antenna_forward_m * self._track_rate_rad_s)
-        H = np.zeros((1, N_STATES))
-        H[0, States.WHEEL_SCALE] = scale * raw * raw / h
+        dh_dscale = scale * raw * raw / h  # H's one non-zero, on the wheel scale
         y = speed_mps - h
         var = cfg.speed_sigma_mps**2
-        if y * y / (float((H @ self._P @ H.T)[0, 0]) + var) > cfg.course_gate_chi2:
+        p_scale = self._P[States.WHEEL_SCALE, States.WHEEL_SCALE]
+        if y * y / (float(dh_dscale * (dh_dscale * p_scale)) + var) > cfg.course_gate_chi2:
             return UpdateResult.REJECTED
         R = var * self._correlation_weight(cfg.speed_corr_time_s, self._last_fused_speed_t_s)
-        self._kalman(np.array([y]), H, np.array([[R]]))
+        self._kalman_scalar(States.WHEEL_SCALE, dh_dscale, y, R)
         self._last_fused_speed_t_s = self._t_s
         return UpdateResult.ACCEPTED
 
@@ -1036,17 +1040,38 @@ class Filter:
         return max(1.0, 2.0 * tau_s / interval)
 
     def _kalman(self, y: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
-        """Joseph-form EKF update with innovation y, Jacobian H and measurement noise R."""
+        """Joseph-form EKF update with innovation y (2), Jacobian H (2x10) and measurement
+        noise R (2x2); ndarray.dot is the same BLAS product as @ with less overhead."""
         P = self._P
-        PHt = P @ H.T
-        S = H @ PHt + R
-        K = PHt / S[0, 0] if len(S) == 1 else PHt @ _inverse_2x2(S)[0]
+        PHt = P.dot(H.T)
+        K = PHt.dot(_inverse_2x2(H.dot(PHt) + R)[0])
         if not self.config.calibrate:
             K[States.LEARNT, :] = 0.0
-        self._x = self._x + K @ y
+        self._x = self._x + K.dot(y)
         self._x[States.TRACK_RAD] %= 2.0 * math.pi
-        A = _EYE - K @ H
-        self._P = A @ P @ A.T + K @ R @ K.T
+        A = _EYE - K.dot(H)
+        self._P = A.dot(P).dot(A.T) + K.dot(R).dot(K.T)
+        self._finish()
+
+    def _kalman_scalar(self, i: int, h: float, y: float, R: float) -> None:
+        """:meth:`_kalman` for a 1-D measurement of state ``i`` alone, ``H = h e_i``:
+        innovation ``y``, noise variance ``R``.
+
+        With one non-zero in H every product of the 2-D form but the Joseph form's A P A^T
+        has a single term (P H^T is column i times h, K H and K R K^T outer products), so
+        they are written as such, bit for bit the same numbers without building H, 1x1
+        arrays or calling BLAS for them; A P A^T keeps its BLAS product.
+        """
+        P = self._P
+        PHt = P[:, i] * h
+        K = PHt / (h * PHt[i] + R)
+        if not self.config.calibrate:
+            K[list(States.LEARNT)] = 0.0
+        self._x = self._x + K * y
+        self._x[States.TRACK_RAD] %= 2.0 * math.pi
+        A = _EYE.copy()
+        A[:, i] -= K * h
+        self._P = A.dot(P).dot(A.T) + np.multiply.outer(K * R, K)
         self._finish()
 
     def _finish(self) -> None:
