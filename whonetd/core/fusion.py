@@ -204,6 +204,8 @@ def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
 
 
 _EYE: Final = np.eye(N_STATES)  # read only: the Kalman update's identity, copied for F
+_SUM: Final = np.add.reduce  # ndarray.sum without its Python wrapper
+_MIN: Final = np.minimum.reduce  # ndarray.min likewise
 # read only: d(fix)/d(state) without the lever arm (rear axle plus the receiver's slow error)
 _FIX_JACOBIAN: Final = np.zeros((2, N_STATES))
 _FIX_JACOBIAN[0, States.EAST_M] = _FIX_JACOBIAN[1, States.NORTH_M] = 1.0
@@ -1075,22 +1077,23 @@ class Filter:
         self._finish()
 
     def _finish(self) -> None:
-        """Keep P symmetric, calibration frozen if asked; fall back to the last good state."""
-        P = self._P
-        P += P.T  # numpy buffers the overlapping transpose
-        P *= 0.5
+        """Keep P symmetric, calibration frozen if asked; fall back to the last good state.
+
+        Called after every prediction and update: the reductions are the ufuncs' own
+        (``ndarray.sum`` and ``.min`` are wrappers around them), the copies slice
+        assignments, which cost less in call overhead for these few numbers.
+        """
+        P = self._P = (self._P + self._P.T) * 0.5
+        x = self._x
         if not self.config.calibrate:
             for i, (value, _) in self._priors.items():
-                self._x[i] = value
-            self._P[States.LEARNT, :] = 0.0
-            self._P[:, States.LEARNT] = 0.0
+                x[i] = value
+            P[States.LEARNT, :] = 0.0
+            P[:, States.LEARNT] = 0.0
         # a sum is finite only if every term is (or one overflows, which is as bad)
-        if (
-            math.isfinite(float(self._x.sum()) + float(self._P.sum()))
-            and self._P.diagonal().min() >= 0.0
-        ):
-            np.copyto(self._good_x, self._x)
-            np.copyto(self._good_P, self._P)
+        if math.isfinite(float(_SUM(x)) + float(_SUM(P, None))) and _MIN(P.diagonal()) >= 0.0:
+            self._good_x[:] = x
+            self._good_P[:] = P
         else:
             self.finite_resets += 1
             self._x = self._good_x.copy()
