@@ -408,8 +408,13 @@ class Filter:
         """
         if not self._initialised:
             return math.inf
-        block = self._P[States.POSITION_M, States.POSITION_M]
-        return EPH_95_FACTOR * math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), 0.0))
+        # The larger eigenvalue of the symmetric [[a, b], [b, d]] in closed form, mean plus
+        # the half-difference's hypotenuse with b: no cancellation (both terms are >= 0 for
+        # a covariance), within rounding of np.linalg.eigvalsh at a fraction of its cost.
+        P = self._P
+        a, b, d = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
+        largest = 0.5 * (a + d) + math.hypot(0.5 * (a - d), b)
+        return EPH_95_FACTOR * math.sqrt(max(largest, 0.0))
 
     # --- prediction ----------------------------------------------------------------------
 
