@@ -605,9 +605,11 @@ class Filter:
         """EKF time update for one odometry step (inputs already checked)."""
         cfg = self.config
         x = self._x
-        scale = x[States.WHEEL_SCALE]
-        bias = x[States.YAW_BIAS_RAD_S]
-        yaw_scale = x[States.YAW_SCALE_ERROR]
+        # Python floats: the same IEEE arithmetic as numpy scalars', at a fraction of the cost
+        values = x.tolist()
+        scale = values[States.WHEEL_SCALE]
+        bias = values[States.YAW_BIAS_RAD_S]
+        yaw_scale = values[States.YAW_SCALE_ERROR]
         if gyro:
             # the gyro reads (1 + e) times the turn plus the bias: turn = (reading - bias)(1 - e)
             turn = dpsi_rad - bias * dt_s
@@ -621,7 +623,7 @@ class Filter:
             heading_var = cfg.wheel_heading_var_rad2_per_m * abs(scale * ds_m)
         turn_var = cfg.gyro_turn_var_rad2_per_rad if gyro else cfg.turn_var_rad2_per_rad
         heading_var += turn_var * abs(dpsi_rad)
-        mid = x[States.TRACK_RAD] + 0.5 * dtrack
+        mid = values[States.TRACK_RAD] + 0.5 * dtrack
         sin_m, cos_m = math.sin(mid), math.cos(mid)
         step = scale * ds_m
 
@@ -676,7 +678,7 @@ class Filter:
 
         x[States.EAST_M] += step * sin_m
         x[States.NORTH_M] += step * cos_m
-        x[States.TRACK_RAD] = (x[States.TRACK_RAD] + dtrack) % (2.0 * math.pi)
+        x[States.TRACK_RAD] = (values[States.TRACK_RAD] + dtrack) % (2.0 * math.pi)
         # ndarray.dot is the same BLAS product as @ without the ufunc machinery's overhead
         self._P = F.dot(self._P).dot(F.T) + Q
         if dt_s > 0.0:
