@@ -97,3 +97,16 @@ def test_the_scores_forget_so_a_receiver_that_turns_rough_is_followed():
     assert bank.receiver_order == 2
     run(bank, mixed, start=half, course=False)
     assert bank.receiver_order == 1 and bank.switches == 2
+
+
+def test_the_members_split_a_step_in_the_fixes_and_the_scoring_twins_do_not():
+    """A step in the fixes is split by the published filters (counted for ``?STATUS;``);
+    the twins reject until they re-initialise, so no model hides its misses from its score."""
+    drive = make_drive(60.0, 37)
+    bank = FilterBank(config())
+    run(bank, drive, stop=300, course=False)
+    moved = dataclasses.replace(drive, fix_e=drive.fix_e + 6.0)
+    _, _, results = run(bank, moved, start=300, course=False)
+    assert results[UpdateResult.INITIALISED] == 1
+    assert bank.steps_absorbed == 1 and all(f.steps_absorbed == 1 for f in bank.members)
+    assert not any(f.steps_absorbed for f in bank.scorers)

@@ -251,6 +251,12 @@ class FilterBank:
         return self.members[0].ignored_inputs
 
     @property
+    def steps_absorbed(self) -> int:
+        """Steps in the fixes split (:meth:`Filter._absorb_step`) by the first filter, which
+        leads at the start and always runs: a count that only grows."""
+        return self.members[0].steps_absorbed
+
+    @property
     def finite_resets(self) -> int:
         """Non-finite states replaced by the last good one, over the published filters."""
         return sum(f.finite_resets for f in self.members)

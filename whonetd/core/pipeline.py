@@ -292,6 +292,7 @@ class Pipeline:
             "window_jumps": self.window.jumps if self.window is not None else 0,
             "filter_ignored": self.filter.ignored_inputs,
             "filter_resets": self.filter.finite_resets,
+            "gnss_steps": self.filter.steps_absorbed,
         }
 
     def in_outage(self, t_rel: float) -> bool:
