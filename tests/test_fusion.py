@@ -287,6 +287,28 @@ def test_a_step_in_the_fixes_is_split_within_a_second_and_eph_covers_it(seed):
     assert old_results[UpdateResult.REJECTED] >= 50
 
 
+@pytest.mark.parametrize("seed", [5, 7])
+def test_a_step_after_an_outage_is_mostly_the_positions(seed):
+    """15 s without fixes and with a gyro bias the filter does not know of leave the position
+    about 20 m off, beyond the gate: the step that the returning fixes make is shared as
+    the variances are, so the position, now the less certain, takes most of it."""
+    drive = make_drive(120.0, seed)
+    flt = Filter(config())
+    run(flt, drive, stop=600)
+    for j in range(600, 750):
+        flt.predict(drive.ds[j], drive.dpsi[j] + math.radians(0.8) * DT_S, DT_S, gyro=True)
+    for j in range(750, 800):
+        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        before = math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j])
+        if flt.update_position(drive.fix_e[j], drive.fix_n[j], GNSS_SIGMA_M) is not (
+            UpdateResult.REJECTED
+        ):
+            break
+    after = math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j])
+    assert flt.steps_absorbed == 1 and before > 15.0
+    assert after < 0.4 * before and after < flt.eph_m()
+
+
 def test_scattered_outliers_are_no_step():
     """Fixes 8 m off to alternate sides for a second are rejected, not split."""
     drive = make_drive(120.0, 5)

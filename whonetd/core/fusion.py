@@ -833,15 +833,23 @@ class Filter:
         """Fuse a fix that stepped by ``y`` from the prediction, as the fixes before it did.
 
         The fixes do not say whether the receiver's error stepped (a reflection came or
-        went) or the filter's position was off by the step: each gets the step's size as
-        variance, and the fix splits it between them. Position and ``eph`` move part of the
-        way instead of all of it (a re-initialisation) or none (rejecting until the gate has
-        grown wide enough to let one fix pull the state, calibration and all).
+        went) or the filter's position was off by the step. The step's size goes in as
+        variance, twice ``|y|^2 / 2`` per axis, shared between position and receiver error
+        as their variances are (half each while fixes pin their sum; mostly the position's
+        after an outage, when it is the less certain), and the fix splits the step
+        accordingly. Position and ``eph`` move part of the way instead of all of it (a
+        re-initialisation) or none (rejecting until the gate has grown wide enough to let
+        one fix pull the state, calibration and all).
         """
-        var = 0.5 * float(y @ y)  # m^2 per axis
+        var = float(y @ y)  # m^2 per axis, both hypotheses together
         P = self._P
-        for i in (States.EAST_M, States.NORTH_M, States.RECEIVER_EAST_M, States.RECEIVER_NORTH_M):
-            P[i, i] += var
+        for pos, rx in (
+            (States.EAST_M, States.RECEIVER_EAST_M),
+            (States.NORTH_M, States.RECEIVER_NORTH_M),
+        ):
+            share = P[pos, pos] / max(P[pos, pos] + P[rx, rx], 1e-12)
+            P[pos, pos] += var * share
+            P[rx, rx] += var * (1.0 - share)
         self.steps_absorbed += 1
         self._kalman(y, H, R)
         self._after_fused_fix(z)
