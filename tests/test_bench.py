@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from helpers import straight_drive
 
-from whonetd.bench import bench, modelstep
+from whonetd.bench import bench, filtercost, modelstep
 from whonetd.bench.context import resolve_config
 from whonetd.bench.procfs import rss_mb
 from whonetd.core.layout import FEATURES
 from whonetd.core.model import Sidecar
-from whonetd.run.app import build_corrector
+from whonetd.run.app import build_corrector, build_pipeline
 from whonetd.shell.loaders import load_model
 
 CONTRACT_KEYS = (
@@ -81,6 +81,8 @@ def test_json_has_the_contract_keys_with_positive_numbers(tiny_run):
         "peer_latency_p50_ms",
         "model_step_us",
         "ratio_pipeline_to_peer",
+        "filter_bank_us_per_fix",
+        "filter_single_us_per_fix",
     ):
         value = result[key]
         assert isinstance(value, float) and math.isfinite(value) and value > 0, (key, value)
@@ -228,6 +230,26 @@ def test_model_step_times_a_model_file_and_its_numpy_twin(tmp_path):
     assert 0 < step["onnx_us"] <= step["onnx_p99_us"]
     assert 0 < step["numpy_us"] <= step["numpy_p99_us"]
     assert step["numpy_max_abs_diff_m"] < 1e-4
+
+
+def test_filter_cost_replays_the_very_calls_the_pipeline_made():
+    """The recorded calls, replayed into a fresh bank, leave it where the pipeline's own
+    bank ended: the cost is measured on the daemon's work, not on a synthetic load."""
+    frames = straight_drive(6.0)
+    config, _note = resolve_config(None, "none")
+    calls, cfg = filtercost.record_calls(frames, config)
+    names = {name for name, _, _ in calls}
+    assert {"predict", "update_position", "update_course"} <= names
+    ours = build_pipeline(config)
+    for msg in frames:
+        ours.feed(msg)
+    fresh = filtercost.FilterBank(cfg)
+    for name, args, kwargs in calls:
+        getattr(fresh, name)(*args, **kwargs)
+    assert np.array_equal(fresh.x, ours.filter.x) and np.array_equal(fresh.P, ours.filter.P)
+    cost = filtercost.filter_cost(frames, config, 1)
+    assert cost["gnss_fixes"] == sum(name == "update_position" for name in (c[0] for c in calls))
+    assert cost["bank_us_per_fix"] > 0 and cost["single_us_per_fix"] > 0
 
 
 def test_rss_reads_this_process():

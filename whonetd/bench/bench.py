@@ -7,7 +7,8 @@ are a small share of it) unless ``--log`` gives one. Phases:
 
 1. replay throughput of whole processes, whonetd against the bare python-can + cantools
    loop (:mod:`whonetd.bench.throughput`), and the same contenders over frames in memory;
-2. the cost of one WhONet step (:mod:`whonetd.bench.modelstep`);
+2. the cost of one WhONet step (:mod:`whonetd.bench.modelstep`) and of the filter per GNSS
+   fix, the bank against one filter (:mod:`whonetd.bench.filtercost`);
 3. live at recorded pace on an slcan line: CPU, latency and RSS of the daemon as its own
    process, beside the bare receive loop on the same feed (:mod:`whonetd.bench.live`);
 4. with the default profile, RSS over a one-hour replay.
@@ -27,7 +28,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final
 
-from whonetd.bench import live, methods, modelstep, throughput
+from whonetd.bench import filtercost, live, methods, modelstep, throughput
 from whonetd.bench.context import (
     BUS_FRAMES_PER_S,
     BenchError,
@@ -106,6 +107,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
         progress(args, "model step")
         step = modelstep.model_step(frames, config, corrector, profile.model_calls)
+        progress(args, "filter cost per GNSS fix")
+        cost = filtercost.filter_cost(frames, config, profile.rounds)
         del frames
         seconds = min(profile.live_s, log_s)
         feed = live.Feed(log, seconds, keep)
@@ -142,6 +145,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "rss_mb": daemon["rss_mb"],
         "model_step_us": step["onnx_us"],
         "model_step_numpy_us": step.get("numpy_us"),
+        "filter_bank_us_per_fix": cost["bank_us_per_fix"],
+        "filter_single_us_per_fix": cost["single_us_per_fix"],
+        "filter_cost": cost,
         "corrector": model_note["corrector"],
         "model": {**model_note, "step": step},
         "profile": asdict(profile),
@@ -155,6 +161,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "live": methods.LIVE,
             "in_memory": methods.IN_MEMORY,
             "soak": methods.SOAK,
+            "filter_cost": methods.FILTER_COST,
         },
         "machine": machine,
         "bench_wall_s": time.monotonic() - started,
@@ -218,6 +225,11 @@ def summary_table(r: dict[str, Any]) -> str:
             f"{_fmt(rss['middle'], '.1f')} / {_fmt(rss['end'], '.1f')} MB",
         ),
         ("model step (onnxruntime)", f"{_fmt(step.get('onnx_us'), '.1f')} µs"),
+        (
+            "filter per GNSS fix: bank / one filter",
+            f"{_fmt(r['filter_bank_us_per_fix'], '.0f')} / "
+            f"{_fmt(r['filter_single_us_per_fix'], '.0f')} µs",
+        ),
         ("machine during the live run", f"{_fmt(busy.get('busy_percent'), '.0f')} % busy"),
     ]
     if r.get("soak"):

@@ -41,3 +41,11 @@ SOAK: Final = (
     "One hour of simulated drive (its own frames only) replayed --fast as its own process; "
     "VmRSS read every 0.25 s; start at a tenth of the run, middle, end."
 )
+FILTER_COST: Final = (
+    "The pipeline runs over the in-memory frames once with its filter bank's calls recorded "
+    "(predict, coast, displace, update_position, update_course, update_speed, with their "
+    "arguments). Those calls are then replayed into a fresh FilterBank and a fresh single "
+    "first-order Filter, interleaved, best of the profile's rounds; the wall time of each "
+    "replay over the number of GNSS position fixes is the cost per fix (all of the filter's "
+    "work, odometry steps included)."
+)
