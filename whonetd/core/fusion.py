@@ -149,10 +149,14 @@ class FilterConfig:
     # this long, are a step in the fixes (a multipath reflection coming or going, or the
     # filter's own position off): :meth:`Filter._absorb_step` splits it. Steps beyond so
     # many of the receiver's claimed sigmas are glitches or a lost filter: the rejections
-    # and the re-initialisation below deal with those.
+    # and the re-initialisation below deal with those. Each split in the last
+    # ``step_memory_s`` doubles the run needed for the next: fixes that flip between two
+    # tracks (reflections that come and go within seconds) are rejected, not split by turns
+    # (each split leaves the position a random share of the step, and by turns it wanders).
     step_rejections: int = 3  # 0: never (every run of rejections ends as below)
-    step_after_s: float = 0.5
+    step_after_s: float = 2.0
     step_max_sigmas: float = 8.0
+    step_memory_s: float = 60.0
     reinit_rejections: int = 5  # consecutive rejected fixes ...
     reinit_after_s: float = 5.0  # ... spanning at least this long re-initialise the position
     reinit_repeat_s: float = 30.0  # s, a second re-initialisation this soon drops the heading too
@@ -308,6 +312,7 @@ class Filter:
         self.ignored_inputs = 0  # count of invalid predict/update inputs
         self.finite_resets = 0  # count of non-finite states replaced by the last good one
         self.steps_absorbed = 0  # count of steps in the fixes split by _absorb_step
+        self._step_times_s: list[float] = []  # the filter's clock at each recent split
         #: Log-likelihood of the last position fix under this filter's prediction (2-D
         #: Gaussian); None when the fix initialised the position or was ignored. A bank
         #: weighs its filters by it.
@@ -808,17 +813,19 @@ class Filter:
 
     def _is_step(self, sigma: float) -> bool:
         """Whether the run of rejected fixes is a step: ``step_rejections`` or more of them
-        over ``step_after_s``, the last ``step_rejections`` within the gate of their mean
+        over ``step_after_s`` (doubled for each split in the last ``step_memory_s``), the
+        last ``step_rejections`` within the gate of their mean
         innovation by their white noise alone (scattered outliers are not, nor the growing
         innovations of a filter whose heading is off), which is within ``step_max_sigmas`` of
         the receiver's ``sigma`` (m)."""
         cfg = self.config
         run = self._rejected_run
-        if (
-            cfg.step_rejections <= 0
-            or len(run) < cfg.step_rejections
-            or self._t_s - self._reject_since_t_s < cfg.step_after_s
-        ):
+        if cfg.step_rejections <= 0 or len(run) < cfg.step_rejections:
+            return False
+        recent = self._step_times_s
+        while recent and self._t_s - recent[0] > cfg.step_memory_s:
+            recent.pop(0)
+        if self._t_s - self._reject_since_t_s < cfg.step_after_s * 2.0 ** len(recent):
             return False
         mean = sum(y for y, _ in run) / len(run)
         if float(mean @ mean) > (cfg.step_max_sigmas * sigma) ** 2:
@@ -851,6 +858,7 @@ class Filter:
             P[pos, pos] += var * share
             P[rx, rx] += var * (1.0 - share)
         self.steps_absorbed += 1
+        self._step_times_s.append(self._t_s)
         self._kalman(y, H, R)
         self._after_fused_fix(z)
 
