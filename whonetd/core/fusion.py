@@ -814,10 +814,10 @@ class Filter:
     def _is_step(self, sigma: float) -> bool:
         """Whether the run of rejected fixes is a step: ``step_rejections`` or more of them
         over ``step_after_s`` (doubled for each split in the last ``step_memory_s``), the
-        last ``step_rejections`` within the gate of their mean
-        innovation by their white noise alone (scattered outliers are not, nor the growing
-        innovations of a filter whose heading is off), which is within ``step_max_sigmas`` of
-        the receiver's ``sigma`` (m)."""
+        last ``step_rejections`` within the gate of their mean innovation by their white
+        noise alone (scattered outliers are not, nor the growing innovations of a filter
+        whose heading is off), which is within ``step_max_sigmas`` of the receiver's
+        ``sigma`` (m)."""
         cfg = self.config
         run = self._rejected_run
         if cfg.step_rejections <= 0 or len(run) < cfg.step_rejections:
@@ -842,11 +842,11 @@ class Filter:
         The fixes do not say whether the receiver's error stepped (a reflection came or
         went) or the filter's position was off by the step. The step's size goes in as
         variance, twice ``|y|^2 / 2`` per axis, shared between position and receiver error
-        as their variances are (half each while fixes pin their sum; mostly the position's
-        after an outage, when it is the less certain), and the fix splits the step
-        accordingly. Position and ``eph`` move part of the way instead of all of it (a
-        re-initialisation) or none (rejecting until the gate has grown wide enough to let
-        one fix pull the state, calibration and all).
+        as their variances are (about half each while fixes pin their sum, more for the
+        position when it is the less certain), and the fix splits the step accordingly.
+        Position and ``eph`` move part of the way instead of all of it (a re-initialisation)
+        or none (rejecting until the gate has grown wide enough to let one fix pull the
+        state, calibration and all).
         """
         var = float(y @ y)  # m^2 per axis, both hypotheses together
         P = self._P
