@@ -1172,6 +1172,7 @@ class Filter:
         self._last_fused_speed_t_s = None
         self._reject_count = 0
         self._rejected_run.clear()
+        self._step_times_s.clear()
         self._anchor_m = None
         self._dist_since_fix_m = 0.0
         self._coasting = False
