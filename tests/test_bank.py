@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 import pytest
-from test_fusion import ANTENNA_M, DT_S, Drive, config, make_drive, run
+from test_fusion import ANTENNA_M, DT_S, TRUE_SCALE, Drive, config, make_drive, run
 
 from whonetd.core.bank import FilterBank
 from whonetd.core.fusion import UpdateResult
@@ -110,3 +110,16 @@ def test_the_members_split_a_step_in_the_fixes_and_the_scoring_twins_do_not():
     assert results[UpdateResult.INITIALISED] == 1
     assert bank.steps_absorbed == 1 and all(f.steps_absorbed == 1 for f in bank.members)
     assert not any(f.steps_absorbed for f in bank.scorers)
+
+
+def test_both_receiver_orders_calibrate_a_constant_scale_without_bias():
+    """On drives with one constant wheel scale and the consumer receiver, neither order's
+    scale errs to one side: what the simulated corpora show (the second order's distance
+    short by 0.06 % more) is the speed- and load-dependent radius, not the model's bias."""
+    errors = []
+    for seed in (40, 41, 42, 43):
+        bank = FilterBank(config())
+        run(bank, smooth_receiver(make_drive(300.0, seed), seed), course=False)
+        errors.append([f.wheel_scale / TRUE_SCALE - 1.0 for f in bank.members])
+    e = np.array(errors)
+    assert np.abs(e).max() < 1e-3 and np.abs(e.mean(axis=0)).max() < 3e-4
