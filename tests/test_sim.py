@@ -420,10 +420,11 @@ def test_consumer_receiver_differences_match_the_measured_real_receiver(name):
 
 
 def test_receiver_covariance_is_the_simulated_process():
-    """The covariance the calibration floor is told matches the urban receiver's samples."""
-    rx = sensors.RECEIVERS["urban"]
+    """The covariance the calibration floor is told matches the urban receivers' samples
+    (the flickering one: every part of the process)."""
+    rx = sensors.RECEIVERS["urban_flicker"]
     rng = np.random.default_rng(4)
-    lags = (0, 1, 25, 150)
+    lags = (0, 1, 5, 25, 150)  # 5: a second, where the flicker is half its variance
     runs = np.concatenate(
         [sensors.receiver_error(rng, max(lags) + 1, rx, 2.5).total_m for _ in range(2000)]
     )

@@ -86,6 +86,7 @@ VARIANTS = {
     "positions": Variant("consumer", course=False),
     "speed_course": Variant("consumer_5hz", course=True),
     "harsh": Variant("urban", course=False),
+    "harsh_flicker": Variant("urban_flicker", course=False),
 }
 
 
@@ -524,7 +525,7 @@ def run(seeds: Sequence[int], variants: Sequence[str], out: Path) -> dict[str, A
     for name in summ:
         # on the unrounded medians: 3.0045 m is not within 3 m, though it prints as 3.00
         dr = statistics.median(r.dr_m for r in runs if r.variant == name)
-        if name == "harsh":
+        if name.startswith("harsh"):
             floor = statistics.median(r.floor_dr_m for r in runs if r.variant == name)
             checks[name] = dr <= FLOOR_FACTOR * floor
         else:

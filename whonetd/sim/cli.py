@@ -57,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
         help="the GNSS receiver, for one drive or a whole corpus: legacy (2 m second-order "
         "Gauss-Markov, 10 Hz, default), consumer (a u-blox-like 10 Hz receiver, 1-3 m wandering "
         "over minutes), consumer_5hz (the same at 5 Hz) or urban (2-3 m, tau 60 s, multipath "
-        "jumps, 5 Hz); sim/sensors.py documents each",
+        "jumps and flickering reflections, 5 Hz); sim/sensors.py documents each",
     )
     p.add_argument(
         "-o",

@@ -5,6 +5,7 @@ Every function is pure: true motion and a numpy Generator in, readings out.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Final
 
@@ -172,8 +173,11 @@ class Receiver:
     a short-term first-order Gauss-Markov part (``short_sigma_m``, ``short_tau_s``); white
     noise ``white_m``; and multipath jumps: at Poisson times (``multipath_rate_hz``) the
     multipath offset is drawn anew, zero with probability ``1 - multipath_share`` and
-    otherwise Gaussian of sigma ``multipath_sigma_m``. :func:`receiver_covariance` gives
-    the covariance of exactly this process, for estimators that are told the truth.
+    otherwise Gaussian of sigma ``multipath_sigma_m``; and flicker: short reflections
+    (non-line-of-sight signals between buildings) that come after an off time of mean
+    ``flicker_off_s`` and last ``flicker_on_s`` on average (both exponential), each with a
+    Gaussian offset of sigma ``flicker_sigma_m``. :func:`receiver_covariance` gives the
+    covariance of exactly this process, for estimators that are told the truth.
     """
 
     period_s: float
@@ -186,7 +190,21 @@ class Receiver:
     multipath_rate_hz: float = 0.0
     multipath_share: float = 0.0
     multipath_sigma_m: float = 0.0
+    flicker_on_s: float = 1.0
+    flicker_off_s: float = 10.0
+    flicker_sigma_m: float = 0.0
 
+
+URBAN: Final = Receiver(
+    0.2,
+    (2.0, 3.0),
+    60.0,
+    1,
+    white_m=0.3,
+    multipath_rate_hz=1 / 15.0,
+    multipath_share=0.5,
+    multipath_sigma_m=4.0,
+)
 
 RECEIVERS: Final = {
     # A consumer (u-blox class) receiver as measured on a real car: 1-3 m absolute error
@@ -196,15 +214,11 @@ RECEIVERS: Final = {
     "consumer_5hz": Receiver(0.2, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
     # A harsh urban receiver: first-order Gauss-Markov of 2-3 m, tau 60 s, 0.3 m white,
     # and multipath offsets of 4 m that come and go every 15 s on average, 5 Hz.
-    "urban": Receiver(
-        0.2,
-        (2.0, 3.0),
-        60.0,
-        1,
-        white_m=0.3,
-        multipath_rate_hz=1 / 15.0,
-        multipath_share=0.5,
-        multipath_sigma_m=4.0,
+    "urban": URBAN,
+    # ... and reflections of 5 m that flicker on for 1.5 s every 15 s on average (gaps
+    # between buildings): fixes that flip between two tracks within seconds.
+    "urban_flicker": dataclasses.replace(
+        URBAN, flicker_on_s=1.5, flicker_off_s=15.0, flicker_sigma_m=5.0
     ),
 }
 
@@ -214,7 +228,9 @@ def receiver_covariance(rx: Receiver, slow_sigma_m: float, t_s: np.ndarray) -> n
 
     Slow part ``s^2 (1 + u) e^-u`` (second order, ``u = |dt| / tau``) or ``s^2 e^-u`` (first
     order); short part ``s_s^2 e^(-|dt| / tau_s)``; multipath ``share s_m^2 e^(-rate |dt|)``
-    (the chance that no new offset was drawn in between); white on the diagonal.
+    (the chance that no new offset was drawn in between); flicker ``p s_f^2 e^(-|dt| / on)``
+    (on at the first time with the stationary chance ``p``, and the same reflection still
+    there at the second); white on the diagonal.
     """
     dt = np.abs(np.subtract.outer(t_s, t_s))
     u = dt / rx.slow_tau_s
@@ -226,7 +242,19 @@ def receiver_covariance(rx: Receiver, slow_sigma_m: float, t_s: np.ndarray) -> n
         cov = cov + rx.multipath_share * rx.multipath_sigma_m**2 * np.exp(
             -rx.multipath_rate_hz * dt
         )
+    if rx.flicker_sigma_m > 0.0:
+        share, stay = _flicker_chances(rx)
+        k = dt / rx.period_s
+        cov = cov + share * rx.flicker_sigma_m**2 * stay**k
     return cov + rx.white_m**2 * np.eye(len(t_s))
+
+
+def _flicker_chances(rx: Receiver) -> tuple[float, float]:
+    """(the stationary chance that a reflection is on at a fix, the chance that one on at a
+    fix is still on at the next) of the flicker, per fix period."""
+    start = 1.0 - float(np.exp(-rx.period_s / rx.flicker_off_s))
+    stay = float(np.exp(-rx.period_s / rx.flicker_on_s))
+    return start / (start + 1.0 - stay), stay
 
 
 @dataclass(frozen=True)
@@ -266,6 +294,28 @@ def _multipath(rng: np.random.Generator, n: int, rx: Receiver) -> np.ndarray:
     return value[:, last]
 
 
+def _flicker(rng: np.random.Generator, n: int, rx: Receiver) -> np.ndarray:
+    """Short reflections (m, ``(2, n)``): on and off in turn for exponential times (per fix:
+    a reflection starts or ends with constant chances), each with its own offset; the
+    first fix is on with the stationary chance."""
+    share, stay = _flicker_chances(rx)
+    start = 1.0 - float(np.exp(-rx.period_s / rx.flicker_off_s))
+    draws = rng.random(n)
+    values = rng.normal(0.0, rx.flicker_sigma_m, (2, n))
+    out = np.zeros((2, n))
+    on = bool(rng.random() < share)
+    current = values[:, 0]
+    for k in range(n):
+        if k > 0:
+            if on:
+                on = bool(draws[k] < stay)
+            elif draws[k] < start:
+                on, current = True, values[:, k]
+        if on:
+            out[:, k] = current
+    return out
+
+
 def receiver_error(
     rng: np.random.Generator, n: int, rx: Receiver, slow_sigma_m: float | None = None
 ) -> GnssError:
@@ -287,6 +337,8 @@ def receiver_error(
         total += gauss_markov(rng, (2, n), rx.short_sigma_m, rx.short_tau_s, dt)
     if rx.multipath_share > 0.0:
         total += _multipath(rng, n, rx)
+    if rx.flicker_sigma_m > 0.0:
+        total += _flicker(rng, n, rx)
     total += rng.normal(0.0, rx.white_m, (2, n))
     return GnssError(total, slow, slow_sigma_m)
 
