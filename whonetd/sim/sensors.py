@@ -243,18 +243,18 @@ def receiver_covariance(rx: Receiver, slow_sigma_m: float, t_s: np.ndarray) -> n
             -rx.multipath_rate_hz * dt
         )
     if rx.flicker_sigma_m > 0.0:
-        share, stay = _flicker_chances(rx)
+        _start, stay, share = _flicker_chances(rx)
         k = dt / rx.period_s
         cov = cov + share * rx.flicker_sigma_m**2 * stay**k
     return cov + rx.white_m**2 * np.eye(len(t_s))
 
 
-def _flicker_chances(rx: Receiver) -> tuple[float, float]:
-    """(the stationary chance that a reflection is on at a fix, the chance that one on at a
-    fix is still on at the next) of the flicker, per fix period."""
+def _flicker_chances(rx: Receiver) -> tuple[float, float, float]:
+    """The flicker's chances per fix period: that a reflection starts at a fix when none is
+    on, that one on is still on at the next fix, and that one is on (stationary)."""
     start = 1.0 - float(np.exp(-rx.period_s / rx.flicker_off_s))
     stay = float(np.exp(-rx.period_s / rx.flicker_on_s))
-    return start / (start + 1.0 - stay), stay
+    return start, stay, start / (start + 1.0 - stay)
 
 
 @dataclass(frozen=True)
@@ -298,8 +298,7 @@ def _flicker(rng: np.random.Generator, n: int, rx: Receiver) -> np.ndarray:
     """Short reflections (m, ``(2, n)``): on and off in turn for exponential times (per fix:
     a reflection starts or ends with constant chances), each with its own offset; the
     first fix is on with the stationary chance."""
-    share, stay = _flicker_chances(rx)
-    start = 1.0 - float(np.exp(-rx.period_s / rx.flicker_off_s))
+    start, stay, share = _flicker_chances(rx)
     draws = rng.random(n)
     values = rng.normal(0.0, rx.flicker_sigma_m, (2, n))
     out = np.zeros((2, n))
