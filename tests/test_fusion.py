@@ -252,18 +252,10 @@ def test_rejects_a_100_m_jump_and_accepts_the_fixes_after_it():
     assert err.max() < 10.0
 
 
-def _stepped(flt: Filter, drive: Drive, step: tuple[float, float], start: int, stop: int):
-    """Feed steps [start, stop) with every fix moved by ``step`` (m east, north): a
-    reflection that comes at ``start`` and stays. Returns error, eph, results."""
-    err, eph, results = [], [], Counter()
-    for j in range(start, stop):
-        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
-        fix = (drive.fix_e[j] + step[0], drive.fix_n[j] + step[1])
-        results[flt.update_position(*fix, GNSS_SIGMA_M)] += 1
-        flt.update_course(drive.course[j], drive.speed[j])
-        err.append(math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j]))
-        eph.append(flt.eph_m())
-    return np.array(err), np.array(eph), results
+def _moved(drive: Drive, east: float | np.ndarray, north: float | np.ndarray = 0.0) -> Drive:
+    """The drive with every fix moved by ``east``, ``north`` (m; per step where arrays): a
+    reflection on the fixes, the truth unchanged."""
+    return dataclasses.replace(drive, fix_e=drive.fix_e + east, fix_n=drive.fix_n + north)
 
 
 @pytest.mark.parametrize("seed", [5, 7])
@@ -274,7 +266,7 @@ def test_a_step_in_the_fixes_is_split_after_two_seconds_and_eph_covers_it(seed):
     drive = make_drive(120.0, seed)
     flt = Filter(config())
     run(flt, drive, stop=600)
-    err, eph, results = _stepped(flt, drive, (6.0, -3.0), 600, 800)
+    err, eph, results = run(flt, _moved(drive, 6.0, -3.0), start=600, stop=800)
     assert results[UpdateResult.INITIALISED] == 1 and results[UpdateResult.REJECTED] == 20
     after_err, after_eph, after = run(flt, drive, start=800)
     # A step back within a minute of a split needs twice the run; by then the receiver
@@ -285,7 +277,7 @@ def test_a_step_in_the_fixes_is_split_after_two_seconds_and_eph_covers_it(seed):
     assert bias_error_deg_s(flt) < 0.05
     old = Filter(config(step_rejections=0))  # without the split: rejections, then a reinit
     run(old, drive, stop=600)
-    _, _, old_results = _stepped(old, drive, (6.0, -3.0), 600, 800)
+    _, _, old_results = run(old, _moved(drive, 6.0, -3.0), start=600, stop=800)
     assert old_results[UpdateResult.REJECTED] >= 50
 
 
@@ -298,17 +290,11 @@ def test_fixes_that_flip_between_two_tracks_are_not_split_by_turns(period_s):
     flt = Filter(config())
     run(flt, drive, stop=600)
     period = round(period_s / DT_S)
-    err, eph = [], []
-    for k, j in enumerate(range(600, 1800)):
-        flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
-        moved = 6.0 if (k // period) % 2 else 0.0
-        flt.update_position(drive.fix_e[j] + moved, drive.fix_n[j], GNSS_SIGMA_M)
-        flt.update_course(drive.course[j], drive.speed[j])
-        err.append(math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j]))
-        eph.append(flt.eph_m())
+    flips = np.where((np.arange(len(drive)) - 600) // period % 2 == 1, 6.0, 0.0)
+    err, eph, _ = run(flt, _moved(drive, flips), start=600, stop=1800)
     assert flt.steps_absorbed == (0 if period_s < 2.0 else 2)
     # at most the 6 m between the tracks plus the receiver's own 3 m sigma off
-    assert max(err) < 9.0 and np.all(np.array(err) <= np.array(eph))
+    assert max(err) < 9.0 and np.all(err <= eph)
 
 
 def test_scattered_outliers_are_no_step():
@@ -771,20 +757,25 @@ def test_version_1_snapshot_migrates_keeping_position_and_calibration():
     assert len(flt.snapshot()["x"]) == N_STATES
 
 
+def _older_snapshot(snap: dict, version: int, states: int) -> dict:
+    """``snap`` as an older version that held only its first ``states`` states."""
+    return {
+        "version": version,
+        "states": states,
+        "x": snap["x"][:states],
+        "P": [row[:states] for row in snap["P"][:states]],
+        "initialised": True,
+        "heading_known": True,
+    }
+
+
 def test_version_2_snapshot_migrates_keeping_everything_it_holds():
     """An upgrade from the seven-state filter keeps position, heading, calibration and the
     receiver error with their covariances; the yaw-rate scale error starts at its prior."""
     flt = Filter(config())
     run(flt, make_drive(30.0, 22))
     snap = flt.snapshot()
-    old = {
-        "version": 2,
-        "states": 7,
-        "x": snap["x"][:7],
-        "P": [row[:7] for row in snap["P"][:7]],
-        "initialised": True,
-        "heading_known": True,
-    }
+    old = _older_snapshot(snap, 2, 7)
     upgraded = Filter(config())
     upgraded.restore(json.loads(json.dumps(old)), off_s=0.0)
     np.testing.assert_array_equal(upgraded.x[:7], old["x"])
@@ -804,14 +795,7 @@ def test_version_3_snapshot_migrates_and_each_order_takes_the_rate_it_carries():
     flt = Filter(config())
     run(flt, make_drive(30.0, 23))
     snap = flt.snapshot()
-    old = {
-        "version": 3,
-        "states": 8,
-        "x": snap["x"][:8],
-        "P": [row[:8] for row in snap["P"][:8]],
-        "initialised": True,
-        "heading_known": True,
-    }
+    old = _older_snapshot(snap, 3, 8)
     rate = States.RECEIVER_RATE_MPS
     for order, var in ((1, 0.0), (2, (config().gnss_sigma_m / config().gnss_tau_s) ** 2)):
         upgraded = Filter(config(gnss_order=order))
