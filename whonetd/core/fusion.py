@@ -820,7 +820,7 @@ class Filter:
         ``sigma`` (m)."""
         cfg = self.config
         run = self._rejected_run
-        if cfg.step_rejections <= 0 or len(run) < cfg.step_rejections:
+        if len(run) < cfg.step_rejections:
             return False
         recent = self._step_times_s
         while recent and self._t_s - recent[0] > cfg.step_memory_s:
@@ -875,10 +875,10 @@ class Filter:
         if self._reject_count == 0:
             self._reject_since_t_s = self._t_s
         self._reject_count += 1
-        if update is not None:
+        if update is not None and cfg.step_rejections > 0:
             y, H, R = update
             self._rejected_run.append((y, R))
-            del self._rejected_run[: -max(cfg.step_rejections, 1)]
+            del self._rejected_run[: -cfg.step_rejections]
             if self._is_step(sigma):
                 self._absorb_step(z, y, H, R)
                 return UpdateResult.INITIALISED
