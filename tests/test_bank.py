@@ -112,6 +112,19 @@ def test_the_members_split_a_step_in_the_fixes_and_the_scoring_twins_do_not():
     assert not any(f.steps_absorbed for f in bank.scorers)
 
 
+def test_only_the_first_order_member_splits_a_jump_inside_the_gate():
+    """A 2 m reflection passes the first-order filter's gate beyond its 99 % point: that
+    member splits it as it fuses it (counted for ``?STATUS;``). The smooth model has no
+    room for a jump (its scores answer it), and the twins fuse what comes as it comes."""
+    drive = make_drive(60.0, 37)
+    bank = FilterBank(config())
+    run(bank, drive, stop=300, course=False)
+    run(bank, dataclasses.replace(drive, fix_e=drive.fix_e + 2.0), start=300, course=False)
+    assert bank.jumps_absorbed == 1
+    assert [f.jumps_absorbed for f in bank.members] == [1, 0]
+    assert not any(f.jumps_absorbed for f in bank.scorers)
+
+
 def test_both_receiver_orders_calibrate_a_constant_scale_without_bias():
     """On drives with one constant wheel scale and the consumer receiver, neither order's
     scale errs to one side: what the simulated corpora show (the second order's distance

@@ -281,6 +281,32 @@ def test_a_step_in_the_fixes_is_split_after_two_seconds_and_eph_covers_it(seed):
     assert old_results[UpdateResult.REJECTED] >= 50
 
 
+def test_a_jump_inside_the_gate_is_split_at_once_and_widens_eph():
+    """Fixes that jump by 2 m (a reflection smaller than the gate) pass it beyond its 99 %
+    point: the jump goes in as variance before the fix is fused, so eph grows to cover both
+    readings; without the split eph does not move, nor in the smooth (second-order) model.
+    A receiver that keeps to its model (every drive here, 5 minutes each) never jumps."""
+    drive = make_drive(120.0, 5)
+    eph_after = {}
+    for jump_chi2 in (FilterConfig.jump_chi2, math.inf):
+        flt = Filter(config(jump_chi2=jump_chi2))
+        run(flt, drive, stop=600)
+        before = flt.eph_m()
+        err, eph, results = run(flt, _moved(drive, 1.6, 1.2), start=600, stop=800)
+        assert results[UpdateResult.ACCEPTED] == 200 and flt.steps_absorbed == 0
+        assert np.all(err <= eph) and bias_error_deg_s(flt) < 0.05
+        eph_after[jump_chi2] = eph[0] - before
+    assert eph_after[FilterConfig.jump_chi2] > 0.5 and eph_after[math.inf] < 0.05
+    smooth = Filter(config(gnss_order=2))
+    run(smooth, drive, stop=600)
+    run(smooth, _moved(drive, 1.6, 1.2), start=600, stop=800)
+    assert smooth.jumps_absorbed == 0
+    for seed in (1, 2):
+        steady = Filter(config())
+        run(steady, make_drive(300.0, seed))
+        assert steady.jumps_absorbed == 0
+
+
 @pytest.mark.parametrize("period_s", [1.0, 4.0])
 def test_fixes_that_flip_between_two_tracks_are_not_split_by_turns(period_s):
     """Reflections that come and go every second are rejected as before (a split needs a

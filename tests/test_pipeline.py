@@ -200,7 +200,14 @@ def test_out_of_order_frames_are_counted_not_fatal(tmp_path: Path) -> None:
     assert pipeline.counters.out_of_order == 1 and len(fixes) == 20
     counts = pipeline.counts()
     assert counts["out_of_order"] == 1 and counts["fixes"] == 20
-    expected = {"wheel_gaps", "empty_bins", "gnss_fused", "filter_ignored", "gnss_steps"}
+    expected = {
+        "wheel_gaps",
+        "empty_bins",
+        "gnss_fused",
+        "filter_ignored",
+        "gnss_steps",
+        "gnss_jumps",
+    }
     assert expected <= counts.keys()
 
 

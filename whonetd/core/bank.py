@@ -61,9 +61,11 @@ class FilterBank:
             raise ValueError("a filter bank needs at least one receiver order")
         configs = [dataclasses.replace(config, gnss_order=order) for order in orders]
         self.members = [Filter(c) for c in configs]
-        # A twin that split a step in the fixes would hide the fixes its model predicted
-        # worst from its score: the twins reject until they re-initialise.
-        self.scorers = [Filter(dataclasses.replace(c, step_rejections=0)) for c in configs]
+        # A twin that split a step or a jump in the fixes would hide the fixes its model
+        # predicted worst from its score: the twins fuse or reject them as they come.
+        self.scorers = [
+            Filter(dataclasses.replace(c, step_rejections=0, jump_chi2=math.inf)) for c in configs
+        ]
         self.forget_s = forget_s
         self.switch_log_odds = switch_log_odds
         self.scores = np.zeros(len(self.members))  # faded sums of fix log-likelihoods
@@ -255,6 +257,11 @@ class FilterBank:
         """Steps in the fixes split (:meth:`Filter._absorb_step`) by the first filter, which
         leads at the start and always runs: a count that only grows."""
         return self.members[0].steps_absorbed
+
+    @property
+    def jumps_absorbed(self) -> int:
+        """Fixes inside the gate split as jumps by the first filter (as :attr:`steps_absorbed`)."""
+        return self.members[0].jumps_absorbed
 
     @property
     def finite_resets(self) -> int:

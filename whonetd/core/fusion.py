@@ -58,6 +58,7 @@ STILL_SPEED_MPS: Final = 0.05  # m/s, slower wheels count as standing still
 MOTION_EPS_M: Final = 1e-3  # m, smaller displacements do not change the remembered direction
 
 CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of freedom
+CHI2_2DOF_99: Final = 9.210  # 99 % quantile of chi-square with 2 degrees of freedom
 CHI2_1DOF_999: Final = 10.828  # 99.9 % quantile of chi-square with 1 degree of freedom
 EPH_95_FACTOR: Final = 2.4477  # sqrt(-2 ln 0.05): 95 % radius of a circular 2-D Gaussian / sigma
 
@@ -157,6 +158,12 @@ class FilterConfig:
     step_after_s: float = 2.0
     step_max_sigmas: float = 8.0
     step_memory_s: float = 60.0
+    # A fix inside the gate but beyond this jumped further than the receiver model lets it
+    # (a reflection smaller than the gate): the first-order filter splits it at once, as a
+    # step, unless another split came within ``step_memory_s`` (inf: never). A smooth
+    # (second-order) receiver model has no room for a jump: there it is the bank's scores
+    # that answer it, by handing the lead to the first order.
+    jump_chi2: float = CHI2_2DOF_99
     reinit_rejections: int = 5  # consecutive rejected fixes ...
     reinit_after_s: float = 5.0  # ... spanning at least this long re-initialise the position
     reinit_repeat_s: float = 30.0  # s, a second re-initialisation this soon drops the heading too
@@ -312,6 +319,7 @@ class Filter:
         self.ignored_inputs = 0  # count of invalid predict/update inputs
         self.finite_resets = 0  # count of non-finite states replaced by the last good one
         self.steps_absorbed = 0  # count of steps in the fixes split by _absorb_step
+        self.jumps_absorbed = 0  # count of fixes inside the gate split as jumps
         self._step_times_s: list[float] = []  # the filter's clock at each recent split
         #: Log-likelihood of the last position fix under this filter's prediction (2-D
         #: Gaussian); None when the fix initialised the position or was ignored. A bank
@@ -701,8 +709,10 @@ class Filter:
         noise (:meth:`_white_var`). The first fix initialises the position and the slow
         error together: only their sum is known. A fix outside the innovation gate is
         REJECTED, unless ``reinit_rejections`` of them in a row span ``reinit_after_s``, in
-        which case the position is re-initialised there (INITIALISED). Non-finite input and
-        sigmas outside [0, 1000] m are IGNORED (a sigma below 0.1 m is raised to 0.1 m).
+        which case the position is re-initialised there (INITIALISED), or they are a step
+        (:meth:`_absorb_step`); one inside it but beyond ``jump_chi2`` is split as it is
+        fused (:meth:`_split`). Non-finite input and sigmas outside [0, 1000] m are IGNORED
+        (a sigma below 0.1 m is raised to 0.1 m).
         """
         self.fix_log_likelihood = None
         if sigma_m is None:
@@ -739,6 +749,10 @@ class Filter:
         d2 = self._fix_distance(y, H.dot(self._P).dot(H.T) + R)
         if d2 > cfg.gate_chi2:
             return self._rejected_fix(z, sigma, (y, H, R))
+        if d2 > cfg.jump_chi2 and cfg.gnss_order == 1 and not self._recent_splits():
+            self._split(y)  # both readings are now within the uncertainty, as for a step
+            self.jumps_absorbed += 1
+            self._step_times_s.append(self._t_s)
         self._kalman(y, H, R)
         self._after_fused_fix(z)
         return UpdateResult.ACCEPTED
@@ -822,9 +836,7 @@ class Filter:
         run = self._rejected_run
         if len(run) < cfg.step_rejections:
             return False
-        recent = self._step_times_s
-        while recent and self._t_s - recent[0] > cfg.step_memory_s:
-            recent.pop(0)
+        recent = self._recent_splits()
         if self._t_s - self._reject_since_t_s < cfg.step_after_s * 2.0 ** len(recent):
             return False
         mean = sum(y for y, _ in run) / len(run)
@@ -835,6 +847,14 @@ class Filter:
             if not float(d @ _inverse_2x2(R)[0] @ d) <= cfg.gate_chi2:
                 return False
         return True
+
+    def _recent_splits(self) -> list[float]:
+        """Times (s) of the steps and jumps split in the last ``step_memory_s``: each
+        doubles the run the next step needs, and any stops a jump from being split."""
+        recent = self._step_times_s
+        while recent and self._t_s - recent[0] > self.config.step_memory_s:
+            recent.pop(0)
+        return recent
 
     def _absorb_step(self, z: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         """Fuse a fix that stepped by ``y`` from the prediction, as the fixes before it did.
@@ -848,6 +868,15 @@ class Filter:
         or none (rejecting until the gate has grown wide enough to let one fix pull the
         state, calibration and all).
         """
+        self._split(y)
+        self.steps_absorbed += 1
+        self._step_times_s.append(self._t_s)
+        self._kalman(y, H, R)
+        self._after_fused_fix(z)
+
+    def _split(self, y: np.ndarray) -> None:
+        """Add the innovation ``y``'s size as variance, ``|y|^2`` per axis, shared between
+        position and receiver error as their variances are: the fix fused next splits it."""
         var = float(y @ y)  # m^2 per axis, both hypotheses together
         P = self._P
         for pos, rx in (
@@ -857,10 +886,6 @@ class Filter:
             share = P[pos, pos] / max(P[pos, pos] + P[rx, rx], 1e-12)
             P[pos, pos] += var * share
             P[rx, rx] += var * (1.0 - share)
-        self.steps_absorbed += 1
-        self._step_times_s.append(self._t_s)
-        self._kalman(y, H, R)
-        self._after_fused_fix(z)
 
     def _rejected_fix(
         self,

@@ -293,6 +293,7 @@ class Pipeline:
             "filter_ignored": self.filter.ignored_inputs,
             "filter_resets": self.filter.finite_resets,
             "gnss_steps": self.filter.steps_absorbed,
+            "gnss_jumps": self.filter.jumps_absorbed,
         }
 
     def in_outage(self, t_rel: float) -> bool:
