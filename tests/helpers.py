@@ -11,6 +11,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from types import ModuleType
@@ -236,20 +237,45 @@ def gpsfake(log: Path, port: int, pace_s: float = 0.02) -> Iterator[subprocess.P
     reason = gpsfake_available()
     if reason:
         pytest.skip(reason)
-    proc = subprocess.Popen(
+    proc = _start_gpsfake(log, port, pace_s)
+    if not _gpsd_listens(proc, port):  # gpsfake exits at times on a loaded machine: once more
+        _stop(proc)
+        proc = _start_gpsfake(log, port, pace_s)
+    try:
+        yield proc
+    finally:
+        _stop(proc)
+
+
+def _start_gpsfake(log: Path, port: int, pace_s: float) -> subprocess.Popen[bytes]:
+    """gpsfake in a session of its own, so that :func:`_stop` ends its gpsd with it."""
+    return subprocess.Popen(
         ["gpsfake", "-1", "-q", "-n", "-c", str(pace_s), "-P", str(port), str(log)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, "PATH": SBIN_PATH},
         start_new_session=True,
     )
+
+
+def _gpsd_listens(proc: subprocess.Popen[bytes], port: int, within_s: float = 10.0) -> bool:
+    """Whether gpsfake's gpsd accepts connections on ``port`` before gpsfake exits; polled
+    with a 0.05 s connect timeout, at most ``within_s`` of attempts."""
+    for _ in range(round(within_s / 0.05)):
+        if proc.poll() is not None:
+            return False
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.05):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    """End gpsfake's session: TERM, then KILL after 10 s."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)
     try:
-        yield proc
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
