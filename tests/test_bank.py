@@ -17,7 +17,7 @@ import pytest
 from test_fusion import ANTENNA_M, DT_S, TRUE_SCALE, Drive, config, make_drive, run
 
 from whonetd.core.bank import FilterBank
-from whonetd.core.fusion import UpdateResult
+from whonetd.core.fusion import Filter, UpdateResult
 from whonetd.sim.sensors import RECEIVERS, receiver_error
 
 
@@ -36,6 +36,29 @@ def test_a_rough_receiver_keeps_the_first_order_filter(seed):
     _, _, results = run(bank, make_drive(180.0, seed), course=False)
     assert bank.receiver_order == 1 and bank.switches == 0
     assert results[UpdateResult.REJECTED] == 0
+
+
+@pytest.mark.parametrize("seed", [32, 34, 35])
+def test_the_rough_model_takes_a_receiver_to_be_further_off_than_its_claim(seed):
+    """The rough receiver (3 m) claims 2 m, as multipath is not in HDOP: with 40 s of fixes
+    and a 40 s outage, the bank's rough filter (1.5x the claimed sigma, the same wander from
+    fix to fix) keeps at most 10 % of fixes beyond eph, and eph under 4x the error; a
+    first-order filter that takes the claim as it comes leaves more than 10 % beyond."""
+    drive = make_drive(80.0, seed)
+    beyond = {}
+    for name, flt in (("bank", FilterBank(config())), ("single", Filter(config()))):
+        err, eph = [], []
+        for j in range(len(drive)):
+            flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+            if drive.t(j) < 40.0:
+                flt.update_position(drive.fix_e[j], drive.fix_n[j], 2.0)
+            err.append(math.hypot(flt.east_m - drive.east[j], flt.north_m - drive.north[j]))
+            eph.append(flt.eph_m())
+        beyond[name] = float(np.mean(np.array(err[10:]) > np.array(eph[10:])))
+        if name == "bank":
+            assert flt.receiver_order == 1
+            assert np.median(eph[10:]) < 4.0 * np.median(err[10:])
+    assert beyond["bank"] <= 0.1 < beyond["single"]
 
 
 @pytest.mark.parametrize("seed", [31, 32, 33])

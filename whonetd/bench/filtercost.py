@@ -9,7 +9,6 @@ filter does on this drive, and only the filters are timed.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Final
@@ -35,7 +34,8 @@ Call = tuple[str, tuple[Any, ...], dict[str, Any]]
 
 
 def record_calls(frames: Sequence[can.Message], config: Config) -> tuple[list[Call], Any]:
-    """The filter calls the pipeline makes over ``frames``, and the bank's filter config."""
+    """The filter calls the pipeline makes over ``frames``, and the config the pipeline's bank
+    was built from."""
     pipeline = build_pipeline(config)
     bank = pipeline.filter
     calls: list[Call] = []
@@ -51,7 +51,7 @@ def record_calls(frames: Sequence[can.Message], config: Config) -> tuple[list[Ca
         setattr(bank, name, recorder(name, getattr(bank, name)))
     for msg in frames:
         pipeline.feed(msg)
-    return calls, bank.members[0].config
+    return calls, bank.base_config
 
 
 def replay_s(calls: Sequence[Call], make: Callable[[], Any]) -> float:
@@ -70,10 +70,9 @@ def filter_cost(frames: Sequence[can.Message], config: Config, rounds: int) -> d
     one first-order filter on the drive's recorded calls, best of ``rounds``."""
     calls, cfg = record_calls(frames, config)
     fixes = sum(name == "update_position" for name, _, _ in calls)
-    single_cfg = dataclasses.replace(cfg, gnss_order=1)
     makers: dict[str, Callable[[], Any]] = {
         "bank": lambda: FilterBank(cfg),
-        "single": lambda: Filter(single_cfg),
+        "single": lambda: Filter(FilterBank(cfg).members[0].config),  # the rough model
     }
     best = dict.fromkeys(makers, float("inf"))
     for _ in range(max(rounds, 1)):

@@ -20,7 +20,8 @@ the two models differ most (a first-order error moves by ``sigma sqrt(2 / tau)``
 second-order one hardly at all), while at 10 Hz both overstate a fix's white noise alike
 and the likelihood would tell nothing. Scores fade over ``forget_s`` (receivers change with
 the sky), and the filter ahead by more than ``switch_log_odds`` leads: its state is the one
-published. The first-order filter, the safe one, leads until the fixes show otherwise.
+published. The first-order filter, the safe one, leads until the fixes show otherwise; it
+also takes the receiver to be further off than its HDOP claims (``ROUGH_SIGMA_FACTOR``).
 
 Pure like the filter: no I/O, no clock. The bank has the filter's interface, so the
 pipeline does not know which it drives.
@@ -40,9 +41,26 @@ from whonetd.core.fusion import MAX_PREDICT_DT_S, Filter, FilterConfig, UpdateRe
 #: The receiver error's Gauss-Markov order in each of the bank's filters: rough (urban,
 #: multipath) first, the one that leads until the fixes say otherwise; smooth second.
 RECEIVER_ORDERS: Final = (1, 2)
+#: The rough model's slow error: the claimed sigma times this, over the time constant times
+#: its square. What makes fixes rough (multipath, reflections) is not in HDOP, which is the
+#: satellites' geometry alone, so a receiver taken for rough is taken to be further off than
+#: it claims, while its wander from fix to fix (``2 sigma^2 / tau``) stays as it was.
+ROUGH_SIGMA_FACTOR: Final = 1.5
 FORGET_S: Final = 120.0  # s, the scores' memory: a receiver's conditions change with the sky
 SWITCH_LOG_ODDS: Final = math.log(100.0)  # another filter leads once 100 times likelier
 SCORE_INTERVAL_S: Final = 1.0  # s between the fixes the scoring twins are fed
+
+
+def _receiver_model(config: FilterConfig, order: int) -> FilterConfig:
+    """``config`` for the bank's filter of receiver-error ``order``."""
+    if order != 1:
+        return dataclasses.replace(config, gnss_order=order)
+    return dataclasses.replace(
+        config,
+        gnss_order=order,
+        gnss_sigma_factor=config.gnss_sigma_factor * ROUGH_SIGMA_FACTOR,
+        gnss_tau_s=config.gnss_tau_s * ROUGH_SIGMA_FACTOR**2,
+    )
 
 
 class FilterBank:
@@ -59,7 +77,8 @@ class FilterBank:
         """One filter per receiver order, the first leading, and a scoring twin of each."""
         if not orders:
             raise ValueError("a filter bank needs at least one receiver order")
-        configs = [dataclasses.replace(config, gnss_order=order) for order in orders]
+        self.base_config = config  # before each order's receiver model
+        configs = [_receiver_model(config, order) for order in orders]
         self.members = [Filter(c) for c in configs]
         # A twin that split a step or a jump in the fixes would hide the fixes its model
         # predicted worst from its score: the twins fuse or reject them as they come.

@@ -9,11 +9,12 @@ track is radians clockwise from true north, the direction the nose points.
 Receiver error as states: a receiver's position error is mostly slow (atmosphere, orbits,
 multipath that changes with the geometry: 1-3 m wandering over minutes), with a small fast
 part. The filter carries the slow part as Gauss-Markov states (east and north, sigma = the
-fix's claimed sigma, ``gnss_tau_s``), of first order (``gnss_order`` 1: it wanders from fix
-to fix, as an urban receiver's multipath does) or of second order (2: with its rate as two
-more states, smooth from fix to fix, as a consumer receiver's own smoothing makes it; the
-same sigma and time constant, yet over 20 s its differences are a third of the first
-order's). :mod:`whonetd.core.bank` lets the fixes choose. The filter treats the rest as white
+fix's claimed sigma times ``gnss_sigma_factor``, ``gnss_tau_s``), of first order
+(``gnss_order`` 1: it wanders from fix to fix, as an urban receiver's multipath does) or of
+second order (2: with its rate as two more states, smooth from fix to fix, as a consumer
+receiver's own smoothing makes it; the same sigma and time constant, yet over 20 s its
+differences are a third of the first order's). :mod:`whonetd.core.bank` lets the fixes
+choose. The filter treats the rest as white
 (``gnss_white_m``, at least ``gnss_white_density_m2s`` over the interval since the last
 fix, so 10 Hz fixes are not counted as ten times the information of 1 Hz ones). Absolute
 position then stays as uncertain as the receiver is, while the differences between fixes
@@ -142,6 +143,7 @@ class FilterConfig:
     # GNSS.
     gnss_sigma_m: float = 2.0  # m, 1-sigma per axis of the slow error when the source gives none
     gnss_tau_s: float = 60.0  # s, correlation time of the receiver's slow error
+    gnss_sigma_factor: float = 1.0  # the slow error's sigma is the claimed one times this
     gnss_order: int = 1  # 1: first-order Gauss-Markov; 2: second order, smooth from fix to fix
     gnss_white_m: float = 0.25  # m, 1-sigma per axis of a fix's white (fast) error, at least ...
     gnss_white_density_m2s: float = 0.05  # ... this m^2 s over the interval since the last fix
@@ -287,7 +289,7 @@ class Filter:
         for i, (value, var) in self._priors.items():
             self._x[i], self._P[i, i] = value, var
         self._P[States.TRACK_RAD, States.TRACK_RAD] = math.pi**2
-        self._set_receiver_prior(config.gnss_sigma_m)
+        self._set_receiver_prior(config.gnss_sigma_m * config.gnss_sigma_factor)
         self._initialised = False
         self._heading_known = False
         self._t_s = 0.0  # s, sum of predict() dt_s: the filter's own clock
@@ -309,7 +311,8 @@ class Filter:
         self._rejected_run: list[tuple[np.ndarray, np.ndarray]] = []  # (innovation, R) each
         self._course_reject_since_t_s: float | None = None
         self._last_reinit_t_s: float | None = None
-        self._gnss_sigma_m = config.gnss_sigma_m  # the last fix's claimed slow-error sigma
+        # the slow error's sigma taken for the last fix (claimed times gnss_sigma_factor)
+        self._gnss_sigma_m = config.gnss_sigma_m * config.gnss_sigma_factor
         self._coasting = False  # no wheel data: coast() moves the state, not predict()
         self._coast_v = np.zeros(2)  # m/s east, north: the coasting velocity
         self._last_fix: tuple[float, np.ndarray] | None = None  # (t, antenna fix) while coasting
@@ -703,7 +706,8 @@ class Filter:
         self, east_m: float, north_m: float, sigma_m: float | None = None
     ) -> UpdateResult:
         """Fuse one GNSS antenna position (m, tangent plane) with the receiver's claimed
-        1-sigma per axis (m; None: ``gnss_sigma_m``), taken as its slow error's sigma.
+        1-sigma per axis (m; None: ``gnss_sigma_m``), taken times ``gnss_sigma_factor`` as
+        its slow error's sigma.
 
         The fix is the antenna position plus the receiver's slow error (a state) plus white
         noise (:meth:`_white_var`). The first fix initialises the position and the slow
@@ -720,7 +724,7 @@ class Filter:
         if not _finite(east_m, north_m, sigma_m) or not 0.0 <= sigma_m <= MAX_GNSS_SIGMA_M:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
-        sigma = max(sigma_m, MIN_GNSS_SIGMA_M)
+        sigma = max(sigma_m * self.config.gnss_sigma_factor, MIN_GNSS_SIGMA_M)
         self._gnss_sigma_m = sigma
         z = np.array([east_m, north_m])
         if not self._initialised:
