@@ -14,9 +14,9 @@ fix's claimed sigma times ``gnss_sigma_factor``, ``gnss_tau_s``), of first order
 second order (2: with its rate as two more states, smooth from fix to fix, as a consumer
 receiver's own smoothing makes it; the same sigma and time constant, yet over 20 s its
 differences are a third of the first order's). :mod:`whonetd.core.bank` lets the fixes
-choose. The filter treats the rest as white
-(``gnss_white_m``, at least ``gnss_white_density_m2s`` over the interval since the last
-fix, so 10 Hz fixes are not counted as ten times the information of 1 Hz ones). Absolute
+choose. The filter treats the rest as white (``gnss_white_m``, at least
+``gnss_white_density_m2s`` over the interval since the last fix, so 10 Hz fixes are not
+counted as ten times the information of 1 Hz ones). Absolute
 position then stays as uncertain as the receiver is, while the differences between fixes
 (the track) reach the heading, yaw-rate bias and wheel scale at nearly full weight: they
 calibrate within seconds, not minutes. Course and speed over ground (Doppler, nearly white)
