@@ -278,6 +278,15 @@ def test_yaw_rate_bias_and_gnss_error(db, tmp_path):
     true_r = np.interp(t, drive.motion.t_s, drive.motion.yaw_rate_rad_s)
     err = np.degrees(sig["YAW_RATE"] - true_r * (1 + drive.params.yaw_scale_error))
     assert err.mean() == pytest.approx(0.4 + drive.info["yaw_earth_rate_deg_s"], abs=0.1)
+    # the recorded bias is the readings' own, drift included: over 10 s windows the readings
+    # less the scaled true rate average to it within their white noise (0.08 deg/s at 50 Hz)
+    assert drive.yaw_bias is not None
+    bias_deg_s = np.degrees(np.interp(t, *drive.yaw_bias))
+    windows = np.arange(len(t)) // 500
+    for w in np.unique(windows)[:-1]:
+        sel = windows == w
+        assert err[sel].mean() == pytest.approx(bias_deg_s[sel].mean(), abs=0.015)
+    assert np.ptp(bias_deg_s) > 0.001  # it drifts
     tp, pos = frames["GNSS_POSITION"]
     ts, st = frames["GNSS_STATUS"]
     assert len(tp) == len(ts) and np.all(np.abs(ts - tp) < 0.1)

@@ -109,7 +109,7 @@ class Run:
     outage_eph_ratio: float  # median eph / median error over the outage's fixes
     dr_late_m: float
     dr_late_epoch_m: float
-    bias_error_deg_s: list[float]  # |estimate - truth| after each CONVERGENCE_S
+    bias_error_deg_s: list[float]  # |estimate - the gyro's bias then| after each CONVERGENCE_S
     scale_error_pct: list[float]
     bias_sigma_deg_s: list[float]
     scale_sigma_pct: list[float]
@@ -344,7 +344,7 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     steps = odometry_steps(log, config)
     floor_err = floor_fit(drive, steps) - true_at(drive, end_t - 0.1) - slow
     # The truth the calibration should reach: true distance over odometry distance, and the
-    # gyro's bias (set plus the Earth's rotation) over the same time.
+    # gyro's bias (set plus the Earth's rotation; the run's record) over the same time.
     sel = (steps[:, 0] >= GNSS_START_S) & (steps[:, 0] < duration - 1.0)
     m = drive.motion
     true_dist = np.interp(steps[sel, 0][-1], m.t_s, m.distance_m) - np.interp(
@@ -352,6 +352,13 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     )
     true_scale = float(true_dist / np.sum(steps[sel, 1]))
     true_bias = bias + drive.info["yaw_earth_rate_deg_s"]
+    # what the filter's bias should be at each mark: the set bias and the Earth's rate, and
+    # the gyro's slow drift (0.02 deg/s over 600 s), which a constant truth would count as
+    # the filter's error
+    assert drive.yaw_bias is not None
+    bias_truth = [
+        math.degrees(float(np.interp(GNSS_START_S + s, *drive.yaw_bias))) for s in CONVERGENCE_S
+    ]
     conv = convergence(log, config)
     late = {}
     for epoch in (False, True):
@@ -374,7 +381,10 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
         outage_eph_ratio=round(outage_eph_ratio, 3),
         dr_late_m=round(float(np.hypot(*late[False])), 3),
         dr_late_epoch_m=round(float(np.hypot(*late[True])), 3),
-        bias_error_deg_s=[round(abs(math.degrees(b) - true_bias), 4) for _, b, _, _ in conv],
+        bias_error_deg_s=[
+            round(abs(math.degrees(b) - truth), 4)
+            for (_, b, _, _), truth in zip(conv, bias_truth, strict=True)
+        ],
         scale_error_pct=[round(100 * abs(s / true_scale - 1.0), 4) for s, _, _, _ in conv],
         bias_sigma_deg_s=[round(math.degrees(sb), 4) for _, _, _, sb in conv],
         scale_sigma_pct=[round(100 * ss, 4) for _, _, ss, _ in conv],

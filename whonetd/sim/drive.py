@@ -119,7 +119,7 @@ class Drive:
     ``motion`` the true state at 100 Hz; ``params`` the drive's parameters; ``info`` the
     derived numbers a manifest records (radii, friction, biases, distance); ``gnss`` the
     fixes with their receiver error (epochs in s from the first frame), so a score can
-    take the receiver's slow error out.
+    take the receiver's slow error out; ``yaw_bias`` the gyro's bias as it drifts.
     """
 
     scenario: str
@@ -131,6 +131,9 @@ class Drive:
     motion: vehicle.Motion
     info: dict[str, Any]
     gnss: sensors.GnssTrack | None = None
+    #: (times s, rad/s): the gyro's whole bias at each yaw-rate reading, the set bias, its
+    #: slow drift and the Earth's rate: what a filter's yaw-rate bias should track
+    yaw_bias: tuple[np.ndarray, np.ndarray] | None = None
 
     def predicted_physics_distance_m(self) -> float:
         """Signed distance the physics model would get from the true (unquantised) rear wheels.
@@ -241,7 +244,7 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     if params.gnss_receiver != "legacy" and params.gnss_receiver not in sensors.RECEIVERS:
         names = ", ".join(["legacy", *sensors.RECEIVERS])
         raise ValueError(f"gnss_receiver must be one of {names}, got {params.gnss_receiver!r}")
-    frames, gnss = _frames(motion, duration_s, sp, params, rng)
+    frames, gnss, yaw_bias = _frames(motion, duration_s, sp, params, rng)
     truth = _truth(motion, duration_s, params)
     info = _info(scenario, seed, duration_s, params, tyres, motion, style, friction, truth)
     if car is not vehicle.HATCHBACK:
@@ -250,7 +253,9 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     info["gnss_error_rms_m"] = float(np.sqrt(np.mean(np.sum(gnss.error.total_m**2, axis=0))))
     info["gnss_receiver"] = params.gnss_receiver
     info["gnss_slow_sigma_m"] = round(gnss.error.slow_sigma_m, 4)
-    return Drive(scenario, int(seed), float(duration_s), params, frames, truth, motion, info, gnss)
+    return Drive(
+        scenario, int(seed), float(duration_s), params, frames, truth, motion, info, gnss, yaw_bias
+    )
 
 
 def _frames(
@@ -259,8 +264,9 @@ def _frames(
     sp: sensors.SensorParams,
     params: DriveParams,
     rng: list[np.random.Generator],
-) -> tuple[asc.Frames, sensors.GnssTrack]:
-    """Encode all frames of the drive; also returns the GNSS fixes with their error."""
+) -> tuple[asc.Frames, sensors.GnssTrack, tuple[np.ndarray, np.ndarray]]:
+    """Encode all frames of the drive; also returns the GNSS fixes with their error and the
+    gyro's whole bias at each yaw-rate reading (times s, rad/s)."""
     db = asc.load_reference_dbc()
     # The ABS module's 50 Hz schedule has its own phase and its own clock (+-50 ppm against
     # the logger's), so wheel frames drift slowly across any grid the logger defines.
@@ -276,7 +282,7 @@ def _frames(
         {f"WHEEL_SPEED_{k}": wheels[i] for i, k in enumerate(("FL", "FR", "RL", "RR"))},
     )
     ty = tw + YAW_OFFSET_S + np.abs(rng[4].normal(0.0, sp.jitter_s / 3, len(tw)))
-    yaw = sensors.yaw_readings(motion, ty, sp, params.lat0, rng[6])
+    yaw, yaw_bias = sensors.yaw_readings(motion, ty, sp, params.lat0, rng[6])
     ax, ay = sensors.accel_readings(motion, ty, sp, rng[6])
     yr = asc.encode(db, "YAW_RATE", {"YAW_RATE": yaw, "ACCEL_X": ax, "ACCEL_Y": ay})
     # The log starts with a GNSS_STATUS frame: a fix epoch every period, each fix's status
@@ -310,7 +316,7 @@ def _frames(
             (tg + POSITION_AFTER_S, db.get_message_by_name("GNSS_POSITION").frame_id, pos),
         ]
     )
-    return frames, g
+    return frames, g, (ty, yaw_bias)
 
 
 def _truth(motion: vehicle.Motion, duration_s: float, params: DriveParams) -> dict[str, np.ndarray]:

@@ -128,8 +128,10 @@ def _mean_speeds(motion: Motion, times_s: np.ndarray) -> np.ndarray:
 
 def yaw_readings(
     motion: Motion, times_s: np.ndarray, p: SensorParams, lat_deg: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Yaw rate (rad/s, CCW positive) from the ESC's MEMS gyro.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw rate (rad/s, CCW positive) from the ESC's MEMS gyro, and its whole bias
+    ``b + d(t) + Omega_E sin(lat)`` at each reading (rad/s: what a filter's bias should
+    track).
 
     ``r_m = (1 + e_s) r + b + d(t) + Omega_E sin(lat) + n``: per-drive bias ``b``
     (``yaw_bias_deg_s``, a few tenths of a deg/s after power-up, typical of automotive MEMS
@@ -141,13 +143,16 @@ def yaw_readings(
     r = np.interp(times_s, motion.t_s, motion.yaw_rate_rad_s)
     earth = EARTH_RATE_RAD_S * np.sin(np.radians(lat_deg))
     out = (1 + p.yaw_scale_error) * r + np.radians(p.yaw_bias_deg_s) + earth
+    bias = np.full(len(times_s), np.radians(p.yaw_bias_deg_s) + earth)
     if p.noise:
         dt = WHEEL_PERIOD_S
-        out = out + np.radians(
+        drift = np.radians(
             gauss_markov(rng, (len(times_s),), p.yaw_drift_sd_deg_s, p.yaw_drift_tau_s, dt)
         )
+        out = out + drift
+        bias = bias + drift
         out = out + np.radians(rng.normal(0.0, p.yaw_noise_deg_s, len(times_s)))
-    return out
+    return out, bias
 
 
 def accel_readings(
