@@ -343,8 +343,8 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
     # The floor.
     steps = odometry_steps(log, config)
     floor_err = floor_fit(drive, steps) - true_at(drive, end_t - 0.1) - slow
-    # The truth the calibration should reach: true distance over odometry distance, and the
-    # gyro's bias (set plus the Earth's rotation; the run's record) over the same time.
+    # The truth the calibration should reach: true distance over odometry distance over the
+    # same time; the gyro's bias as set plus the Earth's rotation (the run's record).
     sel = (steps[:, 0] >= GNSS_START_S) & (steps[:, 0] < duration - 1.0)
     m = drive.motion
     true_dist = np.interp(steps[sel, 0][-1], m.t_s, m.distance_m) - np.interp(

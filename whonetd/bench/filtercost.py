@@ -70,9 +70,10 @@ def filter_cost(frames: Sequence[can.Message], config: Config, rounds: int) -> d
     one first-order filter on the drive's recorded calls, best of ``rounds``."""
     calls, cfg = record_calls(frames, config)
     fixes = sum(name == "update_position" for name, _, _ in calls)
+    single_cfg = FilterBank(cfg).members[0].config  # the bank's rough model, alone
     makers: dict[str, Callable[[], Any]] = {
         "bank": lambda: FilterBank(cfg),
-        "single": lambda: Filter(FilterBank(cfg).members[0].config),  # the rough model
+        "single": lambda: Filter(single_cfg),
     }
     best = dict.fromkeys(makers, float("inf"))
     for _ in range(max(rounds, 1)):

@@ -756,7 +756,6 @@ class Filter:
         if d2 > cfg.jump_chi2 and cfg.gnss_order == 1 and not self._recent_splits():
             self._split(y)  # both readings are now within the uncertainty, as for a step
             self.jumps_absorbed += 1
-            self._step_times_s.append(self._t_s)
         self._kalman(y, H, R)
         self._after_fused_fix(z)
         return UpdateResult.ACCEPTED
@@ -874,13 +873,13 @@ class Filter:
         """
         self._split(y)
         self.steps_absorbed += 1
-        self._step_times_s.append(self._t_s)
         self._kalman(y, H, R)
         self._after_fused_fix(z)
 
     def _split(self, y: np.ndarray) -> None:
         """Add the innovation ``y``'s size as variance, ``|y|^2`` per axis, shared between
-        position and receiver error as their variances are: the fix fused next splits it."""
+        position and receiver error as their variances are: the fix fused next splits it.
+        The split's time is kept for :meth:`_recent_splits`."""
         var = float(y @ y)  # m^2 per axis, both hypotheses together
         P = self._P
         for pos, rx in (
@@ -890,6 +889,7 @@ class Filter:
             share = P[pos, pos] / max(P[pos, pos] + P[rx, rx], 1e-12)
             P[pos, pos] += var * share
             P[rx, rx] += var * (1.0 - share)
+        self._step_times_s.append(self._t_s)
 
     def _rejected_fix(
         self,
