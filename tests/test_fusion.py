@@ -107,16 +107,19 @@ def make_drive(
     psi = track0_rad
     h = DT_S / SUBSTEPS
     for j in range(n):
+        # the rear axle slides to the outside of the turn at its slip angle (clockwise in a
+        # left turn, where yaw > 0): the filter's own coefficient
+        slip = math.radians(FilterConfig.rear_slip_deg_per_mps2) * speed[j] * yaw[j]
         for _ in range(SUBSTEPS):
-            mid = psi - 0.5 * yaw[j] * h
+            mid = psi - 0.5 * yaw[j] * h + slip
             e += speed[j] * h * math.sin(mid)
             nn += speed[j] * h * math.cos(mid)
             psi -= yaw[j] * h
         east[j], north[j], track[j] = e, nn, psi
         ds[j] = speed[j] * DT_S * ODO_FACTOR
-        # antenna velocity: v * nose + a * (clockwise track rate) * right
-        ve[j] = speed[j] * math.sin(psi) - ANTENNA_M * yaw[j] * math.cos(psi)
-        vn[j] = speed[j] * math.cos(psi) + ANTENNA_M * yaw[j] * math.sin(psi)
+        # antenna velocity: v * travel + a * (clockwise track rate) * right
+        ve[j] = speed[j] * math.sin(psi + slip) - ANTENNA_M * yaw[j] * math.cos(psi)
+        vn[j] = speed[j] * math.cos(psi + slip) + ANTENNA_M * yaw[j] * math.sin(psi)
     dpsi = (yaw + math.radians(BIAS_DEG_S)) * DT_S + rng.normal(0.0, 1.5e-4, n)
     phi = math.exp(-DT_S / tau_s)
     gm = np.empty((n, 2))
@@ -566,7 +569,8 @@ def test_heading_from_the_first_course():
 
 
 def test_wheel_heading_holds_the_bias_and_scales_the_turn():
-    flt = Filter(config())
+    # a 10 m/s^2 turn: the nose alone here (the slide is tested with the corner below)
+    flt = Filter(config(rear_slip_deg_per_mps2=0.0))
     flt.update_position(0.0, 0.0, 1.0)
     flt.update_course(90.0, 10.0)
     bias = flt.yaw_bias_rad_s
@@ -579,6 +583,43 @@ def test_wheel_heading_holds_the_bias_and_scales_the_turn():
     assert flt.yaw_bias_rad_s == bias
     assert flt.P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] > p_bias  # random walk only
     assert flt.P[States.TRACK_RAD, States.YAW_BIAS_RAD_S] == 0.0
+
+
+def _circle(flt: Filter, speed_mps: float, rate_rad_s: float, duration_s: float) -> np.ndarray:
+    """Drive ``flt`` (at the origin, nose north, exact calibration) round a left-hand circle,
+    the true rear axle sliding out at 0.5 deg per m/s^2; the true position at the end."""
+    slip = math.radians(0.5) * speed_mps * rate_rad_s  # clockwise, to the outside
+    e = n = 0.0
+    psi = 0.0
+    for _ in range(round(duration_s / DT_S)):
+        mid = psi - 0.5 * rate_rad_s * DT_S + slip
+        e += speed_mps * DT_S * math.sin(mid)
+        n += speed_mps * DT_S * math.cos(mid)
+        psi -= rate_rad_s * DT_S
+        flt.predict(speed_mps * DT_S, rate_rad_s * DT_S, DT_S, gyro=True)
+    return np.array([e, n])
+
+
+def test_the_rear_axle_slides_out_of_a_corner_at_its_slip_angle():
+    """A 1.5 m/s^2 corner: the filter moves the rear axle 0.75 deg outside its nose, so the
+    dead reckoning follows a sliding car where moving along the nose drifts off; the course
+    over ground it predicts is the travel's."""
+    ends = {}
+    for k in (0.5, 0.0):
+        flt = Filter(FilterConfig(calibrate=False, rear_slip_deg_per_mps2=k))
+        flt.update_position(0.0, 0.0, 0.05)
+        flt.update_course(0.0, 15.0)
+        truth = _circle(flt, 15.0, 0.1, 30.0)
+        ends[k] = math.hypot(flt.east_m - truth[0], flt.north_m - truth[1])
+        if k:
+            # the true course: the nose (track) plus the slip; fusing it moves the track by
+            # almost nothing
+            track = flt.track_deg
+            course = (track + math.degrees(math.radians(0.5) * 15.0 * 0.1)) % 360.0
+            assert flt.update_course(course, 15.0) is UpdateResult.ACCEPTED
+            assert abs((flt.track_deg - track + 180.0) % 360.0 - 180.0) < 0.01
+    assert ends[0.5] < 0.05
+    assert ends[0.0] > 3.0
 
 
 def test_displace_moves_along_the_nose_times_the_scale():

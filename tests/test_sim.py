@@ -551,3 +551,41 @@ def test_ideal_wheel_sensors_report_the_exact_mean_angular_speed():
     assert abs(rear_distance(ideal) - true) < 0.0005 * true
     assert rear_distance(real) < rear_distance(ideal) - 0.001 * true
     assert ideal.info["ideal_wheel_sensors"] is True
+
+
+def _travel_less_heading(motion) -> tuple[np.ndarray, np.ndarray]:
+    """Per physics step of a moving car: (direction of the rear axle's travel less its
+    heading, rad; the lateral acceleration, m/s^2)."""
+    travel = np.arctan2(np.diff(motion.north_m), np.diff(motion.east_m))
+    heading = 0.5 * (motion.heading_rad[1:] + motion.heading_rad[:-1])
+    slip = (travel - heading + np.pi) % (2 * np.pi) - np.pi
+    moving = 0.5 * (motion.v_mps[1:] + motion.v_mps[:-1]) > 1.0
+    return slip[moving], 0.5 * (motion.a_y_mps2[1:] + motion.a_y_mps2[:-1])[moving]
+
+
+def test_the_rear_axle_slides_out_of_a_corner_at_its_slip_angle():
+    """In a corner the rear axle travels at 0.5 deg per m/s^2 of lateral acceleration to the
+    outside of its heading (0.6 for the van), and the GNSS course is that travel, not the
+    nose; ``sideslip=False`` moves it along the nose."""
+    base = simulate("roundabout", 120.0, seed=3, sensor_noise=False)
+    flat = simulate("roundabout", 120.0, seed=3, sensor_noise=False, sideslip=False)
+    slip, a_y = _travel_less_heading(base.motion)
+    cornering = np.abs(a_y) > 2.0
+    assert cornering.sum() > 500
+    np.testing.assert_allclose(slip[cornering], -np.radians(0.5) * a_y[cornering], atol=2e-4)
+    flat_slip, _ = _travel_less_heading(flat.motion)
+    assert np.abs(flat_slip).max() < 1e-6
+    assert base.info["sideslip"] is True and flat.info["sideslip"] is False
+    # the wheels and the gyro see the body: the same with and without the slide
+    np.testing.assert_array_equal(base.motion.omega_rad_s, flat.motion.omega_rad_s)
+    # the course over ground is the travel's: in a left turn (a_y > 0) further clockwise
+    g, fg = base.gnss, flat.gnss
+    assert g is not None and fg is not None
+    d_course = np.radians((g.course_deg - fg.course_deg + 180.0) % 360.0 - 180.0)
+    a_fix = np.interp(g.t_s, base.motion.t_s, base.motion.a_y_mps2)
+    turn = np.abs(a_fix) > 2.0
+    np.testing.assert_allclose(d_course[turn], np.radians(0.5) * a_fix[turn], atol=3e-3)
+    van = simulate("roundabout", 60.0, seed=3, sensor_noise=False, vehicle="van")
+    van_slip, van_a_y = _travel_less_heading(van.motion)
+    ok = np.abs(van_a_y) > 1.0
+    np.testing.assert_allclose(van_slip[ok], -np.radians(0.6) * van_a_y[ok], atol=2e-4)

@@ -24,6 +24,7 @@ seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
 
     python tools/calibration_study.py --out /tmp/calibration-study          # 20 seeds
     python tools/calibration_study.py --seeds 3 --out /tmp/cs               # quick look
+    python tools/calibration_study.py --no-sideslip --out /tmp/cs-flat      # cars that do not slide
 """
 
 from __future__ import annotations
@@ -319,14 +320,22 @@ def floor_fit(drive: Drive, steps: np.ndarray) -> np.ndarray:
     return end[2:, 0]
 
 
-def study_run(variant: str, seed: int, out: Path, dbc: Path) -> Run:
-    """Simulate, replay, fit and score one drive of one variant."""
+def study_run(variant: str, seed: int, out: Path, dbc: Path, *, sideslip: bool = True) -> Run:
+    """Simulate, replay, fit and score one drive of one variant; ``sideslip`` False keeps the
+    rear axle on its nose in corners (the simulator's ``sideslip``)."""
     spec = VARIANTS[variant]
     rng = np.random.default_rng([seed, list(VARIANTS).index(variant)])
     bias = float(rng.uniform(-MAX_BIAS_DEG_S, MAX_BIAS_DEG_S))
     scale_err = float(rng.uniform(-MAX_SCALE_ERROR, MAX_SCALE_ERROR))
     duration = GNSS_START_S + max(GNSS_S + OUTAGE_S, max(CONVERGENCE_S)) + 1.0
-    drive = simulate(SCENARIO, duration, seed, yaw_bias_deg_s=bias, gnss_receiver=spec.receiver)
+    drive = simulate(
+        SCENARIO,
+        duration,
+        seed,
+        yaw_bias_deg_s=bias,
+        gnss_receiver=spec.receiver,
+        sideslip=sideslip,
+    )
     stem = out / f"{variant}-{seed}"
     log, _ = write_drive(drive, stem.with_suffix(".asc"))
     config = stem.with_suffix(".toml")
@@ -522,14 +531,16 @@ def plot(summ: dict[str, dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
-def run(seeds: Sequence[int], variants: Sequence[str], out: Path) -> dict[str, Any]:
+def run(
+    seeds: Sequence[int], variants: Sequence[str], out: Path, *, sideslip: bool = True
+) -> dict[str, Any]:
     """Every variant and seed; the JSON-able report."""
     out.mkdir(parents=True, exist_ok=True)
     dbc = packaged_dbc()
     runs = []
     jobs = [(v, s) for v in variants for s in seeds]
     for variant, seed in tqdm(jobs, desc="drives", unit="drive"):
-        runs.append(study_run(variant, seed, out, dbc))
+        runs.append(study_run(variant, seed, out, dbc, sideslip=sideslip))
     summ = summary(runs)
     checks = {}
     for name in summ:
@@ -547,6 +558,7 @@ def run(seeds: Sequence[int], variants: Sequence[str], out: Path) -> dict[str, A
         "outage_s": OUTAGE_S,
         "convergence_s": list(CONVERGENCE_S),
         "seeds": list(seeds),
+        "sideslip": sideslip,
         "summary": summ,
         "checks": checks,
         "runs": [asdict(r) for r in runs],
@@ -562,9 +574,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--first-seed", type=int, default=1, help="seeds run from this one (fresh drives: 21)"
     )
     parser.add_argument("--variant", action="append", choices=list(VARIANTS))
+    parser.add_argument(
+        "--no-sideslip", action="store_true", help="the rear axle does not slide in corners"
+    )
     args = parser.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    report = run(seeds, args.variant or list(VARIANTS), args.out)
+    report = run(seeds, args.variant or list(VARIANTS), args.out, sideslip=not args.no_sideslip)
     (args.out / "calibration_study.json").write_text(json.dumps(report, indent=2) + "\n")
     plot(report["summary"], args.out / "convergence.png")
     print(markdown(report["summary"]))

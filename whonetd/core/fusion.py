@@ -126,6 +126,10 @@ class FilterConfig:
     # (nonlinearity, mounting tilt): 0.3 % of a corner, a tenth of the variance above
     gyro_turn_var_rad2_per_rad: float = 1.6e-5
     wheel_heading_var_rad2_per_m: float = 1e-5  # rad^2/m: heading from the wheel speed difference
+    # deg per m/s^2 of lateral acceleration: in a corner the rear axle slides to the outside
+    # at its tyres' slip angle, so it travels less into the turn than it points (a cornering
+    # coefficient of 0.2/deg, a passenger car's: Gillespie, ch. 6); 0 moves it along the nose
+    rear_slip_deg_per_mps2: float = 0.5
     position_var_m2_per_s: float = 0.01  # m^2/s while moving: unmodelled error grows with time
     wheel_scale_rw_per_sqrt_s: float = 1e-5  # 1/sqrt(s): tyre radius drift (warm-up, pressure)
     yaw_bias_rw_rad_s_per_sqrt_s: float = 3e-5  # rad/s/sqrt(s): bias drift, 0.03 deg/s in 5 min
@@ -172,7 +176,7 @@ class FilterConfig:
     heading_init_distance_m: float = 30.0  # m, fix separation for a heading from two fixes
     # GNSS course over ground.
     course_min_speed_mps: float = 3.0  # m/s, slower courses are ignored
-    course_sigma_deg: float = 1.0  # deg, floor (sideslip, receiver smoothing)
+    course_sigma_deg: float = 1.0  # deg, floor (the car's own slip coefficient, smoothing)
     course_speed_sigma_mps: float = 0.2  # m/s, velocity noise: course sigma = atan(this / speed)
     course_corr_time_s: float = 1.0  # s, correlation time of the course error
     course_reinit_after_s: float = 10.0  # s of consecutive rejected courses that reset the heading
@@ -303,6 +307,7 @@ class Filter:
         self._zaru_dt_s = 0.0  # ... update, over this long (the heading is held meanwhile)
         self._last_fused_speed_t_s: float | None = None
         self._track_rate_rad_s = 0.0  # clockwise track rate of the last prediction
+        self._slip_rad = 0.0  # the rear axle's sideslip in the last prediction (clockwise)
         self._dist_since_fix_m = 0.0  # m travelled since the last fix, while heading is unknown
         self._anchor_m: np.ndarray | None = None  # antenna fix where the two-fix heading starts
         self._anchor_odo_m = np.zeros(2)  # odometry displacement since the anchor (state frame)
@@ -441,7 +446,9 @@ class Filter:
         ``dpsi_rad`` the heading source's counter-clockwise increment over ``dt_s``: the
         integral of the measured yaw rate (``gyro=True``, the bias is subtracted) or the rear
         wheels' distance difference over the track width (``gyro=False``, scaled by the wheel
-        scale like ``ds_m``; the bias is held). The position moves along the midpoint heading.
+        scale like ``ds_m``; the bias is held). The position moves along the midpoint heading
+        turned outward by the rear axle's slip angle (``rear_slip_deg_per_mps2`` times the
+        step's lateral acceleration).
 
         Standing still (``zaru_after_s`` of wheels below ``STILL_SPEED_MPS``) with the gyro
         reading within ``zaru_max_rate_deg_s`` of the bias and inside the bias's innovation
@@ -474,7 +481,7 @@ class Filter:
         ):
             self._zaru_dpsi_rad += dpsi_rad
             self._zaru_dt_s += dt_s
-            self._track_rate_rad_s = 0.0
+            self._track_rate_rad_s = self._slip_rad = 0.0
             if self._zaru_dt_s >= cfg.zaru_batch_s - 1e-9:
                 self._flush_zero_rate()
         else:
@@ -504,7 +511,7 @@ class Filter:
             speed = self._speed_mps if self._heading_known else 0.0
             self._coast_v = speed * np.array([math.sin(track), math.cos(track)])
             self._last_fix = None
-            self._track_rate_rad_s = 0.0
+            self._track_rate_rad_s = self._slip_rad = 0.0
         pos = States.POSITION_M
         if self._initialised:
             # Velocity error v0 and white acceleration q since the last fix T ago: the
@@ -615,7 +622,7 @@ class Filter:
         self._P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S] += q_bias
         self._P[States.WHEEL_SCALE, States.WHEEL_SCALE] += cfg.wheel_scale_rw_per_sqrt_s**2 * dt_s
         self._kalman_scalar(States.YAW_BIAS_RAD_S, 1.0, y, R)
-        self._track_rate_rad_s = 0.0
+        self._track_rate_rad_s = self._slip_rad = 0.0
 
     def _propagate(self, ds_m: float, dpsi_rad: float, dt_s: float, *, gyro: bool) -> None:
         """EKF time update for one odometry step (inputs already checked)."""
@@ -639,9 +646,20 @@ class Filter:
             heading_var = cfg.wheel_heading_var_rad2_per_m * abs(scale * ds_m)
         turn_var = cfg.gyro_turn_var_rad2_per_rad if gyro else cfg.turn_var_rad2_per_rad
         heading_var += turn_var * abs(dpsi_rad)
-        mid = values[States.TRACK_RAD] + 0.5 * dtrack
-        sin_m, cos_m = math.sin(mid), math.cos(mid)
         step = scale * ds_m
+        # The rear axle travels at its slip angle (clockwise, from its track) to the outside
+        # of the turn: k times the lateral acceleration step * dtrack / dt^2. The states that
+        # make step and dtrack move it, so its derivatives join the half step's in F.
+        slip = slip_dscale = slip_dbias = slip_dyaw_scale = 0.0
+        if dt_s > 0.0 and cfg.rear_slip_deg_per_mps2 > 0.0:
+            k = -math.radians(cfg.rear_slip_deg_per_mps2) / (dt_s * dt_s)
+            slip = k * step * dtrack
+            slip_dscale = k * (ds_m * dtrack + step * dtrack_dscale)
+            slip_dbias = k * step * dtrack_dbias
+            slip_dyaw_scale = k * step * dtrack_dyaw_scale
+        self._slip_rad = slip
+        mid = values[States.TRACK_RAD] + 0.5 * dtrack + slip
+        sin_m, cos_m = math.sin(mid), math.cos(mid)
 
         # F and Q written entry by entry: each np.array, np.outer and slice assignment costs
         # more in numpy's call overhead than in arithmetic on these few numbers; the
@@ -653,13 +671,13 @@ class Filter:
             e, n = States.EAST_M, States.NORTH_M
             F[e, States.TRACK_RAD] = step * cos_m
             F[n, States.TRACK_RAD] = -step * sin_m
-            half_scale = 0.5 * dtrack_dscale * step
+            half_scale = (0.5 * dtrack_dscale + slip_dscale) * step
             F[e, States.WHEEL_SCALE] = ds_m * sin_m + half_scale * cos_m
             F[n, States.WHEEL_SCALE] = ds_m * cos_m + half_scale * -sin_m
-            half_bias = 0.5 * dtrack_dbias * step
+            half_bias = (0.5 * dtrack_dbias + slip_dbias) * step
             F[e, States.YAW_BIAS_RAD_S] = half_bias * cos_m
             F[n, States.YAW_BIAS_RAD_S] = half_bias * -sin_m
-            half_yaw_scale = 0.5 * dtrack_dyaw_scale * step
+            half_yaw_scale = (0.5 * dtrack_dyaw_scale + slip_dyaw_scale) * step
             F[e, States.YAW_SCALE_ERROR] = half_yaw_scale * cos_m
             F[n, States.YAW_SCALE_ERROR] = half_yaw_scale * -sin_m
             # along-track variance on (sin, cos)^2, cross-track on (cos, -sin)^2
@@ -1006,8 +1024,9 @@ class Filter:
             self._coast_v = speed_mps * np.array([math.sin(c), math.cos(c)])
             backwards = False
         v = -speed_mps if backwards else speed_mps
-        # Antenna velocity = v * nose + a * track_rate * right, relative to the nose direction.
-        lever = math.atan2(cfg.antenna_forward_m * self._track_rate_rad_s, v)
+        # Antenna velocity = v * travel + a * track_rate * right, relative to the nose: the
+        # rear axle travels at its sideslip from the nose.
+        lever = self._slip_rad + math.atan2(cfg.antenna_forward_m * self._track_rate_rad_s, v)
         z = math.radians(course_deg)
         var = (
             math.radians(cfg.course_sigma_deg) ** 2

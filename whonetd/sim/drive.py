@@ -41,7 +41,8 @@ class DriveParams:
     rear tread depth; ``ideal_tyres`` makes every rolling radius exactly nominal (0.300 m)
     with no speed or load effect; ``radius_effects`` switches speed growth and load transfer;
     ``slip`` switches all longitudinal slip (traction, braking, ABS, surface texture),
-    ``texture`` the surface texture's random slip alone; ``ideal_wheel_sensors`` replaces
+    ``texture`` the surface texture's random slip alone; ``sideslip`` the rear axle's
+    lateral slip in corners (:func:`vehicle.rear_slip_angle_rad`); ``ideal_wheel_sensors`` replaces
     the tone-ring sensors by each wheel's exact mean angular speed per frame;
     ``surface`` forces one surface for the whole drive (else the weather decides: ``wet``
     is the base surface of a wet drive, loose patches appear on country roads);
@@ -60,6 +61,7 @@ class DriveParams:
     radius_effects: bool = True
     slip: bool = True
     texture: bool = True
+    sideslip: bool = True
     surface: str | None = None
     wet: bool = False
     friction: dict[str, float] = field(default_factory=dict)
@@ -229,6 +231,7 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         car=car,
         payload_kg=params.payload_kg,
         texture=params.texture,
+        sideslip=params.sideslip,
     )
     sp = sensors.SensorParams(
         dropout_speed_mps=params.dropout_speed_mps,
@@ -324,7 +327,7 @@ def _truth(motion: vehicle.Motion, duration_s: float, params: DriveParams) -> di
     t = np.round(np.arange(0.0, duration_s + 1e-9, TRUTH_PERIOD_S), 1)
     east = np.interp(t, motion.t_s, motion.east_m)
     north = np.interp(t, motion.t_s, motion.north_m)
-    h = np.interp(t, motion.t_s, motion.heading_rad)
+    h = np.interp(t, motion.t_s, motion.travel_rad())
     lon, lat = _to_lonlat(params, east, north)
     return {
         "t": t,
@@ -374,6 +377,7 @@ def _info(
         "radius_effects": p.radius_effects,
         "slip": p.slip,
         "texture": p.texture,
+        "sideslip": p.sideslip,
         "ideal_wheel_sensors": p.ideal_wheel_sensors,
         "static_radius_m": [round(float(x), 6) for x in static],
         "rear_radius_m": round(float(np.mean(static[2:])), 6),

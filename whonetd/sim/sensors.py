@@ -385,12 +385,13 @@ def gnss_track(
     """GNSS fixes of the antenna, ``antenna_forward_m`` ahead of the rear axle on the body axis.
 
     ``receiver`` None is :func:`legacy_receiver`. Speed and course over ground are the
-    antenna's own velocity (rear-axle velocity plus ``r x d``) with 0.05 m/s and 0.3 deg of
-    noise; course is held below 0.5 m/s where receivers stop updating it. HDOP (0.7-1.6) and
-    satellites (7-14) wander slowly.
+    antenna's own velocity (rear-axle velocity, sideslip included, plus ``r x d``) with
+    0.05 m/s and 0.3 deg of noise; course is held below 0.5 m/s where receivers stop updating
+    it. HDOP (0.7-1.6) and satellites (7-14) wander slowly.
     """
     t = motion.t_s
     h = np.interp(epochs_s, t, motion.heading_rad)
+    travel = np.interp(epochs_s, t, motion.travel_rad())
     v = np.interp(epochs_s, t, motion.v_mps)
     r = np.interp(epochs_s, t, motion.yaw_rate_rad_s)
     d = p.antenna_forward_m
@@ -404,9 +405,10 @@ def gnss_track(
     err = error.total_m
     east = np.interp(epochs_s, t, motion.east_m) + d * np.cos(h) + err[0]
     north = np.interp(epochs_s, t, motion.north_m) + d * np.sin(h) + err[1]
-    # antenna velocity in the plane: v along the body axis, r d across it (to the left)
-    ve = v * np.cos(h) - r * d * np.sin(h)
-    vn = v * np.sin(h) + r * d * np.cos(h)
+    # antenna velocity in the plane: the rear axle's v along its travel (the body axis less
+    # its sideslip), r d across the body axis (to the left)
+    ve = v * np.cos(travel) - r * d * np.sin(h)
+    vn = v * np.sin(travel) + r * d * np.cos(h)
     speed = np.hypot(ve, vn)
     course = np.degrees(np.arctan2(ve, vn)) % 360.0
     noisy = p.noise

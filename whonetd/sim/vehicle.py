@@ -85,6 +85,7 @@ class Car:
     payload_kg: tuple[float, float] = (0.0, 0.0)
     teeth: int = 48
     dropout_speed_mps: tuple[float, float] = (0.5, 1.0)
+    rear_slip_deg_per_mps2: float = 0.5  # rear axle's slip angle per m/s^2 of lateral accel
 
 
 HATCHBACK: Final = Car()
@@ -108,6 +109,7 @@ VAN: Final = Car(
     payload_kg=(0.0, 1000.0),
     teeth=48,
     dropout_speed_mps=(0.8, 1.0),
+    rear_slip_deg_per_mps2=0.6,
 )
 """A Ford-Transit-like rear-wheel-drive panel van (mk8 2.0 EcoBlue, 350 L3, 215/65 R16C).
 
@@ -117,7 +119,9 @@ gravity 0.80 m high, Cd 0.37 x 3.5 m^2 = 1.30 m^2, 215/65 R16C tyres (load index
 1030 kg; nominal load 6.5 kN, vertical stiffness 330 kN/m, radius 0.345 m) at 3.8 bar,
 rear-wheel drive; 48-tooth ABS tone rings read 0 below about 0.9 m/s. Slip on the driven
 rear axle under traction follows from the same magic-formula tyre as the hatchback's
-(:func:`slip_ratio`): about 0.5-1 % at 0.1-0.2 g of traction.
+(:func:`slip_ratio`): about 0.5-1 % at 0.1-0.2 g of traction. Its light-truck tyres corner
+more softly than a car's, so its rear axle slides out a little further (0.6 deg per m/s^2,
+:func:`rear_slip_angle_rad`).
 """
 
 CARS: Final = {car.name: car for car in (HATCHBACK, VAN)}
@@ -351,7 +355,8 @@ class Motion:
     """The car's true state on the physics grid (all arrays over time, wheels fl, fr, rl, rr).
 
     ``heading_rad`` is the rear axle's heading in the local plane, counter-clockwise from
-    east; ``east_m``/``north_m`` its position; ``omega`` the wheels' true angular speeds
+    east; ``east_m``/``north_m`` its position, which moves at ``sideslip_rad`` from the heading
+    (:func:`rear_slip_angle_rad`); ``omega`` the wheels' true angular speeds
     (rad/s, signed), ``radius_m`` and ``slip`` what made them, ``abs_active`` where ABS cycles.
     """
 
@@ -370,6 +375,27 @@ class Motion:
     omega_rad_s: np.ndarray
     abs_active: np.ndarray
     surface: np.ndarray
+    sideslip_rad: np.ndarray | None = None  # direction of travel less heading; None: none
+
+    def travel_rad(self) -> np.ndarray:
+        """The rear axle's direction of travel (rad, as ``heading_rad``)."""
+        if self.sideslip_rad is None:
+            return self.heading_rad
+        return self.heading_rad + self.sideslip_rad
+
+
+def rear_slip_angle_rad(a_y_mps2: np.ndarray, car: Car) -> np.ndarray:
+    """The rear axle's sideslip (rad, direction of travel less heading) at lateral ``a_y``.
+
+    A cornering tyre carries its lateral force at a slip angle, force over cornering
+    stiffness. The rear axle carries its share of ``m a_y``, and its stiffness is its load
+    times the cornering coefficient, about 0.2 per degree for passenger-car tyres (Gillespie,
+    *Fundamentals of Vehicle Dynamics*, ch. 6, "Cornering properties of tyres"), so the slip
+    angle is ``a_y / (g 0.2/deg)``: 0.5 deg per m/s^2, whatever the load. The axle slides to
+    the outside of the turn: its travel points less into the turn than the body does, so a
+    gyro-integrated heading and the GNSS course over ground disagree by this in corners.
+    """
+    return -np.radians(car.rear_slip_deg_per_mps2) * a_y_mps2
 
 
 def simulate_motion(
@@ -383,6 +409,7 @@ def simulate_motion(
     car: Car = HATCHBACK,
     payload_kg: float = 0.0,
     texture: bool = True,
+    sideslip: bool = True,
 ) -> Motion:
     """Integrate the body and derive every wheel's true angular speed from ``prof``.
 
@@ -405,13 +432,18 @@ def simulate_motion(
     ``slip=False`` removes all three and the tyre-curve slip; ``texture=False`` only the
     texture (its random draw is still made, so the rest of the drive is unchanged);
     ``radius_effects=False`` freezes the rolling radius at rest and static load.
+    ``sideslip`` moves the rear axle at its slip angle from the heading
+    (:func:`rear_slip_angle_rad`); the wheels' ground speeds are the body's, as the slip
+    angle's cosine differs from 1 by less than 1e-4.
     """
     t, v, k = prof.t_s, prof.v_mps, prof.kappa_1pm
     r = v * k
     a_x = np.gradient(v, DT_S)
     a_y = v * r
     heading = heading0_rad + np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * DT_S)])
-    hm = 0.5 * (heading[1:] + heading[:-1])
+    beta = rear_slip_angle_rad(a_y, car) if sideslip else None
+    travel = heading if beta is None else heading + beta
+    hm = 0.5 * (travel[1:] + travel[:-1])
     vm = 0.5 * (v[1:] + v[:-1])
     east = np.concatenate([[0.0], np.cumsum(vm * np.cos(hm) * DT_S)])
     north = np.concatenate([[0.0], np.cumsum(vm * np.sin(hm) * DT_S)])
@@ -471,5 +503,6 @@ def simulate_motion(
         slip=s,
         omega_rad_s=omega,
         abs_active=abs_on,
+        sideslip_rad=beta,
         surface=prof.surface,
     )
