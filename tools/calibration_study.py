@@ -11,7 +11,8 @@ seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
   simulator knows it): what the dead reckoning itself got wrong;
 - ``floor_dr``: the dead-reckoning error of a separate batch fit, generalised least squares
   of start position, heading, yaw-rate bias and wheel scale to the same fixes with the
-  receiver's true error covariance from the simulator, dead-reckoned from the fit;
+  receiver's true error covariance from the simulator, dead-reckoned from the fit (with the
+  simulated car's own slip angle in corners);
 - the filter's yaw-rate bias and wheel scale after 5, 10, 20, 40 and 60 s of GNSS (the
   same Pipeline.feed the daemon runs, GNSS not cut) against the truth;
 - ``eph_ratio``, ``beyond_eph`` and ``outage_eph_ratio``: whether ``eph`` is honest over the
@@ -56,7 +57,7 @@ from whonetd.run.app import build_pipeline
 from whonetd.run.cli import main as whonetd
 from whonetd.shell.loaders import load_decoder
 from whonetd.shell.replay import LogFrames
-from whonetd.sim import Drive, simulate, write_drive
+from whonetd.sim import Drive, simulate, vehicle, write_drive
 from whonetd.sim import sensors as sim_sensors
 from whonetd.sim.vehicle import NOMINAL_RADIUS_M
 
@@ -274,14 +275,20 @@ def odometry_steps(log: Path, config: Path) -> np.ndarray:
     return np.array(rows)
 
 
-def _dead_reckon(theta: np.ndarray, steps: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+def _dead_reckon(
+    theta: np.ndarray, steps: np.ndarray, t_s: np.ndarray, slip_rad_per_mps2: float
+) -> np.ndarray:
     """Antenna positions (2, len(t_s)) from parameters (e0, n0, heading0 CCW from east, bias
-    rad/s, scale) integrating ``steps`` from their first time; also the rear axle at the end."""
+    rad/s, scale) integrating ``steps`` from their first time; also the rear axle at the end.
+    The rear axle travels ``slip_rad_per_mps2`` times its lateral acceleration outside its
+    heading (the simulated car's own slip, :func:`vehicle.rear_slip_angle_rad`)."""
     e0, n0, h0, bias, scale = theta
     t, ds, dpsi = steps.T
     dt = np.diff(np.concatenate([[t[0]], t]))
-    h = h0 + np.cumsum(dpsi - bias * dt)
-    mid = h - 0.5 * (dpsi - bias * dt)
+    turn = dpsi - bias * dt
+    h = h0 + np.cumsum(turn)
+    safe = np.where(dt > 0.0, dt, np.inf)
+    mid = h - 0.5 * turn - slip_rad_per_mps2 * scale * ds * turn / (safe * safe)
     e = e0 + np.cumsum(scale * ds * np.cos(mid))
     n = n0 + np.cumsum(scale * ds * np.sin(mid))
     ei, ni, hi = (np.interp(t_s, t, v) for v in (e, n, h))
@@ -300,23 +307,25 @@ def floor_fit(drive: Drive, steps: np.ndarray) -> np.ndarray:
     cov = sim_sensors.receiver_covariance(rx, g.error.slow_sigma_m, t_fix)
     w = np.linalg.inv(cov)  # the same for both axes (independent, identical processes)
     run = steps[steps[:, 0] > GNSS_START_S - 1.0]
+    car = vehicle.CARS[drive.params.vehicle]
+    slip = math.radians(car.rear_slip_deg_per_mps2) if drive.params.sideslip else 0.0
     # Start: position at the first fix, heading from the chord, no bias, unit scale.
     chord = z[:, -1] - z[:, 0]
     theta = np.array([z[0, 0], z[1, 0], math.atan2(chord[1], chord[0]), 0.0, 1.0])
     for _ in range(8):
-        r = z - _dead_reckon(theta, run, t_fix)[:2]
+        r = z - _dead_reckon(theta, run, t_fix, slip)[:2]
         jac = np.empty((2, len(t_fix), 5))
         for k in range(5):
             d = np.zeros(5)
             d[k] = 1e-6 * max(1.0, abs(theta[k]))
-            jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix)[:2] - (z - r)) / d[k]
+            jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix, slip)[:2] - (z - r)) / d[k]
         normal = sum(jac[a].T @ w @ jac[a] for a in range(2))
         rhs = sum(jac[a].T @ w @ r[a] for a in range(2))
         step = np.linalg.solve(normal, rhs)
         theta = theta + step
         if np.max(np.abs(step)) < 1e-9:
             break
-    end = _dead_reckon(theta, run, np.array([t_end + OUTAGE_S - 0.1]))
+    end = _dead_reckon(theta, run, np.array([t_end + OUTAGE_S - 0.1]), slip)
     return end[2:, 0]
 
 
