@@ -95,8 +95,9 @@ def country(drives: list[Drive]) -> Drive:
 def test_eph_is_honest_through_an_outage_and_a_wheel_gap(drives):
     """Wheels cut for 60 s at 60 s (GNSS on), GNSS cut for 60 s at 150 s: over the three
     drives at most 10 % of fixes lie farther from the truth than their eph, and eph is not
-    inflated (median eph / median error < 4; measured 0 % and 2.5). Each wheel gap stays
-    within 15 m of the truth (measured 2.1-6.7 m), its fixes say "gnss" and status 1."""
+    inflated (median eph / median error < 4; measured 0.04 %, one fix, and 2.5). Each wheel
+    gap stays within 15 m of the truth (measured 2.1-6.7 m), its fixes say "gnss" and status
+    1."""
     err_all, eph_all = [], []
     for drive in drives:
         fixes = replay(drive, cut=(60.0, 120.0), outages=(Outage(150.0, 60.0),))
