@@ -276,19 +276,21 @@ def odometry_steps(log: Path, config: Path) -> np.ndarray:
 
 
 def _dead_reckon(
-    theta: np.ndarray, steps: np.ndarray, t_s: np.ndarray, slip_rad_per_mps2: float
+    theta: np.ndarray, steps: np.ndarray, t_s: np.ndarray, car: vehicle.Car | None
 ) -> np.ndarray:
     """Antenna positions (2, len(t_s)) from parameters (e0, n0, heading0 CCW from east, bias
     rad/s, scale) integrating ``steps`` from their first time; also the rear axle at the end.
-    The rear axle travels ``slip_rad_per_mps2`` times its lateral acceleration outside its
-    heading (the simulated car's own slip, :func:`vehicle.rear_slip_angle_rad`)."""
+    The rear axle slides as ``car``'s does in the simulator (:func:`vehicle.rear_slip_angle_rad`
+    of the step's lateral acceleration); None: along its heading."""
     e0, n0, h0, bias, scale = theta
     t, ds, dpsi = steps.T
     dt = np.diff(np.concatenate([[t[0]], t]))
     turn = dpsi - bias * dt
     h = h0 + np.cumsum(turn)
-    safe = np.where(dt > 0.0, dt, np.inf)
-    mid = h - 0.5 * turn - slip_rad_per_mps2 * scale * ds * turn / (safe * safe)
+    mid = h - 0.5 * turn
+    if car is not None:
+        safe = np.where(dt > 0.0, dt, np.inf)
+        mid = mid + vehicle.rear_slip_angle_rad(scale * ds * turn / (safe * safe), car)
     e = e0 + np.cumsum(scale * ds * np.cos(mid))
     n = n0 + np.cumsum(scale * ds * np.sin(mid))
     ei, ni, hi = (np.interp(t_s, t, v) for v in (e, n, h))
@@ -307,25 +309,24 @@ def floor_fit(drive: Drive, steps: np.ndarray) -> np.ndarray:
     cov = sim_sensors.receiver_covariance(rx, g.error.slow_sigma_m, t_fix)
     w = np.linalg.inv(cov)  # the same for both axes (independent, identical processes)
     run = steps[steps[:, 0] > GNSS_START_S - 1.0]
-    car = vehicle.CARS[drive.params.vehicle]
-    slip = math.radians(car.rear_slip_deg_per_mps2) if drive.params.sideslip else 0.0
+    car = vehicle.CARS[drive.params.vehicle] if drive.params.sideslip else None
     # Start: position at the first fix, heading from the chord, no bias, unit scale.
     chord = z[:, -1] - z[:, 0]
     theta = np.array([z[0, 0], z[1, 0], math.atan2(chord[1], chord[0]), 0.0, 1.0])
     for _ in range(8):
-        r = z - _dead_reckon(theta, run, t_fix, slip)[:2]
+        r = z - _dead_reckon(theta, run, t_fix, car)[:2]
         jac = np.empty((2, len(t_fix), 5))
         for k in range(5):
             d = np.zeros(5)
             d[k] = 1e-6 * max(1.0, abs(theta[k]))
-            jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix, slip)[:2] - (z - r)) / d[k]
+            jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix, car)[:2] - (z - r)) / d[k]
         normal = sum(jac[a].T @ w @ jac[a] for a in range(2))
         rhs = sum(jac[a].T @ w @ r[a] for a in range(2))
         step = np.linalg.solve(normal, rhs)
         theta = theta + step
         if np.max(np.abs(step)) < 1e-9:
             break
-    end = _dead_reckon(theta, run, np.array([t_end + OUTAGE_S - 0.1]), slip)
+    end = _dead_reckon(theta, run, np.array([t_end + OUTAGE_S - 0.1]), car)
     return end[2:, 0]
 
 
