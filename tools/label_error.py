@@ -40,7 +40,7 @@ import numpy as np
 
 from whonetd.config import Config, load_config, packaged_config_path
 from whonetd.core.features import feature
-from whonetd.core.model import Corrector
+from whonetd.core.model import BatchCorrector
 from whonetd.learn.dataset import log_seconds
 from whonetd.learn.labels import drive_scales
 from whonetd.learn.train import labelled_drive
@@ -75,7 +75,9 @@ def wheel_terms(features: np.ndarray, radius_m: float) -> np.ndarray:
     )
 
 
-def label_errors(log: Path, config: Config, corrector: Corrector | None = None) -> dict[str, Any]:
+def label_errors(
+    log: Path, config: Config, corrector: BatchCorrector | None = None
+) -> dict[str, Any]:
     """The figures of one log (module docstring); ``corrector`` adds the model's columns."""
     seconds = log_seconds(log, config)
     radius = config.vehicle.wheel_radius_m

@@ -380,9 +380,9 @@ def learned_study(
                 row: dict[str, Any] = {"drive": log.stem, "scenario": entry["scenario"]}
                 row["outage_start_s"] = start
                 for method in methods:
-                    e2, along = end_and_along_m(truth, ends[method][k])
+                    e2, along_m = end_and_along_m(truth, ends[method][k])
                     row[f"{method}_end_error_m"] = round(e2, 3)
-                    row[f"{method}_along_track_m"] = round(along, 3)
+                    row[f"{method}_along_track_m"] = round(along_m, 3)
                     row[f"{method}_distance_error_m"] = round(spans[method][k], 3)
                 rows.append(row)
     if not rows:

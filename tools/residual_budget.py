@@ -261,12 +261,18 @@ def budget(
 ) -> dict[str, Any]:
     """Every drive's runs aligned, with the parts, the bounds and the linear fits."""
     radius = load_config(packaged_config_path()).vehicle.wheel_radius_m
-    drives = []
+    drives: list[dict[str, Any]] = []
     for sc in SCENARIOS:
         for sd in seeds:
             key, res, feats, gnss = _align({run: done[(sc, sd, run)] for run in RUNS})
             x, ok, slowest = windows(key, feats, radius)
-            drive = {"name": f"{sc}_{sd}", "scenario": sc, "key": key, "res": res, "gnss": gnss}
+            drive: dict[str, Any] = {
+                "name": f"{sc}_{sd}",
+                "scenario": sc,
+                "key": key,
+                "res": res,
+                "gnss": gnss,
+            }
             drives.append({**drive, "x": x, "ok": ok, "slowest": slowest})
     rows: dict[str, dict[str, float]] = {}
     for run in RUNS:

@@ -26,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -132,6 +133,8 @@ def clients(path: str, stop: threading.Event, counts: ClientCounts, rng: random.
     except OSError as err:
         counts.errors.append(f"stuck: {err}")
     threads: list[threading.Thread] = []
+    target: Callable[..., None]
+    args: tuple[Any, ...]
     while not stop.wait(rng.uniform(0.2, 1.0)):
         if not os.path.exists(path):
             break  # the replay ended and removed its socket

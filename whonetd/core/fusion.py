@@ -860,7 +860,7 @@ class Filter:
         recent = self._recent_splits()
         if self._t_s - self._reject_since_t_s < cfg.step_after_s * 2.0 ** len(recent):
             return False
-        mean = sum(y for y, _ in run) / len(run)
+        mean: np.ndarray = np.sum([y for y, _ in run], axis=0) / len(run)
         if float(mean @ mean) > (cfg.step_max_sigmas * sigma) ** 2:
             return False
         for y, R in run:
