@@ -109,3 +109,50 @@ def test_a_consumer_receiver_gets_the_smooth_filter_and_a_narrower_eph_that_stil
     assert lead == 2
     assert ratio < study.honesty(drive, plane, rough)[0]
     assert beyond == 0.0
+
+
+def test_a_shorter_gnss_window_moves_the_outage_and_widens_eph(tmp_path: Path) -> None:
+    """``gnss_s``: 5 s of GNSS instead of 20 on the same drive. The command line's fixes
+    stop using GNSS 5 s after the first one (dead reckoning, status 5, from there to the
+    outage's end), the floor fits those 5 s alone, and the outage ends with a wider eph that
+    still covers the fixes."""
+    import json
+
+    study = calibration_study()
+    short = study.run([1], ["positions"], tmp_path / "short", gnss_s=5.0)
+    full = study.run([1], ["positions"], tmp_path / "full")
+    assert short["gnss_s"] == 5.0 and full["gnss_s"] == study.GNSS_S
+    (s,), (f,) = short["runs"], full["runs"]
+    lines = (tmp_path / "short" / "positions-1.jsonl").read_text().splitlines()
+    fixes = [json.loads(line) for line in lines]
+    outage = [x for x in fixes if study.GNSS_START_S + 5.5 <= x["t"] < study.GNSS_START_S + 45]
+    assert outage and all(x["status"] == 5 for x in outage)
+    assert s["floor_dr_m"] != f["floor_dr_m"]
+    assert s["end_eph_m"] > f["end_eph_m"]
+    assert s["beyond_eph"] <= 0.1
+
+
+def test_filter_experiments_reach_the_pipeline_and_end_with_the_run() -> None:
+    """``--filter KEY=VALUE`` and ``--receiver-orders``: a pipeline built inside the
+    experiment runs the changed filter, one built after it the shipped one; an unknown field
+    or a value of the wrong type is refused with the field named."""
+    from whonetd.config import load_config, packaged_config_path
+    from whonetd.core.pipeline import Pipeline
+    from whonetd.shell.loaders import load_decoder
+
+    study = calibration_study()
+    overrides = study.parse_filter_overrides(["heading_init_distance_m=10", "calibrate=false"])
+    assert overrides == {"heading_init_distance_m": 10.0, "calibrate": False}
+    decoder = load_decoder(load_config(packaged_config_path()))
+    with study.filter_variant(overrides, [2]):
+        inside = Pipeline(decoder, antenna_forward_m=1.2)
+    after = Pipeline(decoder, antenna_forward_m=1.2)
+    (member,) = inside.filter.members
+    assert member.config.heading_init_distance_m == 10.0 and not member.config.calibrate
+    assert member.config.gnss_order == 2 and member.config.antenna_forward_m == 1.2
+    assert [f.config.gnss_order for f in after.filter.members] == [1, 2]
+    assert after.filter.members[0].config.heading_init_distance_m == 30.0
+    with pytest.raises(ValueError, match="heading_init"):
+        study.parse_filter_overrides(["heading_init_distance_m=far"])
+    with pytest.raises(ValueError, match="nope"):
+        study.parse_filter_overrides(["nope=1"])

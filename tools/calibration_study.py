@@ -1,4 +1,4 @@
-"""Issue 8's calibration benchmark: 20 s of GNSS, then a 40 s outage, per receiver variant.
+"""Issue 8's calibration benchmark: 20 s of GNSS (``--gnss-s``), then a 40 s outage, per receiver.
 
 For each receiver variant and seed a motorway drive (gentle curves, 23-27 m/s) is simulated
 with a yaw-rate bias drawn in +-0.6 deg/s and a wheel scale error in +-3 % (the config's
@@ -26,6 +26,11 @@ seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
     python tools/calibration_study.py --out /tmp/calibration-study          # 20 seeds
     python tools/calibration_study.py --seeds 3 --out /tmp/cs               # quick look
     python tools/calibration_study.py --no-sideslip --out /tmp/cs-flat      # cars that do not slide
+    python tools/calibration_study.py --gnss-s 5 --out /tmp/cs-5s           # 5 s of GNSS, not 20
+    python tools/calibration_study.py --filter heading_init_distance_m=15 --out /tmp/cs-h15
+
+``--filter KEY=VALUE`` (repeatable) and ``--receiver-orders`` are experiments on the filter:
+a FilterConfig field, or the bank's filters, for every replay of the run.
 """
 
 from __future__ import annotations
@@ -38,18 +43,21 @@ import json
 import math
 import statistics
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
 from pyproj import Transformer
 from tqdm import tqdm
 
 from whonetd.config import load_config, packaged_config_path
+from whonetd.core import pipeline as pipeline_module
+from whonetd.core.bank import FilterBank
 from whonetd.core.fix import Fix
-from whonetd.core.fusion import States
+from whonetd.core.fusion import FilterConfig, States
 from whonetd.core.odometry import Odometry
 from whonetd.core.pipeline import Outage
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
@@ -168,24 +176,25 @@ def slow_error_at(drive: Drive, t: float) -> np.ndarray:
     return np.array([np.interp(t, g.t_s, g.error.slow_m[i]) for i in range(2)])
 
 
-def end_to_end(log: Path, config: Path, out: Path) -> list[dict[str, Any]]:
-    """The command line's fixes with a position, up to the outage's last."""
+def end_to_end(log: Path, config: Path, out: Path, gnss_s: float = GNSS_S) -> list[dict[str, Any]]:
+    """The command line's fixes with a position, up to the outage's last (``gnss_s`` s of
+    GNSS before it)."""
     argv = ["--config", str(config), "--replay", str(log), "--fast", "--model", "none"]
     argv += ["--outage", f"0:{GNSS_START_S:g}"]
-    argv += ["--outage", f"{GNSS_START_S + GNSS_S:g}:{OUTAGE_S:g}"]
+    argv += ["--outage", f"{GNSS_START_S + gnss_s:g}:{OUTAGE_S:g}"]
     argv += ["--output-jsonl", str(out)]
     stderr = io.StringIO()
     with contextlib.redirect_stderr(stderr):
         status = whonetd(argv)
     if status != 0:
         raise RuntimeError(f"whonetd {' '.join(argv)} exited {status}: {stderr.getvalue()}")
-    end_t = GNSS_START_S + GNSS_S + OUTAGE_S
+    end_t = GNSS_START_S + gnss_s + OUTAGE_S
     fixes = [json.loads(line) for line in out.read_text().splitlines()]
     return [f for f in fixes if f["t"] < end_t - 1e-6 and f.get("lat") is not None]
 
 
 def honesty(
-    drive: Drive, plane: Transformer, fixes: list[dict[str, Any]]
+    drive: Drive, plane: Transformer, fixes: list[dict[str, Any]], gnss_s: float = GNSS_S
 ) -> tuple[float, float, float]:
     """(median eph / median error, share of fixes beyond their eph, the ratio over the
     outage's fixes alone) of the fixes against the truth; ``plane`` is :func:`to_plane`'s."""
@@ -194,7 +203,7 @@ def honesty(
     m = drive.motion
     err = np.hypot(east - np.interp(t, m.t_s, m.east_m), north - np.interp(t, m.t_s, m.north_m))
     eph = np.array([f["eph"] for f in fixes])
-    out = t >= GNSS_START_S + GNSS_S
+    out = t >= GNSS_START_S + gnss_s
     return (
         float(np.median(eph) / np.median(err)),
         float(np.mean(err > eph)),
@@ -223,11 +232,13 @@ def convergence(log: Path, config: Path) -> list[tuple[float, float, float, floa
     return out
 
 
-def late_gnss_end(log: Path, config: Path, seed: int, *, epoch: bool) -> tuple[float, float, float]:
+def late_gnss_end(
+    log: Path, config: Path, seed: int, *, epoch: bool, gnss_s: float = GNSS_S
+) -> tuple[float, float, float]:
     """(t, lat, lon) of the outage's last fix when the log's GNSS arrives 50-150 ms late
     through Pipeline.feed_gnss; ``epoch`` gives each fix its receiver UTC (the epoch on the
     frames' clock), else it is fused at its arrival."""
-    pipeline = build_pipeline(load_config(config), outages=outages_of_study())
+    pipeline = build_pipeline(load_config(config), outages=outages_of_study(gnss_s))
     rng = np.random.default_rng(seed)
     waiting: list[tuple[float, GnssFix]] = []
     fixes: list[Fix] = []
@@ -245,15 +256,64 @@ def late_gnss_end(log: Path, config: Path, seed: int, *, epoch: bool) -> tuple[f
             continue
         fixes += pipeline.feed(msg)
     assert t0 is not None
-    end_t = GNSS_START_S + GNSS_S + OUTAGE_S
+    end_t = GNSS_START_S + gnss_s + OUTAGE_S
     last = [f for f in fixes if f.t < end_t - 1e-6 and f.lat is not None][-1]
     assert last.lat is not None and last.lon is not None
     return last.t, last.lat, last.lon
 
 
-def outages_of_study() -> tuple[Outage, Outage]:
-    """GNSS ignored before the study's 20 s and through its outage."""
-    return Outage(0.0, GNSS_START_S), Outage(GNSS_START_S + GNSS_S, OUTAGE_S)
+def parse_filter_overrides(pairs: Sequence[str]) -> dict[str, float | int | bool]:
+    """``KEY=VALUE`` pairs as FilterConfig fields with values of their type; ValueError
+    naming an unknown field or a value that does not parse."""
+    fields = {f.name: f for f in dataclasses.fields(FilterConfig)}
+    defaults = FilterConfig()
+    out: dict[str, float | int | bool] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"{pair!r}: not KEY=VALUE with KEY one of FilterConfig's fields")
+        kind = type(getattr(defaults, key))
+        try:
+            if kind is bool:
+                if text not in ("true", "false"):
+                    raise ValueError(text)
+                out[key] = text == "true"
+            else:
+                out[key] = kind(text)
+        except ValueError:
+            raise ValueError(f"{pair!r}: {key} takes a {kind.__name__}") from None
+    return out
+
+
+@contextlib.contextmanager
+def filter_variant(
+    overrides: dict[str, float | int | bool], orders: Sequence[int] | None
+) -> Iterator[None]:
+    """Every pipeline built inside runs its filter with ``overrides`` on FilterConfig's
+    defaults and, unless None, a bank of receiver ``orders``: the study's experiments on the
+    filter, without a patch of the package (the daemon's config has no such keys)."""
+    if not overrides and orders is None:
+        yield
+        return
+
+    changes: dict[str, Any] = dict(overrides)
+
+    def config(**kwargs: Any) -> FilterConfig:
+        return dataclasses.replace(FilterConfig(**kwargs), **changes)
+
+    def bank(cfg: FilterConfig) -> FilterBank:
+        return FilterBank(cfg) if orders is None else FilterBank(cfg, tuple(orders))
+
+    with (
+        mock.patch.object(pipeline_module, "FilterConfig", config),
+        mock.patch.object(pipeline_module, "FilterBank", bank),
+    ):
+        yield
+
+
+def outages_of_study(gnss_s: float = GNSS_S) -> tuple[Outage, Outage]:
+    """GNSS ignored before the study's ``gnss_s`` s of it and through its outage."""
+    return Outage(0.0, GNSS_START_S), Outage(GNSS_START_S + gnss_s, OUTAGE_S)
 
 
 def odometry_steps(log: Path, config: Path) -> np.ndarray:
@@ -297,11 +357,12 @@ def _dead_reckon(
     return np.stack([ei + ANTENNA_M * np.cos(hi), ni + ANTENNA_M * np.sin(hi), ei, ni])
 
 
-def floor_fit(drive: Drive, steps: np.ndarray) -> np.ndarray:
-    """The batch GLS fit's rear-axle position at the end of the outage (m, sim plane)."""
+def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> np.ndarray:
+    """The batch GLS fit to ``gnss_s`` s of fixes: its rear-axle position at the end of the
+    outage (m, sim plane)."""
     g = drive.gnss
     assert g is not None and g.error is not None
-    t_end = GNSS_START_S + GNSS_S
+    t_end = GNSS_START_S + gnss_s
     sel = (g.t_s >= GNSS_START_S) & (g.t_s < t_end)
     t_fix = g.t_s[sel]
     z = np.stack([g.east_m[sel], g.north_m[sel]])
@@ -330,14 +391,23 @@ def floor_fit(drive: Drive, steps: np.ndarray) -> np.ndarray:
     return end[2:, 0]
 
 
-def study_run(variant: str, seed: int, out: Path, dbc: Path, *, sideslip: bool = True) -> Run:
-    """Simulate, replay, fit and score one drive of one variant; ``sideslip`` False keeps the
-    rear axle on its nose in corners (the simulator's ``sideslip``)."""
+def study_run(
+    variant: str,
+    seed: int,
+    out: Path,
+    dbc: Path,
+    *,
+    sideslip: bool = True,
+    gnss_s: float = GNSS_S,
+) -> Run:
+    """Simulate, replay, fit and score one drive of one variant with ``gnss_s`` s of GNSS
+    before the outage; ``sideslip`` False keeps the rear axle on its nose in corners (the
+    simulator's ``sideslip``). Up to 20 s of GNSS, a seed's drive is the same drive."""
     spec = VARIANTS[variant]
     rng = np.random.default_rng([seed, list(VARIANTS).index(variant)])
     bias = float(rng.uniform(-MAX_BIAS_DEG_S, MAX_BIAS_DEG_S))
     scale_err = float(rng.uniform(-MAX_SCALE_ERROR, MAX_SCALE_ERROR))
-    duration = GNSS_START_S + max(GNSS_S + OUTAGE_S, max(CONVERGENCE_S)) + 1.0
+    duration = GNSS_START_S + max(gnss_s + OUTAGE_S, max(CONVERGENCE_S)) + 1.0
     drive = simulate(
         SCENARIO,
         duration,
@@ -350,18 +420,18 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path, *, sideslip: bool =
     log, _ = write_drive(drive, stem.with_suffix(".asc"))
     config = stem.with_suffix(".toml")
     config.write_text(config_text(dbc, NOMINAL_RADIUS_M * (1.0 + scale_err), spec.course))
-    end_t = GNSS_START_S + GNSS_S + OUTAGE_S
+    end_t = GNSS_START_S + gnss_s + OUTAGE_S
     # End to end through the command line.
-    fixes = end_to_end(log, config, stem.with_suffix(".jsonl"))
+    fixes = end_to_end(log, config, stem.with_suffix(".jsonl"), gnss_s)
     last = fixes[-1]
     plane = to_plane(drive)
-    eph_ratio, beyond_eph, outage_eph_ratio = honesty(drive, plane, fixes)
+    eph_ratio, beyond_eph, outage_eph_ratio = honesty(drive, plane, fixes, gnss_s)
     east, north = plane.transform(last["lon"], last["lat"])
     err = np.array([east, north]) - true_at(drive, last["t"])
-    slow = slow_error_at(drive, GNSS_START_S + GNSS_S)
+    slow = slow_error_at(drive, GNSS_START_S + gnss_s)
     # The floor.
     steps = odometry_steps(log, config)
-    floor_err = floor_fit(drive, steps) - true_at(drive, end_t - 0.1) - slow
+    floor_err = floor_fit(drive, steps, gnss_s) - true_at(drive, end_t - 0.1) - slow
     # The truth the calibration should reach: true distance over odometry distance over the
     # same time; the gyro's bias as set plus the Earth's rotation (the run's record).
     sel = (steps[:, 0] >= GNSS_START_S) & (steps[:, 0] < duration - 1.0)
@@ -381,7 +451,7 @@ def study_run(variant: str, seed: int, out: Path, dbc: Path, *, sideslip: bool =
     conv = convergence(log, config)
     late = {}
     for epoch in (False, True):
-        t_late, lat, lon = late_gnss_end(log, config, seed, epoch=epoch)
+        t_late, lat, lon = late_gnss_end(log, config, seed, epoch=epoch, gnss_s=gnss_s)
         e_late, n_late = plane.transform(lon, lat)
         late[epoch] = np.array([e_late, n_late]) - true_at(drive, t_late) - slow
     return Run(
@@ -542,7 +612,12 @@ def plot(summ: dict[str, dict[str, Any]], path: Path) -> None:
 
 
 def run(
-    seeds: Sequence[int], variants: Sequence[str], out: Path, *, sideslip: bool = True
+    seeds: Sequence[int],
+    variants: Sequence[str],
+    out: Path,
+    *,
+    sideslip: bool = True,
+    gnss_s: float = GNSS_S,
 ) -> dict[str, Any]:
     """Every variant and seed; the JSON-able report."""
     out.mkdir(parents=True, exist_ok=True)
@@ -550,7 +625,7 @@ def run(
     runs = []
     jobs = [(v, s) for v in variants for s in seeds]
     for variant, seed in tqdm(jobs, desc="drives", unit="drive"):
-        runs.append(study_run(variant, seed, out, dbc, sideslip=sideslip))
+        runs.append(study_run(variant, seed, out, dbc, sideslip=sideslip, gnss_s=gnss_s))
     summ = summary(runs)
     checks = {}
     for name in summ:
@@ -564,7 +639,7 @@ def run(
     return {
         "scenario": SCENARIO,
         "gnss_start_s": GNSS_START_S,
-        "gnss_s": GNSS_S,
+        "gnss_s": gnss_s,
         "outage_s": OUTAGE_S,
         "convergence_s": list(CONVERGENCE_S),
         "seeds": list(seeds),
@@ -587,15 +662,54 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--no-sideslip", action="store_true", help="the rear axle does not slide in corners"
     )
+    parser.add_argument(
+        "--filter",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an experiment: FilterConfig's KEY set to VALUE in every replay (repeatable)",
+    )
+    parser.add_argument(
+        "--receiver-orders",
+        help="an experiment: the bank's receiver orders, comma-separated (default 1,2)",
+    )
+    parser.add_argument(
+        "--gnss-s",
+        type=float,
+        default=GNSS_S,
+        help=f"seconds of GNSS before the outage (default {GNSS_S:g}; the targets are for it)",
+    )
     args = parser.parse_args(argv)
+    if not 0.0 < args.gnss_s <= max(CONVERGENCE_S):
+        parser.error(f"--gnss-s {args.gnss_s:g}: not in (0, {max(CONVERGENCE_S):g}] s")
+    try:
+        overrides = parse_filter_overrides(args.filter)
+        orders = None
+        if args.receiver_orders is not None:
+            orders = [int(o) for o in args.receiver_orders.split(",")]
+            if not orders or any(o not in (1, 2) for o in orders):
+                raise ValueError(f"--receiver-orders {args.receiver_orders}: orders are 1 and 2")
+    except ValueError as err:
+        parser.error(str(err))
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    report = run(seeds, args.variant or list(VARIANTS), args.out, sideslip=not args.no_sideslip)
+    with filter_variant(overrides, orders):
+        report = run(
+            seeds,
+            args.variant or list(VARIANTS),
+            args.out,
+            sideslip=not args.no_sideslip,
+            gnss_s=args.gnss_s,
+        )
+    report["filter_overrides"] = overrides
+    report["receiver_orders"] = orders
     (args.out / "calibration_study.json").write_text(json.dumps(report, indent=2) + "\n")
     plot(report["summary"], args.out / "convergence.png")
     print(markdown(report["summary"]))
     verdict = ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in report["checks"].items())
+    window = "" if args.gnss_s == GNSS_S else f"; set for {GNSS_S:g} s of GNSS, not {args.gnss_s:g}"
     print(
-        f"\ntargets (DR median <= {DR_TARGET_M:g} m; harsh <= {FLOOR_FACTOR:g}x floor): {verdict}"
+        f"\ntargets (DR median <= {DR_TARGET_M:g} m; harsh <= {FLOOR_FACTOR:g}x floor{window}): "
+        f"{verdict}"
     )
     return 0
 
