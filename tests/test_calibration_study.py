@@ -156,3 +156,16 @@ def test_filter_experiments_reach_the_pipeline_and_end_with_the_run() -> None:
         study.parse_filter_overrides(["heading_init_distance_m=far"])
     with pytest.raises(ValueError, match="nope"):
         study.parse_filter_overrides(["nope=1"])
+
+
+def test_the_default_run_is_issue_8s_four_receivers_and_1_hz_ones_are_named() -> None:
+    """Without --variant the study runs issue 8's four variants; the 1 Hz ones exist, run
+    on the simulator's 1 Hz receivers, and come after them (a variant's index seeds its
+    drives, so adding them left the four's drives as they were)."""
+    from whonetd.sim.sensors import RECEIVERS
+
+    study = calibration_study()
+    assert study.DEFAULT_VARIANTS == ("positions", "speed_course", "harsh", "harsh_flicker")
+    assert list(study.VARIANTS)[:4] == list(study.DEFAULT_VARIANTS)
+    for name in ("positions_1hz", "speed_course_1hz", "harsh_1hz"):
+        assert RECEIVERS[study.VARIANTS[name].receiver].period_s == 1.0

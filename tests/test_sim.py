@@ -414,7 +414,7 @@ def test_default_corpus_plan_is_paper_scale_and_covers_every_scenario():
     assert plan_corpus(1, 20.0, 5.0) == jobs
 
 
-@pytest.mark.parametrize("name", ["consumer", "consumer_5hz"])
+@pytest.mark.parametrize("name", ["consumer", "consumer_5hz", "consumer_1hz"])
 def test_consumer_receiver_differences_match_the_measured_real_receiver(name):
     """Issue 8's u-blox: differences off 0.22 m over 1 s, 0.31 m over 5 s, 0.40 m over 20 s."""
     rx = sensors.RECEIVERS[name]

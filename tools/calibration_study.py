@@ -97,7 +97,12 @@ VARIANTS = {
     "speed_course": Variant("consumer_5hz", course=True),
     "harsh": Variant("urban", course=False),
     "harsh_flicker": Variant("urban_flicker", course=False),
+    # 1 Hz receivers, run only when named (--variant): not issue 8's four
+    "positions_1hz": Variant("consumer_1hz", course=False),
+    "speed_course_1hz": Variant("consumer_1hz", course=True),
+    "harsh_1hz": Variant("urban_1hz", course=False),
 }
+DEFAULT_VARIANTS = ("positions", "speed_course", "harsh", "harsh_flicker")
 
 
 @dataclass(frozen=True)
@@ -695,7 +700,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with filter_variant(overrides, orders):
         report = run(
             seeds,
-            args.variant or list(VARIANTS),
+            args.variant or list(DEFAULT_VARIANTS),
             args.out,
             sideslip=not args.no_sideslip,
             gnss_s=args.gnss_s,

@@ -217,6 +217,9 @@ RECEIVERS: Final = {
     # differences are off by about 0.22 m over 1 s, 0.31 m over 5 s, 0.40 m over 20 s.
     "consumer": Receiver(0.1, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
     "consumer_5hz": Receiver(0.2, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
+    # ... at 1 Hz, as many receivers (and gpsd's default) report: the same error process,
+    # a tenth of the fixes.
+    "consumer_1hz": Receiver(1.0, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
     # A harsh urban receiver: first-order Gauss-Markov of 2-3 m, tau 60 s, 0.3 m white,
     # and multipath offsets of 4 m that come and go every 15 s on average, 5 Hz.
     "urban": URBAN,
@@ -225,6 +228,8 @@ RECEIVERS: Final = {
     "urban_flicker": dataclasses.replace(
         URBAN, flicker_on_s=1.5, flicker_off_s=15.0, flicker_sigma_m=5.0
     ),
+    # ... the harsh one at 1 Hz
+    "urban_1hz": dataclasses.replace(URBAN, period_s=1.0),
 }
 
 
