@@ -991,3 +991,47 @@ def test_asymmetric_or_out_of_range_covariance_and_track_are_refused():
     x[States.TRACK_RAD] = 7.0
     with pytest.raises(SnapshotError, match="track out of range"):
         Filter(config()).restore(snap | {"x": x.tolist()}, 0.0)
+
+
+def test_the_fixes_before_the_heading_count_once_two_fixes_give_it():
+    """A smooth receiver's fixes before the heading is known (until two are 30 m apart)
+    only move the position. Once two give the heading, the filter with ``heading_rewind``
+    goes back to the first with it and takes the odometry and fixes since again: after 8 s
+    of fixes its heading and bias are as certain as those of a filter that knew the heading
+    from the first fix, more than without going back, and its bias is as near the truth. In
+    the bank only the smooth model goes back (a rough receiver's first fixes may be a
+    reflection that nothing yet weighs), and not its scoring twin, so that going back gives
+    neither model a better score."""
+
+    def after(rewind: bool, order: int = 2, known: bool = False) -> Filter:
+        drive = make_drive(8.0, 3, straight=True, speed_mps=20.0)
+        flt = Filter(config(gnss_order=order, heading_rewind=rewind))
+        for j in range(len(drive)):
+            flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+            flt.update_position(drive.fix_e[j], drive.fix_n[j], GNSS_SIGMA_M)
+            if known and j == 0:
+                flt._set_heading(drive.track[0], math.radians(5.0) ** 2)
+        return flt
+
+    def sigmas(flt: Filter) -> tuple[float, float]:
+        P = flt.P
+        return (
+            math.degrees(math.sqrt(P[States.TRACK_RAD, States.TRACK_RAD])),
+            math.degrees(math.sqrt(P[States.YAW_BIAS_RAD_S, States.YAW_BIAS_RAD_S])),
+        )
+
+    back, stay, known = after(True), after(False), after(False, known=True)
+    assert back.heading_known and stay.heading_known
+    (h_back, b_back), (h_stay, b_stay), (h_known, b_known) = (
+        sigmas(back),
+        sigmas(stay),
+        sigmas(known),
+    )
+    assert b_back < 0.8 * b_stay and h_back < h_stay
+    assert b_back == pytest.approx(b_known, rel=0.1) and h_back == pytest.approx(h_known, rel=0.1)
+    assert bias_error_deg_s(back) < 3.0 * b_back
+    from whonetd.core.bank import FilterBank
+
+    bank = FilterBank(config())
+    assert [f.config.heading_rewind for f in bank.members] == [False, True]
+    assert not any(f.config.heading_rewind for f in bank.scorers)

@@ -22,6 +22,8 @@ and the likelihood would tell nothing. Scores fade over ``forget_s`` (receivers 
 the sky), and the filter ahead by more than ``switch_log_odds`` leads: its state is the one
 published. The first-order filter, the safe one, leads until the fixes show otherwise; it
 also takes the receiver to be further off than its HDOP claims (``ROUGH_SIGMA_FACTOR``).
+The second-order filter, once two fixes give it the heading, goes back over the fixes before
+it (``heading_rewind``); the twins do not, so that going back scores neither model better.
 
 Pure like the filter: no I/O, no clock. The bank has the filter's interface, so the
 pipeline does not know which it drives.
@@ -52,9 +54,10 @@ SCORE_INTERVAL_S: Final = 1.0  # s between the fixes the scoring twins are fed
 
 
 def _receiver_model(config: FilterConfig, order: int) -> FilterConfig:
-    """``config`` for the bank's filter of receiver-error ``order``."""
+    """``config`` for the bank's filter of receiver-error ``order``: the smooth one goes back
+    over the fixes before the heading once it has it, the rough one does not."""
     if order != 1:
-        return dataclasses.replace(config, gnss_order=order)
+        return dataclasses.replace(config, gnss_order=order, heading_rewind=True)
     return dataclasses.replace(
         config,
         gnss_order=order,
@@ -83,7 +86,10 @@ class FilterBank:
         # A twin that split a step or a jump in the fixes would hide the fixes its model
         # predicted worst from its score: the twins fuse or reject them as they come.
         self.scorers = [
-            Filter(dataclasses.replace(c, step_rejections=0, jump_chi2=math.inf)) for c in configs
+            Filter(
+                dataclasses.replace(c, step_rejections=0, jump_chi2=math.inf, heading_rewind=False)
+            )
+            for c in configs
         ]
         self.forget_s = forget_s
         self.switch_log_odds = switch_log_odds

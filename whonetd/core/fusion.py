@@ -28,7 +28,8 @@ GNSS course), and directly at every standstill (zero angular-rate update); the y
 sensor's sensitivity error from the heading change of every turn against the track's. The heading
 starts unknown and is set by the first course above ``course_min_speed_mps`` or by two fixes
 ``heading_init_distance_m`` apart (rotated by the odometry's own turn between them); until
-then fixes only move the position.
+then fixes only move the position, and with ``heading_rewind`` the filter then goes back to
+the first of the two with the heading and takes the odometry and fixes since again.
 
 Uncertainty grows with time as well as distance (``position_var_m2_per_s`` while moving).
 Without wheel data the filter coasts (:meth:`Filter.coast`): it moves with a velocity
@@ -38,6 +39,7 @@ learnt from the fixes (or the GNSS course and speed), its position uncertainty g
 
 from __future__ import annotations
 
+import copy
 import enum
 import math
 from dataclasses import dataclass
@@ -56,6 +58,7 @@ MAX_GNSS_SIGMA_M: Final = 1000.0  # m, a fix claiming worse is useless
 MIN_FUSE_INTERVAL_S: Final = 0.01  # s, floor on the interval used for the correlation weight
 MAX_CORRECTION_M: Final = 10.0  # m, largest displacement correction accepted by displace()
 STILL_SPEED_MPS: Final = 0.05  # m/s, slower wheels count as standing still
+MAX_REWIND_CALLS: Final = 3000  # inputs kept while the heading is unknown, for the rewind
 MOTION_EPS_M: Final = 1e-3  # m, smaller displacements do not change the remembered direction
 
 CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of freedom
@@ -173,6 +176,11 @@ class FilterConfig:
     reinit_rejections: int = 5  # consecutive rejected fixes ...
     reinit_after_s: float = 5.0  # ... spanning at least this long re-initialise the position
     reinit_repeat_s: float = 30.0  # s, a second re-initialisation this soon drops the heading too
+    # Until two fixes give the heading, fixes only move the position; True: then go back to
+    # the first of them with that heading and take the inputs since again, so that they
+    # calibrate too (a smooth receiver's: the bank's second-order filter does, the first-order
+    # one not, as a rough receiver's first fixes may be a reflection nothing yet weighs)
+    heading_rewind: bool = False
     heading_init_distance_m: float = 30.0  # m, fix separation for a heading from two fixes
     # GNSS course over ground.
     course_min_speed_mps: float = 3.0  # m/s, slower courses are ignored
@@ -333,6 +341,12 @@ class Filter:
         #: Gaussian); None when the fix initialised the position or was ignored. A bank
         #: weighs its filters by it.
         self.fix_log_likelihood: float | None = None
+        # The state at the anchor fix and the inputs since, while the heading is unknown:
+        # once two fixes give it, the filter goes back to the anchor with it and takes those
+        # inputs again, so that the fixes before the heading count in full.
+        self._rewind: tuple[dict[str, Any], list[tuple[str, tuple[Any, ...]]]] | None = None
+        self._replaying = False
+        self._anchor_pending = False
 
     # --- read-only views -----------------------------------------------------------------
 
@@ -456,6 +470,7 @@ class Filter:
         not turning: the heading is held and the reading is fused as a measurement of the
         bias (a zero angular-rate update), unless uncalibrated.
         """
+        self._record("predict", ds_m, dpsi_rad, dt_s, gyro)
         if (
             not _finite(ds_m, dpsi_rad, dt_s)
             or dt_s < 0.0
@@ -500,6 +515,7 @@ class Filter:
         """Move ``dt_s`` seconds on without wheel data: at the coasting velocity, learnt from
         the fixes since (:meth:`update_position`, :meth:`update_course`) and started from the
         last odometry speed and heading. Uncertainty grows at ``coast_var_m2_per_s``."""
+        self._rewind = None  # the inputs to go back over would not be the wheels' alone
         if not _finite(dt_s) or dt_s < 0.0 or dt_s > MAX_PREDICT_DT_S:
             self.ignored_inputs += 1
             return
@@ -583,6 +599,7 @@ class Filter:
     def displace(self, ds_m: float) -> None:
         """Add a displacement along the current heading, before the wheel scale (WhONet's
         correction of the last second's physics distance, m, signed); invalid input counted."""
+        self._record("displace", ds_m)
         if not _finite(ds_m) or abs(ds_m) > MAX_CORRECTION_M:
             self.ignored_inputs += 1
             return
@@ -737,6 +754,18 @@ class Filter:
         (a sigma below 0.1 m is raised to 0.1 m).
         """
         self.fix_log_likelihood = None
+        self._record("fix", east_m, north_m, sigma_m)
+        result = self._update_position(east_m, north_m, sigma_m)
+        if self._anchor_pending:
+            self._anchor_pending = False
+            if not self._replaying and self.config.heading_rewind:
+                self._rewind = (self._state_copy(), [])
+        return result
+
+    def _update_position(
+        self, east_m: float, north_m: float, sigma_m: float | None
+    ) -> UpdateResult:
+        """:meth:`update_position` but for the rewind's bookkeeping."""
         if sigma_m is None:
             sigma_m = self.config.gnss_sigma_m
         if not _finite(east_m, north_m, sigma_m) or not 0.0 <= sigma_m <= MAX_GNSS_SIGMA_M:
@@ -838,6 +867,8 @@ class Filter:
         rotation = math.atan2(chord[0], chord[1]) - math.atan2(odo[0], odo[1])
         track = (self._x[States.TRACK_RAD] + rotation) % (2.0 * math.pi)
         sigma_track = math.hypot(2.0 * cfg.heading_init_sigma_m, 2.0 * cfg.antenna_forward_m)
+        if self._rewind_to_anchor(rotation, (sigma_track / dist) ** 2):
+            return
         self._set_heading(track, (sigma_track / dist) ** 2)
         self._x[States.POSITION_M] = (
             z
@@ -980,10 +1011,60 @@ class Filter:
         self._reject_count = 0
         self._last_fused_fix_t_s = self._t_s
 
+    def _record(self, name: str, *args: Any) -> None:
+        """Keep an input for the rewind while the heading is unknown."""
+        if self._rewind is None or self._replaying:
+            return
+        calls = self._rewind[1]
+        calls.append((name, args))
+        if len(calls) > MAX_REWIND_CALLS:
+            self._rewind = None
+
+    def _state_copy(self) -> dict[str, Any]:
+        """Everything the filter holds but its tuning and the rewind itself."""
+        skip = ("config", "_priors", "_rewind")
+        keep = {k: v for k, v in self.__dict__.items() if k not in skip}
+        return copy.deepcopy(keep)
+
+    def _rewind_to_anchor(self, rotation: float, var_rad2: float) -> bool:
+        """Go back to the anchor fix with the heading the chord gave (the guessed frame
+        turned by ``rotation``) and take the inputs since again; False without a rewind."""
+        if self._rewind is None or self._replaying:
+            return False
+        saved, calls = self._rewind
+        self._rewind = None
+        self.__dict__.update(copy.deepcopy(saved))
+        anchor = self._anchor_m
+        track = (self._x[States.TRACK_RAD] + rotation) % (2.0 * math.pi)
+        self._set_heading(track, var_rad2)
+        if anchor is not None:
+            self._x[States.POSITION_M] = (
+                anchor
+                - self._x[States.RECEIVER_M]
+                - self.config.antenna_forward_m * np.array([math.sin(track), math.cos(track)])
+            )
+        self._finish()
+        self._replaying = True
+        try:
+            for name, args in calls:
+                if name == "predict":
+                    self.predict(*args[:3], gyro=args[3])
+                elif name == "fix":
+                    self.update_position(*args)
+                elif name == "speed":
+                    self.update_speed(*args)
+                elif name == "displace":
+                    self.displace(*args)
+        finally:
+            self._replaying = False
+        return True
+
     def _set_anchor(self, z: np.ndarray) -> None:
         """Start a two-fix heading estimate at fix ``z``."""
         self._anchor_m = z.copy()
         self._anchor_odo_m = np.zeros(2)
+        self._rewind = None
+        self._anchor_pending = True  # the rewind's state is taken once this fix is in
 
     def _after_fused_fix(self, z: np.ndarray) -> None:
         """Bookkeeping after a fused (or initialising) antenna fix ``z``."""
@@ -1068,6 +1149,7 @@ class Filter:
         compare with), or on invalid input;
         REJECTED outside ``course_gate_chi2``.
         """
+        self._record("speed", speed_mps)
         if not _finite(speed_mps) or speed_mps < 0.0 or speed_mps > MAX_SPEED_MPS:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
@@ -1095,6 +1177,8 @@ class Filter:
 
     def _set_heading(self, track_rad: float, var_rad2: float) -> None:
         """Set the heading with variance ``var_rad2``, uncorrelated with the rest."""
+        if not self._replaying:
+            self._rewind = None
         self._x[States.TRACK_RAD] = track_rad % (2.0 * math.pi)
         self._P[States.TRACK_RAD, :] = 0.0
         self._P[:, States.TRACK_RAD] = 0.0
@@ -1198,6 +1282,7 @@ class Filter:
         put, a towed one does not: the growth is capped; the re-initialisation after
         rejected fixes handles the rest).
         """
+        self._rewind = None
         x, P, initialised, heading_known = validate_snapshot(snap, self.config)
         if not _finite(off_s) or off_s < 0.0:
             off_s = 0.0
@@ -1245,6 +1330,7 @@ class Filter:
         """Wheel scale back to 1 and yaw-rate bias to 0 with their initial uncertainty (after a
         tyre change), and with ``yaw_scale`` the gyro's sensitivity error to 0 too (another
         sensor or car); their correlations with position and heading are dropped."""
+        self._rewind = None
         reset = [States.WHEEL_SCALE, States.YAW_BIAS_RAD_S]
         if yaw_scale:
             reset.append(States.YAW_SCALE_ERROR)
