@@ -1035,3 +1035,26 @@ def test_the_fixes_before_the_heading_count_once_two_fixes_give_it():
     bank = FilterBank(config())
     assert [f.config.heading_rewind for f in bank.members] == [False, True]
     assert not any(f.config.heading_rewind for f in bank.scorers)
+
+
+def test_late_fixes_before_the_heading_are_moved_on_when_the_filter_goes_back():
+    """Fixes 0.1 s late (each the antenna's position one step before, with ``lag_s``): the
+    filter cannot move them on before it knows its heading, and does when it goes back over
+    them with it, so that it ends where on-time fixes take it, not where the same fixes
+    taken as on time (2 m behind at 20 m/s) do."""
+
+    def end(late: bool, lag: bool) -> Filter:
+        drive = make_drive(8.0, 3, straight=True, speed_mps=20.0)
+        flt = Filter(config(gnss_order=2, heading_rewind=True))
+        for j in range(1, len(drive)):
+            flt.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+            k = j - 1 if late else j
+            flt.update_position(
+                drive.fix_e[k], drive.fix_n[k], GNSS_SIGMA_M, DT_S if late and lag else 0.0
+            )
+        return flt
+
+    on_time, moved_on, taken_as_on_time = end(False, False), end(True, True), end(True, False)
+    assert np.hypot(*(moved_on.x[:2] - on_time.x[:2])) < 0.3  # the fixes' own noise differs
+    assert abs(moved_on.track_deg - on_time.track_deg) < 0.5
+    assert np.hypot(*(taken_as_on_time.x[:2] - on_time.x[:2])) > 1.5

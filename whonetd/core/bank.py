@@ -148,17 +148,17 @@ class FilterBank:
             f.displace(ds_m)
 
     def update_position(
-        self, east_m: float, north_m: float, sigma_m: float | None = None
+        self, east_m: float, north_m: float, sigma_m: float | None = None, lag_s: float = 0.0
     ) -> UpdateResult:
         """:meth:`Filter.update_position` on every filter; once a second the twins score
         theirs by the fix's likelihood. The leader's result is returned."""
-        results = [f.update_position(east_m, north_m, sigma_m) for f in self.members]
+        results = [f.update_position(east_m, north_m, sigma_m, lag_s) for f in self.members]
         last, now = self._last_scored_t_s, self.members[0].t_s
         if last is None or now - last >= SCORE_INTERVAL_S - 1e-6:
             self._last_scored_t_s = now
             self._scoring = True
             self._flush_twins()
-            scored = [f.update_position(east_m, north_m, sigma_m) for f in self.scorers]
+            scored = [f.update_position(east_m, north_m, sigma_m, lag_s) for f in self.scorers]
             if all(r is UpdateResult.ACCEPTED for r in scored):
                 self.scores += [f.fix_log_likelihood or 0.0 for f in self.scorers]
                 self._elect()

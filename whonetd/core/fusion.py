@@ -738,7 +738,7 @@ class Filter:
     # --- GNSS position -------------------------------------------------------------------
 
     def update_position(
-        self, east_m: float, north_m: float, sigma_m: float | None = None
+        self, east_m: float, north_m: float, sigma_m: float | None = None, lag_s: float = 0.0
     ) -> UpdateResult:
         """Fuse one GNSS antenna position (m, tangent plane) with the receiver's claimed
         1-sigma per axis (m; None: ``gnss_sigma_m``), taken times ``gnss_sigma_factor`` as
@@ -751,10 +751,19 @@ class Filter:
         which case the position is re-initialised there (INITIALISED), or they are a step
         (:meth:`_absorb_step`); one inside it but beyond ``jump_chi2`` is split as it is
         fused (:meth:`_split`). Non-finite input and sigmas outside [0, 1000] m are IGNORED
-        (a sigma below 0.1 m is raised to 0.1 m).
+        (a sigma below 0.1 m is raised to 0.1 m). ``lag_s`` > 0: the fix is where the antenna
+        was that long before the filter's time (a receiver's epoch, late); once the heading
+        is known it is moved on with the filter's velocity, and so it is again when the
+        filter goes back over the fixes before the heading (``heading_rewind``).
         """
         self.fix_log_likelihood = None
-        self._record("fix", east_m, north_m, sigma_m)
+        self._record("fix", east_m, north_m, sigma_m, lag_s)
+        if self._heading_known and _finite(lag_s) and lag_s > 0.0:
+            # the fix is where the antenna was lag_s ago: move it on with the velocity
+            track = self._x[States.TRACK_RAD]
+            ahead = self.speed_mps * lag_s
+            east_m += ahead * math.sin(track)
+            north_m += ahead * math.cos(track)
         result = self._update_position(east_m, north_m, sigma_m)
         if self._anchor_pending:
             self._anchor_pending = False

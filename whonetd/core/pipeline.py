@@ -465,18 +465,15 @@ class Pipeline:
         east, north = self.frame.to_local(fix.lat, fix.lon)
         self._flush()
         self._coast_to(fix.t)
+        # The fix is where the antenna was at its epoch, ``lag`` before the filter's time:
+        # the filter moves it on with its velocity (innovation propagation), once it knows
+        # its heading (and again when it goes back over the fixes before the heading).
         lag = self.gnss_lag_s(fix)
         if lag > 0.0 and self.filter.heading_known:
-            # The fix is where the antenna was at its epoch; the filter is ``lag`` later.
-            # Move the measurement on with the filter's velocity (innovation propagation).
-            track = math.radians(self.filter.track_deg)
-            ahead = self.filter.speed_mps * lag
-            east += ahead * math.sin(track)
-            north += ahead * math.cos(track)
             self.counters.gnss_epoch_compensated += 1
         hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
         sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
-        result = self.filter.update_position(east, north, sigma)
+        result = self.filter.update_position(east, north, sigma, lag)
         fused = result in (UpdateResult.ACCEPTED, UpdateResult.INITIALISED)
         self.observer.on_gnss(fix, fused)
         if fused:
