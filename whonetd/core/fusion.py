@@ -879,11 +879,7 @@ class Filter:
         if self._rewind_to_anchor(rotation, (sigma_track / dist) ** 2):
             return
         self._set_heading(track, (sigma_track / dist) ** 2)
-        self._x[States.POSITION_M] = (
-            z
-            - self._x[States.RECEIVER_M]
-            - cfg.antenna_forward_m * np.array([math.sin(track), math.cos(track)])
-        )
+        self._put_axle_under(z)
         self._finish()
 
     def _is_step(self, sigma: float) -> bool:
@@ -1042,16 +1038,11 @@ class Filter:
             return False
         saved, calls = self._rewind
         self._rewind = None
-        self.__dict__.update(copy.deepcopy(saved))
+        self.__dict__.update(saved)  # a copy already, and not needed again
         anchor = self._anchor_m
-        track = (self._x[States.TRACK_RAD] + rotation) % (2.0 * math.pi)
-        self._set_heading(track, var_rad2)
+        self._set_heading(self._x[States.TRACK_RAD] + rotation, var_rad2)
         if anchor is not None:
-            self._x[States.POSITION_M] = (
-                anchor
-                - self._x[States.RECEIVER_M]
-                - self.config.antenna_forward_m * np.array([math.sin(track), math.cos(track)])
-            )
+            self._put_axle_under(anchor)
         self._finish()
         self._replaying = True
         try:
@@ -1067,6 +1058,16 @@ class Filter:
         finally:
             self._replaying = False
         return True
+
+    def _put_axle_under(self, z: np.ndarray) -> None:
+        """Place the rear axle where the antenna fix ``z``, less the receiver's slow error,
+        puts it along the current heading."""
+        track = self._x[States.TRACK_RAD]
+        self._x[States.POSITION_M] = (
+            z
+            - self._x[States.RECEIVER_M]
+            - self.config.antenna_forward_m * np.array([math.sin(track), math.cos(track)])
+        )
 
     def _set_anchor(self, z: np.ndarray) -> None:
         """Start a two-fix heading estimate at fix ``z``."""
