@@ -47,6 +47,25 @@ def test_honesty_compares_each_fix_with_its_own_eph() -> None:
     assert study.honesty(drive, plane, fixes)[1] == 1.0
 
 
+def test_the_floors_radius_is_its_covariance_carried_along_the_drive() -> None:
+    """The floor's fit on a straight run east at 10 m/s: 2 m per axis of start position alone
+    gives a radius of 2.4477 x 2 m everywhere; a heading sigma of 0.01 rad adds 0.01 rad times
+    the distance driven across the track."""
+    study = calibration_study()
+    t = np.arange(0.0, 10.0, 0.1) + 0.1
+    steps = np.stack([t, np.full(t.size, 1.0), np.zeros(t.size)], axis=1)
+    theta = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
+    position = study.FloorFit(theta, np.diag([4.0, 4.0, 0.0, 0.0, 0.0]), steps, None)
+    at = np.array([1.0, 5.0, 10.0])
+    pos, radius = position.rear_axle(at)
+    np.testing.assert_allclose(pos[0], 10.0 * at, atol=1e-9)
+    np.testing.assert_allclose(radius, study.EPH_95_FACTOR * 2.0, rtol=1e-6)
+    heading = study.FloorFit(theta, np.diag([4.0, 4.0, 1e-4, 0.0, 0.0]), steps, None)
+    _, radius = heading.rear_axle(at)
+    across = np.sqrt(4.0 + (0.01 * 10.0 * at) ** 2)
+    np.testing.assert_allclose(radius, study.EPH_95_FACTOR * across, rtol=1e-4)
+
+
 def test_one_drive_reports_errors_and_honesty(tmp_path: Path) -> None:
     study = calibration_study()
     report = study.run([1], ["positions"], tmp_path)
@@ -56,6 +75,9 @@ def test_one_drive_reports_errors_and_honesty(tmp_path: Path) -> None:
     # eph covers the error on this drive, and is not a bound of no use either
     assert run["beyond_eph"] <= 0.1
     assert 1.0 < run["eph_ratio"] < 50.0 and 1.0 < run["outage_eph_ratio"] < 50.0
+    # ... and so does the floor's fit by its own covariance, which is tighter than the filter
+    assert run["floor_beyond_eph"] <= 0.1
+    assert 1.0 < run["floor_eph_ratio"] < run["eph_ratio"]
     s = report["summary"]["positions"]
     assert s["eph_ratio_median"] == pytest.approx(run["eph_ratio"], abs=0.01)
     assert "fixes beyond their eph" in study.markdown(report["summary"])

@@ -19,6 +19,11 @@ seconds, then ignored for ``OUTAGE_S`` (``--outage`` windows). Per run:
   drive's fixes with a position, up to the outage's end (issue 8: at most 10 % of fixes
   farther from the truth than their ``eph``, median ``eph`` over median error below 4):
   that ratio, the share beyond, and the ratio over the outage's fixes alone;
+- ``floor_eph_ratio`` and ``floor_beyond_eph``: the same two for the floor's fit, at the
+  filter's fix times, with the 95 % radius of the fit's own covariance: what an ``eph``
+  honest by the receiver's true covariance scores on the drive. A slow receiver error is
+  one draw per drive, so even this radius leaves single drives beyond on most of their
+  fixes; the criterion "at most 10 % on every drive" is measured against it;
 - ``dr_late`` and ``dr_late_epoch``: the dead-reckoning error when each fix arrives
   50-150 ms after its epoch, as from gpsd or an NMEA receiver (Pipeline.feed_gnss), fused
   at its arrival (no receiver time) or at its own epoch (the receiver's UTC given).
@@ -57,7 +62,7 @@ from whonetd.config import load_config, packaged_config_path
 from whonetd.core import pipeline as pipeline_module
 from whonetd.core.bank import FilterBank
 from whonetd.core.fix import Fix
-from whonetd.core.fusion import FilterConfig, States
+from whonetd.core.fusion import EPH_95_FACTOR, FilterConfig, States
 from whonetd.core.odometry import Odometry
 from whonetd.core.pipeline import Outage
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
@@ -122,6 +127,8 @@ class Run:
     eph_ratio: float  # median eph / median error over the fixes with a position
     beyond_eph: float  # share of those fixes farther from the truth than their eph
     outage_eph_ratio: float  # median eph / median error over the outage's fixes
+    floor_eph_ratio: float  # eph_ratio of the floor's fit with its own 95 % radius
+    floor_beyond_eph: float  # beyond_eph of the floor's fit
     dr_late_m: float
     dr_late_epoch_m: float
     bias_error_deg_s: list[float]  # |estimate - the gyro's bias then| after each CONVERGENCE_S
@@ -362,9 +369,37 @@ def _dead_reckon(
     return np.stack([ei + ANTENNA_M * np.cos(hi), ni + ANTENNA_M * np.sin(hi), ei, ni])
 
 
-def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> np.ndarray:
-    """The batch GLS fit to ``gnss_s`` s of fixes: its rear-axle position at the end of the
-    outage (m, sim plane)."""
+@dataclass(frozen=True)
+class FloorFit:
+    """The batch GLS fit of :func:`floor_fit`: its parameters (e0, n0, heading0 CCW from
+    east, bias rad/s, scale), their covariance, and what it dead-reckons from."""
+
+    theta: np.ndarray
+    cov: np.ndarray
+    steps: np.ndarray
+    car: vehicle.Car | None
+
+    def _rear_axle(self, theta: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        return _dead_reckon(theta, self.steps, t_s, self.car)[2:]
+
+    def rear_axle(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fit's rear-axle positions (2, n) at ``t_s``, and their 95 % radius by the
+        fit's own covariance, as the filter's ``eph`` (largest eigenvalue of the 2x2)."""
+        pos = self._rear_axle(self.theta, t_s)
+        jac = np.empty((2, len(t_s), len(self.theta)))
+        for k in range(len(self.theta)):
+            d = np.zeros(len(self.theta))
+            d[k] = 1e-6 * max(1.0, abs(self.theta[k]))
+            jac[:, :, k] = (self._rear_axle(self.theta + d, t_s) - pos) / d[k]
+        a, b, c = (
+            np.einsum("tk,kl,tl->t", jac[i], self.cov, jac[j]) for i, j in ((0, 0), (0, 1), (1, 1))
+        )
+        largest = 0.5 * (a + c) + np.hypot(0.5 * (a - c), b)
+        return pos, EPH_95_FACTOR * np.sqrt(np.maximum(largest, 0.0))
+
+
+def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> FloorFit:
+    """The batch GLS fit to ``gnss_s`` s of fixes with the receiver's true covariance."""
     g = drive.gnss
     assert g is not None and g.error is not None
     t_end = GNSS_START_S + gnss_s
@@ -379,6 +414,7 @@ def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> np.nda
     # Start: position at the first fix, heading from the chord, no bias, unit scale.
     chord = z[:, -1] - z[:, 0]
     theta = np.array([z[0, 0], z[1, 0], math.atan2(chord[1], chord[0]), 0.0, 1.0])
+    normal = np.eye(5)  # the information of theta, from the last iteration's Jacobian
     for _ in range(8):
         r = z - _dead_reckon(theta, run, t_fix, car)[:2]
         jac = np.empty((2, len(t_fix), 5))
@@ -386,14 +422,25 @@ def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> np.nda
             d = np.zeros(5)
             d[k] = 1e-6 * max(1.0, abs(theta[k]))
             jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix, car)[:2] - (z - r)) / d[k]
-        normal = sum(jac[a].T @ w @ jac[a] for a in range(2))
-        rhs = sum(jac[a].T @ w @ r[a] for a in range(2))
+        normal = jac[0].T @ w @ jac[0] + jac[1].T @ w @ jac[1]
+        rhs = jac[0].T @ w @ r[0] + jac[1].T @ w @ r[1]
         step = np.linalg.solve(normal, rhs)
         theta = theta + step
         if np.max(np.abs(step)) < 1e-9:
             break
-    end = _dead_reckon(theta, run, np.array([t_end + OUTAGE_S - 0.1]), car)
-    return end[2:, 0]
+    return FloorFit(theta, np.linalg.inv(normal), run, car)
+
+
+def floor_honesty(fit: FloorFit, drive: Drive, t_s: np.ndarray) -> tuple[float, float]:
+    """(median radius / median error, share of times beyond the radius) of the floor's fit
+    at the filter's fix times ``t_s``: what an ``eph`` honest by the receiver's true
+    covariance gives on this drive."""
+    pos, radius = fit.rear_axle(t_s)
+    m = drive.motion
+    err = np.hypot(
+        pos[0] - np.interp(t_s, m.t_s, m.east_m), pos[1] - np.interp(t_s, m.t_s, m.north_m)
+    )
+    return float(np.median(radius) / np.median(err)), float(np.mean(err > radius))
 
 
 def study_run(
@@ -436,7 +483,9 @@ def study_run(
     slow = slow_error_at(drive, GNSS_START_S + gnss_s)
     # The floor.
     steps = odometry_steps(log, config)
-    floor_err = floor_fit(drive, steps, gnss_s) - true_at(drive, end_t - 0.1) - slow
+    fit = floor_fit(drive, steps, gnss_s)
+    floor_err = fit.rear_axle(np.array([end_t - 0.1]))[0][:, 0] - true_at(drive, end_t - 0.1) - slow
+    floor_eph_ratio, floor_beyond_eph = floor_honesty(fit, drive, np.array([f["t"] for f in fixes]))
     # The truth the calibration should reach: true distance over odometry distance over the
     # same time; the gyro's bias as set plus the Earth's rotation (the run's record).
     sel = (steps[:, 0] >= GNSS_START_S) & (steps[:, 0] < duration - 1.0)
@@ -473,6 +522,8 @@ def study_run(
         eph_ratio=round(eph_ratio, 3),
         beyond_eph=round(beyond_eph, 4),
         outage_eph_ratio=round(outage_eph_ratio, 3),
+        floor_eph_ratio=round(floor_eph_ratio, 3),
+        floor_beyond_eph=round(floor_beyond_eph, 4),
         dr_late_m=round(float(np.hypot(*late[False])), 3),
         dr_late_epoch_m=round(float(np.hypot(*late[True])), 3),
         bias_error_deg_s=[
@@ -519,6 +570,11 @@ def summary(runs: list[Run]) -> dict[str, dict[str, Any]]:
             "outage_eph_ratio_median": round(statistics.median(r.outage_eph_ratio for r in rs), 2),
             "beyond_eph_share": round(statistics.mean(r.beyond_eph for r in rs), 3),
             "beyond_eph_max": round(max(r.beyond_eph for r in rs), 3),
+            "beyond_eph_drives_over_10pct": sum(r.beyond_eph > 0.1 for r in rs),
+            "floor_eph_ratio_median": round(statistics.median(r.floor_eph_ratio for r in rs), 2),
+            "floor_beyond_eph_share": round(statistics.mean(r.floor_beyond_eph for r in rs), 3),
+            "floor_beyond_eph_max": round(max(r.floor_beyond_eph for r in rs), 3),
+            "floor_beyond_eph_drives_over_10pct": sum(r.floor_beyond_eph > 0.1 for r in rs),
             "bias_error_median_deg_s": [
                 round(statistics.median(r.bias_error_deg_s[i] for r in rs), 3)
                 for i in range(len(CONVERGENCE_S))
@@ -568,14 +624,19 @@ def markdown(summ: dict[str, dict[str, Any]]) -> str:
     lines += [
         "",
         "| variant | median eph / median error, per drive: median (max) | the outage's fixes "
-        "alone | fixes beyond their eph: all drives (worst drive) |",
-        "|---|---|---|---|",
+        "alone | fixes beyond their eph: all drives (worst drive) | drives over 10 % "
+        "| the floor's fit by its own 95 % radius: ratio, beyond (worst), drives over 10 % |",
+        "|---|---|---|---|---|---|",
     ]
     for name, s in summ.items():
         lines.append(
             f"| {name} | {s['eph_ratio_median']:.2f} ({s['eph_ratio_max']:.2f}) "
             f"| {s['outage_eph_ratio_median']:.2f} "
-            f"| {100 * s['beyond_eph_share']:.1f} % ({100 * s['beyond_eph_max']:.1f} %) |"
+            f"| {100 * s['beyond_eph_share']:.1f} % ({100 * s['beyond_eph_max']:.1f} %) "
+            f"| {s['beyond_eph_drives_over_10pct']} "
+            f"| {s['floor_eph_ratio_median']:.2f}, {100 * s['floor_beyond_eph_share']:.1f} % "
+            f"({100 * s['floor_beyond_eph_max']:.1f} %), "
+            f"{s['floor_beyond_eph_drives_over_10pct']} |"
         )
     head = " | ".join(f"{s:g} s" for s in CONVERGENCE_S)
     lines += [
