@@ -133,6 +133,20 @@ def test_a_consumer_receiver_gets_the_smooth_filter_and_a_narrower_eph_that_stil
     assert beyond == 0.0
 
 
+def test_a_rear_driven_van_runs_on_its_front_axle(tmp_path: Path) -> None:
+    """``car="van"``: the simulator's van, its config with the van's track and the
+    free-rolling front axle's odometry (as ``whonetd/data/van.toml``); the floor fits the
+    same odometry, so both end within metres of the truth."""
+    study = calibration_study()
+    report = study.run([1], ["speed_course"], tmp_path, car="van")
+    assert report["vehicle"] == "van"
+    config = (tmp_path / "speed_course-1.toml").read_text()
+    assert 'odometry_axle = "front"' in config and "track_width_m = 1.74" in config
+    (run,) = report["runs"]
+    assert 0.0 < run["dr_m"] < 10.0 and 0.0 < run["floor_dr_m"] < 10.0
+    assert run["beyond_eph"] <= 0.1
+
+
 def test_a_shorter_gnss_window_moves_the_outage_and_widens_eph(tmp_path: Path) -> None:
     """``gnss_s``: 5 s of GNSS instead of 20 on the same drive. The command line's fixes
     stop using GNSS 5 s after the first one (dead reckoning, status 5, from there to the

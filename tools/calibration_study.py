@@ -72,7 +72,6 @@ from whonetd.shell.loaders import load_decoder
 from whonetd.shell.replay import LogFrames
 from whonetd.sim import Drive, simulate, vehicle, write_drive
 from whonetd.sim import sensors as sim_sensors
-from whonetd.sim.vehicle import NOMINAL_RADIUS_M
 
 SCENARIO = "motorway"
 GNSS_START_S = 20.0  # s of driving before the first fix is used
@@ -137,8 +136,12 @@ class Run:
     scale_sigma_pct: list[float]
 
 
-def config_text(dbc: Path, radius_m: float, course: bool) -> str:
-    """A config for the reference layout with this wheel radius, speed/course mapped or not."""
+def config_text(
+    dbc: Path, radius_m: float, course: bool, car: vehicle.Car = vehicle.HATCHBACK
+) -> str:
+    """A config for the reference layout with this wheel radius, speed/course mapped or not,
+    for ``car``'s track (and odometry from its free-rolling front axle if it is rear-driven,
+    as ``whonetd/data/van.toml``)."""
     lines = [
         "[can]",
         f'dbc = ["{dbc}"]',
@@ -155,8 +158,12 @@ def config_text(dbc: Path, radius_m: float, course: bool) -> str:
     lines += [
         "[vehicle]",
         f"wheel_radius_m = {radius_m!r}",
-        "track_width_m = 1.47",
+        f"track_width_m = {car.track_m!r}",
         f"antenna_forward_m = {ANTENNA_M}",
+    ]
+    if car.drive == "rear":
+        lines += ['odometry_axle = "front"', f"wheelbase_m = {car.wheelbase_m!r}"]
+    lines += [
         "[model]",
         'path = "none"',
     ]
@@ -332,7 +339,8 @@ def odometry_steps(log: Path, config: Path) -> np.ndarray:
     """(t from the first frame, ds m, dpsi rad) of every odometry step the pipeline sees."""
     cfg = load_config(config)
     decoder = load_decoder(cfg)
-    odo = Odometry(cfg.vehicle.wheel_radius_m, cfg.vehicle.track_width_m)
+    veh = cfg.vehicle
+    odo = Odometry(veh.wheel_radius_m, veh.track_width_m, veh.odometry_axle, veh.wheelbase_m)
     rows = []
     t0: float | None = None
     for msg in LogFrames(log):
@@ -451,10 +459,12 @@ def study_run(
     *,
     sideslip: bool = True,
     gnss_s: float = GNSS_S,
+    car: str = "hatchback",
 ) -> Run:
     """Simulate, replay, fit and score one drive of one variant with ``gnss_s`` s of GNSS
     before the outage; ``sideslip`` False keeps the rear axle on its nose in corners (the
-    simulator's ``sideslip``). Up to 20 s of GNSS, a seed's drive is the same drive."""
+    simulator's ``sideslip``); ``car`` the simulator's vehicle. Up to 20 s of GNSS, a seed's
+    drive is the same drive."""
     spec = VARIANTS[variant]
     rng = np.random.default_rng([seed, list(VARIANTS).index(variant)])
     bias = float(rng.uniform(-MAX_BIAS_DEG_S, MAX_BIAS_DEG_S))
@@ -467,11 +477,14 @@ def study_run(
         yaw_bias_deg_s=bias,
         gnss_receiver=spec.receiver,
         sideslip=sideslip,
+        vehicle=car,
     )
     stem = out / f"{variant}-{seed}"
     log, _ = write_drive(drive, stem.with_suffix(".asc"))
     config = stem.with_suffix(".toml")
-    config.write_text(config_text(dbc, NOMINAL_RADIUS_M * (1.0 + scale_err), spec.course))
+    preset = vehicle.CARS[car]
+    radius = preset.nominal_radius_m * (1.0 + scale_err)
+    config.write_text(config_text(dbc, radius, spec.course, preset))
     end_t = GNSS_START_S + gnss_s + OUTAGE_S
     # End to end through the command line.
     fixes = end_to_end(log, config, stem.with_suffix(".jsonl"), gnss_s)
@@ -684,6 +697,7 @@ def run(
     *,
     sideslip: bool = True,
     gnss_s: float = GNSS_S,
+    car: str = "hatchback",
 ) -> dict[str, Any]:
     """Every variant and seed; the JSON-able report."""
     out.mkdir(parents=True, exist_ok=True)
@@ -691,7 +705,7 @@ def run(
     runs = []
     jobs = [(v, s) for v in variants for s in seeds]
     for variant, seed in tqdm(jobs, desc="drives", unit="drive"):
-        runs.append(study_run(variant, seed, out, dbc, sideslip=sideslip, gnss_s=gnss_s))
+        runs.append(study_run(variant, seed, out, dbc, sideslip=sideslip, gnss_s=gnss_s, car=car))
     summ = summary(runs)
     checks = {}
     for name in summ:
@@ -710,6 +724,7 @@ def run(
         "convergence_s": list(CONVERGENCE_S),
         "seeds": list(seeds),
         "sideslip": sideslip,
+        "vehicle": car,
         "summary": summ,
         "checks": checks,
         "runs": [asdict(r) for r in runs],
@@ -727,6 +742,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--variant", action="append", choices=list(VARIANTS))
     parser.add_argument(
         "--no-sideslip", action="store_true", help="the rear axle does not slide in corners"
+    )
+    parser.add_argument(
+        "--vehicle",
+        choices=list(vehicle.CARS),
+        default="hatchback",
+        help="the simulator's car (a rear-driven one runs on its front axle's odometry)",
     )
     parser.add_argument(
         "--filter",
@@ -765,6 +786,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.out,
             sideslip=not args.no_sideslip,
             gnss_s=args.gnss_s,
+            car=args.vehicle,
         )
     report["filter_overrides"] = overrides
     report["receiver_orders"] = orders
