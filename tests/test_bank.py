@@ -14,7 +14,16 @@ import math
 
 import numpy as np
 import pytest
-from test_fusion import ANTENNA_M, DT_S, TRUE_SCALE, Drive, config, make_drive, run
+from test_fusion import (
+    ANTENNA_M,
+    DT_S,
+    GNSS_SIGMA_M,
+    TRUE_SCALE,
+    Drive,
+    config,
+    make_drive,
+    run,
+)
 
 from whonetd.core.bank import FilterBank
 from whonetd.core.fusion import Filter, UpdateResult
@@ -159,3 +168,22 @@ def test_both_receiver_orders_calibrate_a_constant_scale_without_bias():
         errors.append([f.wheel_scale / TRUE_SCALE - 1.0 for f in bank.members])
     e = np.array(errors)
     assert np.abs(e).max() < 1e-3 and np.abs(e.mean(axis=0)).max() < 3e-4
+
+
+def test_a_1hz_receiver_has_every_fix_scored_and_a_10hz_one_a_fix_a_second():
+    """Fixes once a second that land either side of a 0.1 s odometry step (0.9 and 1.1 s
+    apart, as a 1 Hz receiver's against the wheel frames) are each scored: waiting for a full
+    second after the last scored fix skipped every one that came early. A 10 Hz receiver's
+    are scored once a second, the first at least a second after the last, as before."""
+    drive = make_drive(40.0, 31)
+    slow = FilterBank(config())
+    fed = 0
+    for j in range(len(drive)):
+        slow.predict(drive.ds[j], drive.dpsi[j], DT_S, gyro=True)
+        if j % 20 in (0, 9):  # fixes at 0.1, 1.0, 2.1, 3.0, ... s
+            slow.update_position(drive.fix_e[j], drive.fix_n[j], GNSS_SIGMA_M)
+            fed += 1
+    assert fed >= 39 and slow.scored_fixes == fed
+    fast = FilterBank(config())
+    run(fast, drive, course=False)
+    assert 39 <= fast.scored_fixes <= 40

@@ -53,6 +53,18 @@ SWITCH_LOG_ODDS: Final = math.log(100.0)  # another filter leads once 100 times 
 SCORE_INTERVAL_S: Final = 1.0  # s between the fixes the scoring twins are fed
 
 
+def _score_slack(now_s: float, prev_fix_s: float | None) -> float:
+    """How much sooner than ``SCORE_INTERVAL_S`` after the last scored fix the one at
+    ``now_s`` may be scored, given the fix before it at ``prev_fix_s``: half the fix period
+    for a receiver that reports about once a second, where a fix that lands a step of the
+    odometry early would otherwise wait a whole second (at 1 Hz a third of the fixes went
+    unscored); none for faster ones, whose next fix is at most one short period later."""
+    if prev_fix_s is None:
+        return 0.0
+    period = min(max(now_s - prev_fix_s, 0.0), SCORE_INTERVAL_S)
+    return 0.5 * period if period > 0.5 * SCORE_INTERVAL_S else 0.0
+
+
 def _receiver_model(config: FilterConfig, order: int) -> FilterConfig:
     """``config`` for the bank's filter of receiver-error ``order``: the smooth one goes back
     over the fixes before the heading once it has it, the rough one does not."""
@@ -97,6 +109,8 @@ class FilterBank:
         self.lead = 0
         self.switches = 0  # count of changes of the leading filter
         self._last_scored_t_s: float | None = None
+        self._last_fix_t_s: float | None = None  # the filters' time at the last fix
+        self.scored_fixes = 0  # count of fixes the twins were fed
         self._scoring = False  # the twins take the course and speed of the fix they scored
         self._pending: list[float] = [0.0, 0.0, 0.0]  # the twins' odometry: ds, dpsi, dt
         self._pending_gyro = True
@@ -154,7 +168,9 @@ class FilterBank:
         theirs by the fix's likelihood. The leader's result is returned."""
         results = [f.update_position(east_m, north_m, sigma_m, lag_s) for f in self.members]
         last, now = self._last_scored_t_s, self.members[0].t_s
-        if last is None or now - last >= SCORE_INTERVAL_S - 1e-6:
+        prev, self._last_fix_t_s = self._last_fix_t_s, now
+        if last is None or now - last >= SCORE_INTERVAL_S - _score_slack(now, prev) - 1e-6:
+            self.scored_fixes += 1
             self._last_scored_t_s = now
             self._scoring = True
             self._flush_twins()
@@ -193,6 +209,7 @@ class FilterBank:
         self._pending = [0.0, 0.0, 0.0]
         self._scoring = False
         self._last_scored_t_s = None
+        self._last_fix_t_s = None
         self.scores[:] = 0.0
         self.lead = 0
 
