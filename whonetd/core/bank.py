@@ -10,20 +10,21 @@ track of the fixes less than it could: after 20 s of GNSS its heading and yaw-ra
 sigmas are several times their errors, and so is ``eph`` after an outage. One that takes it
 to be second order (smooth) is over-confident on the rough one and gates out its fixes.
 
-The bank runs both on the same inputs. A twin of each, fed one fix a second (position,
-course and speed, with the odometry in between as one step), scores it by the
-log-likelihood of that fix under its prediction, counted only when every twin fused it: an
-outlier (a multipath jump), or a twin still rejecting fixes that another has already
-re-initialised on, says nothing of how smooth the receiver is (and a likelihood capped at
-the gate would favour the filter that claims the smaller covariance). One second is where
-the two models differ most (a first-order error moves by ``sigma sqrt(2 / tau)`` in a second, a
-second-order one hardly at all), while at 10 Hz both overstate a fix's white noise alike
-and the likelihood would tell nothing. Scores fade over ``forget_s`` (receivers change with
-the sky), and the filter ahead by more than ``switch_log_odds`` leads: its state is the one
-published. The first-order filter, the safe one, leads until the fixes show otherwise; it
-also takes the receiver to be further off than its HDOP claims (``ROUGH_SIGMA_FACTOR``).
-The second-order filter, once two fixes give it the heading, goes back over the fixes before
-it (``heading_rewind``); the twins do not, so that going back scores neither model better.
+The bank runs both on the same inputs. A twin of each, fed one fix a second (every fix of a
+1 Hz receiver; position, course and speed, with the odometry in between as one step), scores
+it by the log-likelihood of that fix under its prediction, counted only when every twin
+fused it: an outlier (a multipath jump), or a twin still rejecting fixes that another has
+already re-initialised on, says nothing of how smooth the receiver is (and a likelihood
+capped at the gate would favour the filter that claims the smaller covariance). One second
+is where the two models differ most (a first-order error moves by ``sigma sqrt(2 / tau)`` in
+a second, a second-order one hardly at all), while at 10 Hz both overstate a fix's white
+noise alike and the likelihood would tell nothing. Scores fade over ``forget_s`` (receivers
+change with the sky), and the filter ahead by more than ``switch_log_odds`` leads: its state
+is the one published. The first-order filter, the safe one, leads until the fixes show
+otherwise; it also takes the receiver to be further off than its HDOP claims
+(``ROUGH_SIGMA_FACTOR``). The second-order filter, once two fixes give it the heading, goes
+back over the fixes before it (``heading_rewind``); the twins do not, so that going back
+scores neither model better.
 
 Pure like the filter: no I/O, no clock. The bank has the filter's interface, so the
 pipeline does not know which it drives.
