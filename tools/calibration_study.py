@@ -48,7 +48,7 @@ import json
 import math
 import statistics
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -182,8 +182,9 @@ def to_plane(drive: Drive) -> Transformer:
     return Transformer.from_crs("EPSG:4326", proj, always_xy=True)
 
 
-def true_at(drive: Drive, t: float) -> np.ndarray:
-    """True rear-axle position (m, sim plane) at ``t`` s from the first frame."""
+def true_at(drive: Drive, t: float | np.ndarray) -> np.ndarray:
+    """True rear-axle position (m, sim plane; (2, n) for n times) at ``t`` s from the first
+    frame."""
     m = drive.motion
     return np.array([np.interp(t, m.t_s, m.east_m), np.interp(t, m.t_s, m.north_m)])
 
@@ -219,8 +220,7 @@ def honesty(
     outage's fixes alone) of the fixes against the truth; ``plane`` is :func:`to_plane`'s."""
     east, north = plane.transform([f["lon"] for f in fixes], [f["lat"] for f in fixes])
     t = np.array([f["t"] for f in fixes])
-    m = drive.motion
-    err = np.hypot(east - np.interp(t, m.t_s, m.east_m), north - np.interp(t, m.t_s, m.north_m))
+    err = np.hypot(*(np.array([east, north]) - true_at(drive, t)))
     eph = np.array([f["eph"] for f in fixes])
     out = t >= GNSS_START_S + gnss_s
     return (
@@ -377,6 +377,19 @@ def _dead_reckon(
     return np.stack([ei + ANTENNA_M * np.cos(hi), ni + ANTENNA_M * np.sin(hi), ei, ni])
 
 
+def _jacobian(
+    f: Callable[[np.ndarray], np.ndarray], theta: np.ndarray, at: np.ndarray
+) -> np.ndarray:
+    """Forward differences of ``f`` (theta -> (2, n)), whose value at ``theta`` is ``at``:
+    (2, n, len(theta)), each parameter moved by 1e-6 of itself (at least 1e-6)."""
+    jac = np.empty((*at.shape, len(theta)))
+    for k in range(len(theta)):
+        d = np.zeros(len(theta))
+        d[k] = 1e-6 * max(1.0, abs(theta[k]))
+        jac[..., k] = (f(theta + d) - at) / d[k]
+    return jac
+
+
 @dataclass(frozen=True)
 class FloorFit:
     """The batch GLS fit of :func:`floor_fit`: its parameters (e0, n0, heading0 CCW from
@@ -394,11 +407,7 @@ class FloorFit:
         """The fit's rear-axle positions (2, n) at ``t_s``, and their 95 % radius by the
         fit's own covariance, as the filter's ``eph`` (largest eigenvalue of the 2x2)."""
         pos = self._rear_axle(self.theta, t_s)
-        jac = np.empty((2, len(t_s), len(self.theta)))
-        for k in range(len(self.theta)):
-            d = np.zeros(len(self.theta))
-            d[k] = 1e-6 * max(1.0, abs(self.theta[k]))
-            jac[:, :, k] = (self._rear_axle(self.theta + d, t_s) - pos) / d[k]
+        jac = _jacobian(lambda theta: self._rear_axle(theta, t_s), self.theta, pos)
         a, b, c = (
             np.einsum("tk,kl,tl->t", jac[i], self.cov, jac[j]) for i, j in ((0, 0), (0, 1), (1, 1))
         )
@@ -424,12 +433,9 @@ def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> FloorF
     theta = np.array([z[0, 0], z[1, 0], math.atan2(chord[1], chord[0]), 0.0, 1.0])
     normal = np.eye(5)  # the information of theta, from the last iteration's Jacobian
     for _ in range(8):
-        r = z - _dead_reckon(theta, run, t_fix, car)[:2]
-        jac = np.empty((2, len(t_fix), 5))
-        for k in range(5):
-            d = np.zeros(5)
-            d[k] = 1e-6 * max(1.0, abs(theta[k]))
-            jac[:, :, k] = (_dead_reckon(theta + d, run, t_fix, car)[:2] - (z - r)) / d[k]
+        fixes = _dead_reckon(theta, run, t_fix, car)[:2]
+        r = z - fixes
+        jac = _jacobian(lambda th: _dead_reckon(th, run, t_fix, car)[:2], theta, fixes)
         normal = jac[0].T @ w @ jac[0] + jac[1].T @ w @ jac[1]
         rhs = jac[0].T @ w @ r[0] + jac[1].T @ w @ r[1]
         step = np.linalg.solve(normal, rhs)
@@ -444,10 +450,7 @@ def floor_honesty(fit: FloorFit, drive: Drive, t_s: np.ndarray) -> tuple[float, 
     at the filter's fix times ``t_s``: what an ``eph`` honest by the receiver's true
     covariance gives on this drive."""
     pos, radius = fit.rear_axle(t_s)
-    m = drive.motion
-    err = np.hypot(
-        pos[0] - np.interp(t_s, m.t_s, m.east_m), pos[1] - np.interp(t_s, m.t_s, m.north_m)
-    )
+    err = np.hypot(*(pos - true_at(drive, t_s)))
     return float(np.median(radius) / np.median(err)), float(np.mean(err > radius))
 
 
