@@ -42,6 +42,7 @@ from __future__ import annotations
 import copy
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -229,6 +230,8 @@ def calibration_priors(cfg: FilterConfig) -> dict[int, tuple[float, float]]:
 
 
 _EYE: Final = np.eye(N_STATES)  # read only: the Kalman update's identity, copied for F
+#: one input kept for the rewind: the public method called, its arguments and keywords
+_Call = tuple[Callable[..., object], tuple[Any, ...], dict[str, Any]]
 _SUM: Final = np.add.reduce  # ndarray.sum without its Python wrapper
 _MIN: Final = np.minimum.reduce  # ndarray.min likewise
 # read only: d(fix)/d(state) without the lever arm (rear axle plus the receiver's slow error)
@@ -344,7 +347,7 @@ class Filter:
         # The state at the anchor fix and the inputs since, while the heading is unknown:
         # once two fixes give it, the filter goes back to the anchor with it and takes those
         # inputs again, so that the fixes before the heading count in full.
-        self._rewind: tuple[dict[str, Any], list[tuple[str, tuple[Any, ...]]]] | None = None
+        self._rewind: tuple[dict[str, Any], list[_Call]] | None = None
         self._replaying = False
         self._anchor_pending = False
 
@@ -470,7 +473,7 @@ class Filter:
         not turning: the heading is held and the reading is fused as a measurement of the
         bias (a zero angular-rate update), unless uncalibrated.
         """
-        self._record("predict", ds_m, dpsi_rad, dt_s, gyro)
+        self._record(self.predict, ds_m, dpsi_rad, dt_s, gyro=gyro)
         if (
             not _finite(ds_m, dpsi_rad, dt_s)
             or dt_s < 0.0
@@ -599,7 +602,7 @@ class Filter:
     def displace(self, ds_m: float) -> None:
         """Add a displacement along the current heading, before the wheel scale (WhONet's
         correction of the last second's physics distance, m, signed); invalid input counted."""
-        self._record("displace", ds_m)
+        self._record(self.displace, ds_m)
         if not _finite(ds_m) or abs(ds_m) > MAX_CORRECTION_M:
             self.ignored_inputs += 1
             return
@@ -757,7 +760,7 @@ class Filter:
         filter goes back over the fixes before the heading (``heading_rewind``).
         """
         self.fix_log_likelihood = None
-        self._record("fix", east_m, north_m, sigma_m, lag_s)
+        self._record(self.update_position, east_m, north_m, sigma_m, lag_s)
         if self._heading_known and _finite(lag_s) and lag_s > 0.0:
             # the fix is where the antenna was lag_s ago: move it on with the velocity
             track = self._x[States.TRACK_RAD]
@@ -1016,12 +1019,13 @@ class Filter:
         self._reject_count = 0
         self._last_fused_fix_t_s = self._t_s
 
-    def _record(self, name: str, *args: Any) -> None:
-        """Keep an input for the rewind while the heading is unknown."""
+    def _record(self, method: Callable[..., object], *args: Any, **kwargs: Any) -> None:
+        """Keep an input (the public ``method`` called, and its arguments) for the rewind
+        while the heading is unknown."""
         if self._rewind is None or self._replaying:
             return
         calls = self._rewind[1]
-        calls.append((name, args))
+        calls.append((method, args, kwargs))
         if len(calls) > MAX_REWIND_CALLS:
             self._rewind = None
 
@@ -1046,15 +1050,8 @@ class Filter:
         self._finish()
         self._replaying = True
         try:
-            for name, args in calls:
-                if name == "predict":
-                    self.predict(*args[:3], gyro=args[3])
-                elif name == "fix":
-                    self.update_position(*args)
-                elif name == "speed":
-                    self.update_speed(*args)
-                elif name == "displace":
-                    self.displace(*args)
+            for method, args, kwargs in calls:
+                method(*args, **kwargs)
         finally:
             self._replaying = False
         return True
@@ -1159,7 +1156,7 @@ class Filter:
         compare with), or on invalid input;
         REJECTED outside ``course_gate_chi2``.
         """
-        self._record("speed", speed_mps)
+        self._record(self.update_speed, speed_mps)
         if not _finite(speed_mps) or speed_mps < 0.0 or speed_mps > MAX_SPEED_MPS:
             self.ignored_inputs += 1
             return UpdateResult.IGNORED
