@@ -200,6 +200,8 @@ class Receiver:
     flicker_sigma_m: float = 0.0
 
 
+CONSUMER: Final = Receiver(0.1, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06)
+
 URBAN: Final = Receiver(
     0.2,
     (2.0, 3.0),
@@ -215,11 +217,11 @@ RECEIVERS: Final = {
     # A consumer (u-blox class) receiver as measured on a real car: 1-3 m absolute error
     # (horizontal, i.e. 0.7-2.1 m per axis) wandering over minutes, while position
     # differences are off by about 0.22 m over 1 s, 0.31 m over 5 s, 0.40 m over 20 s.
-    "consumer": Receiver(0.1, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
-    "consumer_5hz": Receiver(0.2, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
+    "consumer": CONSUMER,
+    "consumer_5hz": dataclasses.replace(CONSUMER, period_s=0.2),
     # ... at 1 Hz, as many receivers (and gpsd's default) report: the same error process,
     # a tenth of the fixes.
-    "consumer_1hz": Receiver(1.0, (0.7, 2.1), 120.0, 2, 0.155, 2.0, 0.06),
+    "consumer_1hz": dataclasses.replace(CONSUMER, period_s=1.0),
     # A harsh urban receiver: first-order Gauss-Markov of 2-3 m, tau 60 s, 0.3 m white,
     # and multipath offsets of 4 m that come and go every 15 s on average, 5 Hz.
     "urban": URBAN,
