@@ -156,11 +156,18 @@ def test_front_axle_odometry_needs_a_wheelbase(tmp_path: Path) -> None:
         load_config(write_config(tmp_path / "c.toml", base.replace('"front"', '"middle"')))
 
 
-def test_the_packaged_van_config_loads() -> None:
+@pytest.mark.parametrize(("name", "axle"), [("van", "front"), ("suv", "rear")])
+def test_the_packaged_configs_of_the_simulators_cars_match_their_presets(name, axle) -> None:
+    """``van.toml`` and ``suv.toml`` give the simulator's car its radius and track; the van's
+    odometry is on its free-rolling front axle, the SUV (no free axle) keeps the rear."""
     from whonetd.config import packaged_config_path
+    from whonetd.sim.vehicle import CARS
 
-    config = load_config(packaged_config_path().with_name("van.toml"))
-    assert config.vehicle.odometry_axle == "front" and config.vehicle.wheel_radius_m == 0.345
+    config = load_config(packaged_config_path().with_name(f"{name}.toml"))
+    car = CARS[name]
+    assert config.vehicle.odometry_axle == axle
+    assert config.vehicle.wheel_radius_m == car.nominal_radius_m
+    assert config.vehicle.track_width_m == car.track_m
     assert config.model is None
 
 

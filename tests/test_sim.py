@@ -464,6 +464,22 @@ def test_the_driven_axle_slips_under_traction_and_the_free_one_does_not(name, dr
     assert abs(np.median(m.slip[free][pulling])) < 0.001  # surface texture only
 
 
+def test_the_suv_has_no_free_axle_and_each_slips_less_than_a_two_wheel_drive_one():
+    """All-wheel drive: under traction every wheel reads fast, by less than the one driven
+    axle of the same drive in the hatchback, which carries all the force."""
+    from whonetd.sim.drive import simulate
+
+    suv = simulate("acceleration_changes", 90.0, 3, vehicle="suv", sensor_noise=False)
+    car = simulate("acceleration_changes", 90.0, 3, sensor_noise=False)
+    assert suv.info["drive"] == "all"
+    m = suv.motion
+    pulling = (m.a_x_mps2 > 0.8) & (m.v_mps > 3.0)
+    assert pulling.sum() > 100
+    slips = [float(np.median(m.slip[i][pulling])) for i in range(4)]
+    assert min(slips) > 0.003
+    assert max(slips) < float(np.median(car.motion.slip[0][pulling]))
+
+
 def test_all_wheel_drive_shares_traction_like_the_weight():
     from whonetd.sim.vehicle import HATCHBACK, longitudinal_forces_n
 

@@ -141,7 +141,8 @@ def config_text(
 ) -> str:
     """A config for the reference layout with this wheel radius, speed/course mapped or not,
     for ``car``'s track (and odometry from its free-rolling front axle if it is rear-driven,
-    as ``whonetd/data/van.toml``)."""
+    as ``whonetd/data/van.toml``; an all-wheel-drive car keeps the rear axle, as
+    ``whonetd/data/suv.toml``)."""
     lines = [
         "[can]",
         f'dbc = ["{dbc}"]',

@@ -25,9 +25,9 @@ def _parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(
         prog="whonet-sim",
-        description="Synthetic drives of a car (a front-wheel-drive hatchback or a "
-        "rear-wheel-drive van) as .asc CAN logs in the reference layout, with a ground-truth "
-        "CSV beside each log.",
+        description="Synthetic drives of a car (a front-wheel-drive hatchback, a "
+        "rear-wheel-drive van or an all-wheel-drive SUV) as .asc CAN logs in the reference "
+        "layout, with a ground-truth CSV beside each log.",
     )
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--list", action="store_true", help="print the scenario names, one a line")
@@ -48,7 +48,8 @@ def _parser() -> argparse.ArgumentParser:
         choices=sorted(CARS),
         default="hatchback",
         help="the car, for one drive or a whole corpus (a corpus is one car): hatchback "
-        "(front-wheel drive, default) or van (rear-wheel drive, loaded)",
+        "(front-wheel drive, default), van (rear-wheel drive, loaded) or suv (all-wheel "
+        "drive)",
     )
     p.add_argument(
         "--receiver",

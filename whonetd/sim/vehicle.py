@@ -17,7 +17,8 @@ Ford-Fiesta-like front-wheel-drive hatchback (mk7: 1.0 EcoBoost, 195/50 R16): ma
 driver 1250 kg, wheelbase 2.49 m, track 1.47 m, 60 % of the weight on the front axle,
 centre of gravity 0.53 m high, drag area Cd A = 0.70 m^2, rolling resistance 0.011; and
 ``van``, a Ford-Transit-like rear-wheel-drive panel van (2.0 EcoBlue, 215/65 R16C, see
-:data:`VAN`). The driven axle (:attr:`Car.drive`: front, rear or all) carries the traction
+:data:`VAN`); and ``suv``, a Subaru-Forester-like all-wheel-drive SUV (225/60 R17, see
+:data:`SUV`). The driven axle (:attr:`Car.drive`: front, rear or all) carries the traction
 force, so its wheels slip under traction and read fast (:func:`longitudinal_forces_n`).
 """
 
@@ -124,7 +125,42 @@ more softly than a car's, so its rear axle slides out a little further (0.6 deg 
 :func:`rear_slip_angle_rad`).
 """
 
-CARS: Final = {car.name: car for car in (HATCHBACK, VAN)}
+SUV: Final = Car(
+    name="suv",
+    mass_kg=1650.0,
+    wheelbase_m=2.67,
+    track_m=1.57,
+    front_weight=0.58,
+    cg_height_m=0.65,
+    drag_area_m2=0.86,
+    roll_resist=0.011,
+    brake_front=0.65,
+    engine_brake_mps2=0.5,
+    drive="all",
+    nominal_radius_m=0.345,
+    placard_bar=2.4,
+    nominal_load_n=5500.0,
+    vertical_stiffness_n_m=260e3,
+    payload_kg=(0.0, 400.0),
+    teeth=48,
+    dropout_speed_mps=(0.5, 1.0),
+    rear_slip_deg_per_mps2=0.55,
+)
+"""A Subaru-Forester-like all-wheel-drive SUV (SK, 2.0i, 225/60 R17).
+
+Kerb weight with driver 1650 kg, payload 0-400 kg per drive (passengers and luggage),
+wheelbase 2.67 m, track 1.57 m, 58 % on the front axle, centre of gravity 0.65 m high,
+Cd 0.33 x 2.6 m^2 = 0.86 m^2, 225/60 R17 tyres (load index 99: 775 kg; nominal load 5.5 kN,
+vertical stiffness 260 kN/m, effective radius 0.345 m of a free 0.351 m) at 2.4 bar. All
+four wheels are driven, traction split like the static weight (:func:`longitudinal_forces_n`),
+so no axle rolls free: every wheel reads fast under traction, each by about half what a
+two-wheel-drive car's driven wheels do, and the odometry cannot take a free axle as its
+reference. Its taller, softer tyres slide out a little more than the hatchback's in corners
+(0.55 deg per m/s^2, between the car's and the van's). The car for generalisation checks
+of what a two-wheel-drive corpus never shows.
+"""
+
+CARS: Final = {car.name: car for car in (HATCHBACK, VAN, SUV)}
 
 PRESSURE_CLASSES: Final = {"A": 2.6, "B": 2.4, "C": 2.2, "D": 2.0, "E": 1.8}
 """Cold inflation pressure (bar) of each of the paper's tyre-pressure classes.
