@@ -270,6 +270,23 @@ def test_wheel_readings_drop_to_zero_below_walking_pace(db, tmp_path):
     assert np.all(np.abs(np.round(rl * 100) - rl * 100) < 1e-6)  # 0.01 rad/s resolution
 
 
+def test_a_coarse_gyro_sends_whole_steps_of_its_resolution(db, tmp_path):
+    """``yaw_lsb_deg_s``: the yaw rate on the bus is rounded to the ECU's resolution (then to
+    the reference layout's 0.0001 rad/s), and still averages to the bias over a straight."""
+    drive = simulate("motorway", 60.0, seed=6, yaw_bias_deg_s=0.4, yaw_lsb_deg_s=0.244)
+    assert drive.info["yaw_lsb_deg_s"] == 0.244
+    log, _ = write_drive(drive, tmp_path / "q.asc")
+    t, sig = _read(log, db)["YAW_RATE"]
+    steps = np.degrees(sig["YAW_RATE"]) / 0.244
+    assert np.max(np.abs(steps - np.round(steps))) < 0.03  # whole steps, to the layout's LSB
+    assert len(np.unique(np.round(steps))) >= 3
+    true_r = np.interp(t, drive.motion.t_s, drive.motion.yaw_rate_rad_s)
+    err = np.degrees(sig["YAW_RATE"] - true_r * (1 + drive.params.yaw_scale_error))
+    assert err.mean() == pytest.approx(0.4 + drive.info["yaw_earth_rate_deg_s"], abs=0.1)
+    fine = simulate("motorway", 60.0, seed=6, yaw_bias_deg_s=0.4)
+    assert "yaw_lsb_deg_s" not in fine.info
+
+
 def test_yaw_rate_bias_and_gnss_error(db, tmp_path):
     drive = simulate("motorway", 120.0, seed=6, yaw_bias_deg_s=0.4)
     log, csv_path = write_drive(drive, tmp_path / "y.asc")

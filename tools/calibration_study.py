@@ -464,11 +464,13 @@ def study_run(
     sideslip: bool = True,
     gnss_s: float = GNSS_S,
     car: str = "hatchback",
+    yaw_lsb_deg_s: float = 0.0,
 ) -> Run:
     """Simulate, replay, fit and score one drive of one variant with ``gnss_s`` s of GNSS
     before the outage; ``sideslip`` False keeps the rear axle on its nose in corners (the
-    simulator's ``sideslip``); ``car`` the simulator's vehicle. Up to 20 s of GNSS, a seed's
-    drive is the same drive."""
+    simulator's ``sideslip``); ``car`` the simulator's vehicle; ``yaw_lsb_deg_s`` the gyro's
+    resolution on the bus (the simulator's). Up to 20 s of GNSS, a seed's drive is the same
+    drive."""
     spec = VARIANTS[variant]
     rng = np.random.default_rng([seed, list(VARIANTS).index(variant)])
     bias = float(rng.uniform(-MAX_BIAS_DEG_S, MAX_BIAS_DEG_S))
@@ -482,6 +484,7 @@ def study_run(
         gnss_receiver=spec.receiver,
         sideslip=sideslip,
         vehicle=car,
+        yaw_lsb_deg_s=yaw_lsb_deg_s,
     )
     stem = out / f"{variant}-{seed}"
     log, _ = write_drive(drive, stem.with_suffix(".asc"))
@@ -702,6 +705,7 @@ def run(
     sideslip: bool = True,
     gnss_s: float = GNSS_S,
     car: str = "hatchback",
+    yaw_lsb_deg_s: float = 0.0,
 ) -> dict[str, Any]:
     """Every variant and seed; the JSON-able report."""
     out.mkdir(parents=True, exist_ok=True)
@@ -709,7 +713,18 @@ def run(
     runs = []
     jobs = [(v, s) for v in variants for s in seeds]
     for variant, seed in tqdm(jobs, desc="drives", unit="drive"):
-        runs.append(study_run(variant, seed, out, dbc, sideslip=sideslip, gnss_s=gnss_s, car=car))
+        runs.append(
+            study_run(
+                variant,
+                seed,
+                out,
+                dbc,
+                sideslip=sideslip,
+                gnss_s=gnss_s,
+                car=car,
+                yaw_lsb_deg_s=yaw_lsb_deg_s,
+            )
+        )
     summ = summary(runs)
     checks = {}
     for name in summ:
@@ -729,6 +744,7 @@ def run(
         "seeds": list(seeds),
         "sideslip": sideslip,
         "vehicle": car,
+        "yaw_lsb_deg_s": yaw_lsb_deg_s,
         "summary": summ,
         "checks": checks,
         "runs": [asdict(r) for r in runs],
@@ -752,6 +768,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         choices=list(vehicle.CARS),
         default="hatchback",
         help="the simulator's car (a rear-driven one runs on its front axle's odometry)",
+    )
+    parser.add_argument(
+        "--yaw-lsb",
+        type=float,
+        default=0.0,
+        metavar="DEG_S",
+        help="the gyro's resolution on the bus, deg/s (default 0: the reference layout's; "
+        "Toyota's 10-bit yaw rate is 0.244)",
     )
     parser.add_argument(
         "--filter",
@@ -791,6 +815,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sideslip=not args.no_sideslip,
             gnss_s=args.gnss_s,
             car=args.vehicle,
+            yaw_lsb_deg_s=args.yaw_lsb,
         )
     report["filter_overrides"] = overrides
     report["receiver_orders"] = orders

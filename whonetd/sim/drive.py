@@ -51,7 +51,9 @@ class DriveParams:
     errors (pitch error, gyro drift and noise, accelerometer and GNSS noise; biases stay as
     set); ``start_epoch_s`` the UTC time of the first frame, ``lat0``/``lon0`` the start,
     ``heading0_deg`` the initial track; ``vehicle`` the car (a name in
-    :data:`vehicle.CARS`), ``payload_kg`` its load.
+    :data:`vehicle.CARS`), ``payload_kg`` its load; ``yaw_lsb_deg_s`` the gyro's resolution
+    on the bus (0: the reference layout's 0.0001 rad/s alone; Toyota's 10-bit
+    ``KINEMATICS.YAW_RATE`` is 0.244 deg/s).
     """
 
     pressure_class: str = "C"
@@ -79,6 +81,7 @@ class DriveParams:
     heading0_deg: float = 0.0
     vehicle: str = "hatchback"
     payload_kg: float = 0.0
+    yaw_lsb_deg_s: float = 0.0
 
 
 def draw_params(
@@ -237,6 +240,7 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
         dropout_speed_mps=params.dropout_speed_mps,
         yaw_bias_deg_s=params.yaw_bias_deg_s,
         yaw_scale_error=params.yaw_scale_error,
+        yaw_lsb_deg_s=params.yaw_lsb_deg_s,
         antenna_forward_m=params.antenna_forward_m,
         gnss_sigma_m=params.gnss_sigma_m,
         noise=params.sensor_noise,
@@ -252,6 +256,8 @@ def simulate(scenario: str, duration_s: float, seed: int, **overrides: Any) -> D
     info = _info(scenario, seed, duration_s, params, tyres, motion, style, friction, truth)
     if car is not vehicle.HATCHBACK:
         info.update(vehicle=car.name, drive=car.drive, payload_kg=round(params.payload_kg, 1))
+    if params.yaw_lsb_deg_s > 0.0:
+        info["yaw_lsb_deg_s"] = params.yaw_lsb_deg_s
     assert gnss.error is not None
     info["gnss_error_rms_m"] = float(np.sqrt(np.mean(np.sum(gnss.error.total_m**2, axis=0))))
     info["gnss_receiver"] = params.gnss_receiver

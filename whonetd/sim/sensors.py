@@ -30,6 +30,7 @@ class SensorParams:
     yaw_drift_sd_deg_s: float = 0.02
     yaw_drift_tau_s: float = 600.0
     yaw_noise_deg_s: float = 0.08
+    yaw_lsb_deg_s: float = 0.0
     accel_bias_mps2: tuple[float, float] = (0.0, 0.0)
     accel_noise_mps2: float = 0.03
     gnss_sigma_m: float = 2.0
@@ -139,6 +140,9 @@ def yaw_readings(
     600 s: temperature of a warmed-up sensor), white noise (0.08 deg/s at 50 Hz, about
     0.016 deg/s/sqrt(Hz)), and the vertical component of the Earth's rotation (CCW in the
     northern hemisphere, +0.0033 deg/s in Coventry), which a gyro cannot help sensing.
+    With ``yaw_lsb_deg_s`` the reading is rounded to that resolution, as an ECU with a
+    coarse signal sends it (Toyota's 10-bit yaw rate: 0.244 deg/s, three times the noise, so
+    the noise only partly dithers it); the bias returned is the sensor's, before rounding.
     """
     r = np.interp(times_s, motion.t_s, motion.yaw_rate_rad_s)
     earth = EARTH_RATE_RAD_S * np.sin(np.radians(lat_deg))
@@ -152,6 +156,9 @@ def yaw_readings(
         out = out + drift
         bias = bias + drift
         out = out + np.radians(rng.normal(0.0, p.yaw_noise_deg_s, len(times_s)))
+    if p.yaw_lsb_deg_s > 0.0:
+        lsb = np.radians(p.yaw_lsb_deg_s)
+        out = np.round(out / lsb) * lsb
     return out, bias
 
 
