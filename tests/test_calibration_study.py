@@ -147,6 +147,35 @@ def test_a_rear_driven_van_runs_on_its_front_axle(tmp_path: Path) -> None:
     assert run["beyond_eph"] <= 0.1
 
 
+def test_an_all_wheel_drive_suv_keeps_the_rear_axle_and_a_coarse_gyro_reaches_the_log(
+    tmp_path: Path,
+) -> None:
+    """``car="suv"``: no axle rolls free, so the config keeps the rear axle's odometry (as
+    ``whonetd/data/suv.toml``) with the SUV's track; ``yaw_lsb_deg_s`` rounds the gyro in the
+    replayed log itself, and the study still ends within metres of the truth."""
+    import can
+    import cantools
+
+    study = calibration_study()
+    report = study.run([1], ["positions"], tmp_path, car="suv", yaw_lsb_deg_s=0.244)
+    assert (report["vehicle"], report["yaw_lsb_deg_s"]) == ("suv", 0.244)
+    config = (tmp_path / "positions-1.toml").read_text()
+    assert "odometry_axle" not in config and "track_width_m = 1.57" in config
+    db = cantools.database.load_file(str(study.packaged_dbc()))
+    yaw = db.get_message_by_name("YAW_RATE")
+    steps = np.array(
+        [
+            np.degrees(yaw.decode(m.data)["YAW_RATE"]) / 0.244
+            for m in can.LogReader(str(tmp_path / "positions-1.asc"))
+            if m.arbitration_id == yaw.frame_id
+        ]
+    )
+    assert len(steps) > 1000 and np.max(np.abs(steps - np.round(steps))) < 0.03
+    (run,) = report["runs"]
+    assert 0.0 < run["dr_m"] < 10.0 and 0.0 < run["floor_dr_m"] < 10.0
+    assert run["beyond_eph"] <= 0.1
+
+
 def test_a_shorter_gnss_window_moves_the_outage_and_widens_eph(tmp_path: Path) -> None:
     """``gnss_s``: 5 s of GNSS instead of 20 on the same drive. The command line's fixes
     stop using GNSS 5 s after the first one (dead reckoning, status 5, from there to the
