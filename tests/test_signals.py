@@ -365,6 +365,55 @@ def test_toyota_style_kph_big_endian_deg_s_and_lenient_dbc(
     assert y.rad_s == pytest.approx(-math.radians(10))
 
 
+OPENDBC_KINEMATICS = """VERSION ""
+NS_ :
+BS_:
+BU_: XXX
+BO_ 170 WHEEL_SPEEDS: 8 XXX
+ SG_ WHEEL_SPEED_FR : 7|16@0+ (0.01,-67.67) [0|250] "km/h" XXX
+ SG_ WHEEL_SPEED_FL : 23|16@0+ (0.01,-67.67) [0|250] "km/h" XXX
+ SG_ WHEEL_SPEED_RR : 39|16@0+ (0.01,-67.67) [0|250] "km/h" XXX
+ SG_ WHEEL_SPEED_RL : 55|16@0+ (0.01,-67.67) [0|250] "km/h" XXX
+BO_ 36 KINEMATICS: 8 XXX
+ SG_ ACCEL_Y : 33|10@0+ (0.03589,-18.375) [0|65535] "m/s^2" XXX
+ SG_ YAW_RATE : 1|10@0+ (0.244,-125) [0|65535] "deg/s" XXX
+ SG_ ACCEL_X : 17|10@0+ (0.03589,-18.375) [0|65535] "m/s^2" XXX
+"""
+
+
+def test_a_raw_count_placeholder_range_is_no_range_and_a_real_one_still_checks(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """opendbc's Toyota ``KINEMATICS.YAW_RATE`` (10 bits, 0.244 deg/s, offset -125) carries
+    ``[0|65535]``, which no value of its bits reaches: taken as a physical range it would
+    make every negative yaw rate invalid. It is taken as no range, said once at load; the
+    wheel speeds' ``[0|250]`` km/h, which their bits can hold, still marks 260 km/h invalid."""
+    dbc = tmp_path / "opendbc_toyota.dbc"
+    dbc.write_text(OPENDBC_KINEMATICS)
+    with caplog.at_level(logging.WARNING):
+        decoder = _decoder(tmp_path, TOYOTA_CONFIG.replace("@TOYOTA@", str(dbc)))
+    notes = [r.getMessage() for r in caplog.records if "placeholder" in r.getMessage()]
+    assert len(notes) == 1
+    assert str(dbc) in notes[0] and "KINEMATICS.YAW_RATE: range [0|65535]" in notes[0]
+    kinematics = cantools.database.load_string(OPENDBC_KINEMATICS, strict=False)
+    message = kinematics.get_message_by_name("KINEMATICS")
+    for deg_s in (-0.488, -40.0, 0.488):
+        data = message.encode({"YAW_RATE": deg_s, "ACCEL_X": 0, "ACCEL_Y": 0}, strict=False)
+        frame = can.Message(timestamp=T0, arbitration_id=36, is_extended_id=False, data=data)
+        [y] = decoder.decode(frame)
+        assert y.rad_s == pytest.approx(-math.radians(deg_s), abs=math.radians(0.13))
+    assert decoder.counters.invalid == 0
+    wheels = kinematics.get_message_by_name("WHEEL_SPEEDS")
+    speeds = {f"WHEEL_SPEED_{w}": 260.0 for w in ("FL", "FR", "RL", "RR")}
+    data = wheels.encode(speeds, strict=False)
+    assert not decoder.decode(
+        can.Message(timestamp=T0, arbitration_id=170, is_extended_id=False, data=data)
+    )
+    assert decoder.counters.by_reason == {
+        f"out_of_range:wheel_{w}": 1 for w in ("fl", "fr", "rl", "rr")
+    }
+
+
 def test_units_override_the_dbc_unit_string(tmp_path: Path) -> None:
     text = REFERENCE_CONFIG + '\n[units]\nwheel = "rpm"\n'
     decoder = _decoder(tmp_path, text)

@@ -124,6 +124,39 @@ class _RoleSignal:
     half_step: float = 0.0  # half a raw step, the tolerance of comparing decoded values
 
 
+def _representable(signal: Any) -> tuple[float, float] | None:
+    """The lowest and highest physical values ``signal``'s raw bits can hold (None for a
+    float or an unusual signal)."""
+    if getattr(signal, "is_float", False) or not isinstance(signal.length, int):
+        return None
+    if not 0 < signal.length <= 64:
+        return None
+    if signal.is_signed:
+        raws = (-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1)
+    else:
+        raws = (0, (1 << signal.length) - 1)
+    ends = [float(r) * float(signal.scale) + float(signal.offset) for r in raws]
+    return min(ends), max(ends)
+
+
+def _physical_range(signal: Any) -> tuple[float, float, bool]:
+    """``(low, high, placeholder)``: the signal's DBC range with infinities for an open end.
+
+    A range that reaches beyond what the signal's bits can hold is not a range of physical
+    values: opendbc, for one, writes raw-count placeholders such as ``[0|65535]`` on signals
+    with an offset (Toyota's ``KINEMATICS.YAW_RATE``, -125..124.7 deg/s, would lose every
+    negative reading to it). Such a range is taken as no range (``placeholder`` True)."""
+    low = -math.inf if signal.minimum is None else float(signal.minimum)
+    high = math.inf if signal.maximum is None else float(signal.maximum)
+    span = _representable(signal)
+    if span is None or not (math.isfinite(low) or math.isfinite(high)):
+        return low, high, False
+    tolerance = max(abs(float(signal.scale)), 1e-9 * max(abs(span[0]), abs(span[1])))
+    if low < span[0] - tolerance or high > span[1] + tolerance:
+        return -math.inf, math.inf, True
+    return low, high, False
+
+
 def _not_available(signal: Any, low: float, high: float) -> float:
     """The physical value of ``signal``'s all-ones raw if unsigned and out of range, else NaN."""
     if signal.is_signed or not isinstance(signal.length, int) or signal.length > 64:
@@ -206,8 +239,18 @@ class Decoder:
             if role in DIR_ROLES and backward is None:
                 backward = _backward_value(config, role, signal)
             key = (message.frame_id, bool(message.is_extended_frame))
-            low = -math.inf if signal.minimum is None else signal.minimum
-            high = math.inf if signal.maximum is None else signal.maximum
+            low, high, placeholder = _physical_range(signal)
+            if placeholder:
+                LOG.warning(
+                    "%s: %s.%s: range [%g|%g] lies beyond what its %d bits can hold; "
+                    "taken as no range (a raw-count placeholder)",
+                    path,
+                    message_name,
+                    signal_name,
+                    signal.minimum,
+                    signal.maximum,
+                    signal.length,
+                )
             sna = _not_available(signal, low, high)
             half = 0.5 * abs(float(signal.scale))
             grouped.setdefault(key, (message, []))[1].append(
