@@ -6,12 +6,13 @@ arithmetic means what its tables say, on one drive.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
-from helpers import tool
+from helpers import REPO, tool
 
 from whonetd.sim import simulate
 
@@ -234,3 +235,79 @@ def test_the_default_run_is_issue_8s_four_receivers_and_1_hz_ones_are_named() ->
     assert list(study.VARIANTS)[:4] == list(study.DEFAULT_VARIANTS)
     for name in ("positions_1hz", "speed_course_1hz", "harsh_1hz"):
         assert RECEIVERS[study.VARIANTS[name].receiver].period_s == 1.0
+
+
+def test_a_log_in_opendbcs_toyota_layout_replays_as_its_reference_twin(tmp_path: Path) -> None:
+    """A study drive re-encoded as a RAV4 sends it (opendbc's ``WHEEL_SPEEDS`` in km/h with
+    the -67.67 offset, ``KINEMATICS.YAW_RATE`` in 0.244 deg/s steps under its ``[0|65535]``
+    placeholder range; GNSS frames as they were), written by python-can's ASC writer and
+    replayed through the command line with both DBCs: nothing is invalid, and after the
+    outage it ends within metres of the reference-layout replay of the same drive."""
+    import can
+    import cantools
+
+    from whonetd.config import load_config
+    from whonetd.shell.loaders import load_decoder
+    from whonetd.shell.replay import LogFrames
+
+    study = calibration_study()
+    toyota_text = (REPO / "tests" / "test_signals.py").read_text()
+    toyota_dbc = tmp_path / "toyota.dbc"
+    toyota_dbc.write_text(toyota_text.split('OPENDBC_KINEMATICS = """', 1)[1].split('"""')[0])
+    toyota = cantools.database.load_file(str(toyota_dbc), strict=False)
+    reference = cantools.database.load_file(str(study.packaged_dbc()))
+    drive = simulate(
+        study.SCENARIO, 81.0, 3, yaw_bias_deg_s=-0.4, gnss_receiver="consumer", sideslip=True
+    )
+    ref_log, _ = study.write_drive(drive, tmp_path / "ref.asc")
+    radius = 0.30
+    wheels_ref = reference.get_message_by_name("WHEEL_SPEEDS")
+    yaw_ref = reference.get_message_by_name("YAW_RATE")
+    wheels_t = toyota.get_message_by_name("WHEEL_SPEEDS")
+    kinematics = toyota.get_message_by_name("KINEMATICS")
+    toyota_log = tmp_path / "toyota.asc"
+    with can.ASCWriter(str(toyota_log)) as writer:
+        for msg in can.LogReader(str(ref_log)):
+            if msg.arbitration_id == wheels_ref.frame_id:
+                v = wheels_ref.decode(msg.data)
+                kmh = {
+                    f"WHEEL_SPEED_{w}": float(v[f"WHEEL_SPEED_{w}"]) * radius * 3.6
+                    for w in ("FL", "FR", "RL", "RR")
+                }
+                data, frame_id = wheels_t.encode(kmh, strict=False), wheels_t.frame_id
+            elif msg.arbitration_id == yaw_ref.frame_id:
+                deg_s = math.degrees(float(yaw_ref.decode(msg.data)["YAW_RATE"]))
+                values = {"YAW_RATE": deg_s, "ACCEL_X": 0.0, "ACCEL_Y": 0.0}
+                data, frame_id = kinematics.encode(values, strict=False), kinematics.frame_id
+            else:
+                data, frame_id = bytes(msg.data), msg.arbitration_id
+            writer.on_message_received(
+                can.Message(
+                    timestamp=msg.timestamp,
+                    arbitration_id=frame_id,
+                    is_extended_id=False,
+                    data=data,
+                )
+            )
+    config_ref = tmp_path / "ref.toml"
+    config_ref.write_text(study.config_text(study.packaged_dbc(), radius, False))
+    lines = study.config_text(study.packaged_dbc(), radius, False).splitlines()
+    lines[1] = f'dbc = ["{toyota_dbc}", "{study.packaged_dbc()}"]'
+    lines = [line.replace('"YAW_RATE.YAW_RATE"', '"KINEMATICS.YAW_RATE"') for line in lines]
+    config_toyota = tmp_path / "toyota.toml"
+    config_toyota.write_text("\n".join(lines) + "\n")
+    decoder = load_decoder(load_config(config_toyota))
+    samples = [s for msg in LogFrames(toyota_log) for s in decoder.decode(msg)]
+    assert len(samples) > 7000 and decoder.counters.invalid == 0
+    fixes_ref = study.end_to_end(ref_log, config_ref, tmp_path / "ref.jsonl")
+    fixes_toyota = study.end_to_end(toyota_log, config_toyota, tmp_path / "toyota.jsonl")
+    plane = study.to_plane(drive)
+    ends = [
+        np.array(plane.transform(f[-1]["lon"], f[-1]["lat"])) for f in (fixes_ref, fixes_toyota)
+    ]
+    truth = study.true_at(drive, fixes_ref[-1]["t"])
+    assert fixes_toyota[-1]["t"] == pytest.approx(fixes_ref[-1]["t"])
+    apart, off = np.hypot(*(ends[1] - ends[0])), np.hypot(*(ends[1] - truth))
+    print(f"toyota vs reference {apart:.2f} m, vs truth {off:.2f} m")
+    assert apart < 5.0
+    assert off < 15.0
