@@ -6,7 +6,7 @@ import logging
 
 import pytest
 
-from whonetd.shell.ratelimit import RateLimitedLogger
+from whonetd.shell.ratelimit import OncePerMessage, RateLimitedLogger
 
 
 class Clock:
@@ -47,3 +47,31 @@ def test_first_then_once_per_interval_with_suppressed_count(
 def test_negative_interval_is_refused() -> None:
     with pytest.raises(ValueError):
         RateLimitedLogger(logging.getLogger("test.rl"), interval_s=-1)
+
+
+def test_once_per_message_passes_each_distinct_message_once() -> None:
+    """The batch tools' filter: the same warning for every log is said once; another
+    message, or the same text at another level, still passes."""
+    seen: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            seen.append(f"{record.levelname} {record.getMessage()}")
+
+    logger = logging.getLogger("test.once")
+    logger.propagate = False
+    handler = Collect()
+    handler.addFilter(OncePerMessage())
+    logger.addHandler(handler)
+    try:
+        for _ in range(3):
+            logger.warning("%s: loaded without strict checks", "car.dbc")
+        logger.warning("%s: loaded without strict checks", "other.dbc")
+        logger.error("%s: loaded without strict checks", "car.dbc")
+    finally:
+        logger.removeHandler(handler)
+    assert seen == [
+        "WARNING car.dbc: loaded without strict checks",
+        "WARNING other.dbc: loaded without strict checks",
+        "ERROR car.dbc: loaded without strict checks",
+    ]

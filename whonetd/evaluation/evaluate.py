@@ -57,6 +57,7 @@ from whonetd.learn.cluster import Log, log_argument, log_name, log_stem, on_loca
 from whonetd.learn.export import utc_now_iso
 from whonetd.learn.parallel import map_logs
 from whonetd.run.args import Parser
+from whonetd.shell.ratelimit import log_each_message_once
 
 LOG = logging.getLogger(__name__)
 
@@ -261,6 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: 0 on success, 2 with one line naming the file on a setup error."""
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.WARNING, format="whonet-eval: %(message)s")
+    log_each_message_once()
     try:
         args = build_parser().parse_args(argv)
         document = run(args, argv)

@@ -59,6 +59,7 @@ from whonetd.learn.windows import (
     split_drives,
 )
 from whonetd.shell.loaders import load_model
+from whonetd.shell.ratelimit import log_each_message_once
 from whonetd.sim.manifest import read_manifest
 
 LOG = logging.getLogger(__name__)
@@ -763,6 +764,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: exit 0 on success, 2 with one line on a setup error."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="whonet-train: %(message)s")
+    log_each_message_once()
     try:
         side = run(args)
     except ModelWorse as err:

@@ -83,3 +83,26 @@ class RateLimitedLogger:
         """How many messages of ``key`` were suppressed since it was last logged."""
         state = self._keys.get(key)
         return 0 if state is None else state.suppressed
+
+
+class OncePerMessage(logging.Filter):
+    """Passes each distinct message once: a batch tool that loads the same DBC for every
+    log (whonet-train, whonet-eval) says what it found in it once, not once a log."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._seen: set[tuple[str, int, str]] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """True the first time this logger, level and message are seen."""
+        key = (record.name, record.levelno, record.getMessage())
+        if key in self._seen:
+            return False
+        self._seen.add(key)
+        return True
+
+
+def log_each_message_once() -> None:
+    """Install :class:`OncePerMessage` on the root logger's handlers (after basicConfig)."""
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(OncePerMessage())
