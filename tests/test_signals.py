@@ -414,6 +414,35 @@ def test_a_raw_count_placeholder_range_is_no_range_and_a_real_one_still_checks(
     }
 
 
+def test_a_gear_signal_gives_every_wheel_its_direction(tmp_path: Path) -> None:
+    """Toyota's wheel speeds have no direction: the four ``wheel_dir_*`` roles all map to
+    ``GEAR_PACKET.GEAR``, whose ``R`` (16) is set as ``wheel_dir_backward``; the latest gear
+    frame signs every wheel speed after it."""
+    dbc = tmp_path / "gear.dbc"
+    dbc.write_text(
+        OPENDBC_KINEMATICS.split("BO_ 36 KINEMATICS", 1)[0]
+        + "BO_ 956 GEAR_PACKET: 8 XXX\n"
+        + ' SG_ SPORT_ON : 2|1@0+ (1,0) [0|1] "" XXX\n'
+        + ' SG_ GEAR : 13|6@0+ (1,0) [0|63] "" XXX\n'
+        + 'VAL_ 956 GEAR 0 "D" 1 "S" 8 "N" 16 "R" 32 "P";\n'
+    )
+    roles = "\n".join(f'wheel_dir_{w} = "GEAR_PACKET.GEAR"' for w in ("fl", "fr", "rl", "rr"))
+    text = TOYOTA_CONFIG.replace("@TOYOTA@", str(dbc)).replace(
+        'yaw_rate = "KINEMATICS.YAW_RATE"', roles
+    )
+    decoder = _decoder(tmp_path, text.replace("[units]", "[units]\nwheel_dir_backward = 16"))
+    db = cantools.database.load_file(dbc, strict=False)
+    speeds = {f"WHEEL_SPEED_{w}": 18.0 for w in ("FL", "FR", "RL", "RR")}
+    signs = []
+    for t, gear in ((T0, 16), (T0 + 1.0, 0)):
+        assert not decoder.decode(_frame(db, "GEAR_PACKET", t, GEAR=gear))
+        [w] = decoder.decode(_frame(db, "WHEEL_SPEEDS", t + 0.01, **speeds))
+        assert w.fl == w.fr == w.rl == w.rr
+        signs.append(w.rl * 0.35 * 3.6)
+    assert signs == pytest.approx([-18.0, 18.0])
+    assert decoder.counters.invalid == 0
+
+
 def test_units_override_the_dbc_unit_string(tmp_path: Path) -> None:
     text = REFERENCE_CONFIG + '\n[units]\nwheel = "rpm"\n'
     decoder = _decoder(tmp_path, text)
