@@ -415,9 +415,9 @@ def test_a_raw_count_placeholder_range_is_no_range_and_a_real_one_still_checks(
 
 
 def test_a_gear_signal_gives_every_wheel_its_direction(tmp_path: Path) -> None:
-    """Toyota's wheel speeds have no direction: the four ``wheel_dir_*`` roles all map to
-    ``GEAR_PACKET.GEAR``, whose ``R`` (16) is set as ``wheel_dir_backward``; the latest gear
-    frame signs every wheel speed after it."""
+    """Wheel speeds sent as magnitudes take their direction from the gear: the four
+    ``wheel_dir_*`` roles all map to opendbc's Toyota ``GEAR_PACKET.GEAR``, whose ``R`` (16)
+    is set as ``wheel_dir_backward``; the latest gear frame signs every wheel speed after it."""
     dbc = tmp_path / "gear.dbc"
     dbc.write_text(
         OPENDBC_KINEMATICS.split("BO_ 36 KINEMATICS", 1)[0]
