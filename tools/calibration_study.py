@@ -105,6 +105,9 @@ VARIANTS = {
     "positions_1hz": Variant("consumer_1hz", course=False),
     "speed_course_1hz": Variant("consumer_1hz", course=True),
     "harsh_1hz": Variant("urban_1hz", course=False),
+    # the consumer receiver's other two pairings of rate and roles, run only when named
+    "positions_5hz": Variant("consumer_5hz", course=False),
+    "speed_course_10hz": Variant("consumer", course=True),
 }
 DEFAULT_VARIANTS = ("positions", "speed_course", "harsh", "harsh_flicker")
 
