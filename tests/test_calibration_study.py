@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from helpers import REPO, tool
 
-from whonetd.core.fusion import EPH_95_FACTOR, radius_95
 from whonetd.sim import simulate
 
 
@@ -51,9 +50,8 @@ def test_honesty_compares_each_fix_with_its_own_eph() -> None:
 
 def test_the_floors_radius_is_its_covariance_carried_along_the_drive() -> None:
     """The floor's fit on a straight run east at 10 m/s: 2 m per axis of start position alone
-    gives a radius of 2.4477 x 2 m everywhere; a heading sigma of 0.1 rad adds 0.1 rad times
-    the distance driven across the track, and the radius is then the 95 % one of that long
-    ellipse, as the filter's ``eph``."""
+    gives a radius of 2.4477 x 2 m everywhere; a heading sigma of 0.01 rad adds 0.01 rad times
+    the distance driven across the track."""
     study = calibration_study()
     t = np.arange(0.0, 10.0, 0.1) + 0.1
     steps = np.stack([t, np.full(t.size, 1.0), np.zeros(t.size)], axis=1)
@@ -62,14 +60,11 @@ def test_the_floors_radius_is_its_covariance_carried_along_the_drive() -> None:
     at = np.array([1.0, 5.0, 10.0])
     pos, radius = position.rear_axle(at)
     np.testing.assert_allclose(pos[0], 10.0 * at, atol=1e-9)
-    np.testing.assert_allclose(radius, EPH_95_FACTOR * 2.0, rtol=1e-6)
-    heading = study.FloorFit(theta, np.diag([4.0, 4.0, 1e-2, 0.0, 0.0]), steps, None)
+    np.testing.assert_allclose(radius, study.EPH_95_FACTOR * 2.0, rtol=1e-6)
+    heading = study.FloorFit(theta, np.diag([4.0, 4.0, 1e-4, 0.0, 0.0]), steps, None)
     _, radius = heading.rear_axle(at)
-    across = np.sqrt(4.0 + (0.1 * 10.0 * at) ** 2)
-    expected = [radius_95(4.0, 0.0, x * x) for x in across]
-    np.testing.assert_allclose(radius, expected, rtol=1e-4)
-    assert radius[0] > 0.95 * EPH_95_FACTOR * across[0]  # nearly round after 10 m
-    assert radius[-1] < 0.85 * EPH_95_FACTOR * across[-1]  # long across the track at 100 m
+    across = np.sqrt(4.0 + (0.01 * 10.0 * at) ** 2)
+    np.testing.assert_allclose(radius, study.EPH_95_FACTOR * across, rtol=1e-4)
 
 
 def test_one_drive_reports_errors_and_honesty(tmp_path: Path) -> None:

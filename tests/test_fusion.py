@@ -771,43 +771,6 @@ def test_first_fix_makes_position_and_receiver_error_anticorrelated():
 EPH_95 = 2.4477
 
 
-def _coverage(radius: float, larger: float, smaller: float) -> float:
-    """P(|x| <= radius) for a zero-mean 2-D Gaussian with these eigenvalues, by quadrature
-    over the smaller axis (independent of the filter's table)."""
-    sx, sy = math.sqrt(larger), math.sqrt(smaller)
-    if sy == 0.0:
-        return math.erf(radius / (sx * math.sqrt(2.0)))
-    y = np.linspace(0.0, radius, 20001)
-    inner = np.sqrt(np.maximum(radius * radius - y * y, 0.0)) / (sx * math.sqrt(2.0))
-    density = np.exp(-0.5 * (y / sy) ** 2) / (sy * math.sqrt(2.0 * math.pi))
-    return float(2.0 * np.trapezoid(density * np.vectorize(math.erf)(inner), y))
-
-
-@pytest.mark.parametrize("ratio", [0.0, 0.05, 0.23, 0.5, 0.77, 0.95, 1.0])
-def test_eph_is_the_radius_holding_95_percent_of_the_position_error(ratio: float) -> None:
-    """``radius_95``: 95 % of a 2-D Gaussian within the radius, to 0.1 %, from a line (1.96
-    sigma) to a circle (2.45 sigma), whatever the ellipse's orientation; the filter's eph
-    is it of its position block."""
-    from whonetd.core.fusion import EPH_95_AXIS_FACTORS, radius_95
-
-    larger, smaller = 9.0, 9.0 * ratio * ratio
-    turn = math.radians(35.0)
-    c, s = math.cos(turn), math.sin(turn)
-    a = larger * c * c + smaller * s * s
-    b = (larger - smaller) * c * s
-    d = larger * s * s + smaller * c * c
-    r = radius_95(a, b, d)
-    assert _coverage(r, larger, smaller) == pytest.approx(0.95, abs=1e-3)
-    assert EPH_95_AXIS_FACTORS[0] * 3.0 - 1e-9 <= r <= EPH_95 * 3.0 + 1e-3
-    grid = np.linspace(0.0, 1.0, len(EPH_95_AXIS_FACTORS))
-    for rho, k in zip(grid, EPH_95_AXIS_FACTORS, strict=True):
-        assert _coverage(k, 1.0, rho * rho) == pytest.approx(0.95, abs=2e-5)
-    flt = Filter(config())
-    flt.update_position(0.0, 0.0, 2.0)
-    P = flt.P
-    assert flt.eph_m() == radius_95(float(P[0, 0]), float(P[0, 1]), float(P[1, 1]))
-
-
 def test_fix_differences_calibrate_while_absolute_position_stays_uncertain():
     """20 s of fixes, no course: heading and bias come from the track, eph stays > 2 sigma."""
     drive = make_drive(20.0, 21, straight=True, speed_mps=20.0)

@@ -62,7 +62,7 @@ from whonetd.config import load_config, packaged_config_path
 from whonetd.core import pipeline as pipeline_module
 from whonetd.core.bank import FilterBank
 from whonetd.core.fix import Fix
-from whonetd.core.fusion import FilterConfig, States, radius_95
+from whonetd.core.fusion import EPH_95_FACTOR, FilterConfig, States
 from whonetd.core.odometry import Odometry
 from whonetd.core.pipeline import Outage
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
@@ -409,14 +409,14 @@ class FloorFit:
 
     def rear_axle(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The fit's rear-axle positions (2, n) at ``t_s``, and their 95 % radius by the
-        fit's own covariance, as the filter's ``eph`` (:func:`radius_95` of the 2x2)."""
+        fit's own covariance, as the filter's ``eph`` (largest eigenvalue of the 2x2)."""
         pos = self._rear_axle(self.theta, t_s)
         jac = _jacobian(lambda theta: self._rear_axle(theta, t_s), self.theta, pos)
         a, b, c = (
             np.einsum("tk,kl,tl->t", jac[i], self.cov, jac[j]) for i, j in ((0, 0), (0, 1), (1, 1))
         )
-        radius = [radius_95(float(x), float(y), float(z)) for x, y, z in zip(a, b, c, strict=True)]
-        return pos, np.array(radius)
+        largest = 0.5 * (a + c) + np.hypot(0.5 * (a - c), b)
+        return pos, EPH_95_FACTOR * np.sqrt(np.maximum(largest, 0.0))
 
 
 def floor_fit(drive: Drive, steps: np.ndarray, gnss_s: float = GNSS_S) -> FloorFit:

@@ -65,16 +65,7 @@ MOTION_EPS_M: Final = 1e-3  # m, smaller displacements do not change the remembe
 CHI2_2DOF_999: Final = 13.816  # 99.9 % quantile of chi-square with 2 degrees of freedom
 CHI2_2DOF_99: Final = 9.210  # 99 % quantile of chi-square with 2 degrees of freedom
 CHI2_1DOF_999: Final = 10.828  # 99.9 % quantile of chi-square with 1 degree of freedom
-EPH_95_FACTOR: Final = 2.44775  # sqrt(-2 ln 0.05): 95 % radius of a circular 2-D Gaussian / sigma
-#: 95 % radius of a 2-D Gaussian over the square root of its larger eigenvalue, at axis ratios
-#: sqrt(smaller / larger) of 0, 0.05, ..., 1: from 1.96 (a line: the 1-D 95 % point) to
-#: EPH_95_FACTOR (a circle). Solved numerically (tests/test_fusion.py checks every entry);
-#: linear between entries it is within 0.03 % of the exact radius.
-EPH_95_AXIS_FACTORS: Final = (
-    1.95996, 1.96060, 1.96253, 1.96578, 1.97041, 1.97651, 1.98420, 1.99366, 2.00514,
-    2.01902, 2.03586, 2.05638, 2.08130, 2.11111, 2.14598, 2.18580, 2.23029, 2.27908,
-    2.33180, 2.38812, 2.44775,
-)  # fmt: skip
+EPH_95_FACTOR: Final = 2.4477  # sqrt(-2 ln 0.05): 95 % radius of a circular 2-D Gaussian / sigma
 
 SNAPSHOT_VERSION: Final = 4
 N_STATES: Final = 10
@@ -88,24 +79,6 @@ MAX_YAW_BIAS_RAD_S: Final = math.radians(10.0)
 MAX_RECEIVER_ERROR_M: Final = 1000.0
 MAX_RECEIVER_RATE_MPS: Final = 10.0
 MAX_YAW_SCALE_ERROR: Final = 0.2
-
-
-def radius_95(a: float, b: float, d: float) -> float:
-    """The radius of the circle holding 95 % of a zero-mean 2-D Gaussian of covariance
-    ``[[a, b], [b, d]]`` (m^2 in, m out): the larger eigenvalue's square root times
-    :data:`EPH_95_AXIS_FACTORS` at the axes' ratio."""
-    # The eigenvalues in closed form, mean and the half-difference's hypotenuse with b: no
-    # cancellation in the larger (both terms >= 0), within rounding of np.linalg.eigvalsh.
-    mean = 0.5 * (a + d)
-    half = math.hypot(0.5 * (a - d), b)
-    larger = mean + half
-    if larger <= 0.0:
-        return 0.0
-    ratio = math.sqrt(min(max((mean - half) / larger, 0.0), 1.0))
-    x = ratio * (len(EPH_95_AXIS_FACTORS) - 1)
-    i = min(int(x), len(EPH_95_AXIS_FACTORS) - 2)
-    k = EPH_95_AXIS_FACTORS[i] + (x - i) * (EPH_95_AXIS_FACTORS[i + 1] - EPH_95_AXIS_FACTORS[i])
-    return k * math.sqrt(larger)
 
 
 class States:
@@ -467,14 +440,19 @@ class Filter:
         return float(self._x[States.RECEIVER_EAST_M]), float(self._x[States.RECEIVER_NORTH_M])
 
     def eph_m(self) -> float:
-        """95 % horizontal position error, m: the radius holding 95 % of the position block's
-        2-D Gaussian (:func:`radius_95`), the circle's 2.45 sigma or, for an error long along
-        one axis (the cross-track drift of an outage), down to its 1.96 sigma; inf before
-        initialisation."""
+        """95 % horizontal position error, m: 2.4477 sqrt(largest eigenvalue of P's position block).
+
+        Exact for a circular error, conservative for an elongated one; inf before initialisation.
+        """
         if not self._initialised:
             return math.inf
+        # The larger eigenvalue of the symmetric [[a, b], [b, d]] in closed form, mean plus
+        # the half-difference's hypotenuse with b: no cancellation (both terms are >= 0 for
+        # a covariance), within rounding of np.linalg.eigvalsh at a fraction of its cost.
         P = self._P
-        return radius_95(float(P[0, 0]), float(P[0, 1]), float(P[1, 1]))
+        a, b, d = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
+        largest = 0.5 * (a + d) + math.hypot(0.5 * (a - d), b)
+        return EPH_95_FACTOR * math.sqrt(max(largest, 0.0))
 
     # --- prediction ----------------------------------------------------------------------
 
