@@ -414,6 +414,30 @@ def test_a_raw_count_placeholder_range_is_no_range_and_a_real_one_still_checks(
     }
 
 
+@pytest.mark.parametrize(
+    ("definition", "kept"),
+    [
+        ("1|10@0+ (0.244,-125) [0|65535]", False),  # opendbc's Toyota yaw rate
+        ("7|8@0+ (1,-40) [0|255]", False),  # a temperature's raw-count range
+        ("7|8@0- (0.1,0) [-10|15]", True),  # a real lower bound, an upper one beyond reach
+        ("7|16@0+ (0.01,0) [0|65535]", True),  # no value below 0 to lose: kept, no warning
+        ("7|16@0+ (0.01,-67.67) [0|250]", True),  # Toyota's wheel speed: a real range
+    ],
+)
+def test_only_a_raw_count_range_that_would_cut_real_values_is_taken_as_none(
+    definition: str, kept: bool
+) -> None:
+    """``[0|N]`` with N at least the raw maximum, on a signal whose values go below 0, is a
+    placeholder; every other range is the DBC's physical range, as the contract says."""
+    from whonetd.core.signals import _physical_range
+
+    text = f'VERSION ""\nNS_ :\nBS_:\nBU_: XXX\nBO_ 1 M: 8 XXX\n SG_ S : {definition} "" XXX\n'
+    signal = cantools.database.load_string(text, strict=False).get_message_by_name("M").signals[0]
+    low, high, placeholder = _physical_range(signal)
+    assert placeholder is not kept
+    assert (low, high) == ((signal.minimum, signal.maximum) if kept else (-math.inf, math.inf))
+
+
 def test_a_gear_signal_gives_every_wheel_its_direction(tmp_path: Path) -> None:
     """Wheel speeds sent as magnitudes take their direction from the gear: the four
     ``wheel_dir_*`` roles all map to opendbc's Toyota ``GEAR_PACKET.GEAR``, whose ``R`` (16)

@@ -142,17 +142,19 @@ def _representable(signal: Any) -> tuple[float, float] | None:
 def _physical_range(signal: Any) -> tuple[float, float, bool]:
     """``(low, high, placeholder)``: the signal's DBC range with infinities for an open end.
 
-    A range that reaches beyond what the signal's bits can hold is not a range of physical
-    values: opendbc, for one, writes raw-count placeholders such as ``[0|65535]`` on signals
-    with an offset (Toyota's ``KINEMATICS.YAW_RATE``, -125..124.7 deg/s, would lose every
-    negative reading to it). Such a range is taken as no range (``placeholder`` True)."""
+    A range ``[0|N]`` whose N is at least the signal's largest raw count, beyond what its
+    bits can hold as a physical value, on a signal whose physical values go below 0, is a
+    raw-count placeholder, not a physical range: opendbc writes ``[0|65535]`` on Toyota's
+    ``KINEMATICS.YAW_RATE`` (-125..124.7 deg/s), which would lose every negative reading to
+    it. Such a range is taken as no range (``placeholder`` True); any other is kept."""
     low = -math.inf if signal.minimum is None else float(signal.minimum)
     high = math.inf if signal.maximum is None else float(signal.maximum)
     span = _representable(signal)
-    if span is None or not (math.isfinite(low) or math.isfinite(high)):
+    if span is None or low != 0.0 or not math.isfinite(high) or span[0] >= 0.0:
         return low, high, False
-    tolerance = max(abs(float(signal.scale)), 1e-9 * max(abs(span[0]), abs(span[1])))
-    if low < span[0] - tolerance or high > span[1] + tolerance:
+    raw_top = (1 << (signal.length - (1 if signal.is_signed else 0))) - 1
+    tolerance = max(abs(float(signal.scale)), 1e-9 * abs(span[1]))
+    if high >= raw_top and high > span[1] + tolerance:
         return -math.inf, math.inf, True
     return low, high, False
 
