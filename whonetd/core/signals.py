@@ -124,19 +124,18 @@ class _RoleSignal:
     half_step: float = 0.0  # half a raw step, the tolerance of comparing decoded values
 
 
-def _representable(signal: Any) -> tuple[float, float] | None:
-    """The lowest and highest physical values ``signal``'s raw bits can hold (None for a
-    float or an unusual signal)."""
-    if getattr(signal, "is_float", False) or not isinstance(signal.length, int):
-        return None
-    if not 0 < signal.length <= 64:
+def _raw_bounds(signal: Any) -> tuple[int, int] | None:
+    """The lowest and highest raw counts of ``signal``'s bits (None for an unusual length)."""
+    if not isinstance(signal.length, int) or not 0 < signal.length <= 64:
         return None
     if signal.is_signed:
-        raws = (-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1)
-    else:
-        raws = (0, (1 << signal.length) - 1)
-    ends = [float(r) * float(signal.scale) + float(signal.offset) for r in raws]
-    return min(ends), max(ends)
+        return -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+    return 0, (1 << signal.length) - 1
+
+
+def _physical(signal: Any, raw: int) -> float:
+    """The physical value of a raw count of ``signal``."""
+    return float(raw) * float(signal.scale) + float(signal.offset)
 
 
 def _physical_range(signal: Any) -> tuple[float, float, bool]:
@@ -149,21 +148,25 @@ def _physical_range(signal: Any) -> tuple[float, float, bool]:
     it. Such a range is taken as no range (``placeholder`` True); any other is kept."""
     low = -math.inf if signal.minimum is None else float(signal.minimum)
     high = math.inf if signal.maximum is None else float(signal.maximum)
-    span = _representable(signal)
-    if span is None or low != 0.0 or not math.isfinite(high) or span[0] >= 0.0:
+    raws = None if getattr(signal, "is_float", False) else _raw_bounds(signal)
+    if raws is None or low != 0.0 or not math.isfinite(high):
         return low, high, False
-    raw_top = (1 << (signal.length - (1 if signal.is_signed else 0))) - 1
-    tolerance = max(abs(float(signal.scale)), 1e-9 * abs(span[1]))
-    if high >= raw_top and high > span[1] + tolerance:
+    ends = (_physical(signal, raws[0]), _physical(signal, raws[1]))
+    bottom, top = min(ends), max(ends)
+    if bottom >= 0.0:
+        return low, high, False
+    tolerance = max(abs(float(signal.scale)), 1e-9 * abs(top))
+    if high >= raws[1] and high > top + tolerance:
         return -math.inf, math.inf, True
     return low, high, False
 
 
 def _not_available(signal: Any, low: float, high: float) -> float:
     """The physical value of ``signal``'s all-ones raw if unsigned and out of range, else NaN."""
-    if signal.is_signed or not isinstance(signal.length, int) or signal.length > 64:
+    raws = _raw_bounds(signal)
+    if signal.is_signed or raws is None:
         return math.nan
-    value = float((1 << signal.length) - 1) * float(signal.scale) + float(signal.offset)
+    value = _physical(signal, raws[1])
     return value if not low <= value <= high else math.nan
 
 
