@@ -12,7 +12,7 @@ from types import ModuleType
 
 import numpy as np
 import pytest
-from helpers import REPO, tool
+from helpers import tool
 
 from whonetd.sim import simulate
 
@@ -245,15 +245,15 @@ def test_a_log_in_opendbcs_toyota_layout_replays_as_its_reference_twin(tmp_path:
     outage it ends within metres of the reference-layout replay of the same drive."""
     import can
     import cantools
+    from test_signals import OPENDBC_KINEMATICS
 
     from whonetd.config import load_config
     from whonetd.shell.loaders import load_decoder
     from whonetd.shell.replay import LogFrames
 
     study = calibration_study()
-    toyota_text = (REPO / "tests" / "test_signals.py").read_text()
     toyota_dbc = tmp_path / "toyota.dbc"
-    toyota_dbc.write_text(toyota_text.split('OPENDBC_KINEMATICS = """', 1)[1].split('"""')[0])
+    toyota_dbc.write_text(OPENDBC_KINEMATICS)
     toyota = cantools.database.load_file(str(toyota_dbc), strict=False)
     reference = cantools.database.load_file(str(study.packaged_dbc()))
     drive = simulate(
@@ -289,9 +289,10 @@ def test_a_log_in_opendbcs_toyota_layout_replays_as_its_reference_twin(tmp_path:
                     data=data,
                 )
             )
+    reference_text = study.config_text(study.packaged_dbc(), radius, False)
     config_ref = tmp_path / "ref.toml"
-    config_ref.write_text(study.config_text(study.packaged_dbc(), radius, False))
-    lines = study.config_text(study.packaged_dbc(), radius, False).splitlines()
+    config_ref.write_text(reference_text)
+    lines = reference_text.splitlines()
     lines[1] = f'dbc = ["{toyota_dbc}", "{study.packaged_dbc()}"]'
     lines = [line.replace('"YAW_RATE.YAW_RATE"', '"KINEMATICS.YAW_RATE"') for line in lines]
     config_toyota = tmp_path / "toyota.toml"
