@@ -7,8 +7,10 @@ arithmetic means what its tables say, on one drive.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 import pytest
@@ -237,78 +239,159 @@ def test_the_default_run_is_issue_8s_four_receivers_and_1_hz_ones_are_named() ->
         assert RECEIVERS[study.VARIANTS[name].receiver].period_s == 1.0
 
 
-def test_a_log_in_opendbcs_toyota_layout_replays_as_its_reference_twin(tmp_path: Path) -> None:
-    """A study drive re-encoded as a RAV4 sends it (opendbc's ``WHEEL_SPEEDS`` in km/h with
-    the -67.67 offset, ``KINEMATICS.YAW_RATE`` in 0.244 deg/s steps under its ``[0|65535]``
-    placeholder range; GNSS frames as they were), written by python-can's ASC writer and
-    replayed through the command line with both DBCs: nothing is invalid, and after the
-    outage it ends within metres of the reference-layout replay of the same drive."""
+#: The radius the re-encoded layouts below convert the reference layout's rad/s with.
+TWIN_RADIUS_M = 0.30
+
+
+def _replay_twins(
+    tmp_path: Path,
+    name: str,
+    dbc_text: str,
+    frames: Callable[[Any, Any, Any], list[tuple[int, bytes]]],
+    roles: dict[str, str],
+    units: str = "",
+) -> tuple[int, float, float]:
+    """One study drive (yaw bias -0.4 deg/s, 20 s of consumer GNSS, then the outage) in the
+    reference layout and re-encoded by ``frames(db, reference, msg)`` into another DBC's
+    frames (GNSS frames as they were), written by python-can's ASC writer; both replayed
+    through the command line, the other with ``roles`` replacing the reference's wheel and
+    yaw-rate ones and ``units`` added. Returns the other's invalid count, how far apart the
+    two end, and how far it ends from the truth."""
     import can
     import cantools
-    from test_signals import OPENDBC_KINEMATICS
 
     from whonetd.config import load_config
     from whonetd.shell.loaders import load_decoder
     from whonetd.shell.replay import LogFrames
 
     study = calibration_study()
-    toyota_dbc = tmp_path / "toyota.dbc"
-    toyota_dbc.write_text(OPENDBC_KINEMATICS)
-    toyota = cantools.database.load_file(str(toyota_dbc), strict=False)
+    other_dbc = tmp_path / f"{name}.dbc"
+    other_dbc.write_text(dbc_text)
+    db = cantools.database.load_file(str(other_dbc), strict=False)
     reference = cantools.database.load_file(str(study.packaged_dbc()))
     drive = simulate(
         study.SCENARIO, 81.0, 3, yaw_bias_deg_s=-0.4, gnss_receiver="consumer", sideslip=True
     )
     ref_log, _ = study.write_drive(drive, tmp_path / "ref.asc")
-    radius = 0.30
-    wheels_ref = reference.get_message_by_name("WHEEL_SPEEDS")
-    yaw_ref = reference.get_message_by_name("YAW_RATE")
-    wheels_t = toyota.get_message_by_name("WHEEL_SPEEDS")
-    kinematics = toyota.get_message_by_name("KINEMATICS")
-    toyota_log = tmp_path / "toyota.asc"
-    with can.ASCWriter(str(toyota_log)) as writer:
+    other_log = tmp_path / f"{name}.asc"
+    with can.ASCWriter(str(other_log)) as writer:
         for msg in can.LogReader(str(ref_log)):
-            if msg.arbitration_id == wheels_ref.frame_id:
-                v = wheels_ref.decode(msg.data)
-                kmh = {
-                    f"WHEEL_SPEED_{w}": float(v[f"WHEEL_SPEED_{w}"]) * radius * 3.6
-                    for w in ("FL", "FR", "RL", "RR")
-                }
-                data, frame_id = wheels_t.encode(kmh, strict=False), wheels_t.frame_id
-            elif msg.arbitration_id == yaw_ref.frame_id:
-                deg_s = math.degrees(float(yaw_ref.decode(msg.data)["YAW_RATE"]))
-                values = {"YAW_RATE": deg_s, "ACCEL_X": 0.0, "ACCEL_Y": 0.0}
-                data, frame_id = kinematics.encode(values, strict=False), kinematics.frame_id
-            else:
-                data, frame_id = bytes(msg.data), msg.arbitration_id
-            writer.on_message_received(
-                can.Message(
-                    timestamp=msg.timestamp,
-                    arbitration_id=frame_id,
-                    is_extended_id=False,
-                    data=data,
+            for frame_id, data in frames(db, reference, msg):
+                writer.on_message_received(
+                    can.Message(
+                        timestamp=msg.timestamp,
+                        arbitration_id=frame_id,
+                        is_extended_id=False,
+                        data=data,
+                    )
                 )
-            )
-    reference_text = study.config_text(study.packaged_dbc(), radius, False)
+    reference_text = study.config_text(study.packaged_dbc(), TWIN_RADIUS_M, False)
     config_ref = tmp_path / "ref.toml"
     config_ref.write_text(reference_text)
     lines = reference_text.splitlines()
-    lines[1] = f'dbc = ["{toyota_dbc}", "{study.packaged_dbc()}"]'
-    lines = [line.replace('"YAW_RATE.YAW_RATE"', '"KINEMATICS.YAW_RATE"') for line in lines]
-    config_toyota = tmp_path / "toyota.toml"
-    config_toyota.write_text("\n".join(lines) + "\n")
-    decoder = load_decoder(load_config(config_toyota))
-    samples = [s for msg in LogFrames(toyota_log) for s in decoder.decode(msg)]
-    assert len(samples) > 7000 and decoder.counters.invalid == 0
+    lines[1] = f'dbc = ["{other_dbc}", "{study.packaged_dbc()}"]'
+    motion = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr", "yaw_rate")
+    lines = [line for line in lines if line.split(" = ")[0] not in motion]
+    at = lines.index("[signals]") + 1
+    lines[at:at] = [f'{role} = "{signal}"' for role, signal in roles.items()]
+    text = "\n".join(lines) + "\n"
+    if units:
+        text = (
+            text.replace("[units]", "[units]\n" + units)
+            if "[units]" in text
+            else (text + "[units]\n" + units)
+        )
+    config_other = tmp_path / f"{name}.toml"
+    config_other.write_text(text)
+    decoder = load_decoder(load_config(config_other))
+    samples = [s for msg in LogFrames(other_log) for s in decoder.decode(msg)]
+    assert len(samples) > 7000
     fixes_ref = study.end_to_end(ref_log, config_ref, tmp_path / "ref.jsonl")
-    fixes_toyota = study.end_to_end(toyota_log, config_toyota, tmp_path / "toyota.jsonl")
+    fixes_other = study.end_to_end(other_log, config_other, tmp_path / f"{name}.jsonl")
     plane = study.to_plane(drive)
-    ends = [
-        np.array(plane.transform(f[-1]["lon"], f[-1]["lat"])) for f in (fixes_ref, fixes_toyota)
-    ]
+    ends = [np.array(plane.transform(f[-1]["lon"], f[-1]["lat"])) for f in (fixes_ref, fixes_other)]
     truth = study.true_at(drive, fixes_ref[-1]["t"])
-    assert fixes_toyota[-1]["t"] == pytest.approx(fixes_ref[-1]["t"])
+    assert fixes_other[-1]["t"] == pytest.approx(fixes_ref[-1]["t"])
     apart, off = np.hypot(*(ends[1] - ends[0])), np.hypot(*(ends[1] - truth))
-    print(f"toyota vs reference {apart:.2f} m, vs truth {off:.2f} m")
+    print(f"{name} vs reference {apart:.2f} m, vs truth {off:.2f} m")
+    return decoder.counters.invalid, float(apart), float(off)
+
+
+def _wheels_and_yaw(reference: Any, msg: Any) -> tuple[dict[str, float] | None, float | None]:
+    """A reference-layout frame's wheel speeds (rad/s by wheel) or yaw rate (deg/s)."""
+    if msg.arbitration_id == reference.get_message_by_name("WHEEL_SPEEDS").frame_id:
+        v = reference.get_message_by_name("WHEEL_SPEEDS").decode(msg.data)
+        return {w: float(v[f"WHEEL_SPEED_{w}"]) for w in ("FL", "FR", "RL", "RR")}, None
+    if msg.arbitration_id == reference.get_message_by_name("YAW_RATE").frame_id:
+        yaw = reference.get_message_by_name("YAW_RATE").decode(msg.data)["YAW_RATE"]
+        return None, math.degrees(float(yaw))
+    return None, None
+
+
+def test_a_log_in_opendbcs_toyota_layout_replays_as_its_reference_twin(tmp_path: Path) -> None:
+    """A study drive re-encoded as a RAV4 sends it (opendbc's ``WHEEL_SPEEDS`` in km/h with
+    the -67.67 offset, ``KINEMATICS.YAW_RATE`` in 0.244 deg/s steps under its ``[0|65535]``
+    placeholder range): nothing is invalid, and after the outage it ends within metres of
+    the reference-layout replay of the same drive."""
+    from test_signals import OPENDBC_KINEMATICS
+
+    def frames(db: Any, reference: Any, msg: Any) -> list[tuple[int, bytes]]:
+        wheels, deg_s = _wheels_and_yaw(reference, msg)
+        if wheels is not None:
+            message = db.get_message_by_name("WHEEL_SPEEDS")
+            kmh = {f"WHEEL_SPEED_{w}": v * TWIN_RADIUS_M * 3.6 for w, v in wheels.items()}
+            return [(message.frame_id, message.encode(kmh, strict=False))]
+        if deg_s is not None:
+            message = db.get_message_by_name("KINEMATICS")
+            values = {"YAW_RATE": deg_s, "ACCEL_X": 0.0, "ACCEL_Y": 0.0}
+            return [(message.frame_id, message.encode(values, strict=False))]
+        return [(msg.arbitration_id, bytes(msg.data))]
+
+    roles = {
+        f"wheel_{w}": f"WHEEL_SPEEDS.WHEEL_SPEED_{w.upper()}" for w in ("fl", "fr", "rl", "rr")
+    }
+    invalid, apart, off = _replay_twins(
+        tmp_path, "toyota", OPENDBC_KINEMATICS, frames, roles | {"yaw_rate": "KINEMATICS.YAW_RATE"}
+    )
+    assert invalid == 0
     assert apart < 5.0
+    assert off < 15.0
+
+
+def test_a_log_in_volkswagens_mqb_layout_replays_as_its_reference_twin(tmp_path: Path) -> None:
+    """The same drive as a VW MQB car sends it: wheel speeds as 0.0075 km/h magnitudes in
+    ``ESP_19`` with each wheel's direction bit in ``ESP_10``, the yaw rate as a magnitude and
+    a sign bit in ``ESP_02``, VW's unit words: decoded through ``wheel_dir_*`` and
+    ``yaw_rate_dir`` with nothing invalid, it ends where the reference-layout replay ends."""
+    from test_signals import VW_MQB
+
+    names = {"FL": "VL", "FR": "VR", "RL": "HL", "RR": "HR"}
+
+    def frames(db: Any, reference: Any, msg: Any) -> list[tuple[int, bytes]]:
+        wheels, deg_s = _wheels_and_yaw(reference, msg)
+        if wheels is not None:
+            speeds, dirs = db.get_message_by_name("ESP_19"), db.get_message_by_name("ESP_10")
+            kmh = {
+                f"ESP_{names[w]}_Radgeschw_02": abs(v) * TWIN_RADIUS_M * 3.6
+                for w, v in wheels.items()
+            }
+            back = {f"ESP_{names[w]}_Fahrtrichtung": int(v < 0) for w, v in wheels.items()}
+            return [
+                (dirs.frame_id, dirs.encode(back)),
+                (speeds.frame_id, speeds.encode(kmh, strict=False)),
+            ]
+        if deg_s is not None:
+            message = db.get_message_by_name("ESP_02")
+            values = {"ESP_Gierrate": abs(deg_s), "ESP_VZ_Gierrate": int(deg_s < 0)}
+            return [(message.frame_id, message.encode(values | {"ESP_Laengsbeschl": 0.0}))]
+        return [(msg.arbitration_id, bytes(msg.data))]
+
+    roles = {f"wheel_{w.lower()}": f"ESP_19.ESP_{vw}_Radgeschw_02" for w, vw in names.items()}
+    roles |= {f"wheel_dir_{w.lower()}": f"ESP_10.ESP_{vw}_Fahrtrichtung" for w, vw in names.items()}
+    roles |= {"yaw_rate": "ESP_02.ESP_Gierrate", "yaw_rate_dir": "ESP_02.ESP_VZ_Gierrate"}
+    invalid, apart, off = _replay_twins(
+        tmp_path, "vw", VW_MQB, frames, roles, units="wheel_dir_backward = 1\n"
+    )
+    assert invalid == 0
+    assert apart < 2.0
     assert off < 15.0

@@ -53,6 +53,7 @@ OUTSIDE = {
         "DIR_ROLES",
         "WHEEL_ROLES",
         "WHEEL_UNITS",
+        "YAW_DIR_ROLE",
         "YAW_UNITS",
         "normalise_unit",
     },

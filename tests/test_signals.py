@@ -496,3 +496,133 @@ def test_several_dbc_files_at_once(tmp_path: Path) -> None:
     gyro = cantools.database.load_file(extra)
     [y] = decoder.decode(_frame(gyro, "GYRO", T0, Z=90.0))
     assert y.rad_s == pytest.approx(math.pi / 2)
+
+
+#: Volkswagen's MQB layout (opendbc's ``vw_mqb.dbc``) for what whonetd reads: wheel speeds in
+#: 0.0075 km/h steps, each wheel's direction in ``ESP_10`` (1 = backwards, as openpilot reads
+#: it), and the yaw rate as a magnitude with a sign bit ("Vorzeichen"), in VW's unit words.
+VW_MQB = """VERSION ""
+NS_ :
+BS_:
+BU_: Gateway_MQB
+BO_ 178 ESP_19: 8 Gateway_MQB
+ SG_ ESP_HL_Radgeschw_02 : 0|16@1+ (0.0075,0) [0|491.49] "Unit_KiloMeterPerHour" Vector__XXX
+ SG_ ESP_HR_Radgeschw_02 : 16|16@1+ (0.0075,0) [0|491.49] "Unit_KiloMeterPerHour" Vector__XXX
+ SG_ ESP_VL_Radgeschw_02 : 32|16@1+ (0.0075,0) [0|491.49] "Unit_KiloMeterPerHour" Vector__XXX
+ SG_ ESP_VR_Radgeschw_02 : 48|16@1+ (0.0075,0) [0|491.49] "Unit_KiloMeterPerHour" Vector__XXX
+BO_ 278 ESP_10: 8 Gateway_MQB
+ SG_ ESP_VL_Fahrtrichtung : 56|2@1+ (1,0) [0|3] "" Vector__XXX
+ SG_ ESP_VR_Fahrtrichtung : 58|2@1+ (1,0) [0|3] "" Vector__XXX
+ SG_ ESP_HL_Fahrtrichtung : 60|2@1+ (1,0) [0|3] "" Vector__XXX
+ SG_ ESP_HR_Fahrtrichtung : 62|2@1+ (1,0) [0|3] "" Vector__XXX
+BO_ 257 ESP_02: 8 Gateway_MQB
+ SG_ ESP_Laengsbeschl : 24|10@1+ (0.03125,-16) [-16|15.90625] "Unit_MeterPerSeconSquar" Vector__XXX
+ SG_ ESP_Gierrate : 40|14@1+ (0.01,0) [0|163.82] "Unit_DegreOfArcPerSecon" Vector__XXX
+ SG_ ESP_VZ_Gierrate : 54|1@1+ (1,0) [0|1] "" Vector__XXX
+"""
+
+VW_CONFIG = """
+[can]
+dbc = ["@VW@"]
+[signals]
+wheel_fl = "ESP_19.ESP_VL_Radgeschw_02"
+wheel_fr = "ESP_19.ESP_VR_Radgeschw_02"
+wheel_rl = "ESP_19.ESP_HL_Radgeschw_02"
+wheel_rr = "ESP_19.ESP_HR_Radgeschw_02"
+wheel_dir_fl = "ESP_10.ESP_VL_Fahrtrichtung"
+wheel_dir_fr = "ESP_10.ESP_VR_Fahrtrichtung"
+wheel_dir_rl = "ESP_10.ESP_HL_Fahrtrichtung"
+wheel_dir_rr = "ESP_10.ESP_HR_Fahrtrichtung"
+yaw_rate = "ESP_02.ESP_Gierrate"
+yaw_rate_dir = "ESP_02.ESP_VZ_Gierrate"
+[units]
+wheel_dir_backward = 1
+[vehicle]
+wheel_radius_m = 0.32
+[model]
+path = "none"
+"""
+
+
+def test_volkswagens_yaw_rate_magnitude_and_sign_bit_and_unit_words(tmp_path: Path) -> None:
+    """VW sends the yaw rate as ``ESP_Gierrate`` (0-163.82 deg/s) and its sign apart, in
+    ``ESP_VZ_Gierrate`` (1 = negative): the ``yaw_rate_dir`` role signs it, a one-bit sign
+    needing no ``[units]`` value. VW's unit words (``Unit_KiloMeterPerHour``,
+    ``Unit_DegreOfArcPerSecon``) convert without ``[units]``, and each wheel's direction bit
+    signs its speed."""
+    dbc = tmp_path / "vw_mqb.dbc"
+    dbc.write_text(VW_MQB)
+    decoder = _decoder(tmp_path, VW_CONFIG.replace("@VW@", str(dbc)))
+    db = cantools.database.load_string(VW_MQB)
+    for deg_s, sign_bit in ((12.5, 0), (12.5, 1), (0.0, 1), (163.82, 1)):
+        [y] = decoder.decode(_frame(db, "ESP_02", T0, ESP_Gierrate=deg_s, ESP_VZ_Gierrate=sign_bit))
+        assert y.rad_s == pytest.approx(math.radians(deg_s) * (-1 if sign_bit else 1))
+    assert not decoder.decode(_frame(db, "ESP_10", T0, ESP_HL_Fahrtrichtung=1))
+    kmh = {"ESP_VL_Radgeschw_02": 36.0, "ESP_VR_Radgeschw_02": 36.0}
+    kmh |= {"ESP_HL_Radgeschw_02": 36.0, "ESP_HR_Radgeschw_02": 36.0}
+    [w] = decoder.decode(_frame(db, "ESP_19", T0 + 0.01, **kmh))
+    assert w.rl == pytest.approx(-10.0 / 0.32)
+    assert w.fl == w.fr == w.rr == pytest.approx(10.0 / 0.32)
+    assert decoder.counters.invalid == 0
+
+
+def test_a_yaw_magnitude_before_its_first_sign_is_counted_not_guessed(tmp_path: Path) -> None:
+    """With the sign in a frame of its own, a magnitude that comes before any sign is no
+    reading (counted ``no_sign:yaw_rate``); after one, each takes the latest sign."""
+    dbc = tmp_path / "split.dbc"
+    dbc.write_text(
+        VW_MQB.replace(
+            ' SG_ ESP_VZ_Gierrate : 54|1@1+ (1,0) [0|1] "" Vector__XXX\n',
+            'BO_ 300 SIGN: 8 Gateway_MQB\n SG_ YAW_SIGN : 0|1@1+ (1,0) [0|1] "" Vector__XXX\n',
+        )
+    )
+    text = VW_CONFIG.replace("@VW@", str(dbc)).replace("ESP_02.ESP_VZ_Gierrate", "SIGN.YAW_SIGN")
+    decoder = _decoder(tmp_path, text)
+    db = cantools.database.load_file(dbc)
+    assert not decoder.decode(_frame(db, "ESP_02", T0, ESP_Gierrate=5.0))
+    assert decoder.counters.by_reason == {"no_sign:yaw_rate": 1}
+    assert not decoder.decode(_frame(db, "SIGN", T0 + 0.01, YAW_SIGN=1))
+    [y] = decoder.decode(_frame(db, "ESP_02", T0 + 0.02, ESP_Gierrate=5.0))
+    assert y.rad_s == pytest.approx(-math.radians(5.0))
+
+
+@pytest.mark.parametrize(
+    ("definition", "table", "units", "negative"),
+    [
+        ("54|2@1+ (1,0) [0|3]", 'VAL_ 257 ESP_VZ_Gierrate 0 "positiv" 2 "negativ" ;\n', "", 2),
+        ("54|2@1+ (1,0) [0|3]", "", "yaw_rate_dir_negative = 3\n", 3),
+        ("54|1@1+ (1,0) [0|1]", "", "yaw_rate_dir_negative = 0\n", 0),
+        ("54|2@1+ (1,0) [0|3]", "", "", None),
+    ],
+)
+def test_the_negative_sign_value_comes_from_units_the_value_table_or_a_sign_bit(
+    tmp_path: Path, definition: str, table: str, units: str, negative: int | None
+) -> None:
+    """``[units] yaw_rate_dir_negative`` first, else the value table's negative name, else 1
+    for a single bit; a wider sign signal with neither is a setup error naming the key."""
+    from whonetd.errors import ConfigError
+
+    dbc = tmp_path / "sign.dbc"
+    dbc.write_text(VW_MQB.replace("54|1@1+ (1,0) [0|1]", definition) + table)
+    text = VW_CONFIG.replace("@VW@", str(dbc)).replace("[units]", "[units]\n" + units)
+    if negative is None:
+        with pytest.raises(ConfigError, match=r"\[units\] yaw_rate_dir_negative: needed"):
+            _decoder(tmp_path, text)
+        return
+    decoder = _decoder(tmp_path, text)
+    db = cantools.database.load_file(dbc)
+    signs = []
+    for raw in sorted({0, 1, negative}):
+        [y] = decoder.decode(_frame(db, "ESP_02", T0, ESP_Gierrate=2.0, ESP_VZ_Gierrate=raw))
+        signs.append((raw, y.rad_s < 0))
+    assert signs == [(raw, raw == negative) for raw, _ in signs]
+
+
+def test_a_yaw_sign_without_a_yaw_rate_is_a_config_error(tmp_path: Path) -> None:
+    from whonetd.errors import ConfigError
+
+    dbc = tmp_path / "vw_mqb.dbc"
+    dbc.write_text(VW_MQB)
+    text = VW_CONFIG.replace("@VW@", str(dbc)).replace('yaw_rate = "ESP_02.ESP_Gierrate"\n', "")
+    with pytest.raises(ConfigError, match=r"\[signals\] yaw_rate_dir: a sign for no yaw rate"):
+        _decoder(tmp_path, text)

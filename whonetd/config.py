@@ -31,7 +31,10 @@ GNSS_ROLES: Final = (
     "gnss_speed",
     "gnss_course",
 )
-ROLES: Final = (*WHEEL_ROLES, "yaw_rate", *GNSS_ROLES, *DIR_ROLES)
+#: The yaw rate's sign, for DBCs that send its magnitude and a sign bit apart (Volkswagen's
+#: ``ESP_02``: ``ESP_Gierrate`` and ``ESP_VZ_Gierrate``, "Vorzeichen", 1 = negative).
+YAW_DIR_ROLE: Final = "yaw_rate_dir"
+ROLES: Final = (*WHEEL_ROLES, "yaw_rate", *GNSS_ROLES, *DIR_ROLES, YAW_DIR_ROLE)
 
 #: Unit spellings (lower case, spaces removed) -> canonical unit.
 WHEEL_UNITS: Final = {
@@ -39,15 +42,41 @@ WHEEL_UNITS: Final = {
         ("rad/s", "rad/sec", "radians/second", "radians/s", "radian/s", "radians/sec", "rads"),
         "rad/s",
     ),
-    **dict.fromkeys(("rpm", "1/min", "rev/min", "u/min", "revs/min"), "rpm"),
-    **dict.fromkeys(("km/h", "kph", "km/hr", "kmh", "kmph", "km/hour", "kilometers/hour"), "km/h"),
-    **dict.fromkeys(("m/s", "mps", "m/sec", "meters/second", "metres/second", "m/s1"), "m/s"),
+    # Volkswagen's matrices spell units as truncated words: "Unit_MinutInver" is 1/min
+    **dict.fromkeys(("rpm", "1/min", "rev/min", "u/min", "revs/min", "unit_minutinver"), "rpm"),
+    **dict.fromkeys(
+        (
+            "km/h",
+            "kph",
+            "km/hr",
+            "kmh",
+            "kmph",
+            "km/hour",
+            "kilometers/hour",
+            "unit_kilometerperhour",
+        ),
+        "km/h",
+    ),
+    **dict.fromkeys(
+        ("m/s", "mps", "m/sec", "meters/second", "metres/second", "m/s1", "unit_meterpersecon"),
+        "m/s",
+    ),
     **dict.fromkeys(("mph", "mi/h", "miles/hour", "mi/hr"), "mph"),
 }
 YAW_UNITS: Final = {
     **dict.fromkeys(("rad/s", "rad/sec", "radians/second", "radians/s", "radian/s"), "rad/s"),
     **dict.fromkeys(
-        ("deg/s", "deg/sec", "degrees/second", "degrees/s", "degree/s", "°/s", "dps", "degs/s"),
+        (
+            "deg/s",
+            "deg/sec",
+            "degrees/second",
+            "degrees/s",
+            "degree/s",
+            "°/s",
+            "dps",
+            "degs/s",
+            "unit_degreofarcpersecon",
+        ),
         "deg/s",
     ),
 }
@@ -91,6 +120,7 @@ class UnitsConfig:
     yaw_rate: str | None = None
     yaw_rate_sign: int = 1
     wheel_dir_backward: float | None = None
+    yaw_rate_dir_negative: float | None = None  # raw value of yaw_rate_dir meaning negative
 
 
 @dataclass(frozen=True)
@@ -292,7 +322,7 @@ def parse_config(text: str, path: Path) -> Config:
             path,
             "units",
             data.get("units", {}),
-            ("wheel", "yaw_rate", "yaw_rate_sign", "wheel_dir_backward"),
+            ("wheel", "yaw_rate", "yaw_rate_sign", "wheel_dir_backward", "yaw_rate_dir_negative"),
         )
     )
 
@@ -432,6 +462,8 @@ def _parse_signals(table: _Table) -> dict[str, tuple[str, str]]:
     if dirs and len(dirs) != len(DIR_ROLES):
         absent = next(role for role in DIR_ROLES if role not in signals)
         table.fail(absent, "missing: give a direction signal for all four wheels or none")
+    if YAW_DIR_ROLE in signals and "yaw_rate" not in signals:
+        table.fail(YAW_DIR_ROLE, "a sign for no yaw rate: map yaw_rate (its magnitude) too")
     return signals
 
 
@@ -447,4 +479,11 @@ def _parse_units(table: _Table) -> UnitsConfig:
     if sign not in (1, -1):
         table.fail("yaw_rate_sign", f"expected 1 or -1, got {sign}")
     backward = table.get("wheel_dir_backward", float, None)  # finite (checked by get)
-    return UnitsConfig(wheel=wheel, yaw_rate=yaw, yaw_rate_sign=sign, wheel_dir_backward=backward)
+    negative = table.get("yaw_rate_dir_negative", float, None)
+    return UnitsConfig(
+        wheel=wheel,
+        yaw_rate=yaw,
+        yaw_rate_sign=sign,
+        wheel_dir_backward=backward,
+        yaw_rate_dir_negative=negative,
+    )

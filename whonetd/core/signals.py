@@ -22,6 +22,7 @@ from whonetd.config import (
     DIR_ROLES,
     WHEEL_ROLES,
     WHEEL_UNITS,
+    YAW_DIR_ROLE,
     YAW_UNITS,
     Config,
     normalise_unit,
@@ -186,6 +187,7 @@ class _FrameCodec:
     dirs: tuple[str, ...] = ()
     status: tuple[str, ...] = ()
     yaw: bool = False
+    yaw_dir: bool = False
     position: bool = False
 
     @classmethod
@@ -200,6 +202,7 @@ class _FrameCodec:
             dirs=tuple(role for role in DIR_ROLES if role in names),
             status=tuple(role for role in _STATUS_ROLES if role in names),
             yaw="yaw_rate" in names,
+            yaw_dir=YAW_DIR_ROLE in names,
             position=bool(names & {"gnss_lat", "gnss_lon"}),
         )
 
@@ -213,11 +216,14 @@ class Decoder:
 
     def __init__(self, config: Config, databases: list[tuple[Path, Any]]) -> None:
         self._codecs: dict[tuple[int, bool], _FrameCodec] = {}
+        self._yaw_negative: float | None = None  # raw yaw_rate_dir value meaning negative
         self._backward = self._compile(config, databases)
         self.counters = DecodeCounters()
         self._has_fix_role = "gnss_fix" in config.signals
         self._wheels: dict[str, float] = {}
         self._dirs: dict[str, float] = {}
+        self._signed_yaw = YAW_DIR_ROLE in config.signals
+        self._yaw_sign: float | None = None  # the latest yaw_rate_dir, as -1 or 1
         self._lat: tuple[float, float] | None = None
         self._lon: tuple[float, float] | None = None
         self._status: dict[str, tuple[float, float]] = {}
@@ -243,6 +249,8 @@ class Decoder:
             factor = _factor(config, role, signal, path, message_name)
             if role in DIR_ROLES and backward is None:
                 backward = _backward_value(config, role, signal)
+            if role == YAW_DIR_ROLE:
+                self._yaw_negative = _negative_value(config, signal)
             key = (message.frame_id, bool(message.is_extended_frame))
             low, high, placeholder = _physical_range(signal)
             if placeholder:
@@ -321,8 +329,16 @@ class Decoder:
                     wheels[role[-2:]] = physical[role]
                 if len(wheels) == 4:
                     out.append(self._wheel_sample(t))
+        if codec.yaw_dir and YAW_DIR_ROLE in physical:
+            self._yaw_sign = -1.0 if physical[YAW_DIR_ROLE] == self._yaw_negative else 1.0
         if codec.yaw and "yaw_rate" in physical:
-            out.append(YawRate(t, physical["yaw_rate"]))
+            if not self._signed_yaw:
+                out.append(YawRate(t, physical["yaw_rate"]))
+            elif self._yaw_sign is None:  # a magnitude before any sign: no reading yet
+                self.counters.invalid += 1
+                self.counters.count("no_sign:yaw_rate")
+            else:
+                out.append(YawRate(t, self._yaw_sign * physical["yaw_rate"]))
         for role in codec.status:
             if role in physical:
                 self._status[role] = (t, physical[role])
@@ -456,12 +472,34 @@ def _unit_error(
     )
 
 
+#: Words of a value table's names that mean a wheel rolls backwards (German: Volkswagen's).
+_BACKWARD_WORDS: Final = ("backward", "reverse", "rueckwaert", "rückwärt")
+#: ... and that a sign signal says negative.
+_NEGATIVE_WORDS: Final = ("neg", "minus")
+
+
 def _backward_value(config: Config, role: str, signal: Any) -> float:
     """The raw value meaning 'backwards', from the DBC's value table when not configured."""
     for value, name in (signal.choices or {}).items():
-        if "backward" in str(name).lower() or "reverse" in str(name).lower():
+        if any(word in str(name).lower() for word in _BACKWARD_WORDS):
             return float(value)
     raise ConfigError(
         f"{config.label}: [units] wheel_dir_backward: needed for {role} "
         f"({signal.name} has no 'Backward' value in its DBC value table)"
+    )
+
+
+def _negative_value(config: Config, signal: Any) -> float:
+    """The raw ``yaw_rate_dir`` value meaning a negative yaw rate: configured, else the DBC's
+    value table's negative name, else 1 for a one-bit sign (as every sign bit means it)."""
+    if config.units.yaw_rate_dir_negative is not None:
+        return config.units.yaw_rate_dir_negative
+    for value, name in (signal.choices or {}).items():
+        if any(word in str(name).lower() for word in _NEGATIVE_WORDS):
+            return float(value)
+    if signal.length == 1:
+        return 1.0
+    raise ConfigError(
+        f"{config.label}: [units] yaw_rate_dir_negative: needed for {YAW_DIR_ROLE} "
+        f"({signal.name} is {signal.length} bits, with no negative value in its DBC value table)"
     )
