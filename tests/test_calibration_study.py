@@ -282,6 +282,7 @@ def _replay_twins(
                         timestamp=msg.timestamp,
                         arbitration_id=frame_id,
                         is_extended_id=False,
+                        is_fd=len(data) > 8,
                         data=data,
                     )
                 )
@@ -392,6 +393,36 @@ def test_a_log_in_volkswagens_mqb_layout_replays_as_its_reference_twin(tmp_path:
     invalid, apart, off = _replay_twins(
         tmp_path, "vw", VW_MQB, frames, roles, units="wheel_dir_backward = 1\n"
     )
+    assert invalid == 0
+    assert apart < 2.0
+    assert off < 15.0
+
+
+def test_a_log_of_can_fd_frames_replays_as_its_reference_twin(tmp_path: Path) -> None:
+    """The same drive with its wheel speeds in Hyundai's 24-byte CAN FD frame (0.03125 km/h,
+    the car's direction as one bit), written as CANFD lines by python-can's ASC writer:
+    replayed through the command line it decodes without a fault and ends where the
+    reference-layout replay ends."""
+    from test_signals import HYUNDAI_CANFD, HYUNDAI_ROLES
+
+    def frames(db: Any, reference: Any, msg: Any) -> list[tuple[int, bytes]]:
+        wheels, _ = _wheels_and_yaw(reference, msg)
+        if wheels is None:
+            return [(msg.arbitration_id, bytes(msg.data))]
+        message = db.get_message_by_name("WHEEL_SPEEDS")
+        values = {s.name: 0 for s in message.signals}
+        values |= {
+            f"WHEEL_SPEED_{i}": abs(wheels[w]) * TWIN_RADIUS_M * 3.6
+            for i, w in enumerate(("FL", "FR", "RL", "RR"), 1)
+        }
+        values["MOVING_BACKWARD"] = int(wheels["RL"] + wheels["RR"] < 0)
+        return [(message.frame_id, message.encode(values))]
+
+    roles = HYUNDAI_ROLES | {"yaw_rate": "YAW_RATE.YAW_RATE"}
+    invalid, apart, off = _replay_twins(
+        tmp_path, "hyundai", HYUNDAI_CANFD, frames, roles, units="wheel_dir_backward = 1\n"
+    )
+    assert "CANFD" in (tmp_path / "hyundai.asc").read_text()
     assert invalid == 0
     assert apart < 2.0
     assert off < 15.0

@@ -82,6 +82,13 @@ def test_a_negative_bitrate_is_refused(tmp_path: Path) -> None:
         load_config(path)
 
 
+def test_can_fd_is_true_or_false(tmp_path: Path) -> None:
+    text = REFERENCE_CONFIG.replace("[can]\n", '[can]\nfd = "auto"\n')
+    path = write_config(tmp_path / "bad.toml", text)
+    with pytest.raises(ConfigError, match=r"\[can\] fd: expected .*, got 'auto'"):
+        load_config(path)
+
+
 def test_a_state_path_that_is_a_directory_is_refused_at_start(tmp_path: Path) -> None:
     (tmp_path / "state").mkdir()
     message = config_error(tmp_path, '[state]\npath = "state"\n')

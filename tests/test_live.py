@@ -981,3 +981,43 @@ def test_nmea_gnss_fused_and_gpspipe_reads_the_tcp_endpoint(short_dir: Path, cha
     assert daemon.gnss is not None and daemon.gnss.counters["bad_checksum"] == 0
     refused = status["gnss_counters"]  # NMEA's own and its parser's counts reach ?STATUS;
     assert refused["sentences"] > 0 and refused["bad_checksum"] == 0 and refused["opens"] >= 1
+
+
+def test_the_bus_is_opened_for_can_fd_only_where_a_mapped_frame_is_fd(
+    tmp_path: Path, channel: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SocketCAN delivers CAN FD frames only to a socket that asks (python-can's ``fd``), so
+    a config mapping a 24-byte frame (Hyundai's CAN FD wheel speeds) opens the bus with it,
+    ``[can] fd = false`` turns it off, and the reference layout's classic frames leave the
+    flag out (some interfaces take it as a request for FD bit timing). python-can's bus is
+    wrapped only to see the arguments the daemon opens it with: SocketCAN is not here."""
+    from test_signals import HYUNDAI_CANFD, HYUNDAI_ROLES
+
+    opened: list[dict[str, Any]] = []
+    real_bus = can.Bus
+
+    def bus(**kwargs: Any) -> can.BusABC:
+        opened.append(kwargs)
+        return real_bus(**kwargs)
+
+    monkeypatch.setattr("whonetd.shell.live.can.Bus", bus)
+    dbc = tmp_path / "hyundai_canfd.dbc"
+    dbc.write_text(HYUNDAI_CANFD)
+    roles = "\n".join(f'{role} = "{signal}"' for role, signal in HYUNDAI_ROLES.items())
+    fd_text = (
+        f'[can]\ninterface = "virtual"\nchannel = "{channel}"\ndbc = ["{dbc}"]\n'
+        f"[signals]\n{roles}\n[units]\nwheel_dir_backward = 1\n"
+        '[vehicle]\nwheel_radius_m = 0.35\n[model]\npath = "none"\n'
+    )
+    configs = {
+        "fd": fd_text,
+        "fd off": fd_text.replace("[can]\n", "[can]\nfd = false\n"),
+    }
+    for name, text in configs.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.toml"
+        path.write_text(text)
+        Daemon(load_config(path), DaemonOptions(), env={}).bus.factory().shutdown()
+    classic = live_config(tmp_path, channel)
+    Daemon(load_config(classic), DaemonOptions(), env={}).bus.factory().shutdown()
+    assert [kwargs.get("fd") for kwargs in opened] == [True, None, None]
+    assert all(kwargs["interface"] == "virtual" for kwargs in opened)

@@ -626,3 +626,56 @@ def test_a_yaw_sign_without_a_yaw_rate_is_a_config_error(tmp_path: Path) -> None
     text = VW_CONFIG.replace("@VW@", str(dbc)).replace('yaw_rate = "ESP_02.ESP_Gierrate"\n', "")
     with pytest.raises(ConfigError, match=r"\[signals\] yaw_rate_dir: a sign for no yaw rate"):
         _decoder(tmp_path, text)
+
+
+#: Hyundai/Kia's CAN FD layout (opendbc's ``hyundai_canfd``): the four wheel speeds in a
+#: 24-byte frame, 1-4 being FL, FR, RL, RR, with the car's direction as two bits.
+HYUNDAI_CANFD = """VERSION ""
+NS_ :
+BS_:
+BU_: XXX
+BO_ 160 WHEEL_SPEEDS: 24 XXX
+ SG_ CHECKSUM : 0|16@1+ (1,0) [0|65535] "" XXX
+ SG_ COUNTER : 16|8@1+ (1,0) [0|255] "" XXX
+ SG_ MOVING_FORWARD : 56|1@0+ (1,0) [0|1] "" XXX
+ SG_ MOVING_BACKWARD : 57|1@0+ (1,0) [0|1] "" XXX
+ SG_ WHEEL_SPEED_1 : 64|16@1+ (0.03125,0) [0|65535] "kph" XXX
+ SG_ WHEEL_SPEED_2 : 80|16@1+ (0.03125,0) [0|65535] "kph" XXX
+ SG_ WHEEL_SPEED_3 : 96|16@1+ (0.03125,0) [0|65535] "kph" XXX
+ SG_ WHEEL_SPEED_4 : 112|16@1+ (0.03125,0) [0|65535] "kph" XXX
+"""
+
+WHEELS = ("fl", "fr", "rl", "rr")
+HYUNDAI_ROLES = {
+    **{f"wheel_{w}": f"WHEEL_SPEEDS.WHEEL_SPEED_{i}" for i, w in enumerate(WHEELS, 1)},
+    **{f"wheel_dir_{w}": "WHEEL_SPEEDS.MOVING_BACKWARD" for w in WHEELS},
+}
+
+
+def test_can_fd_wheel_speeds_decode_and_the_decoder_asks_for_fd(tmp_path: Path) -> None:
+    """A mapped 24-byte CAN FD frame decodes like a classic one and makes the decoder ask for
+    a bus that delivers FD frames; a frame of its ID but 8 bytes is counted, and the reference
+    layout (8-byte frames only) asks for none."""
+    dbc = tmp_path / "hyundai_canfd.dbc"
+    dbc.write_text(HYUNDAI_CANFD)
+    roles = "\n".join(f'{role} = "{signal}"' for role, signal in HYUNDAI_ROLES.items())
+    text = (
+        f'[can]\ndbc = ["{dbc}"]\n[signals]\n{roles}\n[units]\nwheel_dir_backward = 1\n'
+        '[vehicle]\nwheel_radius_m = 0.35\n[model]\npath = "none"\n'
+    )
+    decoder = _decoder(tmp_path, text)
+    assert decoder.needs_fd and not _decoder(tmp_path).needs_fd
+    message = cantools.database.load_string(HYUNDAI_CANFD).get_message_by_name("WHEEL_SPEEDS")
+    values = {s.name: 0 for s in message.signals} | {f"WHEEL_SPEED_{i}": 36.0 for i in (1, 2, 3)}
+    values |= {"WHEEL_SPEED_4": 72.0, "MOVING_BACKWARD": 1}
+    data = message.encode(values)
+    frame = can.Message(
+        timestamp=T0, arbitration_id=160, is_fd=True, is_extended_id=False, data=data
+    )
+    [w] = decoder.decode(frame)
+    assert len(data) == 24
+    assert (w.fl, w.rr) == pytest.approx((-10.0 / 0.35, -20.0 / 0.35))
+    assert not decoder.decode(
+        can.Message(timestamp=T0, arbitration_id=160, is_extended_id=False, data=data[:8])
+    )
+    assert decoder.counters.by_reason == {"wrong_dlc": 1}

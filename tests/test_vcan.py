@@ -161,3 +161,29 @@ def test_vcan0_end_to_end_with_canplayer(short_dir: Path) -> None:
     assert len(fused) >= 10 * (DRIVE_S - 2)
     errors = [cross_track_m(drive, tpv["lat"], tpv["lon"]) for tpv in fused[20:]]
     assert float(np.median(errors)) < 6.0 and max(errors) < 12.0
+
+
+def test_vcan0_delivers_can_fd_frames_only_to_a_bus_opened_for_them() -> None:
+    """What the daemon's ``fd`` flag is for: on SocketCAN a 24-byte CAN FD frame (Hyundai's
+    wheel speeds) reaches a socket opened with ``fd=True`` and never one without it."""
+    reason = vcan_unavailable()
+    if reason:
+        pytest.skip(reason)
+    from whonetd.config import CanConfig
+    from whonetd.shell.live import bus_factory
+
+    config = CanConfig(interface="socketcan", channel="vcan0")
+    wanted = [(0xA0, False)]
+    with (
+        bus_factory(config, wanted, fd=True)() as fd_bus,
+        bus_factory(config, wanted)() as classic_bus,
+        can.Bus(interface="socketcan", channel="vcan0", fd=True) as sender,
+    ):
+        frame = can.Message(arbitration_id=0xA0, is_extended_id=False, is_fd=True, data=bytes(24))
+        try:
+            sender.send(frame)
+        except can.CanError as err:
+            pytest.skip(f"vcan0 carries no CAN FD ({err}): ip link set vcan0 mtu 72")
+        got = fd_bus.recv(timeout=2.0)
+        assert got is not None and got.is_fd and len(got.data) == 24
+        assert classic_bus.recv(timeout=0.2) is None

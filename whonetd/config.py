@@ -110,6 +110,9 @@ class CanConfig:
     channel: str = "can0"
     bitrate: int | None = None
     dbc: tuple[Path, ...] = ()
+    #: Receive CAN FD frames (SocketCAN delivers only classic ones otherwise); None: on
+    #: exactly when a mapped frame is longer than 8 bytes.
+    fd: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -303,7 +306,9 @@ def parse_config(text: str, path: Path) -> Config:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
     _Table(path, "", data, _SECTIONS)  # the top level: only known tables
 
-    can_t = _Table(path, "can", data.get("can", {}), ("interface", "channel", "bitrate", "dbc"))
+    can_t = _Table(
+        path, "can", data.get("can", {}), ("interface", "channel", "bitrate", "dbc", "fd")
+    )
     dbc_value = can_t.get("dbc", (list, str), [])
     dbc_list = [dbc_value] if isinstance(dbc_value, str) else dbc_value
     if not all(isinstance(item, str) for item in dbc_list):
@@ -314,6 +319,7 @@ def parse_config(text: str, path: Path) -> Config:
         channel=str(can_t.get("channel", (str, int), "can0")),
         bitrate=bitrate,
         dbc=tuple(can_t.file("dbc", item) for item in dbc_list),
+        fd=can_t.get("fd", bool, None),
     )
 
     signals = _parse_signals(_Table(path, "signals", data.get("signals", {}), ROLES))

@@ -41,6 +41,7 @@ GNSS_STATUS_AGE_S: Final = 1.0
 #: Fix types that make a lat/lon pair a fix (2 = 2D, 3 = 3D and better).
 MIN_FIX_TYPE: Final = 2
 MPH_TO_MPS: Final = 0.44704
+CLASSIC_MAX_BYTES: Final = 8  # a classic CAN frame's payload; longer ones are CAN FD
 KNOT_TO_MPS: Final = 0.514444
 
 _GNSS_SPEED_UNITS: Final = {
@@ -232,6 +233,11 @@ class Decoder:
     def frame_ids(self) -> list[tuple[int, bool]]:
         """(arbitration ID, extended) of every mapped frame, for bus filters."""
         return sorted(self._codecs)
+
+    @property
+    def needs_fd(self) -> bool:
+        """Whether a mapped frame is longer than a classic frame's 8 bytes (CAN FD)."""
+        return any(codec.length > CLASSIC_MAX_BYTES for codec in self._codecs.values())
 
     def _compile(self, config: Config, databases: list[tuple[Path, Any]]) -> float | None:
         """Resolve each role to its message and signal and precompute the unit factor."""

@@ -149,8 +149,11 @@ class Daemon:
         )
         # --record-all: the bus passes every frame; the decoder drops the unmapped ones.
         wanted = [] if record.dir is not None and record.all_frames else decoder.frame_ids
+        fd = decoder.needs_fd if can_cfg.fd is None else can_cfg.fd
+        if fd:
+            LOG.info("%s: CAN FD frames received too", can_cfg.channel)
         self.bus = LiveBus(
-            bus if bus is not None else bus_factory(can_cfg, wanted),
+            bus if bus is not None else bus_factory(can_cfg, wanted, fd=fd),
             self._on_frame,
             label=f"{can_cfg.interface} {can_cfg.channel}",
             setup_label=f"{self.config.label}: [can] interface {can_cfg.interface!r}",

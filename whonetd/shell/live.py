@@ -81,8 +81,13 @@ def bus_filters(frame_ids: Iterable[tuple[int, bool]]) -> list[dict[str, Any]]:
     ]
 
 
-def bus_factory(config: CanConfig, frame_ids: Iterable[tuple[int, bool]]) -> BusFactory:
-    """A factory opening the configured bus with filters for ``frame_ids`` (called per attempt)."""
+def bus_factory(
+    config: CanConfig, frame_ids: Iterable[tuple[int, bool]], *, fd: bool = False
+) -> BusFactory:
+    """A factory opening the configured bus with filters for ``frame_ids`` (called per
+    attempt), with ``fd`` receiving CAN FD frames too (python-can's ``fd``: SocketCAN
+    delivers only classic frames without it). Classic buses are opened without the flag,
+    which some interfaces take as a request for FD bit timing."""
     filters = bus_filters(frame_ids)
     kwargs: dict[str, Any] = {
         "interface": config.interface,
@@ -91,6 +96,8 @@ def bus_factory(config: CanConfig, frame_ids: Iterable[tuple[int, bool]]) -> Bus
     }
     if config.bitrate is not None:
         kwargs["bitrate"] = config.bitrate
+    if fd:
+        kwargs["fd"] = True
 
     def open_bus() -> can.BusABC:
         """Open the bus; python-can's exceptions pass through."""
