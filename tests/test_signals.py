@@ -679,3 +679,65 @@ def test_can_fd_wheel_speeds_decode_and_the_decoder_asks_for_fd(tmp_path: Path) 
         can.Message(timestamp=T0, arbitration_id=160, is_extended_id=False, data=data[:8])
     )
     assert decoder.counters.by_reason == {"wrong_dlc": 1}
+
+
+#: A multiplexed GNSS frame (latitude, longitude and altitude by turns, as a telematics unit
+#: sends them) and wheel speeds by axle under one multiplexer.
+MULTIPLEXED = """VERSION ""
+NS_ :
+BS_:
+BU_: X
+BO_ 1280 NAV: 8 X
+ SG_ PAGE M : 0|8@1+ (1,0) [0|255] "" X
+ SG_ LAT m1 : 8|32@1- (1e-07,0) [-90|90] "deg" X
+ SG_ LON m2 : 8|32@1- (1e-07,0) [-180|180] "deg" X
+ SG_ ALT m3 : 8|16@1- (0.1,0) [-500|9000] "m" X
+BO_ 1281 WHEELS: 8 X
+ SG_ AXLE M : 0|1@1+ (1,0) [0|1] "" X
+ SG_ LEFT_FRONT m0 : 8|16@1- (0.01,0) [-300|300] "rad/s" X
+ SG_ RIGHT_FRONT m0 : 24|16@1- (0.01,0) [-300|300] "rad/s" X
+ SG_ LEFT_REAR m1 : 8|16@1- (0.01,0) [-300|300] "rad/s" X
+ SG_ RIGHT_REAR m1 : 24|16@1- (0.01,0) [-300|300] "rad/s" X
+"""
+
+
+def test_multiplexed_signals_decode_when_their_multiplexer_selects_them(tmp_path: Path) -> None:
+    """A mapped signal behind a multiplexer decodes from the frames that carry it: latitude
+    and longitude pages pair into fixes, the wheel pages into one sample once both axles are
+    known. A page the DBC defines but nothing maps (altitude) is no fault; a page it does
+    not define is a frame that does not decode."""
+    dbc = tmp_path / "mux.dbc"
+    dbc.write_text(MULTIPLEXED)
+    wheels = {"fl": "LEFT_FRONT", "fr": "RIGHT_FRONT", "rl": "LEFT_REAR", "rr": "RIGHT_REAR"}
+    roles = "\n".join(f'wheel_{w} = "WHEELS.{name}"' for w, name in wheels.items())
+    text = (
+        f'[can]\ndbc = ["{dbc}"]\n[signals]\n{roles}\n'
+        'gnss_lat = "NAV.LAT"\ngnss_lon = "NAV.LON"\n[model]\npath = "none"\n'
+    )
+    decoder = _decoder(tmp_path, text)
+    db = cantools.database.load_string(MULTIPLEXED)
+
+    def page(name: str, t: float, **values: float) -> list[object]:
+        message = db.get_message_by_name(name)
+        data = message.encode(values)
+        frame = can.Message(
+            timestamp=t, arbitration_id=message.frame_id, is_extended_id=False, data=data
+        )
+        return list(decoder.decode(frame))
+
+    assert not page("NAV", T0, PAGE=1, LAT=52.4)
+    assert not page("NAV", T0 + 0.01, PAGE=3, ALT=81.5)
+    [fix] = page("NAV", T0 + 0.02, PAGE=2, LON=-1.5)
+    assert isinstance(fix, GnssFix) and (fix.lat, fix.lon) == pytest.approx((52.4, -1.5))
+    assert not page("WHEELS", T0, AXLE=0, LEFT_FRONT=10.0, RIGHT_FRONT=10.5)
+    [w] = page("WHEELS", T0 + 0.01, AXLE=1, LEFT_REAR=11.0, RIGHT_REAR=11.5)
+    assert isinstance(w, WheelSpeeds)
+    assert (w.fl, w.fr, w.rl, w.rr) == pytest.approx((10.0, 10.5, 11.0, 11.5))
+    [w] = page("WHEELS", T0 + 0.02, AXLE=0, LEFT_FRONT=12.0, RIGHT_FRONT=12.5)
+    assert (w.fl, w.rl) == pytest.approx((12.0, 11.0))
+    assert decoder.counters.invalid == 0 and decoder.counters.undecodable == 0
+    undefined = bytes([9, 0, 0, 0, 0, 0, 0, 0])
+    assert not decoder.decode(
+        can.Message(timestamp=T0, arbitration_id=1280, is_extended_id=False, data=undefined)
+    )
+    assert decoder.counters.by_reason == {"decode_error": 1}

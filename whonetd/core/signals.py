@@ -8,6 +8,7 @@ The DBC files themselves are read by :mod:`whonetd.shell.loaders`; this module p
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from dataclasses import dataclass, field
@@ -124,6 +125,7 @@ class _RoleSignal:
     #: rather than wrong. NaN when the signal has no such value.
     not_available: float = math.nan
     half_step: float = 0.0  # half a raw step, the tolerance of comparing decoded values
+    multiplexed: bool = False  # in a frame only when its multiplexer selects it
 
 
 def _raw_bounds(signal: Any) -> tuple[int, int] | None:
@@ -190,14 +192,22 @@ class _FrameCodec:
     yaw: bool = False
     yaw_dir: bool = False
     position: bool = False
+    #: For a multiplexed frame: a message reading its multiplexer alone, and the values
+    #: the DBC defines for it (a frame whose multiplexer selects no mapped signal is
+    #: another part of the frame, not a fault).
+    multiplexer: Any = None
+    multiplexer_ids: frozenset[int] = frozenset()
 
     @classmethod
-    def of(cls, message: Any, roles: list[_RoleSignal]) -> _FrameCodec:
-        """The codec of ``message`` carrying ``roles``."""
+    def of(cls, message: Any, roles: list[_RoleSignal], full: Any = None) -> _FrameCodec:
+        """The codec of ``message`` carrying ``roles`` (``full``: the DBC's whole message)."""
         names = {rs.role for rs in roles}
+        multiplexer, ids = _multiplexer(full if full is not None else message)
         return cls(
             message,
             tuple(roles),
+            multiplexer=multiplexer,
+            multiplexer_ids=ids,
             length=message.length,
             wheels=tuple(rs.role for rs in roles if rs.role in WHEEL_ROLES),
             dirs=tuple(role for role in DIR_ROLES if role in names),
@@ -274,11 +284,20 @@ class Decoder:
             half = 0.5 * abs(float(signal.scale))
             grouped.setdefault(key, (message, []))[1].append(
                 _RoleSignal(
-                    role, signal_name, factor, signal.minimum, signal.maximum, low, high, sna, half
+                    role,
+                    signal_name,
+                    factor,
+                    signal.minimum,
+                    signal.maximum,
+                    low,
+                    high,
+                    sna,
+                    half,
+                    signal.multiplexer_signal is not None,
                 )
             )
         for key, (message, roles) in grouped.items():
-            self._codecs[key] = _FrameCodec.of(_mapped_only(message, roles), roles)
+            self._codecs[key] = _FrameCodec.of(_mapped_only(message, roles), roles, message)
         return backward
 
     def count_unmapped(self, n: int) -> None:
@@ -302,13 +321,19 @@ class Decoder:
         try:
             values = codec.message.decode(data, decode_choices=False, allow_truncated=False)
         except Exception:  # noqa: BLE001 - cantools raises various errors for bad payloads
+            if codec.multiplexer is not None and _selects_other(codec, data):
+                return []
             counters.undecodable += 1
             counters.count("decode_error")
             return []
         t = float(msg.timestamp)
         physical: dict[str, float] = {}
+        elsewhere: list[str] = []  # roles whose multiplexer selects other signals here
         for rs in codec.roles:
             raw = values.get(rs.signal)
+            if raw is None and rs.multiplexed:
+                elsewhere.append(rs.role)
+                continue
             if not isinstance(raw, _NUMBER) or not math.isfinite(raw):
                 counters.invalid += 1
                 counters.count("not_a_number")
@@ -318,22 +343,26 @@ class Decoder:
                 counters.invalid += 1
                 sna = abs(raw - rs.not_available) <= rs.half_step
                 counters.count(f"{'not_available' if sna else 'out_of_range'}:{rs.role}")
-        return self._assemble(t, physical, codec)
+        return self._assemble(t, physical, codec, elsewhere)
 
-    def _assemble(self, t: float, physical: dict[str, float], codec: _FrameCodec) -> list[Sample]:
-        """Combine the physical values of one frame with the latest of others into samples."""
+    def _assemble(
+        self, t: float, physical: dict[str, float], codec: _FrameCodec, elsewhere: list[str]
+    ) -> list[Sample]:
+        """Combine the physical values of one frame with the latest of others into samples
+        (``elsewhere``: the mapped roles a multiplexer left out of this frame)."""
         out: list[Sample] = []
         for role in codec.dirs:
             if role in physical:
                 self._dirs[role[-2:]] = physical[role]
         if codec.wheels:
             wheels = self._wheels
-            if any(role not in physical for role in codec.wheels):
+            if any(role not in physical and role not in elsewhere for role in codec.wheels):
                 wheels.clear()
             else:
-                for role in codec.wheels:
+                carried = [role for role in codec.wheels if role in physical]
+                for role in carried:
                     wheels[role[-2:]] = physical[role]
-                if len(wheels) == 4:
+                if carried and len(wheels) == 4:
                     out.append(self._wheel_sample(t))
         if codec.yaw_dir and YAW_DIR_ROLE in physical:
             self._yaw_sign = -1.0 if physical[YAW_DIR_ROLE] == self._yaw_negative else 1.0
@@ -411,9 +440,16 @@ class Decoder:
 
 
 def _mapped_only(message: Any, roles: list[_RoleSignal]) -> Any:
-    """A copy of ``message`` with only the mapped signals: faster to decode, and immune to
-    the overlapping unmapped signals of real DBCs that cantools cannot unpack together."""
+    """A copy of ``message`` with only the mapped signals and the multiplexers that select
+    them: faster to decode, and immune to the overlapping unmapped signals of real DBCs that
+    cantools cannot unpack together."""
     names = {rs.signal for rs in roles}
+    pending = list(names)
+    while pending:  # a multiplexed signal needs its multiplexer, which may be one too
+        mux = message.get_signal_by_name(pending.pop()).multiplexer_signal
+        if mux is not None and mux not in names:
+            names.add(mux)
+            pending.append(mux)
     return cantools.database.can.Message(
         frame_id=message.frame_id,
         name=message.name,
@@ -422,6 +458,37 @@ def _mapped_only(message: Any, roles: list[_RoleSignal]) -> Any:
         is_extended_frame=message.is_extended_frame,
         strict=False,
     )
+
+
+def _multiplexer(message: Any) -> tuple[Any, frozenset[int]]:
+    """A message reading ``message``'s (top-level) multiplexer alone, as a plain signal, and
+    the multiplexer values its DBC defines; (None, empty) for a frame without one."""
+    tree = message.signal_tree
+    top = next((node for node in tree if isinstance(node, dict)), None)
+    if top is None:
+        return None, frozenset()
+    [(name, branches)] = top.items()
+    plain = copy.copy(message.get_signal_by_name(name))
+    plain.is_multiplexer = False
+    reader = cantools.database.can.Message(
+        frame_id=message.frame_id,
+        name=message.name,
+        length=message.length,
+        signals=[plain],
+        is_extended_frame=message.is_extended_frame,
+        strict=False,
+    )
+    return reader, frozenset(int(i) for i in branches)
+
+
+def _selects_other(codec: _FrameCodec, data: bytes | bytearray) -> bool:
+    """Whether a frame the mapped copy could not decode has a multiplexer value its DBC
+    defines: then it carries other signals than the mapped ones, and nothing is wrong."""
+    try:
+        values = codec.multiplexer.decode(data, decode_choices=False)
+    except Exception:  # noqa: BLE001 - as in decode(): a payload cantools cannot read
+        return False
+    return any(values.get(name) in codec.multiplexer_ids for name in values)
 
 
 def _find_message(
