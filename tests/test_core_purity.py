@@ -54,6 +54,7 @@ OUTSIDE = {
         "WHEEL_ROLES",
         "WHEEL_UNITS",
         "YAW_DIR_ROLE",
+        "YAW_QUALITY_ROLE",
         "YAW_UNITS",
         "normalise_unit",
     },

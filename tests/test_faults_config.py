@@ -61,6 +61,18 @@ BAD_VALUES = {
         "[output] max_clients: expected an integer, got 'many'",
     ),
     "wheel_dir_backward nan": ("[units]\nwheel_dir_backward = nan\n", "must be a finite number"),
+    "yaw_rate_quality_good a number": (
+        "[units]\nyaw_rate_quality_good = 3\n",
+        "[units] yaw_rate_quality_good: expected",
+    ),
+    "yaw_rate_quality_good empty": (
+        "[units]\nyaw_rate_quality_good = []\n",
+        "[units] yaw_rate_quality_good: expected a list of numbers, got []",
+    ),
+    "yaw_rate_quality_good booleans": (
+        "[units]\nyaw_rate_quality_good = [true]\n",
+        "[units] yaw_rate_quality_good: expected a list of numbers, got [True]",
+    ),
     "not toml": ("[output\n", "not valid TOML"),
     "unknown table": ("[outptu]\nrate_hz = 1\n", "[outptu]: unknown table"),
 }

@@ -300,6 +300,24 @@ def test_ford_wheelspeed_big_endian_rad_s_with_direction(tmp_path: Path) -> None
     assert (backward.fl, backward.rl) == pytest.approx((-3.0, -3.0))
 
 
+@pytest.mark.skipif(not FORD_DBC.is_file(), reason=f"real Ford DBC not found at {FORD_DBC}")
+def test_ford_yaw_rate_is_used_only_while_its_quality_factor_says_ok(tmp_path: Path) -> None:
+    """On the real Ford DBC the quality's good value comes from its own value table."""
+    text = FORD_CONFIG.replace("@FORD@", str(FORD_DBC)).replace(
+        "[model]",
+        'yaw_rate = "Yaw_Data_FD1.VehYaw_W_Actl"\n'
+        'yaw_rate_quality = "Yaw_Data_FD1.VehYawWActl_D_Qf"\n[model]',
+    )
+    decoder = _decoder(tmp_path, text)
+    ford = cantools.database.load_file(FORD_DBC, strict=False)
+    got = [
+        decoder.decode(_frame(ford, "Yaw_Data_FD1", T0, VehYawWActl_D_Qf=qf, VehYaw_W_Actl=0.2))
+        for qf in (1, 3)
+    ]
+    assert got[0] == [] and got[1][0].rad_s == pytest.approx(0.2, abs=1e-4)
+    assert decoder.counters.by_reason == {"bad_quality:yaw_rate": 1}
+
+
 TOYOTA_DBC = """VERSION ""
 NS_ :
 BS_:
@@ -618,13 +636,19 @@ def test_the_negative_sign_value_comes_from_units_the_value_table_or_a_sign_bit(
     assert signs == [(raw, raw == negative) for raw, _ in signs]
 
 
-def test_a_yaw_sign_without_a_yaw_rate_is_a_config_error(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("role", "says"), [("yaw_rate_dir", "a sign"), ("yaw_rate_quality", "a quality")]
+)
+def test_a_yaw_sign_or_quality_without_a_yaw_rate_is_a_config_error(
+    tmp_path: Path, role: str, says: str
+) -> None:
     from whonetd.errors import ConfigError
 
     dbc = tmp_path / "vw_mqb.dbc"
     dbc.write_text(VW_MQB)
     text = VW_CONFIG.replace("@VW@", str(dbc)).replace('yaw_rate = "ESP_02.ESP_Gierrate"\n', "")
-    with pytest.raises(ConfigError, match=r"\[signals\] yaw_rate_dir: a sign for no yaw rate"):
+    text = text.replace("yaw_rate_dir =", f"{role} =")
+    with pytest.raises(ConfigError, match=rf"\[signals\] {role}: {says} for no yaw rate"):
         _decoder(tmp_path, text)
 
 
@@ -741,3 +765,71 @@ def test_multiplexed_signals_decode_when_their_multiplexer_selects_them(tmp_path
         can.Message(timestamp=T0, arbitration_id=1280, is_extended_id=False, data=undefined)
     )
     assert decoder.counters.by_reason == {"decode_error": 1}
+
+
+#: A yaw rate with a quality factor beside it, qualified as Ford qualifies its own (the
+#: shared Ford DBC's ``Yaw_Data_FD1``, checked on that file above where it is): the sender starts
+#: with "No_Data_Exists" and a raw 0 of the rate, which reads -6.5 rad/s.
+QUALIFIED_YAW = """VERSION ""
+NS_ :
+BS_:
+BU_: ESC
+BO_ 400 YAW_DATA: 8 ESC
+ SG_ YAW_RATE : 0|16@1+ (0.0002,-6.5) [-6.5|6.6066] "rad/s" Vector__XXX
+ SG_ YAW_RATE_QF : 16|2@1+ (1,0) [0|3] "" Vector__XXX
+VAL_ 400 YAW_RATE_QF 3 "OK" 2 "Not_Within_Specifications" 1 "No_Data_Exists" 0 "Faulty" ;
+"""
+
+
+def _yaw_quality_decoder(tmp_path: Path, dbc_text: str, roles: str, units: str = "") -> Decoder:
+    dbc = tmp_path / "yaw.dbc"
+    dbc.write_text(dbc_text)
+    text = REFERENCE_CONFIG.replace('dbc = ["@DBC@"]', f'dbc = ["@DBC@", "{dbc}"]')
+    text = text.replace('yaw_rate = "YAW_RATE.YAW_RATE"', roles)
+    return _decoder(tmp_path, text + f"\n[units]\n{units}")
+
+
+def test_a_yaw_rate_its_sender_marks_unusable_is_counted_not_used(tmp_path: Path) -> None:
+    """A yaw rate qualified as Ford's (``VehYawWActl_D_Qf``): only "OK" (3, found by name in
+    the value table) lets a reading through; "No_Data_Exists" with its -6.5 rad/s placeholder,
+    "Faulty" or "Not_Within_Specifications" is counted ``bad_quality:yaw_rate``, so the
+    odometry turns on the wheels' heading instead."""
+    roles = 'yaw_rate = "YAW_DATA.YAW_RATE"\nyaw_rate_quality = "YAW_DATA.YAW_RATE_QF"'
+    decoder = _yaw_quality_decoder(tmp_path, QUALIFIED_YAW, roles)
+    db = cantools.database.load_string(QUALIFIED_YAW)
+    readings = []
+    for i, (qf, rate) in enumerate([(1, -6.5), (3, 0.25), (0, 0.25), (2, 0.3), (3, -0.1)]):
+        frame = _frame(db, "YAW_DATA", T0 + 0.02 * i, YAW_RATE_QF=qf, YAW_RATE=rate)
+        readings += [y.rad_s for y in decoder.decode(frame)]
+    assert readings == pytest.approx([0.25, -0.1], abs=1e-4)
+    assert decoder.counters.by_reason == {"bad_quality:yaw_rate": 3}
+
+
+def test_a_quality_in_another_frame_holds_for_a_second_and_its_good_values_can_be_listed(
+    tmp_path: Path,
+) -> None:
+    """Volkswagen's ``ESP_QBit_Gierrate`` (1 = a substitute value) has no value table, so its
+    good value is listed (``yaw_rate_quality_good = [0]``); without the list that is a setup
+    error naming the key. A quality from a frame of its own holds for the second after it."""
+    from whonetd.errors import ConfigError
+
+    split = VW_MQB.replace(
+        ' SG_ ESP_VZ_Gierrate : 54|1@1+ (1,0) [0|1] "" Vector__XXX\n',
+        ' SG_ ESP_VZ_Gierrate : 54|1@1+ (1,0) [0|1] "" Vector__XXX\n'
+        'BO_ 300 QUALITY: 8 Gateway_MQB\n SG_ ESP_QBit_Gierrate : 12|1@1+ (1,0) [0|1] "" X\n',
+    )
+    roles = (
+        'yaw_rate = "ESP_02.ESP_Gierrate"\nyaw_rate_dir = "ESP_02.ESP_VZ_Gierrate"\n'
+        'yaw_rate_quality = "QUALITY.ESP_QBit_Gierrate"'
+    )
+    with pytest.raises(ConfigError, match=r"\[units\] yaw_rate_quality_good: needed"):
+        _yaw_quality_decoder(tmp_path, split, roles)
+    decoder = _yaw_quality_decoder(tmp_path, split, roles, "yaw_rate_quality_good = [0]")
+    db = cantools.database.load_string(split, strict=False)
+    got = []
+    for t, qbit in ((T0, 1), (T0 + 0.5, 0), (T0 + 1.4, None), (T0 + 1.6, None)):
+        if qbit is not None:
+            decoder.decode(_frame(db, "QUALITY", t, ESP_QBit_Gierrate=qbit))
+        got.append(len(decoder.decode(_frame(db, "ESP_02", t + 0.01, ESP_Gierrate=3.0))))
+    assert got == [0, 1, 1, 0]
+    assert decoder.counters.by_reason == {"bad_quality:yaw_rate": 2}

@@ -34,7 +34,17 @@ GNSS_ROLES: Final = (
 #: The yaw rate's sign, for DBCs that send its magnitude and a sign bit apart (Volkswagen's
 #: ``ESP_02``: ``ESP_Gierrate`` and ``ESP_VZ_Gierrate``, "Vorzeichen", 1 = negative).
 YAW_DIR_ROLE: Final = "yaw_rate_dir"
-ROLES: Final = (*WHEEL_ROLES, "yaw_rate", *GNSS_ROLES, *DIR_ROLES, YAW_DIR_ROLE)
+#: Whether the yaw rate may be used, for DBCs that qualify it (Ford's ``VehYawWActl_D_Qf``,
+#: 3 = "OK"; Volkswagen's ``ESP_QBit_Gierrate``, 1 = a substitute value).
+YAW_QUALITY_ROLE: Final = "yaw_rate_quality"
+ROLES: Final = (
+    *WHEEL_ROLES,
+    "yaw_rate",
+    *GNSS_ROLES,
+    *DIR_ROLES,
+    YAW_DIR_ROLE,
+    YAW_QUALITY_ROLE,
+)
 
 #: Unit spellings (lower case, spaces removed) -> canonical unit.
 WHEEL_UNITS: Final = {
@@ -124,6 +134,7 @@ class UnitsConfig:
     yaw_rate_sign: int = 1
     wheel_dir_backward: float | None = None
     yaw_rate_dir_negative: float | None = None  # raw value of yaw_rate_dir meaning negative
+    yaw_rate_quality_good: tuple[float, ...] | None = None  # yaw_rate_quality values: usable
 
 
 @dataclass(frozen=True)
@@ -328,7 +339,14 @@ def parse_config(text: str, path: Path) -> Config:
             path,
             "units",
             data.get("units", {}),
-            ("wheel", "yaw_rate", "yaw_rate_sign", "wheel_dir_backward", "yaw_rate_dir_negative"),
+            (
+                "wheel",
+                "yaw_rate",
+                "yaw_rate_sign",
+                "wheel_dir_backward",
+                "yaw_rate_dir_negative",
+                "yaw_rate_quality_good",
+            ),
         )
     )
 
@@ -470,6 +488,8 @@ def _parse_signals(table: _Table) -> dict[str, tuple[str, str]]:
         table.fail(absent, "missing: give a direction signal for all four wheels or none")
     if YAW_DIR_ROLE in signals and "yaw_rate" not in signals:
         table.fail(YAW_DIR_ROLE, "a sign for no yaw rate: map yaw_rate (its magnitude) too")
+    if YAW_QUALITY_ROLE in signals and "yaw_rate" not in signals:
+        table.fail(YAW_QUALITY_ROLE, "a quality for no yaw rate: map yaw_rate too")
     return signals
 
 
@@ -486,10 +506,19 @@ def _parse_units(table: _Table) -> UnitsConfig:
         table.fail("yaw_rate_sign", f"expected 1 or -1, got {sign}")
     backward = table.get("wheel_dir_backward", float, None)  # finite (checked by get)
     negative = table.get("yaw_rate_dir_negative", float, None)
+    good = table.get("yaw_rate_quality_good", list, None)
+    if good is not None:
+        if not good or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in good
+        ):
+            table.fail("yaw_rate_quality_good", f"expected a list of numbers, got {good!r}")
+        good = tuple(float(v) for v in good)
     return UnitsConfig(
         wheel=wheel,
         yaw_rate=yaw,
         yaw_rate_sign=sign,
         wheel_dir_backward=backward,
         yaw_rate_dir_negative=negative,
+        yaw_rate_quality_good=good,
     )

@@ -17,10 +17,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from typing import Any, Final
 
-from whonetd.config import DIR_ROLES, WHEEL_ROLES, YAW_DIR_ROLE, Config
+from whonetd.config import DIR_ROLES, WHEEL_ROLES, YAW_DIR_ROLE, YAW_QUALITY_ROLE, Config
 
 #: Roles whose mapping makes the wheel and yaw-rate signals what they are.
-MOTION_ROLES: Final = (*WHEEL_ROLES, *DIR_ROLES, "yaw_rate", YAW_DIR_ROLE)
+MOTION_ROLES: Final = (*WHEEL_ROLES, *DIR_ROLES, "yaw_rate", YAW_DIR_ROLE, YAW_QUALITY_ROLE)
 #: Geometry values this far apart (relative) are another car; closer is a re-measurement.
 GEOMETRY_TOLERANCE: Final = 0.05
 #: ... and this far apart in absolute terms (m), for values near zero (antenna offset).

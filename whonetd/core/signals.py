@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -24,6 +25,7 @@ from whonetd.config import (
     WHEEL_ROLES,
     WHEEL_UNITS,
     YAW_DIR_ROLE,
+    YAW_QUALITY_ROLE,
     YAW_UNITS,
     Config,
     normalise_unit,
@@ -191,6 +193,7 @@ class _FrameCodec:
     status: tuple[str, ...] = ()
     yaw: bool = False
     yaw_dir: bool = False
+    yaw_quality: bool = False
     position: bool = False
     #: For a multiplexed frame: a message reading its multiplexer alone, and the values
     #: the DBC defines for it (a frame whose multiplexer selects no mapped signal is
@@ -214,6 +217,7 @@ class _FrameCodec:
             status=tuple(role for role in _STATUS_ROLES if role in names),
             yaw="yaw_rate" in names,
             yaw_dir=YAW_DIR_ROLE in names,
+            yaw_quality=YAW_QUALITY_ROLE in names,
             position=bool(names & {"gnss_lat", "gnss_lon"}),
         )
 
@@ -228,6 +232,7 @@ class Decoder:
     def __init__(self, config: Config, databases: list[tuple[Path, Any]]) -> None:
         self._codecs: dict[tuple[int, bool], _FrameCodec] = {}
         self._yaw_negative: float | None = None  # raw yaw_rate_dir value meaning negative
+        self._yaw_good: frozenset[float] = frozenset()  # yaw_rate_quality values: usable
         self._backward = self._compile(config, databases)
         self.counters = DecodeCounters()
         self._has_fix_role = "gnss_fix" in config.signals
@@ -235,6 +240,8 @@ class Decoder:
         self._dirs: dict[str, float] = {}
         self._signed_yaw = YAW_DIR_ROLE in config.signals
         self._yaw_sign: float | None = None  # the latest yaw_rate_dir, as -1 or 1
+        self._qualified_yaw = YAW_QUALITY_ROLE in config.signals
+        self._yaw_ok: tuple[float, bool] | None = None  # (time, usable) of the latest quality
         self._lat: tuple[float, float] | None = None
         self._lon: tuple[float, float] | None = None
         self._status: dict[str, tuple[float, float]] = {}
@@ -267,6 +274,8 @@ class Decoder:
                 backward = _backward_value(config, role, signal)
             if role == YAW_DIR_ROLE:
                 self._yaw_negative = _negative_value(config, signal)
+            if role == YAW_QUALITY_ROLE:
+                self._yaw_good = _good_values(config, signal)
             key = (message.frame_id, bool(message.is_extended_frame))
             low, high, placeholder = _physical_range(signal)
             if placeholder:
@@ -366,7 +375,12 @@ class Decoder:
                     out.append(self._wheel_sample(t))
         if codec.yaw_dir and YAW_DIR_ROLE in physical:
             self._yaw_sign = -1.0 if physical[YAW_DIR_ROLE] == self._yaw_negative else 1.0
-        if codec.yaw and "yaw_rate" in physical:
+        if codec.yaw_quality and YAW_QUALITY_ROLE in physical:
+            self._yaw_ok = (t, physical[YAW_QUALITY_ROLE] in self._yaw_good)
+        if codec.yaw and "yaw_rate" in physical and self._qualified_yaw and not self._usable(t):
+            self.counters.invalid += 1  # the sender says this reading is not to be used
+            self.counters.count("bad_quality:yaw_rate")
+        elif codec.yaw and "yaw_rate" in physical:
             if not self._signed_yaw:
                 out.append(YawRate(t, physical["yaw_rate"]))
             elif self._yaw_sign is None:  # a magnitude before any sign: no reading yet
@@ -383,6 +397,11 @@ class Decoder:
             if fix is not None:
                 out.append(fix)
         return out
+
+    def _usable(self, t: float) -> bool:
+        """Whether the latest yaw-rate quality, from the second before ``t``, says usable."""
+        ok = self._yaw_ok
+        return ok is not None and ok[1] and t - ok[0] <= GNSS_STATUS_AGE_S
 
     def _wheel_sample(self, t: float) -> WheelSpeeds:
         w = self._wheels
@@ -549,6 +568,10 @@ def _unit_error(
 _BACKWARD_WORDS: Final = ("backward", "reverse", "rueckwaert", "rückwärt")
 #: ... and that a sign signal says negative.
 _NEGATIVE_WORDS: Final = ("neg", "minus")
+#: Words of a quality signal's value names that say usable (German: gueltig), and words that
+#: deny it ("Not_Valid", "No_Data_Exists", "ungueltig").
+_GOOD_WORDS: Final = frozenset({"ok", "good", "valid", "gueltig", "normal"})
+_DENYING_WORDS: Final = frozenset({"not", "no", "un", "in", "invalid", "ungueltig"})
 
 
 def _backward_value(config: Config, role: str, signal: Any) -> float:
@@ -576,3 +599,21 @@ def _negative_value(config: Config, signal: Any) -> float:
         f"{config.label}: [units] yaw_rate_dir_negative: needed for {YAW_DIR_ROLE} "
         f"({signal.name} is {signal.length} bits, with no negative value in its DBC value table)"
     )
+
+
+def _good_values(config: Config, signal: Any) -> frozenset[float]:
+    """The ``yaw_rate_quality`` values meaning usable: configured, else the DBC value table's
+    names that say so (Ford's ``3 "OK"``)."""
+    if config.units.yaw_rate_quality_good is not None:
+        return frozenset(config.units.yaw_rate_quality_good)
+    good = set()
+    for value, name in (signal.choices or {}).items():
+        words = set(re.split(r"[^a-z]+", str(name).lower()))
+        if words & _GOOD_WORDS and not words & _DENYING_WORDS:
+            good.add(float(value))
+    if not good:
+        raise ConfigError(
+            f"{config.label}: [units] yaw_rate_quality_good: needed for {YAW_QUALITY_ROLE} "
+            f"({signal.name} has no value named OK or valid in its DBC value table)"
+        )
+    return frozenset(good)
