@@ -44,8 +44,9 @@ GNSS_STATUS_AGE_S: Final = 1.0
 #: Fix types that make a lat/lon pair a fix (2 = 2D, 3 = 3D and better).
 MIN_FIX_TYPE: Final = 2
 MPH_TO_MPS: Final = 0.44704
-CLASSIC_MAX_BYTES: Final = 8  # a classic CAN frame's payload; longer ones are CAN FD
 KNOT_TO_MPS: Final = 0.514444
+#: A classic CAN frame's payload (bytes); a mapped frame longer than this is CAN FD.
+CLASSIC_MAX_BYTES: Final = 8
 
 _GNSS_SPEED_UNITS: Final = {
     "m/s": 1.0,
@@ -377,17 +378,10 @@ class Decoder:
             self._yaw_sign = -1.0 if physical[YAW_DIR_ROLE] == self._yaw_negative else 1.0
         if codec.yaw_quality and YAW_QUALITY_ROLE in physical:
             self._yaw_ok = (t, physical[YAW_QUALITY_ROLE] in self._yaw_good)
-        if codec.yaw and "yaw_rate" in physical and self._qualified_yaw and not self._usable(t):
-            self.counters.invalid += 1  # the sender says this reading is not to be used
-            self.counters.count("bad_quality:yaw_rate")
-        elif codec.yaw and "yaw_rate" in physical:
-            if not self._signed_yaw:
-                out.append(YawRate(t, physical["yaw_rate"]))
-            elif self._yaw_sign is None:  # a magnitude before any sign: no reading yet
-                self.counters.invalid += 1
-                self.counters.count("no_sign:yaw_rate")
-            else:
-                out.append(YawRate(t, self._yaw_sign * physical["yaw_rate"]))
+        if codec.yaw and "yaw_rate" in physical:
+            yaw = self._yaw_reading(t, physical["yaw_rate"])
+            if yaw is not None:
+                out.append(yaw)
         for role in codec.status:
             if role in physical:
                 self._status[role] = (t, physical[role])
@@ -398,10 +392,23 @@ class Decoder:
                 out.append(fix)
         return out
 
-    def _usable(self, t: float) -> bool:
-        """Whether the latest yaw-rate quality, from the second before ``t``, says usable."""
-        ok = self._yaw_ok
-        return ok is not None and ok[1] and t - ok[0] <= GNSS_STATUS_AGE_S
+    def _yaw_reading(self, t: float, rate: float) -> YawRate | None:
+        """The yaw-rate sample of a decoded ``rate``, signed by the latest ``yaw_rate_dir``;
+        None, counted, while the latest ``yaw_rate_quality`` (from the second before) says
+        it is not to be used, or before any sign has come."""
+        if self._qualified_yaw:
+            ok = self._yaw_ok
+            if ok is None or not ok[1] or t - ok[0] > GNSS_STATUS_AGE_S:
+                self.counters.invalid += 1
+                self.counters.count("bad_quality:yaw_rate")
+                return None
+        if not self._signed_yaw:
+            return YawRate(t, rate)
+        if self._yaw_sign is None:
+            self.counters.invalid += 1
+            self.counters.count("no_sign:yaw_rate")
+            return None
+        return YawRate(t, self._yaw_sign * rate)
 
     def _wheel_sample(self, t: float) -> WheelSpeeds:
         w = self._wheels
@@ -507,7 +514,7 @@ def _selects_other(codec: _FrameCodec, data: bytes | bytearray) -> bool:
         values = codec.multiplexer.decode(data, decode_choices=False)
     except Exception:  # noqa: BLE001 - as in decode(): a payload cantools cannot read
         return False
-    return any(values.get(name) in codec.multiplexer_ids for name in values)
+    return next(iter(values.values()), None) in codec.multiplexer_ids
 
 
 def _find_message(
