@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from helpers import tool
+from helpers import FORD_DBC, tool
 
 from whonetd.sim import simulate
 
@@ -424,5 +424,49 @@ def test_a_log_of_can_fd_frames_replays_as_its_reference_twin(tmp_path: Path) ->
     )
     assert "CANFD" in (tmp_path / "hyundai.asc").read_text()
     assert invalid == 0
+    assert apart < 2.0
+    assert off < 15.0
+
+
+@pytest.mark.skipif(not FORD_DBC.is_file(), reason=f"real Ford DBC not found at {FORD_DBC}")
+def test_a_log_in_fords_layout_replays_as_its_reference_twin(tmp_path: Path) -> None:
+    """The same drive as the shared Ford DBC lays it out: unsigned big-endian wheel speeds in
+    ``WheelSpeed`` with their directions in ``WheelData``, the yaw rate in ``Yaw_Data_FD1``
+    with its quality factor (the drive starts with "No_Data_Exists" for its first second,
+    as the sender does): it ends where the reference-layout replay ends, the first second's
+    yaw readings counted as unusable and nothing else invalid."""
+    names = {"FL": "Fl", "FR": "Fr", "RL": "Rl", "RR": "Rr"}
+    start: list[float] = []
+
+    def frames(db: Any, reference: Any, msg: Any) -> list[tuple[int, bytes]]:
+        wheels, deg_s = _wheels_and_yaw(reference, msg)
+        if wheels is not None:
+            speeds, data = db.get_message_by_name("WheelSpeed"), db.get_message_by_name("WheelData")
+            rad_s = {f"Whl{names[w]}_W_Meas": abs(v) for w, v in wheels.items()}
+            dirs = {s.name: 0 for s in data.signals}
+            dirs |= {f"WhlDir{names[w]}_D_Actl": int(v < 0) for w, v in wheels.items()}
+            return [
+                (data.frame_id, data.encode(dirs, strict=False)),
+                (speeds.frame_id, speeds.encode(rad_s, strict=False)),
+            ]
+        if deg_s is not None:
+            if not start:
+                start.append(msg.timestamp)
+            message = db.get_message_by_name("Yaw_Data_FD1")
+            values = {s.name: 0 for s in message.signals} | {"VehYaw_W_Actl": math.radians(deg_s)}
+            values["VehYawWActl_D_Qf"] = 3 if msg.timestamp - start[0] >= 1.0 else 1
+            return [(message.frame_id, message.encode(values, strict=False))]
+        return [(msg.arbitration_id, bytes(msg.data))]
+
+    roles = {f"wheel_{w.lower()}": f"WheelSpeed.Whl{f}_W_Meas" for w, f in names.items()}
+    roles |= {f"wheel_dir_{w.lower()}": f"WheelData.WhlDir{f}_D_Actl" for w, f in names.items()}
+    roles |= {
+        "yaw_rate": "Yaw_Data_FD1.VehYaw_W_Actl",
+        "yaw_rate_quality": "Yaw_Data_FD1.VehYawWActl_D_Qf",
+    }
+    invalid, apart, off = _replay_twins(
+        tmp_path, "ford", FORD_DBC.read_text(encoding="cp1252"), frames, roles
+    )
+    assert invalid == 50  # the first second's yaw readings at 50 Hz
     assert apart < 2.0
     assert off < 15.0
