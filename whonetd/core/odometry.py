@@ -33,7 +33,8 @@ MAX_GAP_S: Final = 2.0
 @dataclass(frozen=True, slots=True)
 class OdometryStep:
     """Motion over ``dt_s`` ending at ``t``: rear-axle displacement (m, signed), heading
-    increment (rad, counter-clockwise), its source, and the rear-axle speed (m/s, signed)."""
+    increment (rad, counter-clockwise), its source, the rear-axle speed (m/s, signed), and
+    the heading increment by the rear wheels' difference whatever the source (rad)."""
 
     t: float
     dt_s: float
@@ -41,6 +42,7 @@ class OdometryStep:
     dpsi_rad: float
     gyro: bool
     speed_mps: float
+    wheel_dpsi_rad: float = 0.0
 
 
 class Odometry:
@@ -93,16 +95,17 @@ class Odometry:
             axle = 0.5 * (axle + before)
             diff = 0.5 * (diff + prev.rr - prev.rl)
         yaw = self._yaw
+        wheel_dpsi = r * diff / self.track_width_m * dt
         if yaw is not None and s.t - yaw.t <= YAW_STALE_S:
             dpsi, gyro = yaw.rad_s * dt, True
         else:
-            dpsi, gyro = r * diff / self.track_width_m * dt, False
+            dpsi, gyro = wheel_dpsi, False
         speed, step_speed = r * now, r * axle
         if self.front:
             lateral = (dpsi / dt) * self.wheelbase_m
             speed = _project(speed, lateral)
             step_speed = _project(step_speed, lateral)
-        return OdometryStep(s.t, dt, step_speed * dt, dpsi, gyro, speed)
+        return OdometryStep(s.t, dt, step_speed * dt, dpsi, gyro, speed, wheel_dpsi)
 
 
 def _project(front_mps: float, lateral_mps: float) -> float:

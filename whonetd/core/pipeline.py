@@ -37,6 +37,7 @@ from whonetd.core.odometry import MAX_GAP_S, Odometry, OdometryStep
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
 from whonetd.core.signals import Decoder
 from whonetd.core.window import GRID_EPS_S, ClosedSecond, Window
+from whonetd.core.yawcheck import YawCheck
 
 #: A silence longer than this between frames is not filled with fixes: the log was paused
 #: or the car was off; fixes resume on the grid after it (s).
@@ -149,6 +150,7 @@ class Pipeline:
     ) -> None:
         self.decoder = decoder
         self.observer = observer if observer is not None else Observer()
+        self.yaw_check = YawCheck()  # does the mapped yaw rate turn with the wheels?
         self.model_name = "none"  # the model file's name, for ?STATUS;
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
@@ -370,6 +372,8 @@ class Pipeline:
         self._pending_gyro = step.gyro
         self._pending_end_t = step.t
         self._speed_mps = step.speed_mps
+        if step.gyro:
+            self.yaw_check.add(step.dpsi_rad, step.wheel_dpsi_rad, step.dt_s, step.speed_mps)
         self.observer.on_step(step)
 
     def _flush(self) -> None:

@@ -21,6 +21,7 @@ from whonetd.core import car
 from whonetd.core.model import Corrector, PhysicsOnly
 from whonetd.core.pipeline import Observer, Outage, Pipeline
 from whonetd.core.signals import Decoder
+from whonetd.core.yawcheck import advice as yaw_advice
 from whonetd.errors import ConfigError, LogError
 from whonetd.shell.loaders import load_decoder, load_model
 from whonetd.shell.outputs import JsonlSink, Publisher
@@ -157,9 +158,14 @@ class BadDataLog:
     """Logs growth of the bad-input counts, rate-limited per count, so a stream of broken
     frames shows in the log without flooding it (the counts themselves are in STATUS)."""
 
-    def __init__(self, logger: logging.Logger = LOG, interval_s: float = 10.0) -> None:
+    def __init__(
+        self, logger: logging.Logger = LOG, interval_s: float = 10.0, label: str = "whonetd"
+    ) -> None:
         self._rlog = RateLimitedLogger(logger, interval_s=interval_s)
         self._seen: dict[str, int] = {}
+        self._logger = logger
+        self._label = label  # the config the yaw-rate advice is about
+        self._yaw_advised = False  # that advice is given once a run
 
     def check(self, pipeline: Pipeline, damaged: int = 0) -> None:
         """Compare the current counts with the last reported ones."""
@@ -178,6 +184,11 @@ class BadDataLog:
             new = total - self._seen.get(key, 0)
             if new > 0 and self._rlog.warning(key, "%d new %s (%d in all)", new, text, total):
                 self._seen[key] = total
+        if not self._yaw_advised:
+            advice = yaw_advice(pipeline.yaw_check)
+            if advice is not None:
+                self._logger.warning("%s: %s", self._label, advice)
+                self._yaw_advised = True
 
 
 @dataclass(frozen=True)
@@ -249,6 +260,7 @@ def status_of(
         "fixes": pipeline.counters.fixes,
         "pipeline": pipeline.counts(),
         "calibration": pipeline.filter.calibration(),
+        "yaw_check": pipeline.yaw_check.status(),
         **{key: value for key, value in asdict(sources).items() if key not in ("mode", "bus")},
         "restored": state.restored,
         "state": asdict(state),
@@ -355,7 +367,7 @@ async def replay(
         await server.start()
         publisher.sinks.append(server)
     pacer = None if options.fast else Pacer(options.speed, clock)
-    bad = BadDataLog()
+    bad = BadDataLog(label=config.label)
     first_t: float | None = None
     shift = 0.0
     prev_t = 0.0

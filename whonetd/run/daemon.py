@@ -183,7 +183,7 @@ class Daemon:
         self._pending_gnss: deque[GnssFix] = deque()
         self._frames_at_save = 0
         self._rlog = RateLimitedLogger(LOG)
-        self._bad_data = BadDataLog()
+        self._bad_data = BadDataLog(label=self.config.label)
         self.ready = asyncio.Event()  # set once the server listens and the bus was tried
 
     # --- the event loop's work ---------------------------------------------------------
