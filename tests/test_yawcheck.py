@@ -1,4 +1,4 @@
-"""The yaw-rate mapping check: the gyro's turn against the rear wheels', and its advice."""
+"""The yaw-rate mapping check: the gyro's turn against the rear wheels' and the GNSS track's."""
 
 from __future__ import annotations
 
@@ -6,10 +6,12 @@ import logging
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
-from helpers import reference_config
+from helpers import REFERENCE_SIGNALS, reference_config
 
-from whonetd.core.yawcheck import OK, REVERSED, SCALE, VERDICT_TURN_RAD, YawCheck, advice
+from whonetd.core.yawcheck import OK, REVERSED, SCALE, VERDICT_TURN_RAD, MappingCheck, YawCheck
+from whonetd.core.yawcheck import finding as yaw_finding
 from whonetd.run.cli import main
 from whonetd.sim import simulate
 from whonetd.sim.drive import write_drive
@@ -35,16 +37,16 @@ def test_the_verdict_is_the_gyros_gain_on_the_wheels(gain: float, verdict: str) 
     57 times it, and rad/s read as deg/s a 57th. No verdict before a full turn of corners."""
     check = YawCheck()
     _corners(check, gain, 0.9 * VERDICT_TURN_RAD)
-    assert check.verdict is None and advice(check) is None
+    assert check.verdict is None
     _corners(check, gain, 0.2 * VERDICT_TURN_RAD)
     assert check.verdict == verdict
     assert check.gain == pytest.approx(gain, rel=0.05)
-    assert (advice(check) is None) == (verdict == OK)
 
 
 def test_straight_road_and_walking_pace_say_nothing() -> None:
-    """Steps whose wheels barely turn, or that creep, are not counted: a gyro bias on a
-    straight would otherwise look like a gain, and the wheels' noise at 1 m/s like a turn."""
+    """Steps whose gyro and wheels barely turn, or that creep, are not counted: a gyro bias
+    on a straight would otherwise look like a gain, and the wheels' noise at 1 m/s like a
+    turn."""
     check = YawCheck()
     for _ in range(100_000):
         check.add(math.radians(0.5) * 0.02, math.radians(0.2) * 0.02, 0.02, 25.0)
@@ -52,29 +54,108 @@ def test_straight_road_and_walking_pace_say_nothing() -> None:
     assert check.steps == 0 and check.verdict is None
 
 
-@pytest.mark.parametrize(("sign", "warned"), [(1, False), (-1, True)])
-def test_a_replay_with_the_yaw_rate_mirrored_says_to_flip_its_sign(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture, sign: int, warned: bool
+def _drive(
+    check: MappingCheck,
+    *,
+    gyro: float = 1.0,
+    wheels: float = 1.0,
+    east: float = 1.0,
+    seconds: float = 120.0,
+    wheel_gap: tuple[float, float] = (0.0, 0.0),
 ) -> None:
-    """A simulated town drive replayed with the reference mapping turns with its wheels and
-    draws no advice; with ``yaw_rate_sign = -1`` (the wrong one for this car) the replay
-    warns once, naming the key to change."""
+    """An S-bend course at 10 m/s (30 deg/s for 6 s each way, 4 s straight between), wheel
+    steps every 0.02 s and 10 Hz fixes 0.1 m off the truth: the gyro's reading, the wheels'
+    turn and the fixes' east read ``gyro``, ``wheels`` and ``east`` times the truth; no
+    steps (a wheel gap) within ``wheel_gap`` s."""
+    rng = np.random.default_rng(3)
+    dt, speed, heading, x, y = 0.02, 10.0, 0.0, 0.0, 0.0  # heading counter-clockwise from east
+    for i in range(round(seconds / dt)):
+        t = (i + 1) * dt
+        phase = t % 20.0
+        rate = math.radians(30.0) * (1 if phase < 6 else -1 if 10 <= phase < 16 else 0)
+        heading += rate * dt
+        x, y = x + speed * dt * math.cos(heading), y + speed * dt * math.sin(heading)
+        if not wheel_gap[0] <= t < wheel_gap[1]:
+            check.step(gyro * rate * dt, wheels * rate * dt, dt, speed)
+        if i % 5 == 4:
+            noise = rng.normal(0.0, 0.1, 2)
+            check.fix(t, east * x + noise[0], y + noise[1])
+
+
+@pytest.mark.parametrize(
+    ("change", "found"),
+    [
+        ({}, None),
+        ({"gyro": -1.0}, "sign"),
+        ({"wheels": -1.0}, "wheels_swapped"),
+        ({"east": -1.0}, "track_mirrored"),
+        ({"gyro": math.degrees(1.0)}, "scale"),
+    ],
+)
+def test_the_two_references_tell_which_mapping_is_wrong(
+    change: dict[str, float], found: str | None
+) -> None:
+    """The gyro against both the wheels and the track: reversed against both is its sign;
+    against the wheels alone the wheels are swapped left for right; against the track alone
+    the fixes are mirrored; 57 times the turn is its unit."""
+    check = MappingCheck()
+    _drive(check, **change)
+    assert check.wheels.verdict is not None and check.track.verdict is not None
+    result = yaw_finding(check)
+    assert (None if result is None else result[0]) == found
+    if found is None:
+        assert check.track.gain == pytest.approx(1.0, abs=0.1)
+
+
+def test_a_wheel_gap_makes_no_track_pairs_from_a_gyro_that_was_not_summed() -> None:
+    """Fixes through a wheel gap (no odometry steps, so no gyro sums) pair no turns: the
+    track check sees the gyro only where its steps cover the chords."""
+    whole, gapped = MappingCheck(), MappingCheck()
+    _drive(whole)
+    _drive(gapped, wheel_gap=(30.0, 90.0))
+    assert gapped.track.steps < 0.6 * whole.track.steps
+    assert gapped.track.gain == pytest.approx(1.0, abs=0.1)
+
+
+@pytest.mark.parametrize(
+    ("mapping", "says"),
+    [
+        ({}, None),
+        ({"yaw_rate_sign": -1}, "against the wheels and the GNSS track"),
+        ({"swap": True}, "the left and right wheels look swapped in [signals]"),
+    ],
+)
+def test_a_replay_says_what_in_the_mapping_looks_wrong(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, mapping: dict[str, object], says: str | None
+) -> None:
+    """A simulated town drive replayed with the reference mapping draws no advice; with
+    ``yaw_rate_sign = -1`` (the wrong one for this car) the replay ends by saying the sign
+    is reversed, and with the left and right wheels swapped in ``[signals]`` by saying so."""
     log, _ = write_drive(simulate("town", 240.0, seed=5), tmp_path / "town.asc")
-    config = reference_config(tmp_path / "c.toml", units={"yaw_rate_sign": sign})
+    signals = REFERENCE_SIGNALS
+    if mapping.get("swap"):
+        for a, b in (("FL", "FR"), ("RL", "RR")):
+            signals = signals.replace(f"SPEED_{a}", "@").replace(f"SPEED_{b}", f"SPEED_{a}")
+            signals = signals.replace("@", f"SPEED_{b}")
+    units = {"yaw_rate_sign": mapping["yaw_rate_sign"]} if "yaw_rate_sign" in mapping else {}
+    config = reference_config(tmp_path / "c.toml", units=units)
+    config.write_text(config.read_text().replace(REFERENCE_SIGNALS, signals))
     with caplog.at_level(logging.WARNING, logger="whonetd.run.app"):
         argv = ["--config", str(config), "--replay", str(log), "--fast"]
         assert main([*argv, "--output-jsonl", str(tmp_path / "fixes.jsonl")]) == 0
-    advised = [r.getMessage() for r in caplog.records if "yaw_rate_sign" in r.getMessage()]
-    assert len(advised) == int(warned)
-    if warned:
-        assert advised[0].startswith(f"{config}: the yaw rate turns against the wheels (gain -")
+    advised = [r.getMessage() for r in caplog.records if "yaw rate" in r.getMessage()]
+    if says is None:
+        assert advised == []
+    else:
+        assert advised and advised[-1].startswith(f"{config}: ") and says in advised[-1]
 
 
 @pytest.mark.parametrize("car", ["hatchback", "van", "suv"])
-def test_every_simulated_car_turns_with_its_wheels(tmp_path: Path, car: str) -> None:
+def test_every_simulated_car_turns_with_its_wheels_and_its_track(tmp_path: Path, car: str) -> None:
     """Through the pipeline, a roundabout drive of each preset (a slipping driven axle, the
-    van's and the SUV's own tyres, sideslip) passes: the gyro's gain on its rear wheels is
-    within a few per cent of 1, as on every scenario simulated (0.87-1.05)."""
+    van's and the SUV's own tyres, sideslip) passes both checks: the gyro's gain on its rear
+    wheels and on its track is within a tenth of 1, as on every scenario, car and receiver
+    simulated (0.87-1.05 on the wheels, 0.89-1.01 on the track)."""
     from whonetd.config import load_config
     from whonetd.run.app import build_pipeline
     from whonetd.shell.replay import LogFrames
@@ -84,5 +165,7 @@ def test_every_simulated_car_turns_with_its_wheels(tmp_path: Path, car: str) -> 
     for msg in LogFrames(log):
         pipeline.feed(msg)
     status = pipeline.yaw_check.status()
-    assert status["verdict"] == OK
-    assert status["gain"] == pytest.approx(1.0, abs=0.08)
+    for reference in ("wheels", "track"):
+        assert status[reference]["verdict"] == OK  # type: ignore[index]
+        assert status[reference]["gain"] == pytest.approx(1.0, abs=0.1)  # type: ignore[index]
+    assert status["advice"] is None

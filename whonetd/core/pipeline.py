@@ -37,7 +37,7 @@ from whonetd.core.odometry import MAX_GAP_S, Odometry, OdometryStep
 from whonetd.core.samples import GnssFix, WheelSpeeds, YawRate
 from whonetd.core.signals import Decoder
 from whonetd.core.window import GRID_EPS_S, ClosedSecond, Window
-from whonetd.core.yawcheck import YawCheck
+from whonetd.core.yawcheck import MappingCheck
 
 #: A silence longer than this between frames is not filled with fixes: the log was paused
 #: or the car was off; fixes resume on the grid after it (s).
@@ -150,7 +150,7 @@ class Pipeline:
     ) -> None:
         self.decoder = decoder
         self.observer = observer if observer is not None else Observer()
-        self.yaw_check = YawCheck()  # does the mapped yaw rate turn with the wheels?
+        self.yaw_check = MappingCheck()  # does the mapped yaw rate turn with the car?
         self.model_name = "none"  # the model file's name, for ?STATUS;
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m
@@ -372,8 +372,8 @@ class Pipeline:
         self._pending_gyro = step.gyro
         self._pending_end_t = step.t
         self._speed_mps = step.speed_mps
-        if step.gyro:
-            self.yaw_check.add(step.dpsi_rad, step.wheel_dpsi_rad, step.dt_s, step.speed_mps)
+        gyro_dpsi = step.dpsi_rad if step.gyro else None
+        self.yaw_check.step(gyro_dpsi, step.wheel_dpsi_rad, step.dt_s, step.speed_mps)
         self.observer.on_step(step)
 
     def _flush(self) -> None:
@@ -467,6 +467,7 @@ class Pipeline:
         if self.frame is None:
             self.frame = LocalFrame(fix.lat, fix.lon)
         east, north = self.frame.to_local(fix.lat, fix.lon)
+        self.yaw_check.fix(fix.t, east, north)  # the receiver's own track, fused or not
         self._flush()
         self._coast_to(fix.t)
         # The fix is where the antenna was at its epoch, ``lag`` before the filter's time:

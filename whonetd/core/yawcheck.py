@@ -1,15 +1,18 @@
-"""Does the yaw rate turn with the wheels? A check of the mapping, not a filter input.
+"""Does the yaw rate turn with the car? A check of the mapping, not a filter input.
 
 The rear wheels' speed difference over the track width is a yaw rate of its own, a few per
 cent off in a corner (slip, tyre radii) but never of the other sign and never 57 times too
-large. A gyro mapped with the wrong sign (``[units] yaw_rate_sign``: makers differ, and the
-DBC does not say) or the wrong unit (deg/s read as rad/s) turns the filter's heading the
-wrong way or fifty-seven times too far, which no calibration absorbs. So the pipeline hands
-every odometry step that has both to :class:`YawCheck`, which fits the gyro's turn to the
-wheels' over real corners and, once the car has turned enough, says whether the mapping
-looks right (``ok``), mirrored (``reversed``) or scaled (``scale``, with the gain).
+large; so is the turn of the GNSS track. A gyro mapped with the wrong sign (``[units]
+yaw_rate_sign``: makers differ, and the DBC does not say) or the wrong unit (deg/s read as
+rad/s) turns the filter's heading the wrong way or fifty-seven times too far, which no
+calibration absorbs. :class:`YawCheck` fits the gyro's turn to one such reference over real
+corners; :class:`MappingCheck` keeps one against the wheels and one against the track of the
+fixes, and once the car has turned enough says what looks wrong: the gyro's sign or unit,
+the left and right wheels swapped in ``[signals]`` (the gyro turns with the track and
+against the wheels), or the GNSS track mirrored (latitude and longitude swapped, or the
+longitude's sign).
 
-Pure: steps in, a verdict out; the shell warns once when the verdict is not ``ok``.
+Pure: steps and fixes in, a verdict out; the shell warns once when it is not ``ok``.
 """
 
 from __future__ import annotations
@@ -27,6 +30,10 @@ MIN_GYRO_TURN_RAD_S: Final = math.radians(3.0)
 #: is clean: so that a gyro reading a 57th of the turn (rad/s mapped as deg/s) is seen too.
 MIN_WHEEL_TURN_RAD_S: Final = math.radians(10.0)
 CLEAN_WHEELS_MPS: Final = 15.0
+#: The track's turns are between chords of at least this length (m) ...
+SEGMENT_M: Final = 10.0
+#: ... no longer than this (s): a car slower than 10 m in 3 s gives no chords.
+MAX_SEGMENT_S: Final = 3.0
 #: Turning (by the wheels) summed over the counted steps before a verdict: several corners.
 VERDICT_TURN_RAD: Final = math.radians(360.0)
 #: The gyro's gain against the wheels that passes: the wheels' heading is a few per cent
@@ -40,24 +47,29 @@ SCALE: Final = "scale"
 
 @dataclass(slots=True)
 class YawCheck:
-    """The gyro's gain on the wheels over the corners driven so far, and the verdict once
-    the wheels have turned ``VERDICT_TURN_RAD``.
+    """The gyro's gain on a reference turn (the wheels', the track's) over the corners driven
+    so far, and the verdict once the reference has turned ``VERDICT_TURN_RAD``.
 
-    The gain is fitted as the wheels' increments on the gyro's and inverted
+    The gain is fitted as the reference's increments on the gyro's and inverted
     (``sum g^2 / sum g w``): at speed the wheels' difference carries the road's texture
     slip, degrees a second of noise, which in the regressor would shrink the gain towards
     0 (to 0.6 on a wet road); in the regressand it averages out (0.87-1.05 on every
     simulated scenario and car).
+
+    ``sharp_reference`` also counts intervals where the reference alone turns sharply below
+    ``CLEAN_WHEELS_MPS``, so that a gyro reading a 57th of the turn is seen: right for the
+    wheels, clean there; not for the track, whose reflections turn it as sharply.
     """
 
+    sharp_reference: bool = True
     gyro_sq: float = 0.0  # sum of squared gyro increments (rad^2)
-    cross: float = 0.0  # sum of gyro x wheel increments (rad^2)
-    turned_rad: float = 0.0  # sum of |wheel increments| counted (rad)
+    cross: float = 0.0  # sum of gyro x reference increments (rad^2)
+    turned_rad: float = 0.0  # sum of |reference increments| counted (rad)
     steps: int = 0
 
     def add(self, gyro_rad: float, wheel_rad: float, dt_s: float, speed_mps: float) -> None:
-        """One odometry step's heading increments (rad, counter-clockwise) by the gyro and by
-        the wheels, over ``dt_s`` at ``speed_mps``; steps that say nothing are skipped."""
+        """One interval's heading increments (rad, counter-clockwise) by the gyro and by the
+        reference, over ``dt_s`` at ``speed_mps``; intervals that say nothing are skipped."""
         speed = abs(speed_mps)
         if dt_s <= 0.0 or speed < MIN_SPEED_MPS:
             return
@@ -65,7 +77,9 @@ class YawCheck:
             return
         turning = abs(gyro_rad) >= MIN_GYRO_TURN_RAD_S * dt_s
         if not turning and not (
-            speed <= CLEAN_WHEELS_MPS and abs(wheel_rad) >= MIN_WHEEL_TURN_RAD_S * dt_s
+            self.sharp_reference
+            and speed <= CLEAN_WHEELS_MPS
+            and abs(wheel_rad) >= MIN_WHEEL_TURN_RAD_S * dt_s
         ):
             return
         self.gyro_sq += gyro_rad * gyro_rad
@@ -75,7 +89,8 @@ class YawCheck:
 
     @property
     def gain(self) -> float | None:
-        """The gyro's turn per unit of the wheels' (1 for a right mapping), None before any."""
+        """The gyro's turn per unit of the reference's (1 for a right mapping), None before
+        any."""
         return self.gyro_sq / self.cross if self.cross != 0.0 else None
 
     @property
@@ -91,7 +106,7 @@ class YawCheck:
         return SCALE
 
     def status(self) -> dict[str, float | int | str | None]:
-        """For ``?STATUS;``: the verdict, the gain and how far the wheels have turned (deg)."""
+        """For ``?STATUS;``: the verdict, the gain and how far the reference turned (deg)."""
         gain = self.gain
         return {
             "verdict": self.verdict,
@@ -101,20 +116,121 @@ class YawCheck:
         }
 
 
-def advice(check: YawCheck) -> str | None:
-    """What to change in the config when the verdict is not ``ok``; None when it is, or when
-    there is no verdict yet."""
-    verdict, gain = check.verdict, check.gain
-    if verdict == REVERSED:
-        return (
-            f"the yaw rate turns against the wheels (gain {gain:.2f} over "
-            f"{math.degrees(check.turned_rad):.0f} deg of corners): its sign looks reversed; "
-            "flip [units] yaw_rate_sign"
+def _wrap(a: float) -> float:
+    """An angle wrapped to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(slots=True)
+class _Chord:
+    """A stretch of the GNSS track: its heading (rad, clockwise from north), start and end
+    time, and the gyro's turn over it (rad, counter-clockwise; None if it went stale)."""
+
+    heading: float
+    t0: float
+    t1: float
+    gyro: float | None
+
+
+class MappingCheck:
+    """The gyro against the rear wheels and against the track of the fixes (every valid
+    one, fused or not: a gyro of the wrong sign makes the filter reject fixes)."""
+
+    def __init__(self) -> None:
+        self.wheels = YawCheck()
+        self.track = YawCheck(sharp_reference=False)
+        self._anchor: tuple[float, float, float] | None = None  # (t, east, north)
+        self._gyro: float | None = 0.0  # the gyro's turn since the anchor; None: stale
+        self._gyro_s = 0.0  # the time its steps cover since the anchor (s)
+        self._chord: _Chord | None = None  # the chord before the anchor
+
+    def step(self, gyro_rad: float | None, wheel_rad: float, dt_s: float, speed: float) -> None:
+        """One odometry step: the gyro's increment (None when it had none) and the wheels'."""
+        if gyro_rad is None:
+            self._gyro = None
+            return
+        self.wheels.add(gyro_rad, wheel_rad, dt_s, speed)
+        if self._gyro is not None:
+            self._gyro += gyro_rad
+            self._gyro_s += dt_s
+
+    def fix(self, t: float, east: float, north: float) -> None:
+        """A valid fix (m in the tangent plane): a chord of ``SEGMENT_M`` ends here, and the
+        turn from the chord before it to this one is paired with the gyro's over them."""
+        anchor = self._anchor
+        if anchor is None or not 0.0 < t - anchor[0] <= MAX_SEGMENT_S:
+            self._restart(t, east, north)
+            return
+        de, dn = east - anchor[1], north - anchor[2]
+        length = math.hypot(de, dn)
+        if length < SEGMENT_M:
+            return
+        # the gyro's turn counts only if its steps cover the chord (no wheel gap, no stale yaw)
+        covered = self._gyro is not None and abs(self._gyro_s - (t - anchor[0])) <= 0.25
+        chord = _Chord(math.atan2(de, dn), anchor[0], t, self._gyro if covered else None)
+        before = self._chord
+        if before is not None and before.gyro is not None and chord.gyro is not None:
+            span = 0.5 * ((before.t1 - before.t0) + (chord.t1 - chord.t0))
+            self.track.add(
+                0.5 * (before.gyro + chord.gyro),  # the gyro between the chords' middles
+                -_wrap(chord.heading - before.heading),  # clockwise track, counter-clockwise turn
+                span,
+                length / (chord.t1 - chord.t0),
+            )
+        self._chord = chord
+        self._anchor, self._gyro, self._gyro_s = (t, east, north), 0.0, 0.0
+
+    def _restart(self, t: float, east: float, north: float) -> None:
+        self._anchor, self._gyro, self._gyro_s, self._chord = (t, east, north), 0.0, 0.0, None
+
+    def status(self) -> dict[str, object]:
+        """For ``?STATUS;``: each check's verdict and gain, and the advice if any."""
+        found = finding(self)
+        return {
+            "wheels": self.wheels.status(),
+            "track": self.track.status(),
+            "advice": None if found is None else found[1],
+        }
+
+
+def finding(check: MappingCheck) -> tuple[str, str] | None:
+    """What looks wrong, as ``(what, advice)``: ``what`` names the finding (it changes as
+    the second check comes to its verdict), ``advice`` says what to change in the config.
+    None while every verdict so far is ``ok``, or before any."""
+    wheels, track = check.wheels.verdict, check.track.verdict
+    gw, gt = check.wheels.gain, check.track.gain
+    if wheels == REVERSED and track == OK:
+        return "wheels_swapped", (
+            f"the yaw rate turns with the GNSS track but against the rear wheels (gain "
+            f"{gw:.2f}): the left and right wheels look swapped in [signals]"
         )
-    if verdict == SCALE and gain is not None:
-        return (
-            f"the yaw rate turns {gain:.3g} times as far as the wheels (over "
-            f"{math.degrees(check.turned_rad):.0f} deg of corners): check [units] yaw_rate "
+    if track == REVERSED and wheels == OK:
+        return "track_mirrored", (
+            f"the GNSS track turns against the yaw rate and the wheels (gain {gt:.2f}): "
+            "check gnss_lat and gnss_lon (swapped, or the longitude's sign)"
+        )
+    if wheels == REVERSED and track == REVERSED:
+        return "sign", (
+            f"the yaw rate turns against the wheels and the GNSS track (gain {gw:.2f}): "
+            "its sign looks reversed; flip [units] yaw_rate_sign"
+        )
+    if wheels == REVERSED:
+        return "sign_or_wheels", (
+            f"the yaw rate turns against the rear wheels (gain {gw:.2f}): its sign looks "
+            "reversed (flip [units] yaw_rate_sign), unless the left and right wheels are "
+            "swapped in [signals]"
+        )
+    if track == REVERSED:
+        return "sign_or_track", (
+            f"the yaw rate turns against the GNSS track (gain {gt:.2f}): its sign looks "
+            "reversed (flip [units] yaw_rate_sign), unless gnss_lat and gnss_lon are"
+            " mirrored"
+        )
+    scaled = check.wheels if wheels == SCALE else check.track if track == SCALE else None
+    if scaled is not None and scaled.gain is not None:
+        return "scale", (
+            f"the yaw rate turns {scaled.gain:.3g} times as far as the car (over "
+            f"{math.degrees(scaled.turned_rad):.0f} deg of corners): check [units] yaw_rate "
             "(rad/s or deg/s) and the signal mapped"
         )
     return None

@@ -21,7 +21,7 @@ from whonetd.core import car
 from whonetd.core.model import Corrector, PhysicsOnly
 from whonetd.core.pipeline import Observer, Outage, Pipeline
 from whonetd.core.signals import Decoder
-from whonetd.core.yawcheck import advice as yaw_advice
+from whonetd.core.yawcheck import finding as yaw_finding
 from whonetd.errors import ConfigError, LogError
 from whonetd.shell.loaders import load_decoder, load_model
 from whonetd.shell.outputs import JsonlSink, Publisher
@@ -165,7 +165,7 @@ class BadDataLog:
         self._seen: dict[str, int] = {}
         self._logger = logger
         self._label = label  # the config the yaw-rate advice is about
-        self._yaw_advised = False  # that advice is given once a run
+        self._yaw_found: str | None = None  # the last yaw-rate finding warned about
 
     def check(self, pipeline: Pipeline, damaged: int = 0) -> None:
         """Compare the current counts with the last reported ones."""
@@ -184,11 +184,10 @@ class BadDataLog:
             new = total - self._seen.get(key, 0)
             if new > 0 and self._rlog.warning(key, "%d new %s (%d in all)", new, text, total):
                 self._seen[key] = total
-        if not self._yaw_advised:
-            advice = yaw_advice(pipeline.yaw_check)
-            if advice is not None:
-                self._logger.warning("%s: %s", self._label, advice)
-                self._yaw_advised = True
+        found = yaw_finding(pipeline.yaw_check)
+        if found is not None and found[0] != self._yaw_found:  # once a finding, not a check
+            self._logger.warning("%s: %s", self._label, found[1])
+            self._yaw_found = found[0]
 
 
 @dataclass(frozen=True)
