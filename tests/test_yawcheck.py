@@ -169,3 +169,21 @@ def test_every_simulated_car_turns_with_its_wheels_and_its_track(tmp_path: Path,
         assert status[reference]["verdict"] == OK  # type: ignore[index]
         assert status[reference]["gain"] == pytest.approx(1.0, abs=0.1)  # type: ignore[index]
     assert status["advice"] is None
+
+
+def test_the_trainer_says_which_logs_turn_against_their_mapping(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """whonet-train and whonet-eval cut every log into seconds through the same pipeline: a
+    log whose gyro turns against its wheels and track is named with the advice, since a model
+    trained on it would learn the mirror."""
+    from whonetd.config import load_config
+    from whonetd.learn.dataset import log_seconds
+
+    log, _ = write_drive(simulate("town", 240.0, seed=5), tmp_path / "town.asc")
+    for sign in (1, -1):
+        config = load_config(reference_config(tmp_path / "c.toml", units={"yaw_rate_sign": sign}))
+        with caplog.at_level(logging.WARNING, logger="whonetd.learn.dataset"):
+            log_seconds(log, config)
+    advised = [r.getMessage() for r in caplog.records if "yaw_rate_sign" in r.getMessage()]
+    assert len(advised) == 1 and advised[0].startswith(f"{log}: the yaw rate turns against")

@@ -9,6 +9,7 @@ boundary. Nothing is re-implemented here, so training sees exactly what inferenc
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +25,14 @@ from whonetd.core.pipeline import Observer
 from whonetd.core.samples import GnssFix
 from whonetd.core.signals import Decoder
 from whonetd.core.window import ClosedSecond
+from whonetd.core.yawcheck import finding
 from whonetd.errors import LogError
 from whonetd.run.app import build_pipeline
 from whonetd.shell.loaders import load_decoder
 from whonetd.shell.record import replay_config
 from whonetd.shell.replay import LogFrames
+
+LOG = logging.getLogger(__name__)
 
 #: A boundary's GNSS position is interpolated only between fixes at most this far apart (s).
 MAX_GNSS_BRACKET_S: Final = 0.25
@@ -139,6 +143,9 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
     pipeline.finish()
     if pipeline.grid_t0 is None:
         raise LogError(f"{path}: no readable frame in the log")
+    found = finding(pipeline.yaw_check)
+    if found is not None:  # a model trained on a mirrored gyro learns the mirror
+        LOG.warning("%s: %s (%s)", path, found[1], config.label)
     t0 = pipeline.grid_t0
     seconds = recorder.seconds
     n = len(seconds)
