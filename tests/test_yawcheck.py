@@ -60,13 +60,14 @@ def _drive(
     gyro: float = 1.0,
     wheels: float = 1.0,
     east: float = 1.0,
+    distance: float = 1.0,
     seconds: float = 120.0,
     wheel_gap: tuple[float, float] = (0.0, 0.0),
 ) -> None:
     """An S-bend course at 10 m/s (30 deg/s for 6 s each way, 4 s straight between), wheel
     steps every 0.02 s and 10 Hz fixes 0.1 m off the truth: the gyro's reading, the wheels'
-    turn and the fixes' east read ``gyro``, ``wheels`` and ``east`` times the truth; no
-    steps (a wheel gap) within ``wheel_gap`` s."""
+    turn, the fixes' east and the wheels' distance read ``gyro``, ``wheels``, ``east`` and
+    ``distance`` times the truth; no steps (a wheel gap) within ``wheel_gap`` s."""
     rng = np.random.default_rng(3)
     dt, speed, heading, x, y = 0.02, 10.0, 0.0, 0.0, 0.0  # heading counter-clockwise from east
     for i in range(round(seconds / dt)):
@@ -76,7 +77,7 @@ def _drive(
         heading += rate * dt
         x, y = x + speed * dt * math.cos(heading), y + speed * dt * math.sin(heading)
         if not wheel_gap[0] <= t < wheel_gap[1]:
-            check.step(gyro * rate * dt, wheels * rate * dt, dt, speed)
+            check.step(gyro * rate * dt, wheels * rate * dt, dt, speed, distance * speed * dt)
         if i % 5 == 4:
             noise = rng.normal(0.0, 0.1, 2)
             check.fix(t, east * x + noise[0], y + noise[1])
@@ -90,6 +91,9 @@ def _drive(
         ({"wheels": -1.0}, "wheels_swapped"),
         ({"east": -1.0}, "track_mirrored"),
         ({"gyro": math.degrees(1.0)}, "scale"),
+        ({"distance": 3.6}, "distance"),
+        ({"distance": 0.5}, "distance"),
+        ({"distance": 1.15}, None),
     ],
 )
 def test_the_two_references_tell_which_mapping_is_wrong(
@@ -97,14 +101,17 @@ def test_the_two_references_tell_which_mapping_is_wrong(
 ) -> None:
     """The gyro against both the wheels and the track: reversed against both is its sign;
     against the wheels alone the wheels are swapped left for right; against the track alone
-    the fixes are mirrored; 57 times the turn is its unit."""
+    the fixes are mirrored; 57 times the turn is its unit. The wheels' distance 3.6 times the
+    track's is km/h read as m/s, half of it a diameter given as the radius; 15 % is a radius
+    the filter calibrates."""
     check = MappingCheck()
     _drive(check, **change)
-    assert check.wheels.verdict is not None and check.track.verdict is not None
+    assert None not in (check.wheels.verdict, check.track.verdict, check.distance.verdict)
     result = yaw_finding(check)
     assert (None if result is None else result[0]) == found
     if found is None:
         assert check.track.gain == pytest.approx(1.0, abs=0.1)
+        assert check.distance.gain == pytest.approx(1.0 / change.get("distance", 1.0), rel=0.02)
 
 
 def test_a_wheel_gap_makes_no_track_pairs_from_a_gyro_that_was_not_summed() -> None:
@@ -153,19 +160,23 @@ def test_a_replay_says_what_in_the_mapping_looks_wrong(
 @pytest.mark.parametrize("car", ["hatchback", "van", "suv"])
 def test_every_simulated_car_turns_with_its_wheels_and_its_track(tmp_path: Path, car: str) -> None:
     """Through the pipeline, a roundabout drive of each preset (a slipping driven axle, the
-    van's and the SUV's own tyres, sideslip) passes both checks: the gyro's gain on its rear
-    wheels and on its track is within a tenth of 1, as on every scenario, car and receiver
-    simulated (0.87-1.05 on the wheels, 0.89-1.01 on the track)."""
+    van's and the SUV's own tyres, sideslip), with its nominal radius and track, passes every
+    check:
+    the gyro's gain on its rear wheels and on its track, and the track's length on the
+    wheels', are within a tenth of 1, as on every scenario, car and receiver simulated."""
     from whonetd.config import load_config
     from whonetd.run.app import build_pipeline
     from whonetd.shell.replay import LogFrames
+    from whonetd.sim.vehicle import CARS
 
     log, _ = write_drive(simulate("roundabout", 180.0, seed=2, vehicle=car), tmp_path / "r.asc")
-    pipeline = build_pipeline(load_config(reference_config(tmp_path / "c.toml")))
+    preset = CARS[car]
+    geometry = {"wheel_radius_m": preset.nominal_radius_m, "track_width_m": preset.track_m}
+    pipeline = build_pipeline(load_config(reference_config(tmp_path / "c.toml", vehicle=geometry)))
     for msg in LogFrames(log):
         pipeline.feed(msg)
     status = pipeline.yaw_check.status()
-    for reference in ("wheels", "track"):
+    for reference in ("wheels", "track", "distance"):
         assert status[reference]["verdict"] == OK  # type: ignore[index]
         assert status[reference]["gain"] == pytest.approx(1.0, abs=0.1)  # type: ignore[index]
     assert status["advice"] is None

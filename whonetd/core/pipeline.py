@@ -373,7 +373,7 @@ class Pipeline:
         self._pending_end_t = step.t
         self._speed_mps = step.speed_mps
         gyro_dpsi = step.dpsi_rad if step.gyro else None
-        self.yaw_check.step(gyro_dpsi, step.wheel_dpsi_rad, step.dt_s, step.speed_mps)
+        self.yaw_check.step(gyro_dpsi, step.wheel_dpsi_rad, step.dt_s, step.speed_mps, step.ds_m)
         self.observer.on_step(step)
 
     def _flush(self) -> None:

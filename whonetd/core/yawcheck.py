@@ -10,7 +10,8 @@ corners; :class:`MappingCheck` keeps one against the wheels and one against the 
 fixes, and once the car has turned enough says what looks wrong: the gyro's sign or unit,
 the left and right wheels swapped in ``[signals]`` (the gyro turns with the track and
 against the wheels), or the GNSS track mirrored (latitude and longitude swapped, or the
-longitude's sign).
+longitude's sign). It also sets the wheels' distance against the track's: a wheel unit
+(km/h read as m/s) or radius (a diameter) far off is more than the calibration can learn.
 
 Pure: steps and fixes in, a verdict out; the shell warns once when it is not ``ok``.
 """
@@ -39,6 +40,11 @@ VERDICT_TURN_RAD: Final = math.radians(360.0)
 #: The gyro's gain against the wheels that passes: the wheels' heading is a few per cent
 #: off in corners, a unit error is a factor of 57, a sign error -1.
 GAIN_RANGE: Final = (0.5, 2.0)
+#: The GNSS track's length per metre of the wheels' that passes: a radius up to 15 % off
+#: costs the calibrated filter nothing; km/h read as m/s is 3.6, a diameter as radius 0.5.
+DISTANCE_GAIN_RANGE: Final = (0.7, 1.4)
+#: The track's length over the counted chords before the distance verdict (m).
+VERDICT_DISTANCE_M: Final = 1000.0
 
 OK: Final = "ok"
 REVERSED: Final = "reversed"
@@ -116,6 +122,45 @@ class YawCheck:
         }
 
 
+@dataclass(slots=True)
+class DistanceCheck:
+    """The GNSS track's length on the wheels' distance over chords of it, and the verdict
+    once the track has run ``VERDICT_DISTANCE_M``: a wheel unit or radius far off."""
+
+    cross: float = 0.0  # sum of track x wheel lengths (m^2)
+    wheel_sq: float = 0.0  # sum of squared wheel lengths (m^2)
+    travelled_m: float = 0.0  # the track's length over the counted chords (m)
+
+    def add(self, track_m: float, wheel_m: float) -> None:
+        """One chord's length by the fixes and by the wheels (m)."""
+        if math.isfinite(track_m) and math.isfinite(wheel_m) and wheel_m > 0.0:
+            self.cross += track_m * wheel_m
+            self.wheel_sq += wheel_m * wheel_m
+            self.travelled_m += track_m
+
+    @property
+    def gain(self) -> float | None:
+        """Metres of track per metre of the wheels' (about 1), None before any chord."""
+        return self.cross / self.wheel_sq if self.wheel_sq > 0.0 else None
+
+    @property
+    def verdict(self) -> str | None:
+        """``ok`` or ``scale`` once the track has run far enough, else None."""
+        gain = self.gain
+        if gain is None or self.travelled_m < VERDICT_DISTANCE_M:
+            return None
+        return OK if DISTANCE_GAIN_RANGE[0] <= gain <= DISTANCE_GAIN_RANGE[1] else SCALE
+
+    def status(self) -> dict[str, float | str | None]:
+        """For ``?STATUS;``: the verdict, the gain and the track's length counted (m)."""
+        gain = self.gain
+        return {
+            "verdict": self.verdict,
+            "gain": None if gain is None else round(gain, 4),
+            "travelled_m": round(self.travelled_m, 1),
+        }
+
+
 def _wrap(a: float) -> float:
     """An angle wrapped to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
@@ -134,18 +179,27 @@ class _Chord:
 
 class MappingCheck:
     """The gyro against the rear wheels and against the track of the fixes (every valid
-    one, fused or not: a gyro of the wrong sign makes the filter reject fixes)."""
+    one, fused or not: a gyro of the wrong sign makes the filter reject fixes), and the
+    wheels' distance against the track's."""
 
     def __init__(self) -> None:
         self.wheels = YawCheck()
         self.track = YawCheck(sharp_reference=False)
+        self.distance = DistanceCheck()
         self._anchor: tuple[float, float, float] | None = None  # (t, east, north)
         self._gyro: float | None = 0.0  # the gyro's turn since the anchor; None: stale
         self._gyro_s = 0.0  # the time its steps cover since the anchor (s)
+        self._ds = 0.0  # the wheels' distance since the anchor (m)
+        self._ds_s = 0.0  # the time the odometry's steps cover since the anchor (s)
         self._chord: _Chord | None = None  # the chord before the anchor
 
-    def step(self, gyro_rad: float | None, wheel_rad: float, dt_s: float, speed: float) -> None:
-        """One odometry step: the gyro's increment (None when it had none) and the wheels'."""
+    def step(
+        self, gyro_rad: float | None, wheel_rad: float, dt_s: float, speed: float, ds_m: float
+    ) -> None:
+        """One odometry step: the gyro's increment (None when it had none), the wheels', and
+        the distance driven (m)."""
+        self._ds += abs(ds_m)
+        self._ds_s += dt_s
         if gyro_rad is None:
             self._gyro = None
             return
@@ -165,8 +219,11 @@ class MappingCheck:
         length = math.hypot(de, dn)
         if length < SEGMENT_M:
             return
+        duration = t - anchor[0]
+        if abs(self._ds_s - duration) <= 0.25 and length / duration >= MIN_SPEED_MPS:
+            self.distance.add(length, self._ds)  # the odometry covers the chord
         # the gyro's turn counts only if its steps cover the chord (no wheel gap, no stale yaw)
-        covered = self._gyro is not None and abs(self._gyro_s - (t - anchor[0])) <= 0.25
+        covered = self._gyro is not None and abs(self._gyro_s - duration) <= 0.25
         chord = _Chord(math.atan2(de, dn), anchor[0], t, self._gyro if covered else None)
         before = self._chord
         if before is not None and before.gyro is not None and chord.gyro is not None:
@@ -179,9 +236,11 @@ class MappingCheck:
             )
         self._chord = chord
         self._anchor, self._gyro, self._gyro_s = (t, east, north), 0.0, 0.0
+        self._ds = self._ds_s = 0.0
 
     def _restart(self, t: float, east: float, north: float) -> None:
         self._anchor, self._gyro, self._gyro_s, self._chord = (t, east, north), 0.0, 0.0, None
+        self._ds = self._ds_s = 0.0
 
     def status(self) -> dict[str, object]:
         """For ``?STATUS;``: each check's verdict and gain, and the advice if any."""
@@ -189,6 +248,7 @@ class MappingCheck:
         return {
             "wheels": self.wheels.status(),
             "track": self.track.status(),
+            "distance": self.distance.status(),
             "advice": None if found is None else found[1],
         }
 
@@ -232,5 +292,11 @@ def finding(check: MappingCheck) -> tuple[str, str] | None:
             f"the yaw rate turns {scaled.gain:.3g} times as far as the car (over "
             f"{math.degrees(scaled.turned_rad):.0f} deg of corners): check [units] yaw_rate "
             "(rad/s or deg/s) and the signal mapped"
+        )
+    if check.distance.verdict == SCALE and check.distance.gain is not None:
+        return "distance", (
+            f"the GNSS track runs {check.distance.gain:.3g} times the wheels' distance (over "
+            f"{check.distance.travelled_m / 1000.0:.1f} km): check [units] wheel and "
+            "[vehicle] wheel_radius_m"
         )
     return None
