@@ -1,4 +1,4 @@
-"""Does the yaw rate turn with the car? A check of the mapping, not a filter input.
+"""Does the mapping turn and run with the car? A check of the config, not a filter input.
 
 The rear wheels' speed difference over the track width is a yaw rate of its own, a few per
 cent off in a corner (slip, tyre radii) but never of the other sign and never 57 times too
@@ -35,7 +35,8 @@ CLEAN_WHEELS_MPS: Final = 15.0
 SEGMENT_M: Final = 10.0
 #: ... no longer than this (s): a car slower than 10 m in 3 s gives no chords.
 MAX_SEGMENT_S: Final = 3.0
-#: Turning (by the wheels) summed over the counted steps before a verdict: several corners.
+#: Turning (by the reference) summed over the counted steps before a verdict: several
+#: corners.
 VERDICT_TURN_RAD: Final = math.radians(360.0)
 #: The gyro's gain against the wheels that passes: the wheels' heading is a few per cent
 #: off in corners, a unit error is a factor of 57, a sign error -1.
