@@ -150,7 +150,7 @@ class Pipeline:
     ) -> None:
         self.decoder = decoder
         self.observer = observer if observer is not None else Observer()
-        self.yaw_check = MappingCheck()  # does the mapped yaw rate turn with the car?
+        self.yaw_check = MappingCheck()  # does the mapping turn and run with the car?
         self.model_name = "none"  # the model file's name, for ?STATUS;
         self.corrector: Corrector = corrector or PhysicsOnly()
         radius = self.corrector.radius_m or wheel_radius_m

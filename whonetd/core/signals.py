@@ -203,10 +203,11 @@ class _FrameCodec:
     multiplexer_ids: frozenset[int] = frozenset()
 
     @classmethod
-    def of(cls, message: Any, roles: list[_RoleSignal], full: Any = None) -> _FrameCodec:
-        """The codec of ``message`` carrying ``roles`` (``full``: the DBC's whole message)."""
+    def of(cls, message: Any, roles: list[_RoleSignal], full: Any) -> _FrameCodec:
+        """The codec of ``message`` carrying ``roles`` (``full``: the DBC's whole message,
+        whose multiplexer ``message`` may have trimmed pages of)."""
         names = {rs.role for rs in roles}
-        multiplexer, ids = _multiplexer(full if full is not None else message)
+        multiplexer, ids = _multiplexer(full)
         return cls(
             message,
             tuple(roles),
@@ -232,16 +233,16 @@ class Decoder:
 
     def __init__(self, config: Config, databases: list[tuple[Path, Any]]) -> None:
         self._codecs: dict[tuple[int, bool], _FrameCodec] = {}
-        self._yaw_negative: float | None = None  # raw yaw_rate_dir value meaning negative
-        self._yaw_good: frozenset[float] = frozenset()  # yaw_rate_quality values: usable
+        #: the raw yaw_rate_dir value meaning negative (None: no yaw_rate_dir mapped), and
+        #: the yaw_rate_quality values meaning usable (empty: no yaw_rate_quality mapped)
+        self._yaw_negative: float | None = None
+        self._yaw_good: frozenset[float] = frozenset()
         self._backward = self._compile(config, databases)
         self.counters = DecodeCounters()
         self._has_fix_role = "gnss_fix" in config.signals
         self._wheels: dict[str, float] = {}
         self._dirs: dict[str, float] = {}
-        self._signed_yaw = YAW_DIR_ROLE in config.signals
         self._yaw_sign: float | None = None  # the latest yaw_rate_dir, as -1 or 1
-        self._qualified_yaw = YAW_QUALITY_ROLE in config.signals
         self._yaw_ok: tuple[float, bool] | None = None  # (time, usable) of the latest quality
         self._lat: tuple[float, float] | None = None
         self._lon: tuple[float, float] | None = None
@@ -396,13 +397,13 @@ class Decoder:
         """The yaw-rate sample of a decoded ``rate``, signed by the latest ``yaw_rate_dir``;
         None, counted, while the latest ``yaw_rate_quality`` (from the second before) says
         it is not to be used, or before any sign has come."""
-        if self._qualified_yaw:
+        if self._yaw_good:
             ok = self._yaw_ok
             if ok is None or not ok[1] or t - ok[0] > GNSS_STATUS_AGE_S:
                 self.counters.invalid += 1
                 self.counters.count("bad_quality:yaw_rate")
                 return None
-        if not self._signed_yaw:
+        if self._yaw_negative is None:
             return YawRate(t, rate)
         if self._yaw_sign is None:
             self.counters.invalid += 1
@@ -581,11 +582,19 @@ _GOOD_WORDS: Final = frozenset({"ok", "good", "valid", "gueltig", "normal"})
 _DENYING_WORDS: Final = frozenset({"not", "no", "un", "in", "invalid", "ungueltig"})
 
 
+def _named_value(signal: Any, words: tuple[str, ...]) -> float | None:
+    """The first value of ``signal``'s DBC value table whose name holds one of ``words``."""
+    for value, name in (signal.choices or {}).items():
+        if any(word in str(name).lower() for word in words):
+            return float(value)
+    return None
+
+
 def _backward_value(config: Config, role: str, signal: Any) -> float:
     """The raw value meaning 'backwards', from the DBC's value table when not configured."""
-    for value, name in (signal.choices or {}).items():
-        if any(word in str(name).lower() for word in _BACKWARD_WORDS):
-            return float(value)
+    value = _named_value(signal, _BACKWARD_WORDS)
+    if value is not None:
+        return value
     raise ConfigError(
         f"{config.label}: [units] wheel_dir_backward: needed for {role} "
         f"({signal.name} has no 'Backward' value in its DBC value table)"
@@ -597,9 +606,9 @@ def _negative_value(config: Config, signal: Any) -> float:
     value table's negative name, else 1 for a one-bit sign (as every sign bit means it)."""
     if config.units.yaw_rate_dir_negative is not None:
         return config.units.yaw_rate_dir_negative
-    for value, name in (signal.choices or {}).items():
-        if any(word in str(name).lower() for word in _NEGATIVE_WORDS):
-            return float(value)
+    value = _named_value(signal, _NEGATIVE_WORDS)
+    if value is not None:
+        return value
     if signal.length == 1:
         return 1.0
     raise ConfigError(

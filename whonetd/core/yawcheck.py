@@ -236,12 +236,17 @@ class MappingCheck:
                 length / (chord.t1 - chord.t0),
             )
         self._chord = chord
+        self._anchor_at(t, east, north)
+
+    def _anchor_at(self, t: float, east: float, north: float) -> None:
+        """The next chord starts here: the sums since the anchor start again."""
         self._anchor, self._gyro, self._gyro_s = (t, east, north), 0.0, 0.0
         self._ds = self._ds_s = 0.0
 
     def _restart(self, t: float, east: float, north: float) -> None:
-        self._anchor, self._gyro, self._gyro_s, self._chord = (t, east, north), 0.0, 0.0, None
-        self._ds = self._ds_s = 0.0
+        """A gap in the fixes: the chord before is forgotten too."""
+        self._anchor_at(t, east, north)
+        self._chord = None
 
     def status(self) -> dict[str, object]:
         """For ``?STATUS;``: each check's verdict and gain, and the advice if any."""
