@@ -223,8 +223,13 @@ def test_socket_alone_in_replay_serves_the_default_that_whonetctl_asks(
             runner.join(0.05)
         assert sock.exists()
         capsys.readouterr()
-        assert ctl.main(["status"]) == 0
-        replay_status = json.loads(capsys.readouterr().out)
+        # past the live daemon's 5 s of frames below, so both have the same checks begun
+        for _ in range(int(TIMEOUT_S / 0.05)):
+            assert ctl.main(["status"]) == 0
+            replay_status = json.loads(capsys.readouterr().out)
+            if replay_status["frames"] >= 1000:
+                break
+            runner.join(0.05)
     finally:
         runner.join(TIMEOUT_S * 2)
     assert codes == [0]

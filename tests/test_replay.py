@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from helpers import T0, asc_line, encode, straight_drive, write_asc
 
@@ -138,6 +139,93 @@ def test_bad_arguments_are_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -
     assert "unrecognized arguments: --frobnicate" in capsys.readouterr().err
 
 
+def _on_channel(msg: can.Message, channel: int) -> str:
+    """An ASC frame line on the log's ``channel`` (counted from 1, as the file writes it)."""
+    return asc_line(msg).replace(" 1  ", f" {channel}  ", 1)
+
+
+def _other_bus(start_s: float, seconds: float) -> list[str]:
+    """Another bus's traffic on channel 2 under the wheel frame's ID: a different message."""
+    return [
+        _on_channel(
+            can.Message(
+                timestamp=T0 + start_s + i * 0.02,
+                arbitration_id=0xB0,
+                is_extended_id=False,
+                data=bytes([0x40, 0x1F, 0x00, 0x10, 0xFF, 0x0F, 0x80, 0x3E]),
+            ),
+            2,
+        )
+        for i in range(round(seconds / 0.02))
+    ]
+
+
+def _stamp(line: str) -> float:
+    return float(line.split()[0])
+
+
+def _replay(log: Path, out: Path, *extra: str) -> list[dict]:
+    args = ["--replay", str(log), "--fast", "--model", "none", "--output-jsonl", str(out)]
+    assert main([*args, *extra]) == 0
+    return [json.loads(line) for line in out.read_text().splitlines()]
+
+
+def test_a_second_channel_under_a_mapped_id_is_not_mixed_in(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    drive = [asc_line(msg) for msg in _frames(3.0)]
+    alone = _replay(write_asc(tmp_path / "one.asc", drive), tmp_path / "one.jsonl")
+    both = sorted(drive + _other_bus(0.5, 2.0), key=_stamp)
+    log = write_asc(tmp_path / "two.asc", both)
+    with caplog.at_level(logging.WARNING, logger="whonetd.run.app"):
+        mixed = _replay(log, tmp_path / "two.jsonl")
+    assert mixed == alone
+    told = [r.getMessage() for r in caplog.records if "channel" in r.getMessage()]
+    assert told == [
+        "WHEEL_SPEEDS frames come on channel 1 and on channel 2: only channel 1's are read "
+        "(--channel picks the one to replay)"
+    ]
+
+
+def test_channel_picks_the_logs_channel_to_replay(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    drive = [asc_line(msg) for msg in _frames(3.0)]
+    alone = _replay(write_asc(tmp_path / "one.asc", drive), tmp_path / "one.jsonl")
+    # the other bus speaks first: read by the first channel, its frames would be the wheels
+    log = write_asc(tmp_path / "two.asc", sorted(_other_bus(0.0, 3.0) + drive, key=_stamp))
+    with caplog.at_level(logging.WARNING, logger="whonetd.run.app"):
+        first = _replay(log, tmp_path / "first.jsonl")
+    assert first != alone
+    assert any("only channel 2's are read" in r.getMessage() for r in caplog.records)
+    assert _replay(log, tmp_path / "picked.jsonl", "--channel", "1") == alone
+
+
+def test_a_channel_the_log_lacks_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    drive = [asc_line(msg) for msg in _frames(1.0)]
+    log = write_asc(tmp_path / "two.asc", sorted(drive + _other_bus(0.0, 1.0), key=_stamp))
+    assert main(["--replay", str(log), "--fast", "--model", "none", "--channel", "3"]) == 2
+    assert capsys.readouterr().err == (
+        f"whonetd: {log}: no frame on channel 3 (the log's channels: 1, 2)\n"
+    )
+
+
+@pytest.mark.parametrize(("suffix", "named"), [(".asc", "2"), (".blf", "2"), (".log", "can1")])
+def test_channels_are_named_as_the_log_writes_them(tmp_path: Path, suffix: str, named: str) -> None:
+    frames = _frames(0.2)
+    path = tmp_path / f"d{suffix}"
+    with can.Logger(path) as writer:
+        for i, msg in enumerate(frames):
+            msg.channel = (1 if i % 2 else 0) if suffix != ".log" else f"can{i % 2}"
+            writer.on_message_received(msg)
+    reader = LogFrames(path, channel=named)
+    read = list(reader)
+    assert len(read) == len(frames) // 2 and reader.off_channel == len(frames) - len(read)
+    assert {reader.channel_name(msg.channel) for msg in read} == {named}
+
+
 def test_pacer_holds_frames_to_recorded_pace() -> None:
     now = [100.0]
     pacer = Pacer(speed=10.0, clock=lambda: now[0])
@@ -164,3 +252,34 @@ def test_bad_frames_are_logged_rate_limited_not_per_frame(
         assert main(["--replay", str(log), "--fast", "--model", "none"]) == 0
     warnings = [r.getMessage() for r in caplog.records if "did not decode" in r.getMessage()]
     assert len(warnings) == 1 and warnings[0].startswith("200 new frames that did not decode")
+
+
+def test_the_trainer_names_a_two_channel_log_and_how_to_split_it(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """whonet-train reads a log as replay does, by each ID's first channel; it says so, and
+    the advice (replay one channel into a recording) gives the log of that channel alone."""
+    from helpers import REFERENCE_CONFIG, write_config
+
+    from whonetd.config import load_config
+    from whonetd.learn.dataset import log_seconds
+
+    config = load_config(write_config(tmp_path / "c.toml", REFERENCE_CONFIG))
+    drive = [asc_line(msg) for msg in _frames(4.0)]
+    alone = log_seconds(write_asc(tmp_path / "one.asc", drive), config)
+    log = write_asc(tmp_path / "two.asc", sorted(_other_bus(0.0, 4.0) + drive, key=_stamp))
+    with caplog.at_level(logging.WARNING, logger="whonetd.learn.dataset"):
+        log_seconds(log, config)
+    told = [r.getMessage() for r in caplog.records if "channel" in r.getMessage()]
+    assert told == [
+        f"{log}: WHEEL_SPEEDS frames come on channel 2 and on channel 1: only channel 2's are "
+        "read (whonetd --replay LOG --channel N --record DIR writes one channel's log)"
+    ]
+    record = tmp_path / "rec"
+    args = ["--replay", str(log), "--fast", "--model", "none", "--channel", "1"]
+    assert main([*args, "--record", str(record)]) == 0
+    (split,) = sorted(record.glob("*.blf"))
+    got = log_seconds(split, config)
+    assert len(got) == len(alone) >= 3
+    assert np.array_equal(got.features, alone.features)
+    assert np.array_equal(got.rear_rad, alone.rear_rad)

@@ -161,6 +161,25 @@ def test_unmapped_ids_are_dropped_before_decoding(tmp_path: Path) -> None:
     assert decoder.counters.undecodable == 0
 
 
+def test_a_mapped_id_is_read_from_the_first_channel_it_comes_on(tmp_path: Path) -> None:
+    decoder = _decoder(tmp_path)
+    first = encode("WHEEL_SPEEDS", T0, WHEEL_SPEED_FL=10.0)
+    first.channel = 0
+    other = encode("WHEEL_SPEEDS", T0 + 0.002, WHEEL_SPEED_FL=55.0)
+    other.channel = 1
+    yaw = encode("YAW_RATE", T0 + 0.003, YAW_RATE=0.1)
+    yaw.channel = 1  # another ID's first channel is its own
+    assert decoder.decode(first)
+    assert decoder.decode(other) == []
+    assert decoder.decode(yaw)
+    assert decoder.counters.other_channel == 1
+    assert decoder.counters.by_reason == {"other_channel": 1}
+    assert decoder.channel_conflicts == {"WHEEL_SPEEDS": (0, 1)}
+    again = encode("WHEEL_SPEEDS", T0 + 0.02, WHEEL_SPEED_FL=10.0)
+    again.channel = 0
+    assert decoder.decode(again)
+
+
 def test_wrong_dlc_is_counted_and_skipped(tmp_path: Path) -> None:
     decoder = _decoder(tmp_path)
     good = encode("WHEEL_SPEEDS", T0, WHEEL_SPEED_FL=1)

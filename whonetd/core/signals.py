@@ -97,10 +97,12 @@ def _one_line(err: BaseException) -> str:
 
 @dataclass(slots=True)
 class DecodeCounters:
-    """What the decoder saw: frames in, dropped by ID, undecodable, out of range, no-fix GNSS."""
+    """What the decoder saw: frames in, dropped by ID or for a second channel, undecodable,
+    out of range, no-fix GNSS."""
 
     frames: int = 0
     unmapped: int = 0
+    other_channel: int = 0  # mapped frames on another channel than the ID's first one
     undecodable: int = 0
     invalid: int = 0
     gnss_no_fix: int = 0
@@ -247,6 +249,10 @@ class Decoder:
         self._lat: tuple[float, float] | None = None
         self._lon: tuple[float, float] | None = None
         self._status: dict[str, tuple[float, float]] = {}
+        #: the channel each mapped ID first came on; a second channel's frames are not read
+        self._channel_of: dict[tuple[int, bool], object] = {}
+        #: message name -> (the channel read, the first other channel its ID came on)
+        self.channel_conflicts: dict[str, tuple[object, object]] = {}
 
     @property
     def frame_ids(self) -> list[tuple[int, bool]]:
@@ -320,10 +326,14 @@ class Decoder:
         """Samples made by one frame (usually zero or one); bad frames are counted."""
         counters = self.counters
         counters.frames += 1
-        codec = self._codecs.get((msg.arbitration_id, msg.is_extended_id))
+        key = (msg.arbitration_id, msg.is_extended_id)
+        codec = self._codecs.get(key)
         if codec is None or msg.is_error_frame or msg.is_remote_frame:
             counters.unmapped += 1
             return []
+        channel = self._channel_of.setdefault(key, msg.channel)
+        if msg.channel != channel:
+            return self._other_channel(codec, channel, msg.channel)
         data = msg.data
         if len(data) != codec.length:
             counters.undecodable += 1
@@ -355,6 +365,14 @@ class Decoder:
                 sna = abs(raw - rs.not_available) <= rs.half_step
                 counters.count(f"{'not_available' if sna else 'out_of_range'}:{rs.role}")
         return self._assemble(t, physical, codec, elsewhere)
+
+    def _other_channel(self, codec: _FrameCodec, kept: object, other: object) -> list[Sample]:
+        """Count a mapped ID's frame from a second channel of a multi-channel log or bus: a
+        gateway's copy, or another bus's message under the same ID, never mixed in."""
+        self.counters.other_channel += 1
+        self.counters.count("other_channel")
+        self.channel_conflicts.setdefault(codec.message.name, (kept, other))
+        return []
 
     def _assemble(
         self, t: float, physical: dict[str, float], codec: _FrameCodec, elsewhere: list[str]

@@ -30,7 +30,7 @@ from whonetd.errors import LogError
 from whonetd.run.app import build_pipeline
 from whonetd.shell.loaders import load_decoder
 from whonetd.shell.record import replay_config
-from whonetd.shell.replay import LogFrames
+from whonetd.shell.replay import LogFrames, channel_conflict
 
 LOG = logging.getLogger(__name__)
 
@@ -146,6 +146,10 @@ def log_seconds(path: Path, config: Config, decoder: Decoder | None = None) -> L
     found = finding(pipeline.yaw_check)
     if found is not None:  # a model trained on a mirrored gyro learns the mirror
         LOG.warning("%s: %s (%s)", path, found[1], config.label)
+    for message, (kept, other) in decoder.channel_conflicts.items():
+        advice = "whonetd --replay LOG --channel N --record DIR writes one channel's log"
+        text = channel_conflict(message, kept, other, frames.channel_name, advice)
+        LOG.warning("%s: %s", path, text)
     t0 = pipeline.grid_t0
     seconds = recorder.seconds
     n = len(seconds)

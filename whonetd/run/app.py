@@ -27,7 +27,7 @@ from whonetd.shell.loaders import load_decoder, load_model
 from whonetd.shell.outputs import JsonlSink, Publisher
 from whonetd.shell.ratelimit import RateLimitedLogger
 from whonetd.shell.record import Recorder, RecordingThread, replay_config
-from whonetd.shell.replay import LogFrames, Pacer
+from whonetd.shell.replay import LogFrames, Pacer, channel_conflict
 
 LOG = logging.getLogger(__name__)
 
@@ -53,6 +53,7 @@ class RunOptions:
     socket: Path | None = None
     tcp: str | None = None
     log_start_unix: float | None = None  # --log-start: the UTC time of the log's first frame
+    log_channel: str | None = None  # --channel in replay: read only this channel of the log
 
 
 def build_corrector(config: Config) -> Corrector:
@@ -166,6 +167,9 @@ class BadDataLog:
         self._logger = logger
         self._label = label  # the config the yaw-rate advice is about
         self._yaw_found: str | None = None  # the last yaw-rate finding warned about
+        self._channels_told: set[str] = set()  # messages whose second channel was warned of
+        self.channel_name: Callable[[object], str] = str  # a channel as the user knows it
+        self.channel_advice = "name one channel in [can] channel"  # live; replay sets its own
 
     def check(self, pipeline: Pipeline, damaged: int = 0) -> None:
         """Compare the current counts with the last reported ones."""
@@ -188,6 +192,13 @@ class BadDataLog:
         if found is not None and found[0] != self._yaw_found:  # once a finding, not a check
             self._logger.warning("%s: %s", self._label, found[1])
             self._yaw_found = found[0]
+        for message, (kept, other) in pipeline.decoder.channel_conflicts.items():
+            if message not in self._channels_told:
+                self._channels_told.add(message)
+                text = channel_conflict(
+                    message, kept, other, self.channel_name, self.channel_advice
+                )
+                self._logger.warning("%s", text)
 
 
 @dataclass(frozen=True)
@@ -316,7 +327,7 @@ async def replay(
     so far are flushed, the socket removed, and the summary returned as at the end.
     """
     assert options.replay is not None
-    frames = LogFrames(options.replay)
+    frames = LogFrames(options.replay, channel=options.log_channel)
     pipeline = build_pipeline(replay_config(config), outages=options.outages)
     frames.keep = pipeline.decoder.frame_ids  # unmapped frames are dropped before parsing
     # The log's GNSS is in its frames: recorded as mapped frames, nothing to encode.
@@ -367,6 +378,8 @@ async def replay(
         publisher.sinks.append(server)
     pacer = None if options.fast else Pacer(options.speed, clock)
     bad = BadDataLog(label=config.label)
+    bad.channel_name = frames.channel_name
+    bad.channel_advice = "--channel picks the one to replay"
     first_t: float | None = None
     shift = 0.0
     prev_t = 0.0
@@ -374,9 +387,9 @@ async def replay(
     dropped = 0
     try:
         for count, msg in enumerate(frames, 1):
-            if frames.dropped != dropped:
-                pipeline.decoder.count_unmapped(frames.dropped - dropped)
-                dropped = frames.dropped
+            if frames.dropped + frames.off_channel != dropped:
+                pipeline.decoder.count_unmapped(frames.dropped + frames.off_channel - dropped)
+                dropped = frames.dropped + frames.off_channel
             if first_t is None:
                 first_t = float(msg.timestamp)
                 shift = _log_shift(options, first_t)
@@ -406,7 +419,7 @@ async def replay(
         stopped = True
     finally:
         try:
-            pipeline.decoder.count_unmapped(frames.dropped - dropped)
+            pipeline.decoder.count_unmapped(frames.dropped + frames.off_channel - dropped)
             publisher.publish(pipeline.finish())
             bad.check(pipeline, frames.damaged)
         finally:
@@ -416,6 +429,12 @@ async def replay(
                 publisher.close(jsonl)
             if server is not None:
                 await server.close()
+    if first_t is None and frames.off_channel:
+        named = ", ".join(sorted(frames.channels, key=_channel_order)) or "none"
+        raise LogError(
+            f"{options.replay}: no frame on channel {options.log_channel} "
+            f"(the log's channels: {named})"
+        )
     if first_t is None:
         raise LogError(f"{options.replay}: no readable frame in the log")
     end_t = pipeline.last_frame_t if pipeline.last_frame_t is not None else first_t + shift
@@ -429,6 +448,11 @@ async def replay(
         wall_s=clock() - started,
         stopped=stopped,
     )
+
+
+def _channel_order(name: str) -> tuple[int, int | str]:
+    """Numbered channels in their order, then named ones."""
+    return (0, int(name)) if name.isdigit() else (1, name)
 
 
 def _log_shift(options: RunOptions, first_t: float) -> float:

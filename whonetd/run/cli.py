@@ -58,7 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-calibrate", action="store_true", help="freeze wheel scale at 1 and yaw-rate bias at 0"
     )
     p.add_argument("--interface", help="python-can interface of the live bus")
-    p.add_argument("--channel", help="channel of the live bus")
+    p.add_argument(
+        "--channel", help="channel of the live bus; in replay, the log's channel to read"
+    )
     p.add_argument("--bitrate", type=int, help="bitrate of the live bus")
     p.add_argument(
         "--replay",
@@ -220,6 +222,7 @@ def _run(args: argparse.Namespace, config: Config, outages: tuple[Outage, ...]) 
         socket=socket,
         tcp=config.output.tcp if socket is not None else None,
         log_start_unix=parse_log_start(args.log_start) if args.log_start else None,
+        log_channel=args.channel,
     )
     summary = asyncio.run(_replay_until_signal(config, options))
     print(summary.line(), file=sys.stderr)

@@ -272,11 +272,20 @@ class LogFrames:
     With ``keep`` (the decoder's mapped ``(ID, extended)`` pairs), text logs skip the frames
     of other IDs before a message is built: ``dropped`` counts them. ``frames`` counts every
     frame read, dropped ones included, so it is the same number as without ``keep``.
+    With ``channel`` (named as the log writes it, see :meth:`channel_name`) only that
+    channel's frames come out: ``off_channel`` counts the others, ``channels`` names theirs.
     """
 
-    def __init__(self, path: Path, keep: Collection[tuple[int, bool]] | None = None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        keep: Collection[tuple[int, bool]] | None = None,
+        *,
+        channel: str | None = None,
+    ) -> None:
         self.path = path
         self.keep = keep
+        self.channel = channel
         self.suffix = path.suffix.lower()
         if self.suffix not in FORMATS:
             raise LogError(
@@ -300,12 +309,30 @@ class LogFrames:
         self.damaged = 0
         self.frames = 0
         self.dropped = 0
+        self.off_channel = 0
+        self.channels: set[str] = set()
+
+    def channel_name(self, channel: object) -> str:
+        """A frame's channel as the log itself writes it ("" for none): python-can numbers
+        an ASC or BLF file's channels from 0, where the file (and CANalyzer) counts from 1."""
+        if channel is None:
+            return ""
+        if self.suffix in (".asc", ".blf") and isinstance(channel, int):
+            return str(channel + 1)
+        return str(channel)
 
     def __iter__(self) -> Iterator[Message]:
-        if self.suffix in TEXT_FORMATS:
-            yield from self._text()
-        else:
-            yield from self._binary()
+        frames = self._text() if self.suffix in TEXT_FORMATS else self._binary()
+        if self.channel is None:
+            yield from frames
+            return
+        for msg in frames:
+            name = self.channel_name(msg.channel)
+            if name == self.channel:
+                yield msg
+            else:
+                self.channels.add(name)
+                self.off_channel += 1
 
     def _text(self) -> Iterator[Message]:
         make: Callable[[Any], Any] = {
@@ -359,6 +386,21 @@ class LogFrames:
             LOG.warning("%s: log damaged after %d frames: %s", self.path, self.frames, err)
         finally:
             reader.stop()
+
+
+def channel_conflict(
+    message: str,
+    kept: object,
+    other: object,
+    name: Callable[[object], str] = str,
+    advice: str = "--channel picks the one to replay",
+) -> str:
+    """What to tell of a mapped message whose ID comes on two channels (``name`` spells a
+    channel as the user knows it)."""
+    return (
+        f"{message} frames come on channel {name(kept)} and on channel {name(other)}: only "
+        f"channel {name(kept)}'s are read ({advice})"
+    )
 
 
 def _blf_shortfall(path: Path, reader: Any, frames: int) -> int:
