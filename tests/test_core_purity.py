@@ -50,7 +50,10 @@ OUTSIDE = {
     "whonetd.errors": None,
     "whonetd.config": {
         "Config",
+        "COORDINATE_ROLES",
         "DIR_ROLES",
+        "GNSS_QUALITY_ROLE",
+        "HEMISPHERE_ROLES",
         "WHEEL_ROLES",
         "WHEEL_UNITS",
         "YAW_DIR_ROLE",

@@ -23,13 +23,27 @@ SYSTEM_CONFIG: Final = Path("/etc/whonetd/whonetd.toml")
 
 WHEEL_ROLES: Final = ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
 DIR_ROLES: Final = ("wheel_dir_fl", "wheel_dir_fr", "wheel_dir_rl", "wheel_dir_rr")
+#: Latitude and longitude: each one signal, or the parts of one message that add up to it
+#: (degrees, then minutes and decimal minutes: Ford's ``APIMGPS_Data_Nav_1_FD1``).
+COORDINATE_ROLES: Final = ("gnss_lat", "gnss_lon")
+#: Their hemispheres, for a coordinate whose degrees cannot carry the sign of a position
+#: within a degree of the equator or of Greenwich (Ford's ``GpsHsphLattSth_D_Actl``).
+HEMISPHERE_ROLES: Final = ("gnss_lat_dir", "gnss_lon_dir")
+#: Whether a position is the receiver's own, for a sender that also sends inferred ones
+#: (Ford's ``GPS_Actual_vs_Infer_pos``: the head unit's dead reckoning, not GNSS).
+GNSS_QUALITY_ROLE: Final = "gnss_quality"
+#: ``[gnss] sigma_m`` bounds (m): finer than any receiver, coarser than any use.
+GNSS_SIGMA_RANGE_M: Final = (0.1, 100.0)
+#: Most parts a coordinate may be given in.
+MAX_COORDINATE_PARTS: Final = 4
 GNSS_ROLES: Final = (
-    "gnss_lat",
-    "gnss_lon",
+    *COORDINATE_ROLES,
     "gnss_fix",
     "gnss_hdop",
     "gnss_speed",
     "gnss_course",
+    *HEMISPHERE_ROLES,
+    GNSS_QUALITY_ROLE,
 )
 #: The yaw rate's sign, for DBCs that send its magnitude and a sign bit apart (Volkswagen's
 #: ``ESP_02``: ``ESP_Gierrate`` and ``ESP_VZ_Gierrate``, "Vorzeichen", 1 = negative).
@@ -135,6 +149,9 @@ class UnitsConfig:
     wheel_dir_backward: float | None = None
     yaw_rate_dir_negative: float | None = None  # raw value of yaw_rate_dir meaning negative
     yaw_rate_quality_good: tuple[float, ...] | None = None  # yaw_rate_quality values: usable
+    gnss_lat_dir_negative: float | None = None  # raw value of gnss_lat_dir meaning south
+    gnss_lon_dir_negative: float | None = None  # raw value of gnss_lon_dir meaning west
+    gnss_quality_good: tuple[float, ...] | None = None  # gnss_quality values: a receiver's fix
 
 
 @dataclass(frozen=True)
@@ -156,6 +173,9 @@ class GnssConfig:
     gpsd: str = "127.0.0.1:2947"
     nmea: str | None = None
     nmea_baud: int = 9600
+    #: m, 1-sigma per axis of the receiver's position error, for one whose HDOP claims more
+    #: than it gives (a head unit's map-matched position); None: from each fix's HDOP
+    sigma_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -190,6 +210,8 @@ class Config:
     path: Path | None = None
     can: CanConfig = field(default_factory=CanConfig)
     signals: dict[str, tuple[str, str]] = field(default_factory=dict)
+    #: gnss_lat/gnss_lon -> the signals added to the one in ``signals`` (minutes, ...)
+    coordinate_parts: dict[str, tuple[str, ...]] = field(default_factory=dict)
     units: UnitsConfig = field(default_factory=UnitsConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     calibrate: bool = True
@@ -333,7 +355,7 @@ def parse_config(text: str, path: Path) -> Config:
         fd=can_t.get("fd", bool, None),
     )
 
-    signals = _parse_signals(_Table(path, "signals", data.get("signals", {}), ROLES))
+    signals, parts = _parse_signals(_Table(path, "signals", data.get("signals", {}), ROLES))
     units = _parse_units(
         _Table(
             path,
@@ -346,6 +368,9 @@ def parse_config(text: str, path: Path) -> Config:
                 "wheel_dir_backward",
                 "yaw_rate_dir_negative",
                 "yaw_rate_quality_good",
+                "gnss_lat_dir_negative",
+                "gnss_lon_dir_negative",
+                "gnss_quality_good",
             ),
         )
     )
@@ -377,7 +402,9 @@ def parse_config(text: str, path: Path) -> Config:
     fusion_t = _Table(path, "fusion", data.get("fusion", {}), ("calibrate",))
     calibrate = fusion_t.get("calibrate", bool, True)
 
-    gnss_t = _Table(path, "gnss", data.get("gnss", {}), ("source", "gpsd", "nmea", "nmea_baud"))
+    gnss_t = _Table(
+        path, "gnss", data.get("gnss", {}), ("source", "gpsd", "nmea", "nmea_baud", "sigma_m")
+    )
     source = gnss_t.get("source", str, "can")
     if source not in GNSS_SOURCES:
         gnss_t.fail("source", f"expected one of {', '.join(GNSS_SOURCES)}, got {source!r}")
@@ -394,6 +421,9 @@ def parse_config(text: str, path: Path) -> Config:
         gpsd=gpsd,
         nmea=nmea,
         nmea_baud=gnss_t.integer("nmea_baud", 9600, 1, MAX_BAUD),
+        sigma_m=(
+            gnss_t.number("sigma_m", 1.0, *GNSS_SIGMA_RANGE_M) if "sigma_m" in gnss_t.data else None
+        ),
     )
     if source == "can" and signals and not {"gnss_lat", "gnss_lon"} <= signals.keys():
         gnss = replace(gnss, source="none")
@@ -437,6 +467,7 @@ def parse_config(text: str, path: Path) -> Config:
         path=path,
         can=can,
         signals=signals,
+        coordinate_parts=parts,
         units=units,
         vehicle=vehicle,
         calibrate=calibrate,
@@ -465,17 +496,24 @@ def _parse_record(table: _Table) -> RecordConfig:
     return record
 
 
-def _parse_signals(table: _Table) -> dict[str, tuple[str, str]]:
-    """Role -> (message, signal); the four wheels are required, lat/lon go together."""
+def _parse_signals(
+    table: _Table,
+) -> tuple[dict[str, tuple[str, str]], dict[str, tuple[str, ...]]]:
+    """Role -> (message, signal), and the further signals of a coordinate given in parts;
+    the four wheels are required, lat/lon go together."""
     signals: dict[str, tuple[str, str]] = {}
+    parts: dict[str, tuple[str, ...]] = {}
     for role in ROLES:
-        value = table.get(role, str, None)
+        kinds = (str, list) if role in COORDINATE_ROLES else str
+        value = table.get(role, kinds, None)
         if value is None:
             continue
-        message, dot, signal = value.partition(".")
-        if not dot or not message or not signal or "." in signal:
-            table.fail(role, f'expected "MESSAGE.SIGNAL", got {value!r}')
-        signals[role] = (message, signal)
+        names = [_signal_name(table, role, item) for item in _as_list(table, role, value)]
+        signals[role] = names[0]
+        if len(names) > 1:
+            if any(message != names[0][0] for message, _ in names):
+                table.fail(role, "the parts of a coordinate must be signals of one message")
+            parts[role] = tuple(signal for _, signal in names[1:])
     for role in WHEEL_ROLES:
         if role not in signals:
             table.fail(role, "missing: the four wheel speeds are required")
@@ -490,7 +528,31 @@ def _parse_signals(table: _Table) -> dict[str, tuple[str, str]]:
         table.fail(YAW_DIR_ROLE, "a sign for no yaw rate: map yaw_rate (its magnitude) too")
     if YAW_QUALITY_ROLE in signals and "yaw_rate" not in signals:
         table.fail(YAW_QUALITY_ROLE, "a quality for no yaw rate: map yaw_rate too")
-    return signals
+    for role in (*HEMISPHERE_ROLES, GNSS_QUALITY_ROLE):
+        if role in signals and "gnss_lat" not in signals:
+            table.fail(role, "no position to go with: map gnss_lat and gnss_lon too")
+    return signals, parts
+
+
+def _as_list(table: _Table, role: str, value: str | list[Any]) -> list[Any]:
+    """A role's one signal, or a coordinate's parts (1 to MAX_COORDINATE_PARTS of them)."""
+    if isinstance(value, str):
+        return [value]
+    if not 1 <= len(value) <= MAX_COORDINATE_PARTS:
+        table.fail(
+            role,
+            f'expected 1 to {MAX_COORDINATE_PARTS} "MESSAGE.SIGNAL" parts, got {len(value)}',
+        )
+    return value
+
+
+def _signal_name(table: _Table, role: str, value: object) -> tuple[str, str]:
+    """``"MESSAGE.SIGNAL"`` split in two, or the role's error."""
+    text = value if isinstance(value, str) else ""
+    message, dot, signal = text.partition(".")
+    if not dot or not message or not signal or "." in signal:
+        table.fail(role, f'expected "MESSAGE.SIGNAL", got {value!r}')
+    return message, signal
 
 
 def _parse_units(table: _Table) -> UnitsConfig:
@@ -506,19 +568,26 @@ def _parse_units(table: _Table) -> UnitsConfig:
         table.fail("yaw_rate_sign", f"expected 1 or -1, got {sign}")
     backward = table.get("wheel_dir_backward", float, None)  # finite (checked by get)
     negative = table.get("yaw_rate_dir_negative", float, None)
-    good = table.get("yaw_rate_quality_good", list, None)
-    if good is not None:
-        if not good or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            for v in good
-        ):
-            table.fail("yaw_rate_quality_good", f"expected a list of numbers, got {good!r}")
-        good = tuple(float(v) for v in good)
     return UnitsConfig(
         wheel=wheel,
         yaw_rate=yaw,
         yaw_rate_sign=sign,
         wheel_dir_backward=backward,
         yaw_rate_dir_negative=negative,
-        yaw_rate_quality_good=good,
+        yaw_rate_quality_good=_numbers(table, "yaw_rate_quality_good"),
+        gnss_lat_dir_negative=table.get("gnss_lat_dir_negative", float, None),
+        gnss_lon_dir_negative=table.get("gnss_lon_dir_negative", float, None),
+        gnss_quality_good=_numbers(table, "gnss_quality_good"),
     )
+
+
+def _numbers(table: _Table, key: str) -> tuple[float, ...] | None:
+    """A non-empty list of finite numbers (raw values of a signal), or None."""
+    values = table.get(key, list, None)
+    if values is None:
+        return None
+    if not values or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values
+    ):
+        table.fail(key, f"expected a list of numbers, got {values!r}")
+    return tuple(float(v) for v in values)

@@ -147,8 +147,10 @@ class Pipeline:
         outages: Sequence[Outage] = (),
         origin_unix: float | None = None,
         observer: Observer | None = None,
+        gnss_sigma_m: float | None = None,
     ) -> None:
         self.decoder = decoder
+        self.gnss_sigma_m = gnss_sigma_m  # the receiver's 1-sigma when not from HDOP (m)
         self.observer = observer if observer is not None else Observer()
         self.yaw_check = MappingCheck()  # does the mapping turn and run with the car?
         self.model_name = "none"  # the model file's name, for ?STATUS;
@@ -476,8 +478,10 @@ class Pipeline:
         lag = self.gnss_lag_s(fix)
         if lag > 0.0 and self.filter.heading_known:
             self.counters.gnss_epoch_compensated += 1
-        hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
-        sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
+        sigma = self.gnss_sigma_m
+        if sigma is None:
+            hdop = fix.hdop if fix.hdop is not None and fix.hdop > 0 else 1.2
+            sigma = max(GNSS_SIGMA_FLOOR_M, GNSS_SIGMA_PER_HDOP_M * hdop)
         result = self.filter.update_position(east, north, sigma, lag)
         fused = result in (UpdateResult.ACCEPTED, UpdateResult.INITIALISED)
         self.observer.on_gnss(fix, fused)

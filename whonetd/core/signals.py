@@ -21,7 +21,10 @@ import cantools.database
 from can import Message
 
 from whonetd.config import (
+    COORDINATE_ROLES,
     DIR_ROLES,
+    GNSS_QUALITY_ROLE,
+    HEMISPHERE_ROLES,
     WHEEL_ROLES,
     WHEEL_UNITS,
     YAW_DIR_ROLE,
@@ -47,6 +50,19 @@ MPH_TO_MPS: Final = 0.44704
 KNOT_TO_MPS: Final = 0.514444
 #: A classic CAN frame's payload (bytes); a mapped frame longer than this is CAN FD.
 CLASSIC_MAX_BYTES: Final = 8
+
+#: A coordinate's (or its part's) unit -> degrees; any other unit is taken as degrees.
+_COORDINATE_UNITS: Final = {
+    **dict.fromkeys(("min", "mins", "minute", "minutes", "arcmin", "'"), 1 / 60),
+    **dict.fromkeys(("sec", "arcsec", "seconds", '"'), 1 / 3600),
+    **dict.fromkeys(("rad", "rads", "radian", "radians"), 180 / math.pi),
+}
+#: Words that begin a hemisphere's name in a value table (German: Sued, Ost), for the
+#: coordinate's negative (south, west) and positive side; single letters match whole.
+_HEMISPHERE_WORDS: Final = {
+    "gnss_lat_dir": (("south", "sued", "süd", "s"), ("north", "nord", "n")),
+    "gnss_lon_dir": (("west", "w"), ("east", "ost", "e", "o")),
+}
 
 _GNSS_SPEED_UNITS: Final = {
     "m/s": 1.0,
@@ -180,7 +196,14 @@ def _not_available(signal: Any, low: float, high: float) -> float:
 
 
 #: GNSS status roles, kept with their time for the next position.
-_STATUS_ROLES: Final = ("gnss_fix", "gnss_hdop", "gnss_speed", "gnss_course")
+_STATUS_ROLES: Final = (
+    "gnss_fix",
+    "gnss_hdop",
+    "gnss_speed",
+    "gnss_course",
+    *HEMISPHERE_ROLES,
+    GNSS_QUALITY_ROLE,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,6 +262,12 @@ class Decoder:
         #: the yaw_rate_quality values meaning usable (empty: no yaw_rate_quality mapped)
         self._yaw_negative: float | None = None
         self._yaw_good: frozenset[float] = frozenset()
+        #: a coordinate's further parts, as the roles they are decoded under
+        self._parts: dict[str, tuple[str, ...]] = {}
+        #: a mapped hemisphere's raw values for south/west and for north/east (None: every
+        #: value that is not south or west), and the receiver's-own values of gnss_quality
+        self._hemispheres: dict[str, tuple[frozenset[float], frozenset[float] | None]] = {}
+        self._gnss_good: frozenset[float] = frozenset()
         self._backward = self._compile(config, databases)
         self.counters = DecodeCounters()
         self._has_fix_role = "gnss_fix" in config.signals
@@ -246,8 +275,9 @@ class Decoder:
         self._dirs: dict[str, float] = {}
         self._yaw_sign: float | None = None  # the latest yaw_rate_dir, as -1 or 1
         self._yaw_ok: tuple[float, bool] | None = None  # (time, usable) of the latest quality
-        self._lat: tuple[float, float] | None = None
-        self._lon: tuple[float, float] | None = None
+        #: (time, value, whether the value carries its sign) of the latest half of a position
+        self._lat: tuple[float, float, bool] | None = None
+        self._lon: tuple[float, float, bool] | None = None
         self._status: dict[str, tuple[float, float]] = {}
         #: the channel each mapped ID first came on; a second channel's frames are not read
         self._channel_of: dict[tuple[int, bool], object] = {}
@@ -268,22 +298,37 @@ class Decoder:
         """Resolve each role to its message and signal and precompute the unit factor."""
         grouped: dict[tuple[int, bool], tuple[Any, list[_RoleSignal]]] = {}
         backward: float | None = config.units.wheel_dir_backward
-        for role, (message_name, signal_name) in config.signals.items():
+        mapped = list(config.signals.items())
+        for role, names in config.coordinate_parts.items():
+            self._parts[role] = tuple(f"{role}+{i}" for i in range(1, len(names) + 1))
+            message_name = config.signals[role][0]
+            mapped += [
+                (part, (message_name, n)) for part, n in zip(self._parts[role], names, strict=True)
+            ]
+        for role, (message_name, signal_name) in mapped:
             path, message = _find_message(config, databases, role, message_name)
             try:
                 signal = message.get_signal_by_name(signal_name)
             except KeyError:
                 raise ConfigError(
-                    f"{config.label}: [signals] {role}: message {message_name!r} in {path} "
-                    f"has no signal {signal_name!r}"
+                    f"{config.label}: [signals] {role.partition('+')[0]}: message "
+                    f"{message_name!r} in {path} has no signal {signal_name!r}"
                 ) from None
             factor = _factor(config, role, signal, path, message_name)
+            if role in HEMISPHERE_ROLES:
+                self._hemispheres[role] = _hemisphere_values(config, role, signal)
+            if role == GNSS_QUALITY_ROLE:
+                self._gnss_good = _good_values(
+                    config, signal, GNSS_QUALITY_ROLE, config.units.gnss_quality_good
+                )
             if role in DIR_ROLES and backward is None:
                 backward = _backward_value(config, role, signal)
             if role == YAW_DIR_ROLE:
                 self._yaw_negative = _negative_value(config, signal)
             if role == YAW_QUALITY_ROLE:
-                self._yaw_good = _good_values(config, signal)
+                self._yaw_good = _good_values(
+                    config, signal, YAW_QUALITY_ROLE, config.units.yaw_rate_quality_good
+                )
             key = (message.frame_id, bool(message.is_extended_frame))
             low, high, placeholder = _physical_range(signal)
             if placeholder:
@@ -443,14 +488,17 @@ class Decoder:
         return WheelSpeeds(t, w["fl"], w["fr"], w["rl"], w["rr"])
 
     def _gnss(self, t: float, physical: dict[str, float]) -> GnssFix | None:
-        """Pair latitude and longitude (same frame or within 0.1 s) and check the fix type."""
-        if "gnss_lat" in physical:
-            self._lat = (t, physical["gnss_lat"])
-        if "gnss_lon" in physical:
-            self._lon = (t, physical["gnss_lon"])
+        """Pair latitude and longitude (same frame or within 0.1 s) and check the fix type,
+        the hemispheres and the quality."""
+        half = self._coordinate("gnss_lat", physical)
+        if half is not None:
+            self._lat = (t, *half)
+        half = self._coordinate("gnss_lon", physical)
+        if half is not None:
+            self._lon = (t, *half)
         if self._lat is None or self._lon is None:
             return None
-        (t_lat, lat), (t_lon, lon) = self._lat, self._lon
+        (t_lat, lat, lat_signed), (t_lon, lon, lon_signed) = self._lat, self._lon
         if abs(t_lat - t_lon) > GNSS_PAIR_WINDOW_S:
             if t_lat < t_lon:
                 self._lat = None
@@ -466,6 +514,18 @@ class Decoder:
                 self.counters.gnss_no_fix += 1
                 return None
             fix_type = int(status)
+        if self._gnss_good:
+            quality = self._fresh(GNSS_QUALITY_ROLE, t_fix)
+            if quality is None or quality not in self._gnss_good:
+                self.counters.gnss_no_fix += 1
+                self.counters.count("bad_quality:gnss")
+                return None
+        if self._hemispheres:
+            signed_lat = self._signed("gnss_lat", lat, lat_signed, t_fix)
+            signed_lon = self._signed("gnss_lon", lon, lon_signed, t_fix)
+            if signed_lat is None or signed_lon is None:
+                return None
+            lat, lon = signed_lat, signed_lon
         return GnssFix(
             t_fix,
             lat,
@@ -475,6 +535,46 @@ class Decoder:
             speed_mps=self._fresh("gnss_speed", t_fix),
             course_deg=self._fresh("gnss_course", t_fix),
         )
+
+    def _coordinate(self, role: str, physical: dict[str, float]) -> tuple[float, bool] | None:
+        """The coordinate of ``role`` in this frame and whether it carries its own sign: its
+        one signal, or its parts added away from zero on the first part's side (degrees,
+        then minutes: whole degrees of 0 carry no sign); None if a part is missing
+        (invalid, counted)."""
+        first = physical.get(role)
+        if first is None:
+            return None
+        parts = self._parts.get(role)
+        if not parts:
+            return first, True
+        rest = 0.0
+        for part in parts:
+            value = physical.get(part)
+            if value is None:
+                return None
+            rest += abs(value)
+        return math.copysign(abs(first) + rest, first), first != 0.0
+
+    def _signed(self, role: str, value: float, signed: bool, t: float) -> float | None:
+        """``value`` on the side its mapped hemisphere (from the second before) says; None,
+        counted, for a hemisphere missing or unnamed, or one that a ``signed`` value's own
+        sign contradicts (whole degrees a degree or more from the equator or from Greenwich
+        carry the sign too)."""
+        sides = self._hemispheres.get(f"{role}_dir")
+        if sides is None:
+            return value
+        negative, positive = sides
+        raw = self._fresh(f"{role}_dir", t)
+        if raw is None or not (raw in negative or positive is None or raw in positive):
+            self.counters.invalid += 1
+            self.counters.count(f"no_hemisphere:{role}")
+            return None
+        sign = -1.0 if raw in negative else 1.0
+        if signed and value != 0.0 and math.copysign(1.0, value) != sign:
+            self.counters.invalid += 1
+            self.counters.count(f"hemisphere_disagrees:{role}")
+            return None
+        return math.copysign(value, sign)
 
     def _fresh(self, role: str, t: float) -> float | None:
         """The latest value of a GNSS status role from the second before ``t``."""
@@ -572,6 +672,8 @@ def _factor(config: Config, role: str, signal: Any, path: Path, message: str) ->
             raise _unit_error(config, path, message, signal, unit, "yaw_rate")
         base = 1.0 if canonical == "rad/s" else math.pi / 180
         return base * config.units.yaw_rate_sign
+    if role.partition("+")[0] in COORDINATE_ROLES:
+        return _COORDINATE_UNITS.get(normalise_unit(signal.unit or ""), 1.0)
     if role == "gnss_speed":
         unit = normalise_unit(signal.unit or "m/s")
         if unit not in _GNSS_SPEED_UNITS:
@@ -596,7 +698,7 @@ _BACKWARD_WORDS: Final = ("backward", "reverse", "rueckwaert", "rückwärt")
 _NEGATIVE_WORDS: Final = ("neg", "minus")
 #: Words of a quality signal's value names that say usable (German: gueltig), and words that
 #: deny it ("Not_Valid", "No_Data_Exists", "ungueltig").
-_GOOD_WORDS: Final = frozenset({"ok", "good", "valid", "gueltig", "normal"})
+_GOOD_WORDS: Final = frozenset({"ok", "good", "valid", "gueltig", "normal", "actual"})
 _DENYING_WORDS: Final = frozenset({"not", "no", "un", "in", "invalid", "ungueltig"})
 
 
@@ -635,19 +737,55 @@ def _negative_value(config: Config, signal: Any) -> float:
     )
 
 
-def _good_values(config: Config, signal: Any) -> frozenset[float]:
-    """The ``yaw_rate_quality`` values meaning usable: configured, else the DBC value table's
-    names that say so (Ford's ``3 "OK"``)."""
-    if config.units.yaw_rate_quality_good is not None:
-        return frozenset(config.units.yaw_rate_quality_good)
+def _good_values(
+    config: Config, signal: Any, role: str, configured: tuple[float, ...] | None
+) -> frozenset[float]:
+    """The values of a quality ``role`` meaning usable: ``configured`` (``[units]
+    {role}_good``), else the DBC value table's names that say so (Ford's ``3 "OK"``,
+    ``0 "Actual_Postition"``)."""
+    if configured is not None:
+        return frozenset(configured)
     good = set()
     for value, name in (signal.choices or {}).items():
         words = set(re.split(r"[^a-z]+", str(name).lower()))
         if words & _GOOD_WORDS and not words & _DENYING_WORDS:
             good.add(float(value))
     if not good:
+        key = "yaw_rate_quality_good" if role == YAW_QUALITY_ROLE else f"{role}_good"
         raise ConfigError(
-            f"{config.label}: [units] yaw_rate_quality_good: needed for {YAW_QUALITY_ROLE} "
+            f"{config.label}: [units] {key}: needed for {role} "
             f"({signal.name} has no value named OK or valid in its DBC value table)"
         )
     return frozenset(good)
+
+
+def _hemisphere_values(
+    config: Config, role: str, signal: Any
+) -> tuple[frozenset[float], frozenset[float] | None]:
+    """A hemisphere signal's raw values for south (west) and for north (east): the value
+    configured as negative (every other one then positive), else the value table's names
+    (its other values, Ford's "Invalid" and "Fault", are no hemisphere)."""
+    configured = (
+        config.units.gnss_lat_dir_negative
+        if role == "gnss_lat_dir"
+        else config.units.gnss_lon_dir_negative
+    )
+    if configured is not None:
+        return frozenset({configured}), None
+    negative_words, positive_words = _HEMISPHERE_WORDS[role]
+    sides: tuple[set[float], set[float]] = (set(), set())
+    for value, name in (signal.choices or {}).items():
+        if re.fullmatch(r"[\W_]*n[\W_]*a[\W_]*", str(name).lower()):
+            continue  # "N/A" is no north
+        words = [w for w in re.split(r"[^a-zäöü]+", str(name).lower()) if w]
+        for side, prefixes in zip(sides, (negative_words, positive_words), strict=True):
+            if any(w == p or (len(p) > 1 and w.startswith(p)) for w in words for p in prefixes):
+                side.add(float(value))
+    negative, positive = sides
+    if not negative or not positive or negative & positive:
+        sides_named = {"gnss_lat_dir": "south and north", "gnss_lon_dir": "west and east"}
+        raise ConfigError(
+            f"{config.label}: [units] {role}_negative: needed for {role} ({signal.name} "
+            f"has no value table naming both {sides_named[role]})"
+        )
+    return frozenset(negative), frozenset(positive)

@@ -115,6 +115,7 @@ def build_pipeline(
         outages=outages,
         origin_unix=origin_unix,
         observer=observer,
+        gnss_sigma_m=config.gnss.sigma_m,
     )
     pipeline.model_name = config.model.name if config.model is not None else "none"
     return pipeline

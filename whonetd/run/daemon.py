@@ -100,7 +100,7 @@ def live_config(config: Config) -> Config:
     if config.gnss.source == "can":
         return config
     signals = {role: sig for role, sig in config.signals.items() if role not in GNSS_ROLES}
-    return config.with_changes(signals=signals)
+    return config.with_changes(signals=signals, coordinate_parts={})
 
 
 class Daemon:

@@ -89,7 +89,9 @@ def replay_config(config: Config) -> Config:
     ref = reference_dbc().resolve()
     if ref not in {path.resolve() for path in dbc}:
         dbc = (*dbc, ref)
-    return config.with_changes(signals=signals, can=replace(config.can, dbc=dbc))
+    return config.with_changes(
+        signals=signals, coordinate_parts={}, can=replace(config.can, dbc=dbc)
+    )
 
 
 def default_record_dir(config: RecordConfig, env: dict[str, str] | os._Environ[str]) -> Path:
