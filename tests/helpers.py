@@ -225,9 +225,12 @@ def gpsfake_available() -> str | None:
 
 
 @contextlib.contextmanager
-def gpsfake(log: Path, port: int, pace_s: float = 0.02) -> Iterator[subprocess.Popen[bytes]]:
-    """Debian's gpsd on 127.0.0.1:``port`` replaying ``log`` once, ``pace_s`` between sentences;
-    the calling test skips where gpsd or gpsfake is not installed.
+def gpsfake(
+    log: Path | list[Path], port: int, pace_s: float = 0.02
+) -> Iterator[subprocess.Popen[bytes]]:
+    """Debian's gpsd on 127.0.0.1:``port`` replaying ``log`` once, ``pace_s`` between sentences
+    (several logs: one fake receiver each, as gpsd with two devices); the calling test skips
+    where gpsd or gpsfake is not installed.
 
     ``-n`` makes gpsd read the fake device without waiting for a client, so the test's
     client joins a running stream (as in a car) and may miss the first epochs.
@@ -247,10 +250,11 @@ def gpsfake(log: Path, port: int, pace_s: float = 0.02) -> Iterator[subprocess.P
         _stop(proc)
 
 
-def _start_gpsfake(log: Path, port: int, pace_s: float) -> subprocess.Popen[bytes]:
+def _start_gpsfake(log: Path | list[Path], port: int, pace_s: float) -> subprocess.Popen[bytes]:
     """gpsfake in a session of its own, so that :func:`_stop` ends its gpsd with it."""
+    logs = [str(path) for path in (log if isinstance(log, list) else [log])]
     return subprocess.Popen(
-        ["gpsfake", "-1", "-q", "-n", "-c", str(pace_s), "-P", str(port), str(log)],
+        ["gpsfake", "-1", "-q", "-n", "-c", str(pace_s), "-P", str(port), *logs],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, "PATH": SBIN_PATH},

@@ -182,6 +182,11 @@ def test_the_packaged_configs_of_the_simulators_cars_match_their_presets(name, a
             "[gnss] gpsd: '127.0.0.1:99999': port must be 1..65535",
         ),
         ("gnss", 'gpsd = "[::1"', "[gnss] gpsd: '[::1': expected HOST:PORT or [IPV6]:PORT"),
+        (
+            "gnss",
+            'device = "/dev/ttyACM0"',
+            "[gnss] device: names one of gpsd's receivers: only with source = \"gpsd\"",
+        ),
     ],
 )
 def test_addresses_are_checked_at_load_naming_the_file(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import logging
 import os
 import tty
 from collections.abc import Awaitable, Callable
@@ -25,6 +26,7 @@ from whonetd.core.samples import GnssFix
 from whonetd.errors import ConfigError
 from whonetd.shell.gnss import (
     GPSD_WATCH,
+    DeviceChoice,
     GpsdClient,
     LineSplitter,
     NmeaSerialReader,
@@ -272,6 +274,73 @@ def test_gpsd_reader_tolerates_bad_reports_and_reconnects() -> None:
     assert south.t < coventry.t
 
 
+def _shifted_north(log: Path, out: Path) -> Path:
+    """``log`` one minute of latitude (1.85 km) north, checksums redone: another receiver."""
+    lines = []
+    for line in log.read_text().splitlines():
+        body = line[1 : line.index("*")].replace("5224.4", "5225.4")
+        checksum = 0
+        for char in body:
+            checksum ^= ord(char)
+        lines.append(f"${body}*{checksum:02X}")
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+def test_gpsd_with_two_receivers_is_followed_on_one(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """gpsd interleaves its receivers' reports (two fake devices here, 1.85 km apart): the
+    client takes one receiver's fixes, counts the other's and names it once."""
+    port = free_port()
+    north = _shifted_north(DRIVE, tmp_path / "north.nmea")
+    client = GpsdClient(
+        f"127.0.0.1:{port}", clock=counting_clock(), backoff_initial_s=0.05, backoff_max_s=0.2
+    )
+
+    async def body(fixes: list[GnssFix]) -> None:
+        with gpsfake([DRIVE, north], port):
+            await until(lambda: client.counters["disconnects"] > 0 or len(fixes) >= 20)
+
+    with caplog.at_level(logging.WARNING, logger="whonetd.shell.gnss"):
+        fixes = asyncio.run(with_source(client, body))
+    assert len(fixes) >= 10 and client.counters["other_device"] >= 10
+    latitudes = {round(fix.lat, 2) for fix in fixes}
+    assert latitudes in ({52.41}, {52.42})  # one receiver's track only
+    told = [r.getMessage() for r in caplog.records if "as well as" in r.getMessage()]
+    assert len(told) == 1 and told[0].endswith("([gnss] device picks one)")
+
+
+def test_device_choice_follows_one_receiver_and_gives_way_when_it_falls_silent() -> None:
+    choice = DeviceChoice()
+    assert choice.takes("/dev/ttyACM0", 0.0) and not choice.takes("/dev/ttyUSB2", 0.1)
+    assert choice.takes("/dev/ttyACM0", 1.0) and not choice.takes("/dev/ttyUSB2", 5.9)
+    assert choice.takes(None, 6.5)  # a gpsd that names no device: nothing to tell apart
+    assert choice.takes("/dev/ttyUSB2", 6.1)  # the first has been silent for 5.1 s
+    assert choice.following == "/dev/ttyUSB2" and not choice.takes("/dev/ttyACM0", 6.2)
+    named = DeviceChoice("/dev/ttyUSB2")
+    assert not named.takes("/dev/ttyACM0", 0.0) and not named.takes("/dev/ttyACM0", 60.0)
+    assert named.takes("/dev/ttyUSB2", 61.0)
+
+
+def test_each_receivers_hdop_goes_with_its_own_fixes() -> None:
+    client = GpsdClient("127.0.0.1:2947", device="/dev/b")
+
+    def line(**fields: Any) -> bytes:
+        return json.dumps(fields).encode()
+
+    for device, hdop in (("/dev/a", 0.7), ("/dev/b", 2.5)):
+        assert (
+            client.handle_line(line(**{"class": "SKY", "device": device, "hdop": hdop}), 0.0)
+            is None
+        )
+    tpv = {"class": "TPV", "mode": 3, "lat": 52.4, "lon": -1.5}
+    assert client.handle_line(line(**tpv, device="/dev/a"), 1.0) is None
+    fix = client.handle_line(line(**tpv, device="/dev/b"), 1.1)
+    assert fix is not None and fix.hdop == 2.5
+    assert client.counters["other_device"] == 1
+
+
 @pytest.mark.parametrize(
     ("tpv", "result"),
     [
@@ -437,6 +506,8 @@ def test_source_from_config() -> None:
     assert isinstance(gpsd, GpsdClient) and (gpsd.host, gpsd.port) == ("127.0.0.1", 2948)
     nmea = source_from_config(GnssConfig(source="nmea", nmea="/dev/ttyACM0", nmea_baud=115200))
     assert isinstance(nmea, NmeaSerialReader) and (nmea.path, nmea.baud) == ("/dev/ttyACM0", 115200)
+    named = source_from_config(GnssConfig(source="gpsd", device="/dev/ttyACM0"))
+    assert isinstance(named, GpsdClient) and named.devices.following == "/dev/ttyACM0"
     assert source_from_config(GnssConfig(source="can")) is None
     assert source_from_config(GnssConfig(source="none")) is None
     with pytest.raises(ConfigError):

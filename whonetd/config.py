@@ -176,6 +176,8 @@ class GnssConfig:
     #: m, 1-sigma per axis of the receiver's position error, for one whose HDOP claims more
     #: than it gives (a head unit's map-matched position); None: from each fix's HDOP
     sigma_m: float | None = None
+    #: the receiver to follow among gpsd's (its device path); None: the first with a fix
+    device: str | None = None
 
 
 @dataclass(frozen=True)
@@ -402,9 +404,8 @@ def parse_config(text: str, path: Path) -> Config:
     fusion_t = _Table(path, "fusion", data.get("fusion", {}), ("calibrate",))
     calibrate = fusion_t.get("calibrate", bool, True)
 
-    gnss_t = _Table(
-        path, "gnss", data.get("gnss", {}), ("source", "gpsd", "nmea", "nmea_baud", "sigma_m")
-    )
+    gnss_keys = ("source", "gpsd", "nmea", "nmea_baud", "sigma_m", "device")
+    gnss_t = _Table(path, "gnss", data.get("gnss", {}), gnss_keys)
     source = gnss_t.get("source", str, "can")
     if source not in GNSS_SOURCES:
         gnss_t.fail("source", f"expected one of {', '.join(GNSS_SOURCES)}, got {source!r}")
@@ -416,8 +417,12 @@ def parse_config(text: str, path: Path) -> Config:
         gpsd_address(gpsd)
     except ValueError as err:
         gnss_t.fail("gpsd", f"{gpsd!r}: {err}")
+    device = gnss_t.get("device", str, None)
+    if device is not None and source != "gpsd":
+        gnss_t.fail("device", 'names one of gpsd\'s receivers: only with source = "gpsd"')
     gnss = GnssConfig(
         source=source,
+        device=device,
         gpsd=gpsd,
         nmea=nmea,
         nmea_baud=gnss_t.integer("nmea_baud", 9600, 1, MAX_BAUD),

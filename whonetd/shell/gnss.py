@@ -43,6 +43,8 @@ NMEA_MAX_LINE_BYTES: Final = 256
 """Longest serial line kept before it is dropped as runaway input, bytes."""
 
 CONNECT_TIMEOUT_S: Final = 5.0
+DEVICE_SILENCE_S: Final = 5.0
+"""A followed gpsd device without a fix this long gives way to another that has one (s)."""
 _READ_CHUNK_BYTES: Final = 4096
 
 OnFix = Callable[[GnssFix], None]
@@ -64,6 +66,7 @@ GPSD_COUNTERS: Final = (
     "tpv",  # TPV reports
     "sky",  # SKY reports (their hdop is kept for the next fixes)
     "fixes",  # GnssFix records delivered
+    "other_device",  # fixes of a second receiver on the same gpsd, not the one followed
     "no_fix",  # TPV with mode < 2 or without lat/lon
     "bad_tpv",  # TPV with non-numeric or out-of-range lat/lon/speed/track
     "gpsd_error",  # ERROR reports from gpsd
@@ -192,6 +195,48 @@ async def _wait_stop(stop: asyncio.Event, delay_s: float) -> None:
         await asyncio.wait_for(stop.wait(), delay_s)
 
 
+class DeviceChoice:
+    """Which of a gpsd's receivers to take fixes from: ``device`` when configured, else
+    the first that gives a fix, until it has given none for ``DEVICE_SILENCE_S`` while
+    another does (gpsd's hotplug adds every receiver it finds, an LTE modem's own GNSS
+    port among them, and interleaves their reports: two receivers' fixes metres apart
+    taken by turns would be a jump at every fix)."""
+
+    def __init__(self, device: str | None = None) -> None:
+        self.device = device
+        self.following: str | None = device
+        self._last_t = -math.inf  # when the followed receiver last gave a fix (s)
+        self.told: set[str] = set()  # other receivers warned about
+
+    def takes(self, device: str | None, t: float) -> bool:
+        """Whether a fix from ``device`` at ``t`` (s) is used; a report without a device
+        (a gpsd too old to name it) cannot be told apart and is."""
+        if device is None or device == self.following:
+            if device is not None:
+                self._last_t = t
+            return True
+        if self.device is None and t - self._last_t > DEVICE_SILENCE_S:
+            if self.following is not None:
+                LOG.warning(
+                    "gpsd: %s has given no fix for %.0f s: following %s",
+                    self.following,
+                    t - self._last_t,
+                    device,
+                )
+            self.following, self._last_t = device, t
+            return True
+        if device not in self.told:
+            self.told.add(device)
+            LOG.warning(
+                "gpsd: fixes from %s as well as %s: following %s only (%s)",
+                device,
+                self.following,
+                self.following,
+                "[gnss] device names it" if self.device else "[gnss] device picks one",
+            )
+        return False
+
+
 class GpsdClient:
     """Client side of gpsd's JSON protocol over TCP: TPV reports in, GnssFix records out.
 
@@ -208,8 +253,10 @@ class GpsdClient:
         backoff_initial_s: float = BACKOFF_INITIAL_S,
         backoff_max_s: float = BACKOFF_MAX_S,
         connect_timeout_s: float = CONNECT_TIMEOUT_S,
+        device: str | None = None,
     ) -> None:
-        """``address`` is ``host:port``; ConfigError when malformed. ``clock`` stamps fixes (s)."""
+        """``address`` is ``host:port``; ConfigError when malformed. ``clock`` stamps fixes (s);
+        ``device`` the receiver to follow among gpsd's (None: the first with a fix)."""
         self.address = address
         self.host, self.port = parse_address(address)
         self.clock = clock
@@ -219,6 +266,8 @@ class GpsdClient:
         self.counters: dict[str, int] = dict.fromkeys(GPSD_COUNTERS, 0)
         self.hdop: float | None = None
         self.last_fix: GnssFix | None = None
+        self.devices = DeviceChoice(device)
+        self._hdops: dict[str, float] = {}  # each receiver's latest SKY hdop
         self._log = RateLimitedLogger(LOG)
 
     def _count(self, name: str, msg: str, *args: object, n: int = 1) -> None:
@@ -313,7 +362,11 @@ class GpsdClient:
             self.counters["sky"] += 1
             hdop = _finite(report.get("hdop"))
             if hdop is not None and hdop >= 0.0:
-                self.hdop = hdop
+                device = report.get("device")
+                if isinstance(device, str):
+                    self._hdops[device] = hdop
+                if not isinstance(device, str) or device == self.devices.following:
+                    self.hdop = hdop
             return None
         if kind == "ERROR":
             message = report.get("message")
@@ -323,9 +376,14 @@ class GpsdClient:
             self.counters["ignored"] += 1
             return None
         self.counters["tpv"] += 1
-        result = fix_from_tpv(report, t, self.hdop)
+        device = report.get("device") if isinstance(report.get("device"), str) else None
+        hdop = self._hdops.get(device, self.hdop) if device is not None else self.hdop
+        result = fix_from_tpv(report, t, hdop)
         if isinstance(result, str):
             self.counters[result] += 1
+            return None
+        if not self.devices.takes(device, t):
+            self.counters["other_device"] += 1
             return None
         self.counters["fixes"] += 1
         self.last_fix = result
@@ -522,7 +580,7 @@ def source_from_config(
     :raises ConfigError: for a malformed gpsd address or an unsupported baud rate.
     """
     if config.source == "gpsd":
-        return GpsdClient(config.gpsd, clock=clock)
+        return GpsdClient(config.gpsd, clock=clock, device=config.device)
     if config.source == "nmea":
         if not config.nmea:
             raise ConfigError('[gnss] source = "nmea" needs nmea = the serial device path')
