@@ -132,6 +132,9 @@ def test_mismatches_name_what_differs_from_the_training_car(tmp_path: Path) -> N
     assert car.mismatches(trained, config) == []
     slightly = car_config(tmp_path, "wheel_radius_m = 0.305\ntrack_width_m = 1.47", name="s.toml")
     assert car.mismatches(trained, slightly) == []  # a re-measured radius, same car
+    gnss = config.with_changes(units=dataclasses.replace(config.units, gnss_quality_good=(0.0,)))
+    assert car.mismatches(trained, gnss) == []  # the GNSS's mapping is not the car's motion
+    assert car.fingerprint(gnss, None) == car.fingerprint(config, None)
     other = car_config(tmp_path, "wheel_radius_m = 0.34\ntrack_width_m = 1.62", name="o.toml")
     other = other.with_changes(signals={**other.signals, "yaw_rate": ("YAW_RATE", "ACCEL_Y")})
     assert car.mismatches(trained, other) == [

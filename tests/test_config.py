@@ -185,7 +185,7 @@ def test_the_packaged_configs_of_the_simulators_cars_match_their_presets(name, a
         (
             "gnss",
             'device = "/dev/ttyACM0"',
-            "[gnss] device: names one of gpsd's receivers: only with source = \"gpsd\"",
+            '[gnss] device: names one of gpsd\'s receivers: only with source = "gpsd"',
         ),
     ],
 )

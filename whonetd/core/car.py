@@ -34,7 +34,11 @@ def mapping(config: Config) -> dict[str, Any]:
         for role in MOTION_ROLES
         if role in config.signals
     }
-    units = {key: value for key, value in asdict(config.units).items() if value is not None}
+    units = {
+        key: value
+        for key, value in asdict(config.units).items()
+        if value is not None and not key.startswith("gnss_")  # GNSS's are not the motion's
+    }
     return {"signals": signals, "units": units}
 
 
