@@ -283,3 +283,17 @@ def test_the_trainer_names_a_two_channel_log_and_how_to_split_it(
     assert len(got) == len(alone) >= 3
     assert np.array_equal(got.features, alone.features)
     assert np.array_equal(got.rear_rad, alone.rear_rad)
+
+
+def test_a_channel_in_a_log_that_names_none_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """python-can's CSV has no channel column: no frame is on any named channel."""
+    path = tmp_path / "d.csv"
+    with can.Logger(path) as writer:
+        for msg in _frames(0.2):
+            writer.on_message_received(msg)
+    assert main(["--replay", str(path), "--fast", "--model", "none", "--channel", "1"]) == 2
+    assert capsys.readouterr().err == (
+        f"whonetd: {path}: no frame on channel 1 (the log's channels: none)\n"
+    )

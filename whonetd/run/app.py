@@ -431,7 +431,7 @@ async def replay(
             if server is not None:
                 await server.close()
     if first_t is None and frames.off_channel:
-        named = ", ".join(sorted(frames.channels, key=_channel_order)) or "none"
+        named = ", ".join(sorted(filter(None, frames.channels), key=_channel_order)) or "none"
         raise LogError(
             f"{options.replay}: no frame on channel {options.log_channel} "
             f"(the log's channels: {named})"
