@@ -195,6 +195,9 @@ def _not_available(signal: Any, low: float, high: float) -> float:
     return value if not low <= value <= high else math.nan
 
 
+#: The channel of a mapped ID that has not come yet (no frame's channel is this object).
+_NO_CHANNEL_YET: Final = object()
+
 #: GNSS status roles, kept with their time for the next position.
 _STATUS_ROLES: Final = (
     "gnss_fix",
@@ -279,8 +282,9 @@ class Decoder:
         self._lat: tuple[float, float, bool] | None = None
         self._lon: tuple[float, float, bool] | None = None
         self._status: dict[str, tuple[float, float]] = {}
-        #: the channel each mapped ID first came on; a second channel's frames are not read
-        self._channel_of: dict[tuple[int, bool], object] = {}
+        #: each mapped ID's codec and the channel it first came on (one lookup a frame); a
+        #: second channel's frames are not read
+        self._read = {key: (codec, _NO_CHANNEL_YET) for key, codec in self._codecs.items()}
         #: message name -> (the channel read, the first other channel its ID came on)
         self.channel_conflicts: dict[str, tuple[object, object]] = {}
 
@@ -372,13 +376,15 @@ class Decoder:
         counters = self.counters
         counters.frames += 1
         key = (msg.arbitration_id, msg.is_extended_id)
-        codec = self._codecs.get(key)
-        if codec is None or msg.is_error_frame or msg.is_remote_frame:
+        read = self._read.get(key)
+        if read is None or msg.is_error_frame or msg.is_remote_frame:
             counters.unmapped += 1
             return []
-        channel = self._channel_of.setdefault(key, msg.channel)
-        if msg.channel != channel:
-            return self._other_channel(codec, channel, msg.channel)
+        codec, channel = read
+        if channel != msg.channel:
+            if channel is not _NO_CHANNEL_YET:
+                return self._other_channel(codec, channel, msg.channel)
+            self._read[key] = (codec, msg.channel)
         data = msg.data
         if len(data) != codec.length:
             counters.undecodable += 1
