@@ -132,6 +132,39 @@ def test_frames_backwards_and_repeated_are_counted() -> None:
     assert p.decoder.counters.frames == len(frames) + 2
 
 
+def test_two_buses_interleaved_a_few_ms_out_of_order_lose_no_frame() -> None:
+    """Two buses' frames through one socket or merged by a logger come a little out of
+    order (each interface's latency): the yaw rate on one bus stamped up to 5 ms before
+    the wheel frame already taken from the other. Those frames are taken at the last
+    frame's time, counted as reordered; one far older is still dropped."""
+    import math
+
+    frames = straight_drive(20.0)
+    shuffled = []
+    for i, msg in enumerate(frames):
+        late = can.Message(
+            timestamp=msg.timestamp - (0.001 + 0.004 * (i % 3) / 2),
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=False,
+            data=msg.data,
+        )
+        shuffled.append(late if msg.arbitration_id == 0x0B1 else msg)
+    shuffled.insert(400, wheel(T0 + 1.0))  # seconds old: not a reordering
+    clean, mixed = run(frames), run(shuffled)
+    assert mixed.counters.out_of_order == 1
+    latest, behind = -math.inf, 0
+    for msg in shuffled:
+        if latest - 0.02 <= msg.timestamp < latest:
+            behind += 1
+        latest = max(latest, msg.timestamp) if msg.timestamp > latest - 0.02 else latest
+    assert mixed.counters.reordered == behind > 0.5 * len(frames) / 3
+    assert mixed.decoder.counters.frames == len(shuffled)
+    gap = math.hypot(
+        clean.filter.east_m - mixed.filter.east_m, clean.filter.north_m - mixed.filter.north_m
+    )
+    assert gap < 0.05
+
+
 def test_a_held_frame_is_used_once_the_live_clock_reaches_it() -> None:
     """Live: a frame after a real silence is confirmed by the clock as well as by frames."""
     p = pipeline()

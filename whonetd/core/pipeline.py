@@ -48,6 +48,10 @@ GNSS_SIGMA_FLOOR_M: Final = 1.5
 #: A frame stamped this much after every frame (and clock time) before it is held back
 #: until the next frame tells a time jump from a lone bad timestamp (s).
 TIME_JUMP_S: Final = 10.0
+#: A frame this little older than the last one is taken at the last one's time: two buses'
+#: frames interleaved by their interfaces' latency (hardware timestamps of two adapters read
+#: through one socket, or a logger's channels merged), a frame period at 50 Hz (s).
+REORDER_TOLERANCE_S: Final = 0.02
 #: Seconds before ``T`` in which a fused fix makes the fix at ``T`` a GNSS fix (status 6).
 FUSED_WINDOW_S: Final = 1.0
 #: No wheel frame for this long before a GNSS fix: the filter coasts on GNSS alone, and the
@@ -102,6 +106,7 @@ class PipelineCounters:
 
     fixes: int = 0
     out_of_order: int = 0
+    reordered: int = 0  # frames a little older than the last, taken at its time
     gnss_fused: int = 0
     gnss_rejected: int = 0
     gnss_ignored_outage: int = 0
@@ -219,9 +224,13 @@ class Pipeline:
         if self.grid_t0 is None:
             self._start(t)
         elif self.last_frame_t is not None and t < self.last_frame_t:
-            self.decoder.counters.frames += 1
-            self.counters.out_of_order += 1
-            return []
+            if self.last_frame_t - t > REORDER_TOLERANCE_S:
+                self.decoder.counters.frames += 1
+                self.counters.out_of_order += 1
+                return []
+            self.counters.reordered += 1
+            msg = copy.copy(msg)  # the caller's frame keeps its own time
+            msg.timestamp = t = self.last_frame_t
         fixes = self._emit_before(t)
         self.last_frame_t = t
         self._horizon_t = t if self._horizon_t is None else max(self._horizon_t, t)
