@@ -896,6 +896,7 @@ def test_gnss_from_gpsd_fed_by_gpsfake_is_fused(short_dir: Path, channel: str) -
     assert fused[0]["mode"] == 2
     assert abs(fused[0]["lat"] - lat) < 2e-5 and abs(fused[0]["lon"] - lon) < 3e-5
     assert status["gnss"] == "gpsd" and status["gnss_state"] == "up"
+    assert status["gnss_device"].startswith("/dev/pts/")  # gpsfake's receiver, followed
     assert status["last_gnss_fix_age_s"] is not None
     assert daemon.pipeline.counters.gnss_fused >= 1
     # With gpsd as the source the bus filters do not even pass CAN GNSS frames.

@@ -214,6 +214,7 @@ class Sources:
     gnss: str  # the config's [gnss].source
     gnss_state: str = "none"  # gpsd/NMEA connection state
     gnss_unused: int = 0  # gpsd/NMEA fixes not fed (before the first frame, clock steps)
+    gnss_device: str | None = None  # the gpsd receiver followed (None: not gpsd, or none yet)
     bus_errors: int = 0
     bus_dropped: int = 0
     bus_losses: int = 0

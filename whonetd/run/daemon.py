@@ -279,6 +279,7 @@ class Daemon:
             gnss_state=self.gnss.state if self.gnss is not None else "none",
             gnss_unused=self.gnss_before_bus + self.gnss_dropped,
             gnss_counters=dict(self.gnss.counters) if self.gnss is not None else {},
+            gnss_device=self.gnss.devices.following if isinstance(self.gnss, GpsdClient) else None,
             bus_errors=counters.error_frames + counters.recv_errors,
             bus_dropped=counters.dropped,
             bus_losses=counters.losses,
