@@ -431,3 +431,31 @@ def test_hemisphere_names_are_read_from_the_value_table(tmp_path: Path) -> None:
     assert _fixes(decoder, _nav(DB, T0 + 1, 51.5, -0.1276, lat_hemi=3)) == []
     assert _fixes(decoder, _nav(DB, T0 + 2, 51.5, -0.1276, lon_hemi=3)) == []
     assert decoder.counters.by_reason == {"no_hemisphere:gnss_lat": 1, "no_hemisphere:gnss_lon": 1}
+
+
+def test_a_magnitude_beside_its_hemisphere_takes_the_hemispheres_sign(tmp_path: Path) -> None:
+    """A layout that sends each coordinate as an unsigned magnitude (its range from 0) with
+    the hemisphere apart, as NMEA does: the hemisphere signs it, with nothing to disagree."""
+    text = HEAD_UNIT + (
+        "BO_ 772 ABS_POS: 8 NAV\n"
+        ' SG_ LAT : 0|27@1+ (1e-06,0) [0|90] "deg" Vector__XXX\n'
+        ' SG_ LAT_NS : 27|1@1+ (1,0) [0|1] "" Vector__XXX\n'
+        ' SG_ LON : 28|28@1+ (1e-06,0) [0|180] "deg" Vector__XXX\n'
+        ' SG_ LON_EW : 56|1@1+ (1,0) [0|1] "" Vector__XXX\n'
+        'VAL_ 772 LAT_NS 1 "S" 0 "N" ;\nVAL_ 772 LON_EW 1 "W" 0 "E" ;\n'
+    )
+    dbc = tmp_path / "abs.dbc"
+    dbc.write_text(text)
+    signals = (
+        '\ngnss_lat = "ABS_POS.LAT"\ngnss_lon = "ABS_POS.LON"\n'
+        'gnss_lat_dir = "ABS_POS.LAT_NS"\ngnss_lon_dir = "ABS_POS.LON_EW"\n'
+    )
+    config = load_config(write_config(tmp_path / "abs.toml", _config_text(dbc, signals)))
+    decoder = load_decoder(config)
+    message = cantools.database.load_string(text).get_message_by_name("ABS_POS")
+    data = message.encode({"LAT": 33.8688, "LAT_NS": 1, "LON": 1.5106, "LON_EW": 1})
+    [fix] = decoder.decode(
+        can.Message(timestamp=T0, arbitration_id=message.frame_id, data=data, is_extended_id=False)
+    )
+    assert (fix.lat, fix.lon) == pytest.approx((-33.8688, -1.5106), abs=2e-6)
+    assert decoder.counters.invalid == 0

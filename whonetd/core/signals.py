@@ -186,6 +186,15 @@ def _physical_range(signal: Any) -> tuple[float, float, bool]:
     return low, high, False
 
 
+def _can_be_negative(signal: Any) -> bool:
+    """Whether ``signal``'s values may go below 0: its DBC range says, else (no range, or a
+    raw-count placeholder) its raw counts do (signed, or an offset below 0)."""
+    low = _physical_range(signal)[0]
+    if math.isfinite(low):
+        return low < 0.0
+    return bool(signal.is_signed) or float(signal.offset) < 0.0
+
+
 def _not_available(signal: Any, low: float, high: float) -> float:
     """The physical value of ``signal``'s all-ones raw if unsigned and out of range, else NaN."""
     raws = _raw_bounds(signal)
@@ -271,6 +280,8 @@ class Decoder:
         #: value that is not south or west), and the receiver's-own values of gnss_quality
         self._hemispheres: dict[str, tuple[frozenset[float], frozenset[float] | None]] = {}
         self._gnss_good: frozenset[float] = frozenset()
+        #: the coordinates whose (first) signal can be negative, so carries a sign of its own
+        self._signed_roles: set[str] = set()
         self._backward = self._compile(config, databases)
         self.counters = DecodeCounters()
         self._has_fix_role = "gnss_fix" in config.signals
@@ -319,6 +330,8 @@ class Decoder:
                     f"{message_name!r} in {path} has no signal {signal_name!r}"
                 ) from None
             factor = _factor(config, role, signal, path, message_name)
+            if role in COORDINATE_ROLES and _can_be_negative(signal):
+                self._signed_roles.add(role)
             if role in HEMISPHERE_ROLES:
                 self._hemispheres[role] = _hemisphere_values(config, role, signal)
             if role == GNSS_QUALITY_ROLE:
@@ -545,21 +558,23 @@ class Decoder:
     def _coordinate(self, role: str, physical: dict[str, float]) -> tuple[float, bool] | None:
         """The coordinate of ``role`` in this frame and whether it carries its own sign: its
         one signal, or its parts added away from zero on the first part's side (degrees,
-        then minutes: whole degrees of 0 carry no sign); None if a part is missing
-        (invalid, counted)."""
+        then minutes); None if a part is missing (invalid, counted). A signal that cannot be
+        negative (a magnitude beside its hemisphere) carries no sign, nor do whole degrees
+        of 0."""
         first = physical.get(role)
         if first is None:
             return None
+        signed = role in self._signed_roles and first != 0.0
         parts = self._parts.get(role)
         if not parts:
-            return first, True
+            return first, signed
         rest = 0.0
         for part in parts:
             value = physical.get(part)
             if value is None:
                 return None
             rest += abs(value)
-        return math.copysign(abs(first) + rest, first), first != 0.0
+        return math.copysign(abs(first) + rest, first), signed
 
     def _signed(self, role: str, value: float, signed: bool, t: float) -> float | None:
         """``value`` on the side its mapped hemisphere (from the second before) says; None,
