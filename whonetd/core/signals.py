@@ -42,8 +42,9 @@ LOG = logging.getLogger(__name__)
 _NUMBER: Final = (int, float)
 #: Two halves of one GNSS position from different frames must be this close (s).
 GNSS_PAIR_WINDOW_S: Final = 0.1
-#: A fix-type, HDOP, speed or course sample older than this no longer describes a position (s).
-GNSS_STATUS_AGE_S: Final = 1.0
+#: A status sample (a fix type, HDOP, speed, course, hemisphere or quality) older than this
+#: no longer describes the readings after it (s).
+STATUS_AGE_S: Final = 1.0
 #: Fix types that make a lat/lon pair a fix (2 = 2D, 3 = 3D and better).
 MIN_FIX_TYPE: Final = 2
 MPH_TO_MPS: Final = 0.44704
@@ -207,8 +208,10 @@ def _not_available(signal: Any, low: float, high: float) -> float:
 #: The channel of a mapped ID that has not come yet (no frame's channel is this object).
 _NO_CHANNEL_YET: Final = object()
 
-#: GNSS status roles, kept with their time for the next position.
+#: Status roles, kept with their time for the readings after them: the yaw rate's quality
+#: and the GNSS fix's type, HDOP, speed, course, hemispheres and quality.
 _STATUS_ROLES: Final = (
+    YAW_QUALITY_ROLE,
     "gnss_fix",
     "gnss_hdop",
     "gnss_speed",
@@ -231,7 +234,6 @@ class _FrameCodec:
     status: tuple[str, ...] = ()
     yaw: bool = False
     yaw_dir: bool = False
-    yaw_quality: bool = False
     position: bool = False
     #: For a multiplexed frame: a message reading its multiplexer alone, and the values
     #: the DBC defines for it (a frame whose multiplexer selects no mapped signal is
@@ -256,7 +258,6 @@ class _FrameCodec:
             status=tuple(role for role in _STATUS_ROLES if role in names),
             yaw="yaw_rate" in names,
             yaw_dir=YAW_DIR_ROLE in names,
-            yaw_quality=YAW_QUALITY_ROLE in names,
             position=bool(names & {"gnss_lat", "gnss_lon"}),
         )
 
@@ -288,7 +289,6 @@ class Decoder:
         self._wheels: dict[str, float] = {}
         self._dirs: dict[str, float] = {}
         self._yaw_sign: float | None = None  # the latest yaw_rate_dir, as -1 or 1
-        self._yaw_ok: tuple[float, bool] | None = None  # (time, usable) of the latest quality
         #: (time, value, whether the value carries its sign) of the latest half of a position
         self._lat: tuple[float, float, bool] | None = None
         self._lon: tuple[float, float, bool] | None = None
@@ -459,15 +459,13 @@ class Decoder:
                     out.append(self._wheel_sample(t))
         if codec.yaw_dir and YAW_DIR_ROLE in physical:
             self._yaw_sign = -1.0 if physical[YAW_DIR_ROLE] == self._yaw_negative else 1.0
-        if codec.yaw_quality and YAW_QUALITY_ROLE in physical:
-            self._yaw_ok = (t, physical[YAW_QUALITY_ROLE] in self._yaw_good)
+        for role in codec.status:  # before the readings: a quality qualifies its own frame
+            if role in physical:
+                self._status[role] = (t, physical[role])
         if codec.yaw and "yaw_rate" in physical:
             yaw = self._yaw_reading(t, physical["yaw_rate"])
             if yaw is not None:
                 out.append(yaw)
-        for role in codec.status:
-            if role in physical:
-                self._status[role] = (t, physical[role])
         if codec.position:
             # a frame without a position leaves the pairing as it is: nothing to do
             fix = self._gnss(t, physical)
@@ -479,12 +477,10 @@ class Decoder:
         """The yaw-rate sample of a decoded ``rate``, signed by the latest ``yaw_rate_dir``;
         None, counted, while the latest ``yaw_rate_quality`` (from the second before) says
         it is not to be used, or before any sign has come."""
-        if self._yaw_good:
-            ok = self._yaw_ok
-            if ok is None or not ok[1] or t - ok[0] > GNSS_STATUS_AGE_S:
-                self.counters.invalid += 1
-                self.counters.count("bad_quality:yaw_rate")
-                return None
+        if self._yaw_good and not self._usable(YAW_QUALITY_ROLE, self._yaw_good, t):
+            self.counters.invalid += 1
+            self.counters.count("bad_quality:yaw_rate")
+            return None
         if self._yaw_negative is None:
             return YawRate(t, rate)
         if self._yaw_sign is None:
@@ -533,12 +529,10 @@ class Decoder:
                 self.counters.gnss_no_fix += 1
                 return None
             fix_type = int(status)
-        if self._gnss_good:
-            quality = self._fresh(GNSS_QUALITY_ROLE, t_fix)
-            if quality is None or quality not in self._gnss_good:
-                self.counters.gnss_no_fix += 1
-                self.counters.count("bad_quality:gnss")
-                return None
+        if self._gnss_good and not self._usable(GNSS_QUALITY_ROLE, self._gnss_good, t_fix):
+            self.counters.gnss_no_fix += 1
+            self.counters.count("bad_quality:gnss")
+            return None
         if self._hemispheres:
             signed_lat = self._signed("gnss_lat", lat, lat_signed, t_fix)
             signed_lon = self._signed("gnss_lon", lon, lon_signed, t_fix)
@@ -597,10 +591,16 @@ class Decoder:
             return None
         return math.copysign(value, sign)
 
+    def _usable(self, role: str, good: frozenset[float], t: float) -> bool:
+        """Whether the latest value of the quality ``role`` from the second before ``t`` is
+        one of the ``good`` ones."""
+        quality = self._fresh(role, t)
+        return quality is not None and quality in good
+
     def _fresh(self, role: str, t: float) -> float | None:
-        """The latest value of a GNSS status role from the second before ``t``."""
+        """The latest value of a status role from the second before ``t``."""
         entry = self._status.get(role)
-        if entry is None or t - entry[0] > GNSS_STATUS_AGE_S:
+        if entry is None or t - entry[0] > STATUS_AGE_S:
             return None
         return entry[1]
 
@@ -772,9 +772,8 @@ def _good_values(
         if words & _GOOD_WORDS and not words & _DENYING_WORDS:
             good.add(float(value))
     if not good:
-        key = "yaw_rate_quality_good" if role == YAW_QUALITY_ROLE else f"{role}_good"
         raise ConfigError(
-            f"{config.label}: [units] {key}: needed for {role} "
+            f"{config.label}: [units] {role}_good: needed for {role} "
             f"({signal.name} has no value named OK or valid in its DBC value table)"
         )
     return frozenset(good)
