@@ -459,3 +459,24 @@ def test_a_magnitude_beside_its_hemisphere_takes_the_hemispheres_sign(tmp_path: 
     )
     assert (fix.lat, fix.lon) == pytest.approx((-33.8688, -1.5106), abs=2e-6)
     assert decoder.counters.invalid == 0
+
+
+def test_with_gnss_from_gpsd_the_head_units_coordinates_are_not_mapped(tmp_path: Path) -> None:
+    """With ``[gnss] source = "gpsd"`` the bus's GNSS roles go, their parts with them: the
+    live decoder maps only the motion frames, replay the reference layout's GNSS frames."""
+    from whonetd.run.daemon import live_config
+    from whonetd.shell.record import replay_config
+
+    dbc = tmp_path / "head_unit.dbc"
+    dbc.write_text(HEAD_UNIT)
+    text = _config_text(dbc) + '[gnss]\nsource = "gpsd"\n'
+    config = load_config(write_config(tmp_path / "c.toml", text))
+    assert config.coordinate_parts and config.gnss.source == "gpsd"
+    live = live_config(config)
+    assert live.coordinate_parts == {} and {i for i, _ in load_decoder(live).frame_ids} == {
+        0xB0,
+        0xB1,
+    }
+    replayed = replay_config(config)
+    assert replayed.coordinate_parts == {}
+    assert {i for i, _ in load_decoder(replayed).frame_ids} == {0xB0, 0xB1, 0x3C0, 0x3C1}

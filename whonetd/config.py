@@ -232,6 +232,11 @@ class Config:
         """A copy with some top-level fields replaced (command-line overrides)."""
         return replace(self, **changes)
 
+    def without_can_gnss(self) -> Config:
+        """A copy mapping no GNSS on the bus (its GNSS comes from gpsd, NMEA or nowhere)."""
+        signals = {role: sig for role, sig in self.signals.items() if role not in GNSS_ROLES}
+        return replace(self, signals=signals, coordinate_parts={})
+
 
 def packaged_config_path() -> Path:
     """The default config shipped inside the package (reference layout, shipped model)."""

@@ -31,7 +31,7 @@ from typing import Any, Final
 from can import Message
 
 from whonetd import __version__
-from whonetd.config import GNSS_ROLES, Config
+from whonetd.config import Config
 from whonetd.core import car
 from whonetd.core.fix import Fix
 from whonetd.core.pipeline import Outage, Pipeline
@@ -99,8 +99,7 @@ def live_config(config: Config) -> Config:
     """
     if config.gnss.source == "can":
         return config
-    signals = {role: sig for role, sig in config.signals.items() if role not in GNSS_ROLES}
-    return config.with_changes(signals=signals, coordinate_parts={})
+    return config.without_can_gnss()
 
 
 class Daemon:

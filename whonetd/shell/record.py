@@ -34,7 +34,7 @@ import can
 import cantools
 from can import Message
 
-from whonetd.config import GNSS_ROLES, Config, RecordConfig
+from whonetd.config import Config, RecordConfig
 from whonetd.core.samples import GnssFix
 from whonetd.core.signals import can_database
 from whonetd.errors import ConfigError
@@ -83,14 +83,13 @@ def replay_config(config: Config) -> Config:
     """
     if config.gnss.source == "can":
         return config
-    signals = {role: sig for role, sig in config.signals.items() if role not in GNSS_ROLES}
-    signals.update(REFERENCE_GNSS)
+    config = config.without_can_gnss()
     dbc = config.can.dbc
     ref = reference_dbc().resolve()
     if ref not in {path.resolve() for path in dbc}:
         dbc = (*dbc, ref)
     return config.with_changes(
-        signals=signals, coordinate_parts={}, can=replace(config.can, dbc=dbc)
+        signals={**config.signals, **REFERENCE_GNSS}, can=replace(config.can, dbc=dbc)
     )
 
 
