@@ -161,7 +161,13 @@ class BadDataLog:
     frames shows in the log without flooding it (the counts themselves are in STATUS)."""
 
     def __init__(
-        self, logger: logging.Logger = LOG, interval_s: float = 10.0, label: str = "whonetd"
+        self,
+        logger: logging.Logger = LOG,
+        interval_s: float = 10.0,
+        label: str = "whonetd",
+        *,
+        channel_name: Callable[[object], str] = str,
+        channel_advice: str = "name one channel in [can] channel",
     ) -> None:
         self._rlog = RateLimitedLogger(logger, interval_s=interval_s)
         self._seen: dict[str, int] = {}
@@ -169,8 +175,8 @@ class BadDataLog:
         self._label = label  # the config the yaw-rate advice is about
         self._yaw_found: str | None = None  # the last yaw-rate finding warned about
         self._channels_told: set[str] = set()  # messages whose second channel was warned of
-        self.channel_name: Callable[[object], str] = str  # a channel as the user knows it
-        self.channel_advice = "name one channel in [can] channel"  # live; replay sets its own
+        self._channel_name = channel_name  # a channel as the user knows it (a log's own)
+        self._channel_advice = channel_advice  # how to choose one, live or in replay
 
     def check(self, pipeline: Pipeline, damaged: int = 0) -> None:
         """Compare the current counts with the last reported ones."""
@@ -197,7 +203,7 @@ class BadDataLog:
             if message not in self._channels_told:
                 self._channels_told.add(message)
                 text = channel_conflict(
-                    message, kept, other, self.channel_name, self.channel_advice
+                    message, kept, other, self._channel_name, self._channel_advice
                 )
                 self._logger.warning("%s", text)
 
@@ -379,9 +385,11 @@ async def replay(
         await server.start()
         publisher.sinks.append(server)
     pacer = None if options.fast else Pacer(options.speed, clock)
-    bad = BadDataLog(label=config.label)
-    bad.channel_name = frames.channel_name
-    bad.channel_advice = "--channel picks the one to replay"
+    bad = BadDataLog(
+        label=config.label,
+        channel_name=frames.channel_name,
+        channel_advice="--channel picks the one to replay",
+    )
     first_t: float | None = None
     shift = 0.0
     prev_t = 0.0

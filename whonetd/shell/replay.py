@@ -389,14 +389,10 @@ class LogFrames:
 
 
 def channel_conflict(
-    message: str,
-    kept: object,
-    other: object,
-    name: Callable[[object], str] = str,
-    advice: str = "--channel picks the one to replay",
+    message: str, kept: object, other: object, name: Callable[[object], str], advice: str
 ) -> str:
     """What to tell of a mapped message whose ID comes on two channels (``name`` spells a
-    channel as the user knows it)."""
+    channel as the user knows it, ``advice`` says how to choose one)."""
     return (
         f"{message} frames come on channel {name(kept)} and on channel {name(other)}: only "
         f"channel {name(kept)}'s are read ({advice})"
