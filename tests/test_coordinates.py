@@ -76,6 +76,14 @@ def _decoder(tmp_path: Path, signals: str = SIGNALS, units: str = "") -> Decoder
     return load_decoder(config)
 
 
+def _frame(message: Any, t: float, values: dict[str, float], *, strict: bool = True) -> can.Message:
+    """A frame of the cantools ``message`` with ``values``, stamped ``t``."""
+    data = message.encode(values, strict=strict)
+    return can.Message(
+        timestamp=t, arbitration_id=message.frame_id, is_extended_id=False, data=data
+    )
+
+
 def _parts(value: float) -> tuple[int, int, float]:
     """Signed whole degrees, whole minutes and decimal minutes of a coordinate."""
     degrees = math.trunc(value)
@@ -114,12 +122,7 @@ def _nav(
         "LON_HEMI": lon_hemi if lon_hemi is not None else (2 if lon < 0 else 1),
     }
     state = {"DIMENSION": 3, "INFERRED": inferred, "SPEED": speed_mph, "HEADING": heading}
-    return [
-        can.Message(timestamp=t, arbitration_id=status.frame_id, is_extended_id=False,
-                    data=status.encode({**state, "HDOP": hdop})),
-        can.Message(timestamp=t + 0.001, arbitration_id=pos.frame_id, is_extended_id=False,
-                    data=pos.encode(values)),
-    ]  # fmt: skip
+    return [_frame(status, t, {**state, "HDOP": hdop}), _frame(pos, t + 0.001, values)]
 
 
 def _fixes(decoder: Decoder, frames: list[can.Message]) -> list[GnssFix]:
@@ -197,12 +200,8 @@ def test_a_part_out_of_its_range_leaves_the_coordinate_out(tmp_path: Path) -> No
     decoder = _decoder(tmp_path)
     status, pos = _nav(DB, T0, 52.4081, -1.5106)
     values = DB.decode_message("NAV_POS", pos.data, decode_choices=False)
-    bad = can.Message(
-        timestamp=pos.timestamp,
-        arbitration_id=pos.arbitration_id,
-        is_extended_id=False,
-        data=DB.encode_message("NAV_POS", {**values, "LAT_MIN": 63}, strict=False),
-    )
+    bad = _frame(DB.get_message_by_name("NAV_POS"), pos.timestamp, {**values, "LAT_MIN": 63},
+                 strict=False)  # fmt: skip
     assert _fixes(decoder, [status, bad]) == []
     assert decoder.counters.by_reason == {"not_available:gnss_lat+1": 1}
 
@@ -221,10 +220,8 @@ def test_minutes_and_radians_convert_by_their_unit(tmp_path: Path) -> None:
         signals = f'\ngnss_lat = "{name}.LAT"\ngnss_lon = "{name}.LON"\n'
         config = _config_text(dbc, signals)
         decoder = load_decoder(load_config(write_config(tmp_path / f"{name}.toml", config)))
-        msg = db.get_message_by_name(name)
-        data = msg.encode({"LAT": 52.4081 * per_degree, "LON": -1.5106 * per_degree})
-        [fix] = decoder.decode(can.Message(timestamp=T0, arbitration_id=msg.frame_id, data=data,
-                                           is_extended_id=False))  # fmt: skip
+        values = {"LAT": 52.4081 * per_degree, "LON": -1.5106 * per_degree}
+        [fix] = decoder.decode(_frame(db.get_message_by_name(name), T0, values))
         assert fix.lat == pytest.approx(52.4081, abs=1e-6)
         assert fix.lon == pytest.approx(-1.5106, abs=1e-6)
 
@@ -363,9 +360,7 @@ gnss_course = "APIMGPS_Data_Nav_3_FD1.GPS_Heading"
 
     def frame(message: Any, t: float, **values: float) -> can.Message:
         full = {s.name: (s.minimum or 0) for s in message.signals} | values
-        data = message.encode(full, strict=False)
-        return can.Message(timestamp=t, arbitration_id=message.frame_id, data=data,
-                           is_extended_id=False)  # fmt: skip
+        return _frame(message, t, full, strict=False)
 
     got = []
     for i, (lat, lon, inferred) in enumerate(
@@ -453,10 +448,8 @@ def test_a_magnitude_beside_its_hemisphere_takes_the_hemispheres_sign(tmp_path: 
     config = load_config(write_config(tmp_path / "abs.toml", _config_text(dbc, signals)))
     decoder = load_decoder(config)
     message = cantools.database.load_string(text).get_message_by_name("ABS_POS")
-    data = message.encode({"LAT": 33.8688, "LAT_NS": 1, "LON": 1.5106, "LON_EW": 1})
-    [fix] = decoder.decode(
-        can.Message(timestamp=T0, arbitration_id=message.frame_id, data=data, is_extended_id=False)
-    )
+    values = {"LAT": 33.8688, "LAT_NS": 1, "LON": 1.5106, "LON_EW": 1}
+    [fix] = decoder.decode(_frame(message, T0, values))
     assert (fix.lat, fix.lon) == pytest.approx((-33.8688, -1.5106), abs=2e-6)
     assert decoder.counters.invalid == 0
 
