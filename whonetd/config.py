@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Final
@@ -363,24 +363,8 @@ def parse_config(text: str, path: Path) -> Config:
     )
 
     signals, parts = _parse_signals(_Table(path, "signals", data.get("signals", {}), ROLES))
-    units = _parse_units(
-        _Table(
-            path,
-            "units",
-            data.get("units", {}),
-            (
-                "wheel",
-                "yaw_rate",
-                "yaw_rate_sign",
-                "wheel_dir_backward",
-                "yaw_rate_dir_negative",
-                "yaw_rate_quality_good",
-                "gnss_lat_dir_negative",
-                "gnss_lon_dir_negative",
-                "gnss_quality_good",
-            ),
-        )
-    )
+    unit_keys = tuple(f.name for f in fields(UnitsConfig))  # every key is a field
+    units = _parse_units(_Table(path, "units", data.get("units", {}), unit_keys))
 
     veh_t = _Table(
         path,
